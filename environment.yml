@@ -1,0 +1,26 @@
+# Conda users: `conda env create -f environment.yml && conda activate meshup-nb`.
+# Kept in step with pyproject.toml by tests/test_packaging.py.
+name: meshup-nb
+channels:
+  - pytorch
+  - conda-forge
+dependencies:
+  - python>=3.10
+  - pytorch>=2.1
+  - numpy>=1.24
+  - scipy>=1.10
+  - trimesh>=4.0
+  - igl>=2.5
+  - pillow>=10.0
+  - imageio>=2.31
+  - imageio-ffmpeg>=0.4.9
+  - matplotlib>=3.7
+  - tqdm>=4.66
+  - safetensors>=0.4
+  - pip
+  - pip:
+      - diffusers>=0.27
+      - transformers>=4.38
+      - peft>=0.10
+      - pygltflib>=1.16
+      - -e .

@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# One-command install into the current Python environment (for a venv:
+#   python -m venv .venv && . .venv/bin/activate && bash install.sh).
+# torch is installed first and pinned, so that pip takes the CPU build on this disk instead of
+# pulling a multi-GB CUDA build through another package's dependency.
+# GPU users: install the CUDA torch of your choice first, then `MESHUP_TORCH=none bash install.sh`.
+set -euo pipefail
+cd "$(dirname "$0")"
+if [ "${MESHUP_TORCH:-torch==2.13.0}" != "none" ]; then
+    python -m pip install "${MESHUP_TORCH:-torch==2.13.0}"
+fi
+python -m pip install -e ".[dev]"
