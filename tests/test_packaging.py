@@ -1,0 +1,46 @@
+"""The install contracts: environment.yml agrees with pyproject, README and CI agree with each other."""
+import re
+import tomllib
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+# conda package names that differ from their PyPI names
+CONDA_NAME = {"torch": "pytorch", "libigl": "igl"}
+
+
+def _name(requirement: str) -> str:
+    return re.split(r"[<>=!~\[ ]", requirement, maxsplit=1)[0].strip().lower()
+
+
+def _lower_bound(requirement: str) -> str | None:
+    match = re.search(r">=\s*([0-9][^,\s]*)", requirement)
+    return match.group(1) if match else None
+
+
+def test_environment_yml_matches_pyproject_dependencies():
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    env = yaml.safe_load((ROOT / "environment.yml").read_text())
+    conda, pip = {}, {}
+    for dep in env["dependencies"]:
+        if isinstance(dep, dict):
+            for req in dep["pip"]:
+                pip[_name(req)] = req
+        else:
+            conda[_name(dep)] = dep
+    for req in project["dependencies"]:
+        name = _name(req)
+        found = conda.get(CONDA_NAME.get(name, name)) or pip.get(name)
+        assert found is not None, f"{name} is in pyproject.toml but not in environment.yml"
+        assert _lower_bound(found) == _lower_bound(req), f"{name}: {found!r} vs pyproject {req!r}"
+    assert "-e ." in pip.values(), "environment.yml must install meshup_nb itself"
+
+
+def test_ci_runs_the_readme_commands():
+    readme = (ROOT / "README.md").read_text()
+    ci = (ROOT / ".ci" / "run").read_text()
+    blocks = re.findall(r"```bash\n(.*?)```", readme, flags=re.S)
+    install, test = blocks[0].strip(), blocks[1].strip()
+    assert install in ci and test in ci
+    assert "torch==2.13.0" in (ROOT / "install.sh").read_text()
