@@ -103,7 +103,7 @@ class ROIAccumulator:
     def view_masks(self, concept: int, V: torch.Tensor, faces: torch.Tensor, cameras: Cameras, resolution: int) -> torch.Tensor:
         """(B,res,res) the 3D mask rasterised into each view (R'_m), consistent across views."""
         field = self.vertex_mask(concept).to(V.dtype)
-        return rasterize_vertex_field(field, V.detach(), faces, cameras, resolution)
+        return rasterize_vertex_field(field, V.detach(), faces, cameras, resolution).clamp_(0.0, 1.0)
 
     def state_dict(self) -> dict:
         return {"sums": self.sums.clone(), "counts": self.counts.clone(), "updates": self.updates.clone()}

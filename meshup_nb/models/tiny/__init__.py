@@ -136,7 +136,9 @@ def load_components(
                 f"(e.g. {unexpected[:3]}). Was it written by another version of meshup_nb?"
             )
     for module in (unet, text_encoder):
-        module.to(device=device, dtype=dtype).eval().requires_grad_(False)
+        module.to(device=device).eval().requires_grad_(False)
+        if dtype != torch.float32:
+            module.to(dtype=dtype)
     return dict(
         unet=unet,
         text_encoder=text_encoder,

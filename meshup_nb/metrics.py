@@ -1,0 +1,37 @@
+"""Shape metrics used by benchmarks and reports (numpy/scipy only)."""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+__all__ = ["sample_surface", "chamfer_distance", "normalize_to_unit_box"]
+
+
+def normalize_to_unit_box(V: np.ndarray) -> np.ndarray:
+    """(N,3) positions centred on the bounding-box centre and scaled to a longest side of 1."""
+    V = np.asarray(V, dtype=np.float64)
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    return (V - (lo + hi) / 2) / max(float((hi - lo).max()), 1e-12)
+
+
+def sample_surface(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """(n,3) points uniformly distributed over the triangle surface (area-weighted)."""
+    V, F = np.asarray(V, np.float64), np.asarray(F, np.int64)
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    if area.sum() <= 0:
+        raise ValueError("cannot sample a surface whose faces all have zero area")
+    rng = np.random.default_rng(seed)
+    face = rng.choice(len(F), size=n, p=area / area.sum())
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    return a[face] + u[:, None] * (b[face] - a[face]) + v[:, None] * (c[face] - a[face])
+
+
+def chamfer_distance(A: np.ndarray, B: np.ndarray) -> float:
+    """Symmetric Chamfer distance between point sets A (n,3) and B (m,3): mean squared nearest
+    distance both ways, summed."""
+    dA, _ = cKDTree(B).query(A)
+    dB, _ = cKDTree(A).query(B)
+    return float(np.mean(dA ** 2) + np.mean(dB ** 2))
