@@ -4,22 +4,181 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
+
+import numpy as np
+
+MODEL_ALIASES = {"tiny": "tiny", "if": "if-xl", "sd": "sd-1.5"}
+OWNER_MARK = ".meshup_nb_output"  # marks folders this command wrote, so reruns may replace them
+
+
+class CLIError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+def _load_source(spec: str):
+    from meshup_nb.mesh import Mesh, MeshError, icosphere
+
+    if spec.startswith("icosphere"):
+        _, _, level = spec.partition(":")
+        try:
+            return icosphere(int(level) if level else 4)
+        except ValueError as exc:
+            raise CLIError(f"bad built-in source {spec!r}: use icosphere or icosphere:LEVEL (e.g. icosphere:3)") from exc
+    try:
+        return Mesh.load(spec)
+    except MeshError as exc:
+        raise CLIError(str(exc)) from exc
+
+
+def _read_ids(path: str) -> np.ndarray:
+    p = Path(path)
+    if not p.is_file():
+        raise CLIError(f"control vertex file {path} does not exist")
+    if p.suffix == ".npy":
+        ids = np.load(p)
+    elif p.suffix == ".json":
+        ids = np.asarray(json.loads(p.read_text()))
+    else:
+        text = p.read_text().replace(",", " ").split()
+        try:
+            ids = np.asarray([int(x) for x in text])
+        except ValueError as exc:
+            raise CLIError(f"control vertex file {path} must hold integer vertex ids: {exc}") from exc
+    if ids.size == 0:
+        raise CLIError(f"control vertex file {path} holds no vertex ids")
+    return ids.astype(np.int64).ravel()
+
+
+def _parse_control(items: list[str], n_concepts: int) -> dict[int, np.ndarray]:
+    control = {}
+    for item in items or []:
+        index, sep, path = item.partition(":")
+        if not sep or not index.isdigit():
+            raise CLIError(f"--control takes CONCEPT_INDEX:FILE (e.g. 0:head_ids.txt), got {item!r}")
+        if int(index) >= n_concepts:
+            raise CLIError(f"--control {item!r}: concept index {index} out of range for {n_concepts} concept(s)")
+        control[int(index)] = _read_ids(path)
+    return control
+
+
+def prepare_output(out: Path, overwrite: bool, resume: bool) -> None:
+    """Refuse to write into a folder holding someone else's files unless --overwrite."""
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"--out {out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        ours = (out / OWNER_MARK).is_file()
+        if not (ours and resume) and not overwrite:
+            owner = "an earlier meshup-nb run" if ours else "files meshup-nb did not write"
+            raise CLIError(
+                f"--out {out} already holds {owner}; pass --resume to continue that run, --overwrite to "
+                f"replace it, or choose another folder"
+            )
+    out.mkdir(parents=True, exist_ok=True)
+    (out / OWNER_MARK).write_text("written by meshup-nb\n")
+
+
+def _build_deformer(args, out: Path):
+    from meshup_nb.deform import CheckpointError, DeformConfig, Deformer
+
+    checkpoint = out / "checkpoint.pt"
+    model = MODEL_ALIASES.get(args.model, args.model)
+    if args.resume and checkpoint.is_file():
+        try:
+            return Deformer.resume(checkpoint, denoiser=model)
+        except CheckpointError as exc:
+            raise CLIError(str(exc)) from exc
+    source = _load_source(args.source)
+    concepts = args.concept
+    if not concepts:
+        raise CLIError("give at least one --concept")
+    weights = args.weights
+    if weights is not None and len(weights) != len(concepts):
+        raise CLIError(f"got {len(weights)} --weights {weights} for {len(concepts)} --concept(s); give one weight per concept")
+    control = _parse_control(args.control, len(concepts))
+    config = DeformConfig(iterations=args.iters, seed=args.seed)
+    try:
+        return Deformer(source, concepts, weights, control=control, denoiser=model, config=config, checkpoint=checkpoint)
+    except (ValueError, FileNotFoundError) as exc:
+        raise CLIError(str(exc)) from exc
+
+
+def _cmd_deform(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    prepare_output(out, args.overwrite, args.resume)
+    deformer = _build_deformer(args, out)
+    print(deformer)
+    deformer.run(progress=not args.no_progress)
+    if deformer.interrupted:
+        print(f"interrupted: resume with the same command plus --resume (checkpoint in {out})")
+        return 130
+    paths = deformer.export(out)
+    for what, path in paths.items():
+        print(f"{what:>15}: {path}")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from meshup_nb.deform import DeformConfig, Deformer
+    from meshup_nb.mesh import icosphere
+
+    out = Path(args.out)
+    # the demo's own earlier output is replaced; anything else in the folder is protected
+    prepare_output(out, overwrite=args.overwrite or (out / OWNER_MARK).is_file(), resume=False)
+    level, iters = (2, 6) if args.quick else (3, 200)
+    source = icosphere(level)
+    runs = [("single", ["a cube"], [1.0]), ("blend", ["a cube", "a cone"], [0.5, 0.5])]
+    summary = []
+    for name, concepts, weights in runs:
+        deformer = Deformer(source, concepts, weights, config=DeformConfig(iterations=iters, seed=args.seed),
+                            checkpoint=out / name / "checkpoint.pt")
+        print(deformer)
+        deformer.run(progress=not args.no_progress)
+        paths = deformer.export(out / name)
+        summary.append((name, concepts, weights, paths))
+    print("\nmeshup-nb demo: results")
+    for name, concepts, weights, paths in summary:
+        blend = " + ".join(f"{w:g} x {c!r}" for c, w in zip(concepts, weights))
+        print(f"  {name}: {blend}")
+        for what, path in paths.items():
+            print(f"    {what:>15}: {path}")
+    return 0
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     from meshup_nb.bench import run_benchmark
 
     result = run_benchmark(args.name, quick=args.quick)
-    if args.json:
-        print(json.dumps(result))
-    else:
-        print(json.dumps(result, indent=2))
+    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="meshup-nb", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
+
+    deform = sub.add_parser("deform", help="deform a mesh towards weighted concepts")
+    deform.add_argument("source", help="mesh file (obj, ply, off, stl, glb, gltf) or icosphere[:LEVEL]")
+    deform.add_argument("--concept", action="append", default=[], help="a target prompt; repeat for a blend")
+    deform.add_argument("--weights", type=float, nargs="+", help="one weight per concept, >= 0, sum <= 1")
+    deform.add_argument("--control", action="append", default=[], metavar="CONCEPT_INDEX:FILE",
+                        help="localise a concept to the vertex ids in FILE (txt, json or npy)")
+    deform.add_argument("--model", default="tiny", help="tiny | if | sd | a model id or diffusers folder")
+    deform.add_argument("--iters", type=int, default=None, help="iterations (default: the model's)")
+    deform.add_argument("--seed", type=int, default=0)
+    deform.add_argument("--out", required=True, help="output folder")
+    deform.add_argument("--resume", action="store_true", help="continue the run checkpointed in --out")
+    deform.add_argument("--overwrite", action="store_true", help="replace what --out holds")
+    deform.add_argument("--no-progress", action="store_true")
+    deform.set_defaults(func=_cmd_deform)
+
+    demo = sub.add_parser("demo", help="the main job on the bundled model: a single concept and a blend")
+    demo.add_argument("--out", default="meshup_demo")
+    demo.add_argument("--quick", action="store_true", help="a few steps only (smoke test)")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--overwrite", action="store_true")
+    demo.add_argument("--no-progress", action="store_true")
+    demo.set_defaults(func=_cmd_demo)
 
     bench = sub.add_parser("bench", help="run a benchmark and print its figures")
     bench.add_argument("name", help="solver | render | sds | tiny-model | deform | concepts | keyframes | ui")
@@ -32,7 +191,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except CLIError as exc:
+        print(f"meshup-nb {args.command}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

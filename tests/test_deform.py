@@ -1,0 +1,151 @@
+"""Deformer mechanics on a tiny randomly initialised model (fast, deterministic), and the few
+behaviours that need the bundled model's real guidance."""
+import numpy as np
+import pytest
+import torch
+
+from meshup_nb.deform import CheckpointError, DeformConfig, Deformer
+from meshup_nb.guidance import Denoiser
+from meshup_nb.mesh import icosphere
+from meshup_nb.models.tiny import TinyModelConfig, alphas_cumprod, build_text_encoder, build_unet
+
+
+@pytest.fixture(scope="module")
+def random_denoiser():
+    """The bundled model's architecture with seeded random weights: same code paths, no training."""
+    torch.manual_seed(0)
+    config = TinyModelConfig(block_out_channels=(16, 32, 32), norm_num_groups=8)
+    unet, text = build_unet(config).eval().requires_grad_(False), build_text_encoder(config).eval().requires_grad_(False)
+    return Denoiser(unet, text, alphas_cumprod(config), resolution=32, suffix=config.suffix,
+                    default_guidance_scale=10.0, name="tiny")
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return icosphere(2)
+
+
+def _config(**kw):
+    base = dict(iterations=6, views=2, raster_res=64, checkpoint_every=2)
+    base.update(kw)
+    return DeformConfig(**base)
+
+
+def test_starts_exactly_at_the_source(sphere, random_denoiser):
+    d = Deformer(sphere, ["a cube"], [1.0], denoiser=random_denoiser, config=_config())
+    np.testing.assert_allclose(d.result_vertices(), sphere.vertices, atol=1e-6)
+
+
+def test_step_records_losses_and_moves_vertices(sphere, random_denoiser):
+    d = Deformer(sphere, ["a cube", "a cone"], [0.5, 0.5], denoiser=random_denoiser, config=_config())
+    record = d.step()
+    assert set(record) >= {"loss", "sds", "reg", "t", "grad_norm", "seconds"}
+    assert record["reg"] == 0.0  # J starts at I: the regulariser is exactly zero at step 0
+    d.step()
+    assert np.abs(d.vertices - sphere.normalized()[0].vertices).max() > 0
+    assert d.history[-1]["reg"] > 0
+
+
+def test_single_target_below_one_uses_modified_cfg(sphere, random_denoiser):
+    assert Deformer(sphere, ["a cube"], [0.4], denoiser=random_denoiser, config=_config()).guidance.config.cfg == "modified"
+    assert Deformer(sphere, ["a cube"], [1.0], denoiser=random_denoiser, config=_config()).guidance.config.cfg == "standard"
+
+
+def test_weight_zero_self_blending_leaves_the_mesh_alone(sphere, random_denoiser):
+    d = Deformer(sphere, ["a cube"], [0.0], denoiser=random_denoiser, config=_config())
+    d.run(3, progress=False)
+    np.testing.assert_allclose(d.result_vertices(), sphere.vertices, atol=1e-6)
+
+
+def test_same_seed_same_result(sphere, random_denoiser):
+    runs = [Deformer(sphere, ["a star"], [1.0], denoiser=random_denoiser, config=_config(seed=3)).run(3, progress=False)
+            for _ in range(2)]
+    np.testing.assert_array_equal(runs[0].vertices, runs[1].vertices)
+
+
+def test_interrupted_and_resumed_equals_uninterrupted(sphere, random_denoiser, tmp_path):
+    control = {0: np.arange(10)}
+    full = Deformer(sphere, ["a cube", "a cone"], [0.6, 0.4], control=control, denoiser=random_denoiser,
+                    config=_config(roi_warmup=0.3))
+    full.run(progress=False)
+    half = Deformer(sphere, ["a cube", "a cone"], [0.6, 0.4], control=control, denoiser=random_denoiser,
+                    config=_config(roi_warmup=0.3), checkpoint=tmp_path / "ck.pt")
+    half.run(3, progress=False)
+    resumed = Deformer.resume(tmp_path / "ck.pt", source=sphere, denoiser=random_denoiser)
+    assert resumed.step_count == 3
+    resumed.run(progress=False)
+    np.testing.assert_allclose(resumed.vertices, full.vertices, atol=1e-6)
+    np.testing.assert_allclose(resumed.roi_map(0), full.roi_map(0), atol=1e-6)
+    assert any(h["masked"] for h in full.history)  # the masks were really used after the warm-up
+
+
+def test_keyboard_interrupt_saves_a_resumable_checkpoint(sphere, random_denoiser, tmp_path):
+    d = Deformer(sphere, ["a cube"], [1.0], denoiser=random_denoiser, config=_config(checkpoint_every=100),
+                 checkpoint=tmp_path / "ck.pt")
+
+    def interrupt(deformer, record):
+        if record["step"] == 2:
+            raise KeyboardInterrupt
+
+    with pytest.warns(RuntimeWarning, match="interrupted at step 2"):
+        d.run(callbacks=[interrupt], progress=False)
+    assert d.interrupted
+    assert Deformer.read_checkpoint(tmp_path / "ck.pt")["step"] == 2
+
+
+def test_corrupt_checkpoint_gives_a_clear_error(tmp_path):
+    bad = tmp_path / "ck.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="corrupt or truncated"):
+        Deformer.resume(bad)
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        Deformer.resume(tmp_path / "missing.pt")
+
+
+def test_checkpoint_for_another_mesh_is_refused(sphere, random_denoiser, tmp_path):
+    d = Deformer(sphere, ["a cube"], [1.0], denoiser=random_denoiser, config=_config(), checkpoint=tmp_path / "ck.pt")
+    d.run(2, progress=False)
+    with pytest.raises(CheckpointError, match="another mesh|not this one"):
+        Deformer.resume(tmp_path / "ck.pt", source=icosphere(1), denoiser=random_denoiser)
+
+
+def test_localised_single_target_masked_final_solve(sphere, random_denoiser):
+    top = np.flatnonzero(sphere.vertices[:, 1] > 0.8)
+    d = Deformer(sphere, ["a cube"], [1.0], control={0: top}, denoiser=random_denoiser, config=_config(iterations=4))
+    d.run(progress=False)
+    assert d.uses_final_masked_solve and not d.uses_attention_masks
+    roi = d.roi_map(0)
+    assert roi.min() == 0.0 and roi.max() == 1.0
+    keep = d.roi.face_mask(0, d.faces).numpy()
+    final = d.result_vertices(source_units=False)
+    free = d.solve().numpy()
+    # outside the mask the final solve puts J back to I: those faces keep their source shape
+    outside = np.unique(d.mesh.faces[~keep])
+    src = d.mesh.vertices
+    moved_final = np.linalg.norm((final - final[outside].mean(0)) - (src - src[outside].mean(0)), axis=1)[outside]
+    moved_free = np.linalg.norm((free - free[outside].mean(0)) - (src - src[outside].mean(0)), axis=1)[outside]
+    assert moved_final.mean() < moved_free.mean()
+
+
+def test_bad_inputs_are_named(sphere, random_denoiser):
+    with pytest.raises(ValueError, match="giraffe"):
+        Deformer(sphere, ["a giraffe"], [1.0], denoiser=random_denoiser, config=_config())
+    with pytest.raises(ValueError, match="one weight per target"):
+        Deformer(sphere, ["a cube", "a cone"], [1.0], denoiser=random_denoiser, config=_config())
+    with pytest.raises(ValueError, match="sum to"):
+        Deformer(sphere, ["a cube", "a cone"], [0.8, 0.8], denoiser=random_denoiser, config=_config())
+    with pytest.raises(ValueError, match="out of range"):
+        Deformer(sphere, ["a cube"], [1.0], control={0: [0, 10_000]}, denoiser=random_denoiser, config=_config())
+
+
+def test_export_writes_mesh_with_source_connectivity(sphere, random_denoiser, tmp_path):
+    from meshup_nb.mesh import Mesh
+
+    d = Deformer(sphere, ["a cube"], [1.0], denoiser=random_denoiser, config=_config())
+    d.run(2, progress=False)
+    paths = d.export(tmp_path / "out")
+    back = Mesh.load(paths["mesh"])
+    np.testing.assert_array_equal(back.faces, sphere.faces)
+    np.testing.assert_allclose(back.vertices, d.result_vertices(), atol=1e-5)
+    for key in ("preview", "metrics", "config", "correspondence"):
+        assert paths[key].is_file()

@@ -1,0 +1,88 @@
+"""ROI accumulator: normalisation, threshold, and concentration on a synthetic attention field."""
+import numpy as np
+import pytest
+import torch
+
+from meshup_nb.mesh import icosphere
+from meshup_nb.render import ring_cameras, vertex_pixel_map
+from meshup_nb.roi import ROIAccumulator, ROIConfig, roi_from_attention_rows
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    m = icosphere(3)
+    return torch.tensor(m.vertices, dtype=torch.float32), torch.tensor(m.faces)
+
+
+def _synthetic_rows(V, F, cameras, control, res=16):
+    """Self-attention rows that peak around each control pixel (a Gaussian blob per row)."""
+    P = vertex_pixel_map(V, F, cameras, res)[:, control]  # (B,K)
+    yy, xx = torch.meshgrid(torch.arange(res), torch.arange(res), indexing="ij")
+    rows = torch.zeros(len(cameras), len(control), res, res)
+    for b in range(len(cameras)):
+        for k, p in enumerate(P[b].tolist()):
+            if p < 0:
+                continue
+            r, c = divmod(p, res)
+            blob = torch.exp(-((yy - r) ** 2 + (xx - c) ** 2) / 4.0)
+            rows[b, k] = blob / blob.sum()
+    return rows, P
+
+
+def test_rows_are_averaged_into_a_map_per_view():
+    rows = torch.rand(3, 5, 64).softmax(-1)
+    maps = roi_from_attention_rows({"a": rows, "b": torch.rand(3, 5, 256).softmax(-1)}, 32)
+    assert maps.shape == (3, 32, 32) and bool((maps >= 0).all())
+    with pytest.raises(ValueError, match="square"):
+        roi_from_attention_rows({"a": torch.rand(1, 1, 10)}, 8)
+
+
+@pytest.mark.parametrize("reduction", ["sum", "mean"])
+def test_roi_concentrates_near_control_vertices(sphere, reduction):
+    V, F = sphere
+    control = torch.nonzero(V[:, 1] > 0.85).flatten()
+    acc = ROIAccumulator(len(V), 1, ROIConfig(reduction=reduction))
+    for seed in range(3):
+        cams = ring_cameras(6, V, elevation=30.0 + 10 * seed, distance=3.0)
+        rows, _ = _synthetic_rows(V, F, cams, control)
+        maps = roi_from_attention_rows({"layer": rows.flatten(2)}, 32)
+        acc.add(0, maps, V, F, cams)
+    roi = acc.normalized(0)
+    assert float(roi.min()) == 0.0 and float(roi.max()) == 1.0
+    mask = acc.vertex_mask(0)
+    assert mask.any() and mask.float().mean() < 0.3
+    assert bool((V[mask, 1] > 0.5).all())  # the mask sits at the top, where the attention was
+    assert roi[control].mean() > 5 * roi[V[:, 1] < 0].mean()
+
+
+def test_mask_is_rasterised_consistently_into_views(sphere):
+    V, F = sphere
+    acc = ROIAccumulator(len(V), 1)
+    acc.sums[0] = (V[:, 1] > 0.5).double()
+    acc.counts[0] = 1
+    acc.updates[0] = 1
+    cams = ring_cameras(4, V, elevation=20.0)
+    masks = acc.view_masks(0, V, F, cams, 16)
+    assert masks.shape == (4, 16, 16) and float(masks.min()) >= 0 and float(masks.max()) <= 1
+    assert masks[:, :6].mean() > masks[:, 10:].mean()  # the top of the sphere is at the top of each view
+
+
+def test_empty_roi_refuses_to_make_a_mask(sphere):
+    V, F = sphere
+    acc = ROIAccumulator(len(V), 2)
+    assert float(acc.normalized(1).abs().sum()) == 0.0
+    with pytest.raises(RuntimeError, match="no updates"):
+        acc.vertex_mask(1)
+    with pytest.raises(IndexError):
+        acc.raw(2)
+
+
+def test_state_round_trip_and_shape_check(sphere):
+    V, _ = sphere
+    a = ROIAccumulator(len(V), 1)
+    a.sums += 1
+    b = ROIAccumulator(len(V), 1)
+    b.load_state_dict(a.state_dict())
+    assert torch.equal(a.sums, b.sums)
+    with pytest.raises(ValueError, match="another mesh"):
+        ROIAccumulator(10, 1).load_state_dict(a.state_dict())
