@@ -107,6 +107,9 @@ def _cmd_deform(args: argparse.Namespace) -> int:
     out = Path(args.out)
     prepare_output(out, args.overwrite, args.resume)
     deformer = _build_deformer(args, out)
+    src = deformer.source.source
+    if src and Path(src).resolve().parent == out.resolve() and Path(src).stem == "deformed":
+        raise CLIError(f"the result would be written over the source {src}; choose another --out")
     print(deformer)
     deformer.run(progress=not args.no_progress)
     if deformer.interrupted:

@@ -1,0 +1,341 @@
+"""Differentiable Poisson solve from per-face Jacobians to vertices (paper eq. 1).
+
+Convention. For face i with source corners x_0, x_1, x_2 and hat functions phi_k, the Jacobian of a
+vertex map V is the 3x3 matrix
+
+    grad_i(V) = sum_k V_k (grad phi_k)^T,     grad_i(V)[r, d] = dV_r / dx_d,
+
+so it maps source edges to deformed edges: grad_i(V) (x_b - x_a) = V_b - V_a. For the source itself
+grad_i(X) = I - n_i n_i^T (the tangent projector). ``solve(J)`` returns
+
+    argmin_V  sum_i area_i || grad_i(V) - J_i ||_F^2
+
+with each connected component's vertex centroid held at its source centroid. Because every grad phi_k
+is tangent to face i, the right-hand side G^T M J only sees J_i (I - n_i n_i^T): J = I and
+J = I - n n^T give the same rhs, and since the source attains zero energy for the latter, J = I
+reproduces the source exactly. So optimisation starts from J = I and the regulariser sum ||J - I|| is
+exactly zero at step 0 (starting from jacobians_from_vertices(source) = I - n n^T, as the official
+code does, solves to the same mesh but makes that regulariser non-zero).
+
+Linear algebra. G : (3F, N) stacks grad phi row by row (row 3*i + d), M = diag(area repeated 3x),
+L = G^T M G. L's null space is one translation per connected component: one vertex per component is
+pinned (removed from the system), the reduced SPD matrix is factorised once, and the solution is then
+shifted so each component keeps its source centroid. Vertices no face references stay at their
+source positions. The backward pass reuses the factor (L is symmetric).
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+import torch
+from torch.autograd.function import once_differentiable
+
+# the repair threshold, so that a mesh repaired by meshup_nb.mesh always passes the check here;
+# the same component labelling as Mesh.components()
+from meshup_nb.mesh import _DEGENERATE_TOL, _vertex_components
+
+__all__ = ["PoissonSolver"]
+
+_BACKENDS = ("auto", "splu", "cholmod")
+
+
+class PoissonSolver:
+    """Jacobians -> vertices, factorised once per mesh.
+
+    vertices : (N,3) float array or tensor (source positions), faces : (F,3) int array or tensor.
+    backend : "splu" (scipy SuperLU, default ordering), "cholmod" (scikit-sparse, optional install)
+              or "auto" (CHOLMOD when importable, else splu).
+    """
+
+    def __init__(self, vertices, faces, *, backend: str = "auto"):
+        V = _to_numpy(vertices, np.float64)
+        F = _to_numpy(faces, np.int64)
+        _check_mesh(V, F)
+        self.vertices = V
+        self.faces = F
+        self.n_vertices = len(V)
+        self.n_faces = len(F)
+
+        grads, double_areas, normals = _hat_gradients(V, F)
+        self.areas = double_areas / 2.0  # (F,)
+        self._grads = grads  # (F,3,3): [face, corner k, coordinate d] = d phi_k / d x_d
+        self._normals = normals
+        e1 = V[F[:, 1]] - V[F[:, 0]]
+        e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+        self._frames = np.stack([e1, np.cross(normals, e1)], axis=2)  # (F,3,2)
+        self._torch_grads: dict = {}
+        self._torch_frames: dict = {}
+        self._torch_faces: dict = {}
+
+        rows = (3 * np.arange(self.n_faces)[:, None, None] + np.arange(3)[None, None, :]).repeat(3, axis=1)
+        cols = np.broadcast_to(F[:, :, None], (self.n_faces, 3, 3))
+        G = sp.csr_matrix(
+            (grads.reshape(-1), (rows.reshape(-1), cols.reshape(-1))), shape=(3 * self.n_faces, self.n_vertices)
+        )
+        weights = np.repeat(self.areas, 3)
+        GtM = (G.T @ sp.diags(weights)).tocsr()
+        L = (GtM @ G).tocsr()
+
+        self.vertex_components, self.n_components = _vertex_components(F, self.n_vertices)  # (N,), -1: no face
+        self.isolated = np.flatnonzero(self.vertex_components < 0)
+
+        in_component = self.vertex_components >= 0
+        comp_ids = self.vertex_components[in_component]
+        # lowest vertex id of each component is pinned
+        pinned = np.full(self.n_components, self.n_vertices, dtype=np.int64)
+        np.minimum.at(pinned, comp_ids, np.flatnonzero(in_component))
+        free = in_component.copy()
+        free[pinned] = False
+        self._free = np.flatnonzero(free)
+        counts = np.bincount(comp_ids, minlength=self.n_components).astype(np.float64)
+        self._average = sp.csr_matrix(
+            (1.0 / counts[comp_ids], (comp_ids, np.flatnonzero(in_component))),
+            shape=(self.n_components, self.n_vertices),
+        )  # (C,N) component means
+        self._in_component = in_component
+        self._comp_ids = comp_ids
+        self._single = self.n_components == 1 and len(self.isolated) == 0
+        self._centroids = self._average @ V  # (C,3) source centroids
+
+        self._L_free = L[self._free][:, self._free].tocsc()
+        # rhs = G^T M J acting on J's own memory layout, vec(J)[9f + 3r + d] = J[f, r, d], so no
+        # transposed copy of J (or of dL/dJ) is ever made: row 3k + r of the free rows, one block per r
+        A = GtM[self._free].tocoo()  # (n_free, 3F): [k, 3f + d]
+        face, d = np.divmod(A.col, 3)
+        r = np.arange(3)
+        self._rhs_op = sp.csr_matrix(
+            (
+                np.repeat(A.data, 3),
+                ((3 * A.row[:, None] + r).reshape(-1), (9 * face[:, None] + 3 * r + d[:, None]).reshape(-1)),
+            ),
+            shape=(3 * len(self._free), 9 * self.n_faces),
+        )
+        self.backend = _pick_backend(backend)
+        self._solve_free = _factorise(self._L_free, self.backend)
+
+    # ------------------------------------------------------------------ public
+    def solve(self, J: torch.Tensor, keep=None) -> torch.Tensor:
+        """Vertices from Jacobians, differentiable w.r.t. J.
+
+        J : (F,3,3) or (B,F,3,3) float tensor (or (…,F,3,2) in the tangent frames, see
+            :meth:`to_tangent_frames`). keep : (F,) or (B,F) bool; Jacobians outside it are set to I
+            first (the paper's final step of single-target localisation).
+        Returns V : (N,3) or (B,N,3), with J's dtype and device.
+        """
+        if not isinstance(J, torch.Tensor):
+            raise TypeError(f"PoissonSolver.solve: J must be a torch tensor, got {type(J).__name__}")
+        if not J.is_floating_point():
+            raise TypeError(f"PoissonSolver.solve: J must be a float tensor, got {J.dtype}")
+        if J.ndim not in (3, 4) or J.shape[-3:] not in ((self.n_faces, 3, 3), (self.n_faces, 3, 2)):
+            raise ValueError(
+                f"PoissonSolver.solve: J has shape {tuple(J.shape)}; expected ({self.n_faces},3,3), "
+                f"(B,{self.n_faces},3,3) or the tangent-frame form (...,{self.n_faces},3,2)"
+            )
+        if J.shape[-1] == 2:
+            J = self.from_tangent_frames(J)
+        if keep is not None:
+            keep = torch.as_tensor(keep, device=J.device)
+            if keep.dtype != torch.bool or keep.shape not in (J.shape[-3:-2], J.shape[:-2]):
+                raise ValueError(
+                    f"PoissonSolver.solve: keep must be a bool mask of shape ({self.n_faces},) or "
+                    f"{tuple(J.shape[:-2])}, got {keep.dtype} {tuple(keep.shape)}"
+                )
+            eye = torch.eye(3, dtype=J.dtype, device=J.device)
+            J = torch.where(keep[..., None, None], J, eye)
+        batched = J.ndim == 4
+        V = _PoissonSolve.apply(J if batched else J[None], self)
+        return V if batched else V[0]
+
+    def identity_jacobians(self, dtype=torch.float32, device=None) -> torch.Tensor:
+        """(F,3,3) identities: ``solve`` maps them to the source mesh exactly."""
+        return torch.eye(3, dtype=dtype, device=device).repeat(self.n_faces, 1, 1)
+
+    def jacobians_from_vertices(self, V) -> torch.Tensor:
+        """grad_i(V) for every face: V (N,3) or (B,N,3) -> (F,3,3) or (B,F,3,3), differentiable.
+
+        Of the source vertices this gives I - n n^T, not I (both solve back to the source).
+        """
+        V = torch.as_tensor(V)
+        if not V.is_floating_point() or V.shape[-2:] != (self.n_vertices, 3) or V.ndim not in (2, 3):
+            raise ValueError(
+                f"PoissonSolver.jacobians_from_vertices: V must be a float (N,3) or (B,N,3) with "
+                f"N={self.n_vertices}, got {V.dtype} {tuple(V.shape)}"
+            )
+        grads = self._cached(self._torch_grads, self._grads, V)
+        if V.device not in self._torch_faces:
+            self._torch_faces[V.device] = torch.as_tensor(self.faces, device=V.device)
+        corners = V[..., self._torch_faces[V.device], :]  # (...,F,3 corners,3 coords)
+        return torch.einsum("...fkr,fkd->...frd", corners, grads)
+
+    @property
+    def tangent_frames(self) -> np.ndarray:
+        """(F,3,2) orthonormal frame of each source face: first edge direction, normal x that."""
+        return self._frames
+
+    def to_tangent_frames(self, J: torch.Tensor) -> torch.Tensor:
+        """NJF's restriction: J (…,F,3,3) -> J T (…,F,3,2), J acting on the face's tangent plane only.
+        ``solve`` gives the same vertices for both forms."""
+        return J @ self._cached(self._torch_frames, self._frames, J)
+
+    def from_tangent_frames(self, J2: torch.Tensor) -> torch.Tensor:
+        """(…,F,3,2) -> (…,F,3,3) as J2 T^T (zero on the normal)."""
+        return J2 @ self._cached(self._torch_frames, self._frames, J2).transpose(-1, -2)
+
+    # ------------------------------------------------------------------ numpy core
+    # The factor solves (n_free, 3B) blocks whose columns are (batch, coordinate): one multi-RHS
+    # solve serves the whole batch.
+    def _forward(self, J: np.ndarray) -> np.ndarray:
+        """J (B,9F) float64 (rows = vec(J_b)) -> V (N,3B) [vertex, (batch, r)]."""
+        B = J.shape[0]
+        n_free = len(self._free)
+        rhs = (self._rhs_op @ J.T).reshape(n_free, 3, B).transpose(0, 2, 1).reshape(n_free, 3 * B)
+        V = np.zeros((self.n_vertices, 3 * B))
+        V[self._free] = self._solve_free(rhs)
+        target = np.tile(self._centroids, (1, B))
+        if self._single:
+            V += target - V.mean(axis=0)
+        else:
+            V[self._in_component] += (target - self._average @ V)[self._comp_ids]
+            V[self.isolated] = np.tile(self.vertices[self.isolated], (1, B))
+        return V
+
+    def _backward(self, g: np.ndarray) -> np.ndarray:
+        """dL/dV (N,3B) -> dL/dJ (B,9F), the adjoint of :meth:`_forward`'s linear part."""
+        B = g.shape[1] // 3
+        # adjoint of the centroid shift (a symmetric projector); isolated vertices are constants
+        if self._single:
+            g = g - g.mean(axis=0)
+        else:
+            g = g.copy()
+            g[self._in_component] -= (self._average @ g)[self._comp_ids]
+        Y = self._solve_free(g[self._free])
+        Y = Y.reshape(-1, B, 3).transpose(0, 2, 1).reshape(-1, B)
+        return (self._rhs_op.T @ Y).T
+
+    def _cached(self, cache: dict, array: np.ndarray, like: torch.Tensor) -> torch.Tensor:
+        key = (like.dtype, like.device)
+        if key not in cache:
+            cache[key] = torch.as_tensor(array, dtype=like.dtype, device=like.device)
+        return cache[key]
+
+
+class _PoissonSolve(torch.autograd.Function):
+    """J (B,F,3,3) -> V (B,N,3), computed in float64 on the CPU.
+
+    Casts and layout changes are done in numpy, not torch: torch splits such medium-sized copies
+    over its intra-op thread pool, which stalls when the other cores are busy (measured here on 2
+    shared cores with the copies in torch: fwd+bwd at 10k faces 30 ms with 2 threads, 9 ms with 1)."""
+
+    @staticmethod
+    def forward(ctx, J: torch.Tensor, solver: PoissonSolver) -> torch.Tensor:
+        B = J.shape[0]
+        Jn = np.ascontiguousarray(J.detach().cpu().numpy(), dtype=np.float64).reshape(B, 9 * solver.n_faces)
+        V = solver._forward(Jn)
+        if not np.isfinite(V).all():  # NaN/inf anywhere in J reaches V through the solve
+            _raise_non_finite("forward", "J", "faces", J)
+        ctx.solver = solver
+        return _to_torch(V.reshape(solver.n_vertices, B, 3).transpose(1, 0, 2), J)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_V: torch.Tensor):
+        solver = ctx.solver
+        B = grad_V.shape[0]
+        g = grad_V.detach().cpu().numpy().transpose(1, 0, 2).reshape(solver.n_vertices, 3 * B)
+        g = np.asarray(g, dtype=np.float64)  # read only below: a view of grad_V is fine
+        if not np.isfinite(g).all():
+            _raise_non_finite("backward", "the incoming gradient dL/dV", "vertices", grad_V)
+        grad_J = solver._backward(g).reshape(B, solver.n_faces, 3, 3)
+        return _to_torch(grad_J, grad_V), None
+
+
+_NUMPY_DTYPES = {torch.float64: np.float64, torch.float32: np.float32, torch.float16: np.float16}
+
+
+def _to_torch(a: np.ndarray, like: torch.Tensor) -> torch.Tensor:
+    """A contiguous tensor with ``like``'s dtype and device (the cast done by numpy when it can)."""
+    if like.dtype not in _NUMPY_DTYPES:  # bfloat16: numpy has no such type
+        return torch.from_numpy(np.ascontiguousarray(a)).to(like.device, like.dtype)
+    return torch.from_numpy(np.ascontiguousarray(a, dtype=_NUMPY_DTYPES[like.dtype])).to(like.device)
+
+
+def _raise_non_finite(step: str, what: str, unit: str, t: torch.Tensor):
+    bad = ~torch.isfinite(t.detach()).flatten(2).all(dim=2).all(dim=0)
+    ids = torch.nonzero(bad).flatten().tolist()
+    advice = (
+        "Check the optimiser step (learning rate) that produced J."
+        if step == "forward"
+        else "The loss downstream of the solver (renderer/guidance) produced it."
+    )
+    raise ValueError(
+        f"PoissonSolver.solve ({step}): {what} has NaN/inf at {len(ids)} {unit} (first ids {ids[:5]}); "
+        f"refusing to return NaN vertices. {advice}"
+    )
+
+
+# ---------------------------------------------------------------------- helpers
+def _to_numpy(a, dtype) -> np.ndarray:
+    if isinstance(a, torch.Tensor):
+        a = a.detach().cpu().numpy()
+    return np.ascontiguousarray(np.asarray(a, dtype=dtype))
+
+
+def _check_mesh(V: np.ndarray, F: np.ndarray) -> None:
+    if V.ndim != 2 or V.shape[1] != 3 or len(V) == 0:
+        raise ValueError(f"PoissonSolver: vertices must have shape (N,3) with N > 0, got {V.shape}")
+    if not np.isfinite(V).all():
+        raise ValueError("PoissonSolver: vertices contain NaN/inf; load the mesh through meshup_nb.Mesh")
+    if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
+        raise ValueError(f"PoissonSolver: faces must have shape (F,3) with F > 0, got {F.shape}")
+    if F.min() < 0 or F.max() >= len(V):
+        raise ValueError(
+            f"PoissonSolver: faces reference vertex ids {int(F.min())}..{int(F.max())} but there are "
+            f"{len(V)} vertices"
+        )
+    diag2 = float(np.sum((V.max(axis=0) - V.min(axis=0)) ** 2))
+    double_areas = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    bad = np.flatnonzero(double_areas <= _DEGENERATE_TOL * diag2)
+    if len(bad):
+        raise ValueError(
+            f"PoissonSolver: {len(bad)} degenerate (zero-area) face(s), first ids {bad[:5].tolist()}; "
+            "their gradient is undefined. Load with meshup_nb.Mesh (repair=True) to drop them"
+        )
+
+
+def _hat_gradients(V: np.ndarray, F: np.ndarray):
+    """(grads (F,3,3) [face, corner, coord], double areas (F,), unit normals (F,3))."""
+    x0, x1, x2 = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    n = np.cross(x1 - x0, x2 - x0)
+    double_areas = np.linalg.norm(n, axis=1)
+    n /= double_areas[:, None]
+    opposite = np.stack([x2 - x1, x0 - x2, x1 - x0], axis=1)  # edge facing each corner
+    grads = np.cross(n[:, None, :], opposite) / double_areas[:, None, None]
+    return grads, double_areas, n
+
+
+def _pick_backend(backend: str) -> str:
+    if backend not in _BACKENDS:
+        raise ValueError(f"PoissonSolver: backend must be one of {_BACKENDS}, got {backend!r}")
+    if backend == "splu":
+        return backend
+    try:
+        import sksparse.cholmod  # noqa: F401
+    except ImportError:
+        if backend == "cholmod":
+            raise ImportError(
+                "PoissonSolver: backend='cholmod' needs scikit-sparse (pip install 'meshup-nb[cholmod]', "
+                "which needs libsuitesparse-dev); use backend='splu' instead"
+            ) from None
+        return "splu"
+    return "cholmod"
+
+
+def _factorise(L: sp.csc_matrix, backend: str):
+    """A function b (n,k) -> L^{-1} b with the factor computed once here."""
+    if backend == "cholmod":
+        from sksparse.cholmod import cholesky
+
+        return cholesky(L)
+    lu = spla.splu(L)
+    return lu.solve

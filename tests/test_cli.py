@@ -1,0 +1,85 @@
+"""`meshup-nb` command-line errors: each bad input is named and nothing the user had is touched."""
+import numpy as np
+import pytest
+
+from meshup_nb import cli
+
+
+def _run(argv, capsys):
+    code = cli.main(argv)
+    return code, capsys.readouterr().err
+
+
+def test_weights_must_match_concepts(tmp_path, capsys):
+    code, err = _run(["deform", "icosphere:1", "--concept", "a cube", "--concept", "a cone", "--weights", "0.5",
+                      "--out", str(tmp_path / "o")], capsys)
+    assert code == 2 and "one weight per concept" in err
+
+
+def test_unreadable_mesh(tmp_path, capsys):
+    bad = tmp_path / "broken.obj"
+    bad.write_text("this is not an obj\n")
+    code, err = _run(["deform", str(bad), "--concept", "a cube", "--out", str(tmp_path / "o")], capsys)
+    assert code == 2 and "broken.obj" in err
+
+
+def test_missing_mesh(tmp_path, capsys):
+    code, err = _run(["deform", str(tmp_path / "nope.ply"), "--concept", "a cube", "--out", str(tmp_path / "o")], capsys)
+    assert code == 2 and "no such file" in err
+
+
+def test_control_ids_out_of_range(tmp_path, capsys):
+    ids = tmp_path / "ids.txt"
+    ids.write_text("0 1 2 99999\n")
+    code, err = _run(["deform", "icosphere:1", "--concept", "a cube", "--control", f"0:{ids}", "--out",
+                      str(tmp_path / "o")], capsys)
+    assert code == 2 and "99999" in err and "out of range" in err
+
+
+def test_control_syntax_and_index(tmp_path, capsys):
+    ids = tmp_path / "ids.txt"
+    ids.write_text("0 1\n")
+    code, err = _run(["deform", "icosphere:1", "--concept", "a cube", "--control", str(ids), "--out", str(tmp_path / "o")], capsys)
+    assert code == 2 and "CONCEPT_INDEX:FILE" in err
+    code, err = _run(["deform", "icosphere:1", "--concept", "a cube", "--control", f"3:{ids}", "--out", str(tmp_path / "o")], capsys)
+    assert code == 2 and "out of range" in err
+
+
+def test_unknown_word_for_bundled_model(tmp_path, capsys):
+    code, err = _run(["deform", "icosphere:1", "--concept", "a giraffe", "--out", str(tmp_path / "o")], capsys)
+    assert code == 2 and "giraffe" in err and "vocabulary" in err
+
+
+def test_foreign_output_folder_is_refused_and_untouched(tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "thesis.tex").write_text("precious")
+    code, err = _run(["deform", "icosphere:1", "--concept", "a cube", "--out", str(out)], capsys)
+    assert code == 2 and "--overwrite" in err
+    assert sorted(p.name for p in out.iterdir()) == ["thesis.tex"]
+    assert (out / "thesis.tex").read_text() == "precious"
+
+
+def test_source_file_is_never_overwritten(tmp_path, capsys):
+    from meshup_nb.mesh import icosphere
+
+    src = tmp_path / "deformed.obj"
+    icosphere(1).save(src)
+    before = src.read_bytes()
+    code = cli.main(["deform", str(src), "--concept", "a cube", "--iters", "1", "--out", str(tmp_path), "--overwrite",
+                     "--no-progress"])
+    captured = capsys.readouterr()
+    assert code == 2 and "written over the source" in captured.err
+    assert src.read_bytes() == before
+
+
+def test_read_ids_formats(tmp_path):
+    (tmp_path / "a.txt").write_text("1, 2\n3")
+    np.save(tmp_path / "b.npy", np.array([4, 5]))
+    (tmp_path / "c.json").write_text("[6, 7]")
+    assert cli._read_ids(str(tmp_path / "a.txt")).tolist() == [1, 2, 3]
+    assert cli._read_ids(str(tmp_path / "b.npy")).tolist() == [4, 5]
+    assert cli._read_ids(str(tmp_path / "c.json")).tolist() == [6, 7]
+    (tmp_path / "d.txt").write_text("x")
+    with pytest.raises(cli.CLIError):
+        cli._read_ids(str(tmp_path / "d.txt"))
