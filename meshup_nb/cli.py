@@ -148,6 +148,40 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_keyframes(args: argparse.Namespace) -> int:
+    from meshup_nb.deform import DeformConfig
+    from meshup_nb.keyframes import KeyframeSet, simplex_grid
+
+    if len(args.concept) < 2:
+        raise CLIError("a blend space needs at least two --concept")
+    if args.grid < 1:
+        raise CLIError(f"--grid must be >= 1 (divisions of each simplex edge), got {args.grid}")
+    out = Path(args.out)
+    prepare_output(out, args.overwrite, resume=True)
+    source = _load_source(args.source)
+    weights = simplex_grid(len(args.concept), args.grid)
+    config = DeformConfig(iterations=args.iters, seed=args.seed)
+    try:
+        keyframes = KeyframeSet(source, args.concept, weights, out, config=config,
+                                denoiser=MODEL_ALIASES.get(args.model, args.model))
+        keyframes.manifest()
+    except ValueError as exc:
+        raise CLIError(str(exc)) from exc
+    print(f"{len(weights)} keyframes, {len(keyframes.pending())} to run, in {out}")
+    executor = None
+    if args.scheduler:
+        from dask.distributed import Client
+
+        executor = Client(args.scheduler)
+    keyframes.run(executor, threads=args.threads, progress=not args.no_progress)
+    paths = keyframes.export(out, mp4=args.mp4)
+    for what in ("glb", "gif", "mp4"):
+        if what in paths:
+            print(f"{what:>5}: {paths[what]}")
+    print(f"manifest: {keyframes.manifest_path}")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from meshup_nb.bench import run_benchmark
 
@@ -182,6 +216,21 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--overwrite", action="store_true")
     demo.add_argument("--no-progress", action="store_true")
     demo.set_defaults(func=_cmd_demo)
+
+    kf = sub.add_parser("keyframes", help="run a grid of keyframes over the blend simplex and export it")
+    kf.add_argument("source", help="mesh file or icosphere[:LEVEL]")
+    kf.add_argument("--concept", action="append", default=[], help="a concept prompt; two or more")
+    kf.add_argument("--grid", type=int, default=2, help="divisions per simplex edge (2: corners + midpoints)")
+    kf.add_argument("--model", default="tiny")
+    kf.add_argument("--iters", type=int, default=None)
+    kf.add_argument("--seed", type=int, default=0)
+    kf.add_argument("--threads", type=int, default=None, help="torch threads per keyframe worker")
+    kf.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://host:8786) to spread keyframes")
+    kf.add_argument("--mp4", action="store_true", help="also write an MP4 of the blend path")
+    kf.add_argument("--out", required=True)
+    kf.add_argument("--overwrite", action="store_true")
+    kf.add_argument("--no-progress", action="store_true")
+    kf.set_defaults(func=_cmd_keyframes)
 
     bench = sub.add_parser("bench", help="run a benchmark and print its figures")
     bench.add_argument("name", help="solver | render | sds | tiny-model | deform | concepts | keyframes | ui")

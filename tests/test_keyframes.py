@@ -139,3 +139,18 @@ def test_keyframe_set_runs_resumes_and_exports(tmp_path):
     assert paths["glb"].is_file() and paths["gif"].is_file() and paths["keyframe_1"].is_file()
     with pytest.raises(ValueError, match="different run"):
         KeyframeSet(src, ["a cube", "a star"], simplex_grid(2, 1), tmp_path / "kf", config=cfg).manifest()
+
+
+def test_dask_local_cluster_runs_a_keyframe_grid(tmp_path):
+    from dask.distributed import Client, LocalCluster
+
+    from meshup_nb.deform import DeformConfig
+
+    weights = np.array([[1.0, 0.0], [0.0, 1.0], [0.5, 0.5], [0.25, 0.75]])
+    ks = KeyframeSet(icosphere(1), ["a cube", "a cone"], weights, tmp_path / "kf",
+                     config=DeformConfig(iterations=2, views=2, raster_res=64))
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        ks.run(client, threads=1, progress=False)
+    assert ks.pending() == []
+    assert ks.blend_space().vertices.shape == (4, icosphere(1).n_vertices, 3)

@@ -180,6 +180,19 @@ def train(args: argparse.Namespace) -> None:
         torch.set_rng_state(state["torch_rng"])
         step, elapsed, losses = state["step"], state["elapsed"], state["losses"]
         print(f"resumed from {ckpt_path} at step {step}")
+    elif args.resume and WEIGHTS_PATH.is_file() and TRAINING_LOG.is_file():
+        # A fresh machine has no checkpoint: warm-start from the shipped EMA weights (the optimiser
+        # state is lost, so the first steps after warm-up re-estimate Adam's moments).
+        from meshup_nb.models.tiny import read_weights
+
+        shipped = read_weights(WEIGHTS_PATH)
+        for prefix, modules in (("unet.", (unet, ema_unet)), ("text_encoder.", (text, ema_text))):
+            part = {k[len(prefix):]: v.float() for k, v in shipped.items() if k.startswith(prefix)}
+            for module in modules:
+                module.load_state_dict(part)
+        log = json.loads(TRAINING_LOG.read_text())
+        step, elapsed = int(log["steps"]), float(log["train_seconds"])
+        print(f"no checkpoint at {ckpt_path}; warm-started from the shipped weights at step {step}")
     elif args.resume:
         print(f"no checkpoint at {ckpt_path}; starting from scratch")
 

@@ -1,0 +1,103 @@
+"""`meshup-nb bench deform`: MeshUp end to end on the bundled model (CPU)."""
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+WORDS = ("cube", "cone", "capsule")
+BLEND = ("cube", "cone")
+BLEND_WEIGHTS = (0.0, 0.3, 0.5, 0.7, 1.0)
+
+
+def _refs():
+    from meshup_nb.metrics import normalize_to_unit_box, sample_surface
+    from meshup_nb.models.tiny.shapes import shape_mesh
+
+    out = {}
+    for w in WORDS:
+        V, F = shape_mesh(w)
+        out[w] = sample_surface(normalize_to_unit_box(V), F, 4000, seed=1)
+    return out
+
+
+def _points(V, F):
+    from meshup_nb.metrics import normalize_to_unit_box, sample_surface
+
+    return sample_surface(normalize_to_unit_box(V), F, 4000, seed=2)
+
+
+def run(quick: bool = False) -> dict:
+    from meshup_nb.deform import DeformConfig, Deformer
+    from meshup_nb.guidance import load_denoiser
+    from meshup_nb.mesh import icosphere
+    from meshup_nb.metrics import chamfer_distance
+
+    den = load_denoiser("tiny")
+    refs = _refs()
+    iters = 4 if quick else None  # None: the bundled model's default iterations
+    blend_iters = 4 if quick else 200
+
+    # single targets on a ~5k-face icosphere
+    source = icosphere(2 if quick else 4)
+    start = _points(source.vertices, source.faces)
+    rel, own, step_s = [], 0, []
+    for w in WORDS:
+        d = Deformer(source, [f"a {w}"], [1.0], denoiser=den, config=DeformConfig(iterations=iters))
+        d.run(progress=False)
+        pts = _points(d.result_vertices(), source.faces)
+        dist = {r: chamfer_distance(pts, refs[r]) for r in WORDS}
+        rel.append(dist[w] / chamfer_distance(start, refs[w]))
+        own += int(min(dist, key=dist.get) == w)
+        step_s.append(float(np.median([h["seconds"] for h in d.history])))
+        single_iterations = d.config.iterations
+
+    # two-concept blends: d(A)/d(B) should fall as w_A rises
+    small = icosphere(2 if quick else 3)
+    ratios = []
+    for wa in BLEND_WEIGHTS:
+        d = Deformer(small, [f"a {BLEND[0]}", f"a {BLEND[1]}"], [wa, 1.0 - wa], denoiser=den,
+                     config=DeformConfig(iterations=blend_iters))
+        d.run(progress=False)
+        pts = _points(d.result_vertices(), small.faces)
+        ratios.append(chamfer_distance(pts, refs[BLEND[0]]) / chamfer_distance(pts, refs[BLEND[1]]))
+    monotone = bool(all(b < a for a, b in zip(ratios, ratios[1:])))
+
+    # localised single target: control vertices on the top cap
+    top = np.flatnonzero(small.vertices[:, 1] > 0.7)
+    d = Deformer(small, [f"a {WORDS[0]}"], [1.0], control={0: top}, denoiser=den,
+                 config=DeformConfig(iterations=blend_iters))
+    d.run(progress=False)
+    final = d.result_vertices(source_units=False)
+    src = d.mesh.vertices
+    inside = d.roi.vertex_mask(0).numpy()
+    offset = (final[~inside] - src[~inside]).mean(0)  # the solve keeps the centroid, not each part
+    disp = np.linalg.norm(final - src - offset, axis=1)
+    local = float(disp[~inside].mean() / max(disp[inside].mean(), 1e-12))
+
+    # interrupted at the half and resumed == uninterrupted
+    n = 4 if quick else 40
+    with tempfile.TemporaryDirectory() as tmp:
+        ck = Path(tmp) / "ck.pt"
+        full = Deformer(small, ["a cone", "a cube"], [0.6, 0.4], control={0: top}, denoiser=den,
+                        config=DeformConfig(iterations=n, roi_warmup=0.25))
+        full.run(progress=False)
+        half = Deformer(small, ["a cone", "a cube"], [0.6, 0.4], control={0: top}, denoiser=den,
+                        config=DeformConfig(iterations=n, roi_warmup=0.25), checkpoint=ck)
+        half.run(n // 2, progress=False)
+        resumed = Deformer.resume(ck, source=small, denoiser=den)
+        resumed.run(progress=False)
+        resume = float(np.abs(resumed.vertices - full.vertices).max())
+
+    return {
+        "single": {"rel_chamfer": [round(r, 4) for r in rel], "own_closest": own, "n": len(WORDS),
+                   "words": list(WORDS), "step_s": round(float(np.median(step_s)), 4), "faces": source.n_faces,
+                   "iterations": single_iterations},
+        "blend": {"ratios": [round(r, 4) for r in ratios], "monotone": monotone, "w_a": list(BLEND_WEIGHTS),
+                  "words": list(BLEND), "faces": small.n_faces, "iterations": blend_iters},
+        "local": round(local, 4),
+        "local_mask_vertices": int(inside.sum()),
+        "resume": resume,
+    }

@@ -1,0 +1,212 @@
+"""`meshup-nb bench render`: the differentiable renderer against VTK's off-screen rasteriser.
+
+For a 20k-face mesh (an icosphere with seeded, non-symmetric displacement, 20480 faces) and 16 views
+(a ring, elevation 25, fov 45) rasterised at 128^2 and downsampled to 64^2:
+``fwd_s`` (render, no grad), ``fwd_bwd_s`` (render + backward of a weighted sum of images and
+mask to the vertices), ``vtk_fwd_s`` (the same 16 views with pyvista/VTK off screen: one reused
+plotter, grey, headlight, white background, 128^2 window, ``render()`` before every
+``screenshot()``), ``ratio = fwd_bwd_s / vtk_fwd_s``; sanity figures: ``views_differ`` and
+``vtk_views_differ`` (smallest mean absolute difference between two views' images),
+``mask_iou_vs_vtk`` (our 128^2 coverage against VTK's non-white pixels, same cameras).
+``faces_56k`` repeats all of it for a ~56k-face mesh (pymeshlab's bunny.obj when installed, else a
+displaced 168x168 torus, 56448 faces). When deodr is importable (full run only), ``deodr_fwd_s`` /
+``deodr_fwd_bwd_s`` time its PyTorch interface on the 20k case (one scene per view, 128^2, no
+downsampling). Times are medians of repeats after a warm-up.
+"""
+from __future__ import annotations
+
+import os
+import statistics
+import time
+
+import numpy as np
+import torch
+import trimesh
+
+from meshup_nb.render import RenderConfig, render, ring_cameras
+
+_VIEWS = 16
+_RASTER, _OUT = 128, 64
+
+
+def run(quick: bool = False) -> dict:
+    repeats = 2 if quick else 7
+    views = 4 if quick else _VIEWS
+    meshes = {"20k": _displaced_sphere(3 if quick else 5), "56k": _mesh_56k(quick)}
+    result = {}
+    for key, (V, F, label) in meshes.items():
+        r = _measure(V, F, views, repeats)
+        r["mesh"] = label
+        if key == "20k":
+            result.update(r)
+            if not quick:
+                result.update(_deodr(V, F, views, repeats=3))
+        else:
+            result["faces_56k"] = r
+    result["torch_threads"] = torch.get_num_threads()
+    result["quick"] = quick
+    return result
+
+
+def _displaced_sphere(subdivisions: int):
+    tm = trimesh.creation.icosphere(subdivisions=subdivisions)
+    V = torch.tensor(tm.vertices, dtype=torch.float64)
+    g = torch.Generator().manual_seed(0)
+    bump = 1 + 0.12 * torch.sin(3 * V[:, 0] + 1) * torch.cos(2 * V[:, 1]) + 0.05 * V[:, 2] ** 3
+    V = V * (bump + 0.005 * torch.randn(V.shape[0], generator=g, dtype=torch.float64))[:, None]
+    return V.float(), torch.tensor(tm.faces), f"displaced icosphere({subdivisions})"
+
+
+def _mesh_56k(quick: bool):
+    if quick:
+        return _displaced_sphere(4)
+    try:
+        import pymeshlab  # noqa: F401
+
+        path = os.path.join(os.path.dirname(pymeshlab.__file__), "tests", "sample_meshes", "bunny.obj")
+        tm = trimesh.load(path, force="mesh", process=False)
+        V = torch.tensor(tm.vertices, dtype=torch.float32)
+        return V, torch.tensor(tm.faces), "pymeshlab bunny.obj"
+    except (ImportError, ValueError, FileNotFoundError):
+        tm = trimesh.creation.torus(1.0, 0.4, major_sections=168, minor_sections=168)
+        V = torch.tensor(tm.vertices, dtype=torch.float64)
+        g = torch.Generator().manual_seed(1)
+        V = V * (1 + 0.08 * torch.sin(2 * V[:, 0] + 3 * V[:, 2]) + 0.003 * torch.randn(V.shape[0], generator=g,
+                                                                                      dtype=torch.float64))[:, None]
+        return V.float(), torch.tensor(tm.faces), "displaced torus 168x168"
+
+
+def _median(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def _min_view_difference(images: torch.Tensor) -> float:
+    flat = images.reshape(images.shape[0], -1).double()
+    d = (flat[:, None] - flat[None]).abs().mean(-1)
+    d.fill_diagonal_(float("inf"))
+    return float(d.min())
+
+
+def _measure(V, F, views: int, repeats: int) -> dict:
+    cams = ring_cameras(views, V, elevation=25.0, fov=45.0)
+    cfg = RenderConfig(raster_res=_RASTER, out_res=_OUT)
+    g = torch.Generator().manual_seed(0)
+    w_img = torch.rand(views, 3, _OUT, _OUT, generator=g)
+    w_mask = torch.rand(views, 1, _OUT, _OUT, generator=g)
+
+    with torch.no_grad():
+        out = render(V, F, cams, cfg)
+    fwd_s = _median(lambda: _no_grad_render(V, F, cams, cfg), repeats)
+
+    def fwd_bwd():
+        Vr = V.detach().requires_grad_(True)
+        o = render(Vr, F, cams, cfg)
+        ((o.images * w_img).sum() + (o.mask * w_mask).sum()).backward()
+        if not torch.isfinite(Vr.grad).all():
+            raise RuntimeError("render backward produced non-finite vertex gradients")
+
+    fwd_bwd_s = _median(fwd_bwd, repeats)
+    vtk_fwd_s, vtk_images = _vtk(V, F, cams, repeats)
+    ours = out.fragments.mask.numpy()
+    theirs = (vtk_images < 250).any(-1)
+    iou = float((ours & theirs).sum() / max(1, (ours | theirs).sum()))
+    return {
+        "faces": int(F.shape[0]),
+        "views": views,
+        "raster_res": _RASTER,
+        "out_res": _OUT,
+        "fwd_s": round(fwd_s, 4),
+        "fwd_bwd_s": round(fwd_bwd_s, 4),
+        "vtk_fwd_s": round(vtk_fwd_s, 4),
+        "ratio": round(fwd_bwd_s / vtk_fwd_s, 3),
+        "views_differ": round(_min_view_difference(out.images), 4),
+        "vtk_views_differ": round(_min_view_difference(torch.from_numpy(vtk_images).float() / 255), 4),
+        "mask_iou_vs_vtk": round(iou, 4),
+    }
+
+
+def _no_grad_render(V, F, cams, cfg):
+    with torch.no_grad():
+        return render(V, F, cams, cfg)
+
+
+def _vtk(V, F, cams, repeats: int):
+    os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+    import pyvista as pv
+
+    faces = np.hstack([np.full((F.shape[0], 1), 3), F.numpy()]).ravel()
+    poly = pv.PolyData(V.double().numpy(), faces)
+    plotter = pv.Plotter(off_screen=True, window_size=(_RASTER, _RASTER), lighting="none")
+    plotter.set_background("white")
+    plotter.add_mesh(poly, color=(0.5, 0.5, 0.5), ambient=0.2, diffuse=0.8, specular=0.0)
+    plotter.add_light(pv.Light(light_type="headlight"))
+    cam = plotter.camera
+    center = ((V.max(0).values + V.min(0).values) / 2).double().tolist()
+    eyes = cams.eye.double().tolist()
+    fovs = cams.fov_deg.tolist()
+
+    def shoot():
+        shots = []
+        for eye, fov in zip(eyes, fovs):
+            cam.position = eye
+            cam.focal_point = center
+            cam.up = (0.0, 1.0, 0.0)
+            cam.view_angle = fov
+            plotter.renderer.ResetCameraClippingRange()
+            plotter.render()  # without it screenshot() returns the previous frame
+            shots.append(plotter.screenshot(return_img=True))
+        return np.stack(shots)
+
+    try:
+        t = _median(shoot, repeats)
+        images = shoot()
+    finally:
+        plotter.close()
+    return t, images
+
+
+def _deodr(V, F, views: int, repeats: int) -> dict:
+    try:
+        from deodr.pytorch import CameraPytorch, Scene3DPytorch
+        from deodr.pytorch.triangulated_mesh_pytorch import ColoredTriMeshPytorch
+    except ImportError:
+        return {}
+    cams = ring_cameras(views, V, elevation=25.0, fov=45.0, dtype=torch.float64)
+    flip = np.diag([1.0, -1.0, -1.0])  # OpenGL camera axes -> OpenCV (deodr)
+    dcams = []
+    for b in range(views):
+        view = cams.view[b].numpy()
+        f = (_RASTER / 2) / np.tan(np.radians(float(cams.fov_deg[b])) / 2)
+        K = np.array([[f, 0, _RASTER / 2 - 0.5], [0, f, _RASTER / 2 - 0.5], [0, 0, 1.0]])
+        dcams.append(CameraPytorch(extrinsic=np.column_stack([flip @ view[:3, :3], flip @ view[:3, 3]]),
+                                   intrinsic=K, height=_RASTER, width=_RASTER))
+    Fn = F.numpy().astype(np.int64).copy()
+    Vd = V.double()
+    W = torch.rand(views, _RASTER, _RASTER, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+
+    def render_all(Vx):
+        mesh = ColoredTriMeshPytorch(faces=Fn, vertices=Vx, colors=np.zeros((Vx.shape[0], 3)))
+        mesh.set_vertices(Vx)
+        mesh.set_vertices_colors(torch.full((Vx.shape[0], 3), 0.5, dtype=torch.float64))
+        images = []
+        for cam in dcams:
+            scene = Scene3DPytorch()  # one per view: deodr's backward reads the scene's last 2D scene
+            scene.set_mesh(mesh)
+            scene.set_background_color(np.ones(3))
+            forward = cam.extrinsic[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+            scene.set_light(light_directional=torch.tensor(0.8 * forward), light_ambient=torch.tensor(0.2))
+            images.append(scene.render(cam))
+        return torch.stack(images)
+
+    def fwd_bwd():
+        Vr = Vd.detach().requires_grad_(True)
+        (render_all(Vr) * W).sum().backward()
+
+    fwd = _median(lambda: render_all(Vd), repeats)
+    return {"deodr_fwd_s": round(fwd, 4), "deodr_fwd_bwd_s": round(_median(fwd_bwd, repeats), 4)}

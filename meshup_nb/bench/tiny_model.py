@@ -1,0 +1,78 @@
+"""`meshup-nb bench tiny-model`: how well the bundled model knows its shape world (issue metrics)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+MESH_WORDS = ("cube", "cone", "capsule")
+
+
+def _mesh_sds_own_closest(denoiser, iterations: int) -> dict:
+    from meshup_nb.deform import DeformConfig, Deformer
+    from meshup_nb.mesh import icosphere
+    from meshup_nb.metrics import chamfer_distance, normalize_to_unit_box, sample_surface
+    from meshup_nb.models.tiny.shapes import shape_mesh
+
+    refs = {}
+    for w in MESH_WORDS:
+        V, F = shape_mesh(w)
+        refs[w] = sample_surface(normalize_to_unit_box(V), F, 4000, seed=1)
+    source = icosphere(3)
+    distances, own = {}, 0
+    for w in MESH_WORDS:
+        d = Deformer(source, [f"a {w}"], [1.0], denoiser=denoiser, config=DeformConfig(iterations=iterations))
+        d.run(progress=False)
+        pts = sample_surface(normalize_to_unit_box(d.result_vertices(source_units=False)), source.faces, 4000, seed=2)
+        distances[w] = {r: chamfer_distance(pts, refs[r]) for r in MESH_WORDS}
+        own += int(min(distances[w], key=distances[w].get) == w)
+    return dict(count=own, distances=distances)
+
+
+def run(quick: bool = False) -> dict:
+    from meshup_nb.guidance import load_denoiser
+    from meshup_nb.models.tiny.evaluate import (
+        classify, ddim_sample, sds_free_images, train_classifier, word_renders)
+    from meshup_nb.models.tiny.shapes import OBJECT_WORDS
+    from meshup_nb.render import RenderConfig, render, sample_cameras
+    from meshup_nb.models.tiny.shapes import shape_mesh
+
+    t0 = time.perf_counter()
+    den = load_denoiser("tiny")
+    train_x, train_y = word_renders(2 if quick else 12, 6, seed=101)
+    clf = train_classifier(train_x, train_y, steps=100 if quick else 1500)
+    test_x, test_y = word_renders(1 if quick else 4, 6, seed=202)
+    classifier_acc = float((classify(clf, test_x) == test_y).float().mean())
+
+    per_word = 2 if quick else 16
+    prompts = [f"a {w}" for w in OBJECT_WORDS for _ in range(per_word)]
+    labels = torch.tensor([i for i in range(len(OBJECT_WORDS)) for _ in range(per_word)])
+    sampling = {}
+    for g in ((3.0,) if quick else (2.0, 3.0, 5.0, 7.5)):
+        samples = ddim_sample(den, prompts, g, steps=10 if quick else 50, seed=0)
+        sampling[g] = float((classify(clf, samples) == labels).float().mean())
+    best_g = max(sampling, key=sampling.get)
+
+    V, F = shape_mesh("sphere")
+    cams = sample_cameras(len(prompts), torch.tensor(V, dtype=torch.float32), generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        start = render(torch.tensor(V, dtype=torch.float32), torch.tensor(F), cams,
+                       RenderConfig(raster_res=128, out_res=den.resolution)).images
+    sds_scale = den.default_guidance_scale
+    images = sds_free_images(den, start, prompts, sds_scale, steps=20 if quick else 300)
+    sds_acc = float((classify(clf, images) == labels).float().mean())
+
+    mesh = _mesh_sds_own_closest(den, 5 if quick else 300)
+    return dict(
+        classifier_acc=round(classifier_acc, 4),
+        sample_consistency=round(sampling[best_g], 4),
+        sample_guidance=best_g,
+        sample_consistency_by_guidance={str(k): round(v, 4) for k, v in sampling.items()},
+        sds_image_consistency=round(sds_acc, 4),
+        sds_guidance=sds_scale,
+        mesh_sds_own_closest=mesh["count"],
+        mesh_sds_words=list(MESH_WORDS),
+        mesh_sds_chamfer=mesh["distances"],
+        seconds=round(time.perf_counter() - t0, 1),
+    )

@@ -1,0 +1,120 @@
+"""Write the bundled model's card: ``python -m meshup_nb.models.tiny.card --metrics bench.json``.
+
+Makes samples.png (DDIM samples per caption) and sds.png (SDS on free images from a sphere render)
+and MODEL_CARD.md with the training record and the benchmark figures as measured.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from meshup_nb.models.tiny import PACKAGE_DIR, TinyModelConfig
+from meshup_nb.models.tiny.shapes import MODIFIER_WORDS, OBJECT_WORDS
+
+
+def _grid(images: torch.Tensor, rows: int, scale: int = 3) -> Image.Image:
+    B, _, H, W = images.shape
+    cols = B // rows
+    g = images[: rows * cols].clamp(0, 1).view(rows, cols, 3, H, W).permute(0, 3, 1, 4, 2).reshape(rows * H, cols * W, 3)
+    img = Image.fromarray((g.numpy() * 255 + 0.5).astype(np.uint8))
+    return img.resize((img.width * scale, img.height * scale), Image.NEAREST)
+
+
+def make_figures(denoiser, sample_guidance: float, sds_guidance: float, per_word: int = 6) -> None:
+    from meshup_nb.models.tiny.evaluate import ddim_sample, sds_free_images
+    from meshup_nb.models.tiny.shapes import shape_mesh
+    from meshup_nb.render import RenderConfig, render, sample_cameras
+
+    prompts = [f"a {w}" for w in OBJECT_WORDS for _ in range(per_word)]
+    _grid(ddim_sample(denoiser, prompts, sample_guidance, seed=1), len(OBJECT_WORDS)).save(PACKAGE_DIR / "samples.png")
+    mods = [f"a {m} {w}" for w in ("cube", "cone", "star") for m in MODIFIER_WORDS]
+    _grid(ddim_sample(denoiser, mods, sample_guidance, seed=2), 3).save(PACKAGE_DIR / "samples_modifiers.png")
+    V, F = shape_mesh("sphere")
+    Vt = torch.tensor(V, dtype=torch.float32)
+    cams = sample_cameras(len(OBJECT_WORDS) * 2, Vt, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        start = render(Vt, torch.tensor(F), cams, RenderConfig(raster_res=128, out_res=denoiser.resolution)).images
+    sds_prompts = [f"a {w}" for w in OBJECT_WORDS for _ in range(2)]
+    out = sds_free_images(denoiser, start, sds_prompts, sds_guidance, steps=300)
+    _grid(torch.cat([start.view(len(OBJECT_WORDS), 2, 3, 32, 32), out.view(len(OBJECT_WORDS), 2, 3, 32, 32)], 1)
+          .view(-1, 3, 32, 32), len(OBJECT_WORDS)).save(PACKAGE_DIR / "sds.png")
+
+
+def write_card(metrics: dict, training: dict, config: TinyModelConfig) -> str:
+    m = metrics
+    lines = [
+        "# The bundled meshup_nb model (`load_denoiser(\"tiny\")`)",
+        "",
+        "A small text-conditioned pixel diffusion model of a procedural shape world, shipped inside the",
+        "package so that meshup_nb runs offline on a CPU. It is a stand-in for DeepFloyd IF, not a",
+        "replacement: it knows only the words below.",
+        "",
+        "## Shape world",
+        f"- Object words: {', '.join(OBJECT_WORDS)}; modifiers: {', '.join(MODIFIER_WORDS)}; captions",
+        "  `a [modifier] word`, optionally with the suffix `, a 3d rendering` (the official code's).",
+        "- Every shape is an icosphere (5120 faces) pushed out radially to a star-shaped surface, with",
+        "  random per-axis proportions (0.85-1.15) and modifier strength (0.7-1).",
+        f"- Renders by meshup_nb's own renderer (grey 0.5 Lambert, headlight, white background), 128 px",
+        f"  area-averaged to {config.resolution} px; cameras elevation {config.elevation}, azimuth {config.azimuth},",
+        f"  distance {config.distance} x bbox half-extent, fov {config.fov} degrees (the Deformer uses the same).",
+        f"- Reserved tokens `<concept0>` ... `<concept15>` for textual inversion and DreamBooth.",
+        "",
+        "## Model and training",
+        f"- diffusers `UNet2DConditionModel`, block channels {list(config.block_out_channels)}, one layer per",
+        "  block, cross-attention at 16x16 and 8x8 (and the 8x8 mid block); a 2-layer transformer text",
+        f"  encoder, width {config.cross_attention_dim}, trained jointly. Cosine noise schedule, epsilon prediction.",
+        f"- AdamW lr {training.get('lr')}, 200 warm-up steps then cosine decay, batch {training.get('batch')},",
+        f"  gradient clip 1, EMA {training.get('ema')}, condition dropout {training.get('cond_dropout')}",
+        f"  (classifier-free guidance), {training.get('images')} training renders, horizontal flips.",
+        f"- Trained for **{training.get('steps')} steps** in {training.get('train_seconds', 0) / 3600:.2f} CPU hours",
+        f"  (2 cores, shared), final training loss {training.get('loss_recent')}. Weights: EMA, fp16 safetensors.",
+        "- Reproduce: `python -m meshup_nb.models.tiny.train --steps N` (seeded; `--resume` continues).",
+        "",
+        "## Measured (`meshup-nb bench tiny-model --json`)",
+        "",
+        "| metric | value | target |",
+        "|---|---|---|",
+        f"| classifier_acc (augmented classifier on fresh renders) | {m.get('classifier_acc')} | >= 0.95 |",
+        f"| sample_consistency (DDIM 50 steps, guidance {m.get('sample_guidance')}) | {m.get('sample_consistency')} | >= 0.9 |",
+        f"| sds_image_consistency (free 32 px image from a sphere render, SDS guidance {m.get('sds_guidance')}) | {m.get('sds_image_consistency')} | >= 0.95 |",
+        f"| mesh_sds_own_closest ({', '.join(m.get('mesh_sds_words', []))}) | {m.get('mesh_sds_own_closest')} / 3 | 3 |",
+        "",
+        f"Sample consistency by guidance: {m.get('sample_consistency_by_guidance')}.",
+        "",
+        "## Guidance defaults",
+        f"- SDS / BSD guidance scale {config.guidance_scale} (IF's 100 saturates this model); DDIM sampling guidance",
+        f"  {config.sample_guidance_scale}.",
+        "",
+        "## Figures",
+        "- `samples.png`: one row per object word (DDIM samples). `samples_modifiers.png`: tall / flat /",
+        "  twisted cube, cone and star. `sds.png`: per word, two sphere renders and their SDS results.",
+        "",
+        "![samples](samples.png) ![sds](sds.png)",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--metrics", required=True, help="JSON printed by `meshup-nb bench tiny-model --json`")
+    p.add_argument("--no-figures", action="store_true")
+    args = p.parse_args(argv)
+    from meshup_nb.guidance import load_denoiser
+
+    metrics = json.loads(Path(args.metrics).read_text().strip().splitlines()[-1])
+    training = json.loads((PACKAGE_DIR / "training.json").read_text())
+    config = TinyModelConfig.load()
+    if not args.no_figures:
+        den = load_denoiser("tiny")
+        make_figures(den, metrics.get("sample_guidance", config.sample_guidance_scale), config.guidance_scale)
+    (PACKAGE_DIR / "MODEL_CARD.md").write_text(write_card(metrics, training, config))
+
+
+if __name__ == "__main__":
+    main()
