@@ -20,7 +20,7 @@ dependencies:
   - pip
   - pip:
       - diffusers>=0.27
-      - transformers>=4.38
+      - transformers>=5.0
       - peft>=0.10
       - pygltflib>=1.16
       - -e .

@@ -69,14 +69,16 @@ def _step(bsd: BlendedScoreDistillation, images: torch.Tensor, n_targets: int) -
     return x.grad
 
 
-def _time(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
+def _time_pair(fns, repeats: int) -> list[float]:
+    """Median seconds of each fn; the fns alternate within every repeat so that load changes on a
+    shared machine hit both alike (the ratio is the figure that matters)."""
+    times = [[] for _ in fns]
     for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        for fn, bucket in zip(fns, times):
+            start = time.perf_counter()
+            fn()
+            bucket.append(time.perf_counter() - start)
+    return [statistics.median(bucket) for bucket in times]
 
 
 def run(quick: bool = False) -> dict:
@@ -87,12 +89,14 @@ def run(quick: bool = False) -> dict:
     per_branch = BlendedScoreDistillation(den, GuidanceConfig(max_batch=BATCH))
     result, worst = {}, 0.0
     for n in (1, 2, 3):
+        # warm-up, and a check that both paths compute the same non-zero gradient
         g_batched, g_split = _step(batched, images, n), _step(per_branch, images, n)
         if not g_batched.abs().max() > 0:
             raise RuntimeError(f"BSD gradient is zero for {n} targets; the benchmark would time nothing useful")
         worst = max(worst, float((g_batched - g_split).abs().max() / g_batched.abs().max()))
-        t_batched = _time(lambda: _step(batched, images, n), repeats)
-        t_split = _time(lambda: _step(per_branch, images, n), repeats)
+        t_batched, t_split = _time_pair(
+            [lambda: _step(batched, images, n), lambda: _step(per_branch, images, n)], repeats
+        )
         result[str(n)] = {
             "batched_s": round(t_batched, 4),
             "per_branch_s": round(t_split, 4),

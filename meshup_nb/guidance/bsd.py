@@ -1,0 +1,379 @@
+"""Score Distillation Sampling and Blended Score Distillation (the paper's core).
+
+One step: the renders are prepared (resize, [-1,1], VAE for latent models), noised once with a
+shared epsilon and timestep, and passed through the UNet as branches stacked along the batch:
+
+    [target_1 ... target_N | blend (null prompt, receives the blend) | plain (null prompt)]
+
+The plain branch is the unconditional pass of classifier-free guidance and runs *without*
+blending (the official code leaves its blending hooks active there).  Guidance:
+
+* ``cfg="standard"``: eps_hat = eps_plain + s (eps_blend - eps_plain)
+* ``cfg="modified"`` (paper supplement, self-blending): eps_hat = eps + s (eps_blend - eps_plain)
+  with eps the sampled noise, so the SDS gradient w(t) (eps_hat - eps) is exactly zero at w = 0.
+
+The SDS gradient g = w(t) (eps_hat - eps) is returned as a loss with d loss / d x0 = g / B and
+value 0.5 |g|^2 / B: the official code's ``0.5 sum((x0 - (x0 - g).detach())^2) / B``, written so
+that the gradient is g / B to the last bit.  Autograd carries it from x0 back to the images.
+"""
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+
+from meshup_nb.guidance.attention import AttentionControl, Segment, controlled_attention
+from meshup_nb.guidance.denoiser import Denoiser
+
+WEIGHT_SUM_TOLERANCE = 1e-6
+CFG_MODES = ("standard", "modified")
+WEIGHTINGS = ("sds", "uniform", "fantasia3d")
+NONFINITE_POLICIES = ("zero", "raise")
+
+
+@dataclass
+class GuidanceConfig:
+    """Settings of one SDS / BSD guidance step."""
+
+    guidance_scale: float | None = None  # None: the denoiser's default (IF 100: paper; tiny: its card)
+    cfg: str = "standard"  # "modified" for self-blending: paper supplement
+    t_min: float = 0.02  # x T; official code randint(20, 980), threestudio 0.02
+    t_max: float = 0.98  # x T; official code and threestudio
+    t_max_final: float | None = None  # linear annealing of t_max: threestudio max_step_percent
+    anneal_start: int = 0  # step where annealing starts (threestudio)
+    anneal_end: int = 0  # step where t_max reaches t_max_final (threestudio)
+    weighting: str = "sds"  # w(t) = 1 - alpha_bar: official code; threestudio's default too
+    grad_clip: float | None = None  # elementwise clamp of the SDS gradient: threestudio, optional
+    nonfinite: str = "zero"  # official code nan_to_num; here also counted and warned ("raise" to stop)
+    max_batch: int | None = None  # images per UNet call; None = all branches in one call (official)
+    blend_layers: tuple[str, ...] | None = None  # fnmatch patterns; None = every attention layer (paper)
+    mask_layers: tuple[str, ...] | None = None  # None = every cross-attention map (paper)
+    capture_layers: tuple[str, ...] | None = None  # None = every self-attention layer (paper)
+    capture_branch: str | int = "plain"  # whose self-attention feeds the ROI map: here
+    blend_text_embedding: bool = True  # blend IF's pooled-text time embedding too: here (see attention.py)
+
+    def __post_init__(self):
+        if self.cfg not in CFG_MODES:
+            raise ValueError(f"cfg must be one of {CFG_MODES}, got {self.cfg!r}")
+        if self.weighting not in WEIGHTINGS:
+            raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
+        if self.nonfinite not in NONFINITE_POLICIES:
+            raise ValueError(f"nonfinite must be one of {NONFINITE_POLICIES}, got {self.nonfinite!r}")
+        final = self.t_max if self.t_max_final is None else self.t_max_final
+        if not 0.0 <= self.t_min <= min(self.t_max, final) <= max(self.t_max, final) <= 1.0:
+            raise ValueError(
+                f"need 0 <= t_min <= t_max, t_max_final <= 1, got t_min={self.t_min}, t_max={self.t_max}, "
+                f"t_max_final={self.t_max_final}"
+            )
+        if self.t_max_final is not None and self.anneal_end < self.anneal_start:
+            raise ValueError(f"anneal_end {self.anneal_end} is before anneal_start {self.anneal_start}")
+        if self.max_batch is not None and self.max_batch < 1:
+            raise ValueError(f"max_batch must be >= 1 or None, got {self.max_batch}")
+        if self.grad_clip is not None and self.grad_clip <= 0:
+            raise ValueError(f"grad_clip must be > 0 or None, got {self.grad_clip}")
+        if not (self.capture_branch in ("plain", "blend") or isinstance(self.capture_branch, int)):
+            raise ValueError(f"capture_branch must be 'plain', 'blend' or a target index, got {self.capture_branch!r}")
+
+
+@dataclass
+class GuidanceOutput:
+    """loss : scalar, d loss / d x0 = SDS gradient / B; t : the timestep used; grad_norm : |g|;
+    nonfinite : non-finite gradient entries that were zeroed; attention_rows : {layer: (B,P,h,w)}
+    captured self-attention rows, or None."""
+
+    loss: torch.Tensor
+    t: int
+    grad_norm: float
+    nonfinite: int = 0
+    attention_rows: dict[str, torch.Tensor] | None = None
+
+
+@dataclass
+class BranchPredictions:
+    """epsilon predictions (B,C,h,w): blend, plain (unconditional), targets {index: eps} of the
+    target branches that ran, and captured rows {layer: (B,P,h,w)}."""
+
+    blend: torch.Tensor
+    plain: torch.Tensor
+    targets: dict[int, torch.Tensor] = field(default_factory=dict)
+    attention_rows: dict[str, torch.Tensor] | None = None
+
+
+def validate_weights(weights: Sequence[float] | torch.Tensor, n_targets: int) -> list[float]:
+    """One non-negative finite weight per target, summing to at most 1 (+1e-6)."""
+    if isinstance(weights, torch.Tensor):
+        weights = weights.detach().flatten().tolist()
+    weights = [float(w) for w in weights]
+    if len(weights) != n_targets:
+        raise ValueError(f"got {len(weights)} weights {weights} for {n_targets} targets; give one weight per target")
+    bad = [w for w in weights if not (w >= 0.0 and w != float("inf"))]
+    if bad:
+        raise ValueError(f"blend weights must be finite and non-negative, got {weights} (bad: {bad})")
+    total = sum(weights)
+    if total > 1.0 + WEIGHT_SUM_TOLERANCE:
+        raise ValueError(
+            f"blend weights {weights} sum to {total:.6g} > 1: the blending branch's own share "
+            f"1 - sum(w) would be negative. Rescale them to sum to at most 1."
+        )
+    return weights
+
+
+class BlendedScoreDistillation:
+    """SDS and BSD guidance over a :class:`Denoiser`.
+
+    ``bsd(images, targets, weights)`` -> :class:`GuidanceOutput`; ``bsd.sds(images, target)`` is
+    plain single-prompt SDS (text and unconditional branches only).
+    """
+
+    def __init__(self, denoiser: Denoiser, config: GuidanceConfig | None = None):
+        self.denoiser = denoiser
+        self.config = config or GuidanceConfig()
+
+    @property
+    def guidance_scale(self) -> float:
+        s = self.config.guidance_scale
+        return self.denoiser.default_guidance_scale if s is None else float(s)
+
+    # ---- timesteps and weighting --------------------------------------------------------------
+    def timestep_range(self, step: int | None = None) -> tuple[int, int]:
+        """(lo, hi) inclusive integer timesteps at an optimisation step (annealed t_max)."""
+        c, T = self.config, self.denoiser.num_train_timesteps
+        t_max = c.t_max
+        if c.t_max_final is not None and step is not None:
+            span = max(1, c.anneal_end - c.anneal_start)
+            frac = min(1.0, max(0.0, (step - c.anneal_start) / span))
+            t_max = c.t_max + frac * (c.t_max_final - c.t_max)
+        lo = min(T - 1, int(round(c.t_min * T)))
+        return lo, max(lo, min(T - 1, int(round(t_max * T))))
+
+    def sample_timestep(self, generator: torch.Generator | None = None, step: int | None = None) -> int:
+        lo, hi = self.timestep_range(step)
+        device = generator.device if generator is not None else "cpu"
+        return int(torch.randint(lo, hi + 1, (1,), generator=generator, device=device))
+
+    def weight(self, t: int) -> float:
+        abar = float(self.denoiser.alphas_cumprod[t])
+        if self.config.weighting == "sds":
+            return 1.0 - abar
+        if self.config.weighting == "uniform":
+            return 1.0
+        return abar**0.5 * (1.0 - abar)  # fantasia3d, as threestudio
+
+    # ---- public steps -------------------------------------------------------------------------
+    def __call__(
+        self,
+        images: torch.Tensor,
+        targets: Sequence[str | torch.Tensor],
+        weights: Sequence[float] | torch.Tensor,
+        *,
+        masks: Sequence[torch.Tensor | None] | None = None,
+        capture_pixels: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        step: int | None = None,
+    ) -> GuidanceOutput:
+        """One BSD step.
+
+        images : (B,3,H,W) float in [0,1] (renders; gradients flow back into them).
+        targets : per concept a prompt (str) or embeddings (L,D) / (1,L,D) / (B,L,D).
+        weights : one per target, >= 0, sum <= 1.
+        masks : per target None or a (B,H',W') / (B,1,H',W') cross-attention mask in [0,1].
+        capture_pixels : (B,P) long flat indices into the UNet input grid
+            (``denoiser.model_resolution``^2), -1 for none; their self-attention rows are returned.
+        generator : drives t and the noise; step : optimisation step (t_max annealing).
+        """
+        embeddings = self._target_embeddings(targets, images.shape[0])
+        weights = validate_weights(weights, len(embeddings))
+        masks = self._validate_masks(masks, len(embeddings), images.shape[0])
+
+        def predict(x_t, t):
+            return self.predict(x_t, t, embeddings, weights, masks=masks, capture_pixels=capture_pixels)
+
+        return self._distill(images, predict, generator, step)
+
+    def sds(
+        self,
+        images: torch.Tensor,
+        target: str | torch.Tensor,
+        *,
+        generator: torch.Generator | None = None,
+        step: int | None = None,
+    ) -> GuidanceOutput:
+        """Plain SDS towards one prompt: equal to BSD with weight 1, with one branch less."""
+        (emb,) = self._target_embeddings([target], images.shape[0])
+
+        def predict(x_t, t):
+            null = self.denoiser.encode([""])
+            with torch.no_grad():
+                eps = self.denoiser.predict_noise(
+                    torch.cat([x_t, x_t]), t, torch.cat([emb.expand(len(x_t), -1, -1), null.expand(len(x_t), -1, -1)])
+                )
+            return BranchPredictions(blend=eps[: len(x_t)], plain=eps[len(x_t) :])
+
+        return self._distill(images, predict, generator, step)
+
+    def _distill(self, images, predict, generator, step) -> GuidanceOutput:
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ValueError(f"images must be (B,3,H,W) in [0,1], got shape {tuple(images.shape)}")
+        if not torch.isfinite(images).all():
+            raise ValueError("images contain NaN or inf; check the renderer / the deformation before guidance")
+        den, c = self.denoiser, self.config
+        x0 = den.prepare(images)
+        t = self.sample_timestep(generator, step)
+        gen_device = generator.device if generator is not None else x0.device
+        noise = torch.randn(x0.shape, generator=generator, device=gen_device).to(x0.device, torch.float32)
+        with torch.no_grad():
+            x_t = den.add_noise(x0.detach().float(), noise, t)
+            pred = predict(x_t, t)
+            difference = pred.blend - pred.plain
+            s, w = self.guidance_scale, self.weight(t)
+            if c.cfg == "modified":
+                grad = (w * s) * difference  # w(t) ((eps + s d) - eps)
+            else:
+                grad = w * (pred.plain + s * difference - noise)
+            finite = torch.isfinite(grad)
+            nonfinite = int((~finite).sum())
+            if nonfinite:
+                message = f"{nonfinite} non-finite entries in the SDS gradient at t={t}"
+                if c.nonfinite == "raise":
+                    raise FloatingPointError(message + " (GuidanceConfig.nonfinite='raise')")
+                warnings.warn(message + "; they were set to zero", RuntimeWarning, stacklevel=3)
+                grad = torch.where(finite, grad, torch.zeros_like(grad))
+            if c.grad_clip is not None:
+                grad = grad.clamp(-c.grad_clip, c.grad_clip)
+        B = x0.shape[0]
+        # value 0.5 |g|^2 / B and gradient g / B, like the official 0.5 |x0 - (x0 - g)|^2 / B, but
+        # without its rounding (x0 - (x0 - g) != g in floats; exact zero only when g is)
+        linear = (x0.float() * grad).sum() / B
+        loss = linear - linear.detach() + 0.5 * (grad**2).sum() / B
+        return GuidanceOutput(
+            loss=loss, t=t, grad_norm=float(grad.norm()), nonfinite=nonfinite, attention_rows=pred.attention_rows
+        )
+
+    # ---- branches -----------------------------------------------------------------------------
+    def predict(
+        self,
+        x_t: torch.Tensor,
+        t: int,
+        target_embeddings: Sequence[torch.Tensor],
+        weights: Sequence[float],
+        *,
+        masks: Sequence[torch.Tensor | None] | None = None,
+        capture_pixels: torch.Tensor | None = None,
+    ) -> BranchPredictions:
+        """Run the branches on x_t (B,C,h,w) at timestep t under no_grad.
+
+        target_embeddings : per target (1,L,D) or (B,L,D).  Targets with weight 0 are not run
+        (they contribute nothing) unless their self-attention is captured; with all weights 0
+        the blending branch equals the plain branch and is not run either.
+        """
+        den, c = self.denoiser, self.config
+        B = x_t.shape[0]
+        weights = validate_weights(weights, len(target_embeddings))
+        masks = self._validate_masks(masks, len(target_embeddings), B)
+        blend_weights = {j: w for j, w in enumerate(weights) if w > 0}
+        capture = self._capture_branch(bool(blend_weights), len(target_embeddings))
+        run_targets = sorted(set(blend_weights) | ({capture[1]} if capture[0] == "target" else set()))
+        branches = [("target", j) for j in run_targets]
+        if blend_weights:
+            branches.append(("blend", -1))
+        branches.append(("plain", -1))
+        null = den.encode([""])
+        embeddings = {("target", j): target_embeddings[j] for j in run_targets}
+        embeddings[("blend", -1)] = embeddings[("plain", -1)] = null
+        control = AttentionControl(
+            n_images=B,
+            weights=blend_weights,
+            masks={j: m.to(den.device) for j, m in enumerate(masks) if m is not None and j in run_targets},
+            capture_pixels=capture_pixels,
+            capture_branch=capture,
+            blend_layers=c.blend_layers,
+            mask_layers=c.mask_layers,
+            capture_layers=c.capture_layers,
+            blend_text_embedding=c.blend_text_embedding,
+            attention_slice=den.attention_slice,
+        )
+        calls = _plan_calls(branches, B, c.max_batch)
+        outputs = {b: [None] * B for b in branches}
+        with torch.no_grad(), controlled_attention(den.unet, control):
+            for segments in calls:
+                xs = torch.cat([x_t[s.start : s.stop] for s in segments])
+                emb = torch.cat([embeddings[(s.role, s.target)].expand(B, -1, -1)[s.start : s.stop] for s in segments])
+                with control.call(segments, x_t.shape[-2:], persist=len(calls) > 1):
+                    eps = den.predict_noise(xs, t, emb)
+                for s in segments:
+                    for i in range(s.size):
+                        outputs[(s.role, s.target)][s.start + i] = eps[s.row + i]
+        control.finish()
+        stacked = {b: torch.stack(v) for b, v in outputs.items()}
+        plain = stacked[("plain", -1)]
+        return BranchPredictions(
+            blend=stacked.get(("blend", -1), plain),
+            plain=plain,
+            targets={j: stacked[("target", j)] for j in run_targets},
+            attention_rows=control.captured if capture_pixels is not None else None,
+        )
+
+    def _capture_branch(self, blending: bool, n_targets: int) -> tuple[str, int]:
+        b = self.config.capture_branch
+        if isinstance(b, int):
+            if not 0 <= b < n_targets:
+                raise ValueError(f"capture_branch {b} is not a target index (there are {n_targets} targets)")
+            return ("target", b)
+        if b == "blend" and not blending:
+            return ("plain", -1)  # all weights 0: the blending branch is the plain branch
+        return (b, -1)
+
+    def _target_embeddings(self, targets, n_images: int) -> list[torch.Tensor]:
+        if isinstance(targets, (str, torch.Tensor)) or len(targets) == 0:
+            raise ValueError(f"targets must be a non-empty list of prompts or embeddings, got {type(targets).__name__}")
+        null = self.denoiser.encode([""])
+        out = []
+        for j, target in enumerate(targets):
+            emb = self.denoiser.encode([target]) if isinstance(target, str) else target
+            if emb.ndim == 2:
+                emb = emb[None]
+            if emb.ndim != 3 or emb.shape[0] not in (1, n_images) or emb.shape[1:] != null.shape[1:]:
+                raise ValueError(
+                    f"target {j} embeddings have shape {tuple(emb.shape)}; expected (1 or B={n_images}, "
+                    f"{null.shape[1]}, {null.shape[2]}) like the null prompt's"
+                )
+            out.append(emb.to(self.denoiser.device, self.denoiser.dtype))
+        return out
+
+    @staticmethod
+    def _validate_masks(masks, n_targets: int, n_images: int) -> list[torch.Tensor | None]:
+        if masks is None:
+            return [None] * n_targets
+        if len(masks) != n_targets:
+            raise ValueError(f"got {len(masks)} masks for {n_targets} targets; give one (or None) per target")
+        out = []
+        for j, m in enumerate(masks):
+            if m is not None:
+                if m.ndim == 4 and m.shape[1] == 1:
+                    m = m[:, 0]
+                if m.ndim != 3 or m.shape[0] != n_images:
+                    raise ValueError(f"mask {j} has shape {tuple(m.shape)}; expected (B={n_images}, H, W)")
+                if float(m.min()) < 0.0 or float(m.max()) > 1.0:
+                    raise ValueError(f"mask {j} has values in [{float(m.min())}, {float(m.max())}]; expected [0, 1]")
+            out.append(m)
+        return out
+
+
+def _plan_calls(branches: list[tuple[str, int]], n_images: int, max_batch: int | None) -> list[list[Segment]]:
+    """Split the branch-major rows (every image of branch 0, then branch 1, ...) into UNet calls of
+    at most max_batch rows.  Targets come first, so the blending rows of any call find all target
+    activations of their images already computed."""
+    total = len(branches) * n_images
+    size = total if max_batch is None else max_batch
+    calls = []
+    for lo in range(0, total, size):
+        hi = min(total, lo + size)
+        segments = []
+        for b, (role, j) in enumerate(branches):
+            first, last = max(lo, b * n_images), min(hi, (b + 1) * n_images)
+            if first < last:
+                segments.append(Segment(role, j, first - b * n_images, last - b * n_images, first - lo))
+        calls.append(segments)
+    return calls
