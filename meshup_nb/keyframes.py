@@ -169,7 +169,7 @@ def _atomic_write_text(path: Path, text: str) -> None:
 def run_keyframe(job: dict) -> dict:
     """Run one keyframe (in any process or on any Dask worker) and write it atomically.
 
-    job : dict(source=Mesh, concepts=[...], weights=[...], control=..., config=dict, denoiser=str,
+    job : dict(source=Mesh, concepts=[...], weights=[...], config=dict, denoiser=str, device=str,
     folder=str, index=int, threads=int|None). Resumes from the keyframe's own checkpoint.
     """
     import torch
@@ -182,11 +182,11 @@ def run_keyframe(job: dict) -> dict:
     ckpt = folder / f"keyframe_{job['index']:03d}.ckpt.pt"
     t0 = time.perf_counter()
     if ckpt.is_file():
-        deformer = Deformer.resume(ckpt, source=job["source"], denoiser=job["denoiser"])
+        deformer = Deformer.resume(ckpt, source=job["source"], denoiser=job["denoiser"], device=job["device"])
     else:
         concepts = [Concept(**c) for c in job["concepts"]]
         deformer = Deformer(job["source"], concepts, job["weights"], denoiser=job["denoiser"],
-                            config=DeformConfig.from_dict(job["config"]), checkpoint=ckpt)
+                            config=DeformConfig.from_dict(job["config"]), checkpoint=ckpt, device=job["device"])
     deformer.run(progress=False)
     if deformer.interrupted:
         raise KeyboardInterrupt(f"keyframe {job['index']} interrupted")
@@ -214,6 +214,7 @@ class KeyframeSet:
     folder: Path
     config: "object" = None  # DeformConfig; None: the denoiser's defaults
     denoiser: str = "tiny"
+    device: str = "cpu"  # where each keyframe runs ("cuda" on GPU workers)
 
     def __post_init__(self) -> None:
         from meshup_nb.deform import DeformConfig
@@ -276,7 +277,7 @@ class KeyframeSet:
         concepts = manifest["concepts"]
         return [
             dict(source=self.source, concepts=concepts, weights=self.weights[i].tolist(), config=self.config.to_dict(),
-                 denoiser=self.denoiser, folder=str(self.folder), index=i, threads=threads)
+                 denoiser=self.denoiser, device=self.device, folder=str(self.folder), index=i, threads=threads)
             for i in self.pending()
         ]
 

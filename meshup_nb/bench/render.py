@@ -11,7 +11,10 @@ plotter, grey, headlight, white background, 128^2 window, ``render()`` before ev
 ``faces_56k`` repeats all of it for a ~56k-face mesh (pymeshlab's bunny.obj when installed, else a
 displaced 168x168 torus, 56448 faces). When deodr is importable (full run only), ``deodr_fwd_s`` /
 ``deodr_fwd_bwd_s`` time its PyTorch interface on the 20k case (one scene per view, 128^2, no
-downsampling). Times are medians of repeats after a warm-up.
+downsampling). Times are medians of ``repeats`` interleaved rounds after a warm-up (each round runs
+every contender once, so all see the same background load). torch runs with one intra-op thread
+while measuring (restored afterwards): on this shared 2-core machine two threads oversubscribe the
+cores under load and were measured 3-10x slower, so the figure would time the neighbours.
 """
 from __future__ import annotations
 
@@ -30,20 +33,28 @@ _RASTER, _OUT = 128, 64
 
 
 def run(quick: bool = False) -> dict:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _run(quick)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(quick: bool) -> dict:
     repeats = 2 if quick else 7
     views = 4 if quick else _VIEWS
     meshes = {"20k": _displaced_sphere(3 if quick else 5), "56k": _mesh_56k(quick)}
     result = {}
     for key, (V, F, label) in meshes.items():
-        r = _measure(V, F, views, repeats)
+        r = _measure(V, F, views, repeats, with_deodr=(key == "20k" and not quick))
         r["mesh"] = label
         if key == "20k":
             result.update(r)
-            if not quick:
-                result.update(_deodr(V, F, views, repeats=3))
         else:
             result["faces_56k"] = r
     result["torch_threads"] = torch.get_num_threads()
+    result["repeats"] = repeats
     result["quick"] = quick
     return result
 
@@ -76,14 +87,18 @@ def _mesh_56k(quick: bool):
         return V.float(), torch.tensor(tm.faces), "displaced torus 168x168"
 
 
-def _median(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+def _interleaved(contenders: dict, repeats: int) -> dict:
+    """Median wall time of each callable; one warm-up each, then rounds that run every contender
+    once, so all of them see the same background load on this shared machine."""
+    for fn in contenders.values():
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    times = {name: [] for name in contenders}
+    for _ in range(repeats):
+        for name, fn in contenders.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
 def _min_view_difference(images: torch.Tensor) -> float:
@@ -93,16 +108,12 @@ def _min_view_difference(images: torch.Tensor) -> float:
     return float(d.min())
 
 
-def _measure(V, F, views: int, repeats: int) -> dict:
+def _measure(V, F, views: int, repeats: int, with_deodr: bool) -> dict:
     cams = ring_cameras(views, V, elevation=25.0, fov=45.0)
     cfg = RenderConfig(raster_res=_RASTER, out_res=_OUT)
     g = torch.Generator().manual_seed(0)
     w_img = torch.rand(views, 3, _OUT, _OUT, generator=g)
     w_mask = torch.rand(views, 1, _OUT, _OUT, generator=g)
-
-    with torch.no_grad():
-        out = render(V, F, cams, cfg)
-    fwd_s = _median(lambda: _no_grad_render(V, F, cams, cfg), repeats)
 
     def fwd_bwd():
         Vr = V.detach().requires_grad_(True)
@@ -111,24 +122,26 @@ def _measure(V, F, views: int, repeats: int) -> dict:
         if not torch.isfinite(Vr.grad).all():
             raise RuntimeError("render backward produced non-finite vertex gradients")
 
-    fwd_bwd_s = _median(fwd_bwd, repeats)
-    vtk_fwd_s, vtk_images = _vtk(V, F, cams, repeats)
+    vtk = _Vtk(V, F, cams)
+    contenders = {"fwd_s": lambda: _no_grad_render(V, F, cams, cfg), "fwd_bwd_s": fwd_bwd, "vtk_fwd_s": vtk.shoot}
+    if with_deodr:
+        contenders.update(_deodr(V, F, views))
+    try:
+        times = _interleaved(contenders, repeats)
+        vtk_images = vtk.shoot()
+    finally:
+        vtk.close()
+    out = _no_grad_render(V, F, cams, cfg)
     ours = out.fragments.mask.numpy()
     theirs = (vtk_images < 250).any(-1)
     iou = float((ours & theirs).sum() / max(1, (ours | theirs).sum()))
-    return {
-        "faces": int(F.shape[0]),
-        "views": views,
-        "raster_res": _RASTER,
-        "out_res": _OUT,
-        "fwd_s": round(fwd_s, 4),
-        "fwd_bwd_s": round(fwd_bwd_s, 4),
-        "vtk_fwd_s": round(vtk_fwd_s, 4),
-        "ratio": round(fwd_bwd_s / vtk_fwd_s, 3),
-        "views_differ": round(_min_view_difference(out.images), 4),
-        "vtk_views_differ": round(_min_view_difference(torch.from_numpy(vtk_images).float() / 255), 4),
-        "mask_iou_vs_vtk": round(iou, 4),
-    }
+    result = {"faces": int(F.shape[0]), "views": views, "raster_res": _RASTER, "out_res": _OUT}
+    result.update({name: round(t, 4) for name, t in times.items()})
+    result["ratio"] = round(times["fwd_bwd_s"] / times["vtk_fwd_s"], 3)
+    result["views_differ"] = round(_min_view_difference(out.images), 4)
+    result["vtk_views_differ"] = round(_min_view_difference(torch.from_numpy(vtk_images).float() / 255), 4)
+    result["mask_iou_vs_vtk"] = round(iou, 4)
+    return result
 
 
 def _no_grad_render(V, F, cams, cfg):
@@ -136,42 +149,42 @@ def _no_grad_render(V, F, cams, cfg):
         return render(V, F, cams, cfg)
 
 
-def _vtk(V, F, cams, repeats: int):
-    os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
-    import pyvista as pv
+class _Vtk:
+    """One reused off-screen pyvista plotter: grey, headlight, white background."""
 
-    faces = np.hstack([np.full((F.shape[0], 1), 3), F.numpy()]).ravel()
-    poly = pv.PolyData(V.double().numpy(), faces)
-    plotter = pv.Plotter(off_screen=True, window_size=(_RASTER, _RASTER), lighting="none")
-    plotter.set_background("white")
-    plotter.add_mesh(poly, color=(0.5, 0.5, 0.5), ambient=0.2, diffuse=0.8, specular=0.0)
-    plotter.add_light(pv.Light(light_type="headlight"))
-    cam = plotter.camera
-    center = ((V.max(0).values + V.min(0).values) / 2).double().tolist()
-    eyes = cams.eye.double().tolist()
-    fovs = cams.fov_deg.tolist()
+    def __init__(self, V, F, cams):
+        os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+        import pyvista as pv
 
-    def shoot():
+        faces = np.hstack([np.full((F.shape[0], 1), 3), F.numpy()]).ravel()
+        poly = pv.PolyData(V.double().numpy(), faces)
+        self.plotter = pv.Plotter(off_screen=True, window_size=(_RASTER, _RASTER), lighting="none")
+        self.plotter.set_background("white")
+        self.plotter.add_mesh(poly, color=(0.5, 0.5, 0.5), ambient=0.2, diffuse=0.8, specular=0.0)
+        self.plotter.add_light(pv.Light(light_type="headlight"))
+        self.center = ((V.max(0).values + V.min(0).values) / 2).double().tolist()
+        self.eyes = cams.eye.double().tolist()
+        self.fovs = cams.fov_deg.tolist()
+
+    def shoot(self) -> np.ndarray:
+        cam = self.plotter.camera
         shots = []
-        for eye, fov in zip(eyes, fovs):
+        for eye, fov in zip(self.eyes, self.fovs):
             cam.position = eye
-            cam.focal_point = center
+            cam.focal_point = self.center
             cam.up = (0.0, 1.0, 0.0)
             cam.view_angle = fov
-            plotter.renderer.ResetCameraClippingRange()
-            plotter.render()  # without it screenshot() returns the previous frame
-            shots.append(plotter.screenshot(return_img=True))
+            self.plotter.renderer.ResetCameraClippingRange()
+            self.plotter.render()  # without it screenshot() returns the previous frame
+            shots.append(self.plotter.screenshot(return_img=True))
         return np.stack(shots)
 
-    try:
-        t = _median(shoot, repeats)
-        images = shoot()
-    finally:
-        plotter.close()
-    return t, images
+    def close(self) -> None:
+        self.plotter.close()
 
 
-def _deodr(V, F, views: int, repeats: int) -> dict:
+def _deodr(V, F, views: int) -> dict:
+    """deodr's PyTorch interface on the same views (128^2, no downsampling), as timed callables."""
     try:
         from deodr.pytorch import CameraPytorch, Scene3DPytorch
         from deodr.pytorch.triangulated_mesh_pytorch import ColoredTriMeshPytorch
@@ -186,12 +199,12 @@ def _deodr(V, F, views: int, repeats: int) -> dict:
         K = np.array([[f, 0, _RASTER / 2 - 0.5], [0, f, _RASTER / 2 - 0.5], [0, 0, 1.0]])
         dcams.append(CameraPytorch(extrinsic=np.column_stack([flip @ view[:3, :3], flip @ view[:3, 3]]),
                                    intrinsic=K, height=_RASTER, width=_RASTER))
-    Fn = F.numpy().astype(np.int64).copy()
+    faces = F.numpy().astype(np.int64).copy()
     Vd = V.double()
     W = torch.rand(views, _RASTER, _RASTER, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
 
     def render_all(Vx):
-        mesh = ColoredTriMeshPytorch(faces=Fn, vertices=Vx, colors=np.zeros((Vx.shape[0], 3)))
+        mesh = ColoredTriMeshPytorch(faces=faces, vertices=Vx, colors=np.zeros((Vx.shape[0], 3)))
         mesh.set_vertices(Vx)
         mesh.set_vertices_colors(torch.full((Vx.shape[0], 3), 0.5, dtype=torch.float64))
         images = []
@@ -208,5 +221,4 @@ def _deodr(V, F, views: int, repeats: int) -> dict:
         Vr = Vd.detach().requires_grad_(True)
         (render_all(Vr) * W).sum().backward()
 
-    fwd = _median(lambda: render_all(Vd), repeats)
-    return {"deodr_fwd_s": round(fwd, 4), "deodr_fwd_bwd_s": round(_median(fwd_bwd, repeats), 4)}
+    return {"deodr_fwd_s": lambda: render_all(Vd), "deodr_fwd_bwd_s": fwd_bwd}

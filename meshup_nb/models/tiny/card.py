@@ -102,10 +102,19 @@ def write_card(metrics: dict, training: dict, config: TinyModelConfig) -> str:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--metrics", required=True, help="JSON printed by `meshup-nb bench tiny-model --json`")
+    p.add_argument("--metrics", help="JSON printed by `meshup-nb bench tiny-model --json`")
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--print-slice", action="store_true", help="print the output slice tests/models store")
     args = p.parse_args(argv)
     from meshup_nb.guidance import load_denoiser
+
+    if args.print_slice:
+        from meshup_nb.models.tiny.evaluate import forward_slice
+
+        print(forward_slice(load_denoiser("tiny")))
+        return
+    if not args.metrics:
+        p.error("--metrics is required unless --print-slice")
 
     metrics = json.loads(Path(args.metrics).read_text().strip().splitlines()[-1])
     training = json.loads((PACKAGE_DIR / "training.json").read_text())

@@ -11,7 +11,7 @@ from torch import nn
 
 from meshup_nb.models.tiny.shapes import OBJECT_WORDS, all_specs
 
-__all__ = ["ShapeClassifier", "train_classifier", "classify", "ddim_sample", "sds_free_images", "word_renders"]
+__all__ = ["forward_slice", "ShapeClassifier", "train_classifier", "classify", "ddim_sample", "sds_free_images", "word_renders"]
 
 
 class ShapeClassifier(nn.Module):
@@ -132,3 +132,12 @@ def sds_free_images(denoiser, start: torch.Tensor, prompts: list[str], guidance:
         out.loss.backward()
         opt.step()
     return torch.sigmoid(logits).detach()
+
+
+@torch.no_grad()
+def forward_slice(denoiser) -> list[float]:
+    """A few noise-prediction values at a fixed seed: a fingerprint of weights and architecture."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 3, 32, 32, generator=g)
+    eps = denoiser.predict_noise(x, 500, denoiser.encode(["a cube", ""]))
+    return [round(v, 4) for v in eps[:, :, 16, 16:19].flatten().tolist()]

@@ -1,0 +1,324 @@
+"""Differentiable multi-view rendering: grey Lambertian shading, analytic antialiasing, downsampling.
+
+``render`` rasterises at ``raster_res``, shades the covered pixels (a headlight: point light at the
+camera centre, plus ambient), composites over a white background, runs an analytic antialias pass
+so colour and coverage depend continuously on the silhouette edges (nvdiffrast's idea: where two
+neighbouring pixels see different surfaces and a silhouette edge of the front one crosses between
+their centres, blend them by where it crosses), then area-averages down to ``out_res``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as Fn
+
+from .cameras import Cameras
+from .raster import (Fragments, _check, _corner_table, _pick_backend, _raster_nvdiffrast, _raster_torch, _screen,
+                     face_adjacency, project)
+
+__all__ = ["RenderConfig", "RenderOutput", "render", "face_normals", "vertex_normals", "antialias"]
+
+
+@dataclass
+class RenderConfig:
+    raster_res: int = 128  # measured here (speed on 2 cores); the paper rasterises at 512
+    out_res: int = 64  # DeepFloyd IF stage I input (paper); 32 for the bundled model
+    background: float | tuple[float, float, float] = 1.0  # white, paper / official code
+    grey: float = 0.5  # albedo of the untextured mesh, paper
+    ambient: float = 0.2  # light from everywhere; measured here: keeps grazing faces off black
+    diffuse: float = 0.8  # headlight strength, ambient + diffuse = 1 so a facing surface is exactly `grey`
+    normals: str = "face"  # "face": true geometry, crisp edges on primitives (VTK's flat default); or "vertex"
+    two_sided: bool = True  # |n.l|: open meshes and flipped faces shade like VTK's two-sided lighting
+    antialias: bool = True  # silhouette gradients; off only for quick previews
+    backend: str = "auto"  # "auto" | "torch" | "nvdiffrast" (CUDA only)
+    cull_backfaces: bool = False  # only safe for closed, consistently oriented meshes
+
+
+@dataclass
+class RenderOutput:
+    """images : (B,3,out,out) in [0,1];  mask : (B,1,out,out) coverage in [0,1];
+    fragments : the raster_res Fragments (face ids, barycentrics, depth)."""
+
+    images: torch.Tensor
+    mask: torch.Tensor
+    fragments: Fragments
+
+
+def face_normals(V: torch.Tensor, F: torch.Tensor) -> torch.Tensor:
+    """Unit face normals (counter-clockwise winding). V : (N,3) or (B,N,3). Returns (F,3) / (B,F,3)."""
+    v0, v1, v2 = V[..., F[:, 0], :], V[..., F[:, 1], :], V[..., F[:, 2], :]
+    return Fn.normalize(torch.linalg.cross(v1 - v0, v2 - v0), dim=-1, eps=1e-20)
+
+
+def vertex_normals(V: torch.Tensor, F: torch.Tensor) -> torch.Tensor:
+    """Area-weighted unit vertex normals. V : (N,3) or (B,N,3). Returns the shape of V."""
+    v0, v1, v2 = V[..., F[:, 0], :], V[..., F[:, 1], :], V[..., F[:, 2], :]
+    n = torch.linalg.cross(v1 - v0, v2 - v0)
+    out = torch.zeros_like(V)
+    for k in range(3):
+        out = out.index_add(-2, F[:, k], n)
+    return Fn.normalize(out, dim=-1, eps=1e-20)
+
+
+def _check_config(config: RenderConfig) -> None:
+    if config.raster_res < 1 or config.out_res < 1:
+        raise ValueError(f"raster_res and out_res must be positive, got {config.raster_res}, {config.out_res}")
+    if config.out_res > config.raster_res:
+        raise ValueError(f"out_res={config.out_res} exceeds raster_res={config.raster_res}; "
+                         "rasterise at least at the output resolution")
+    if config.normals not in ("face", "vertex"):
+        raise ValueError(f"RenderConfig.normals must be 'face' or 'vertex', got {config.normals!r}")
+
+
+def render(V: torch.Tensor, F: torch.Tensor, cameras: Cameras, config: RenderConfig | None = None,
+           colors: torch.Tensor | None = None, *, face_colors: torch.Tensor | None = None) -> RenderOutput:
+    """Render a mesh into every camera, differentiably w.r.t. V (shading and silhouettes).
+
+    V : (N,3) or (B,N,3) float tensor;  F : (F,3) long;  cameras : B cameras;
+    colors : optional (N,3) or (B,N,3) per-vertex albedo in [0,1] (replaces ``config.grey``);
+    face_colors : optional (F,3) or (B,F,3) per-face albedo.
+    """
+    config = config or RenderConfig()
+    _check_config(config)
+    F, (H, W) = _check(V, F, cameras, config.raster_res)
+    if colors is not None and face_colors is not None:
+        raise ValueError("pass colors (per vertex) or face_colors (per face), not both")
+    for name, c, n in (("colors", colors, V.shape[-2]), ("face_colors", face_colors, F.shape[0])):
+        if c is not None and (c.shape[-1] != 3 or c.shape[-2] != n or c.ndim not in (2, 3)):
+            raise ValueError(f"{name} must be ({n},3) or (B,{n},3), got {tuple(c.shape)}")
+    clip = project(V, cameras)
+    if _pick_backend(config.backend, V.device) == "nvdiffrast":
+        frags = _raster_nvdiffrast(clip, F, H, W, config.cull_backfaces)
+    else:
+        frags = _raster_torch(clip, F, H, W, config.cull_backfaces)
+    B = len(cameras)
+    dt = V.dtype
+    bg = torch.as_tensor(config.background, dtype=dt, device=V.device).expand(3)
+    rgba = _shade(V, F, cameras, frags, config, colors, face_colors)  # (K,4)
+    base = torch.cat([bg, bg.new_zeros(1)]).expand(B * H * W, 4)
+    img = base.index_put((frags.pix,), rgba)
+    if config.antialias:
+        # several neighbours can blend into one sliver pixel; keep colours and coverage in [0, 1]
+        img = antialias(img, frags, clip, F).clamp(0.0, 1.0)
+    img = img.reshape(B, H, W, 4).permute(0, 3, 1, 2)
+    img = _downsample(img, config.out_res)
+    return RenderOutput(img[:, :3], img[:, 3:], frags)
+
+
+def _shade(V, F, cameras, frags, config, colors, face_colors):
+    HW = frags.face_id.shape[1] * frags.face_id.shape[2]
+    b = torch.div(frags.pix, HW, rounding_mode="floor")
+    f = frags.pix_face
+    pos = frags.interpolate(V)
+    if config.normals == "face":
+        fn = face_normals(V, F)
+        n = fn[f] if fn.ndim == 2 else fn[b, f]
+    else:
+        n = Fn.normalize(frags.interpolate(vertex_normals(V, F)), dim=-1, eps=1e-20)
+    light = Fn.normalize(cameras.eye.to(dtype=V.dtype, device=V.device)[b] - pos, dim=-1, eps=1e-20)
+    cos = (n * light).sum(-1, keepdim=True)
+    cos = cos.abs() if config.two_sided else cos.clamp(min=0)
+    shade = config.ambient + config.diffuse * cos
+    if colors is not None:
+        albedo = frags.interpolate(colors.to(V.dtype))
+    elif face_colors is not None:
+        fc = face_colors.to(V.dtype)
+        albedo = fc[f] if fc.ndim == 2 else fc[b, f]
+    else:
+        albedo = torch.full_like(shade, config.grey)
+    return torch.cat([(albedo * shade).expand(-1, 3), torch.ones_like(shade)], dim=1)
+
+
+def _downsample(img: torch.Tensor, out_res: int) -> torch.Tensor:
+    H, W = img.shape[-2:]
+    if (H, W) == (out_res, out_res):
+        return img
+    if H % out_res == 0 and W % out_res == 0:
+        return Fn.avg_pool2d(img, (H // out_res, W // out_res))  # exact area average
+    return Fn.interpolate(img, size=(out_res, out_res), mode="bilinear", antialias=True, align_corners=False)
+
+
+class _Topology:
+    """Face adjacency and the unique edge list of one face array (computed once, then cached)."""
+
+    def __init__(self, F: torch.Tensor):
+        self.faces = F.clone()
+        self.adj = face_adjacency(F)  # (F,3)
+        nF = F.shape[0]
+        f = torch.arange(nF, device=F.device)[:, None].expand(nF, 3)
+        once = (self.adj < 0) | (f < self.adj)  # each edge once: from its lower-numbered face
+        self.edge_face = f[once]  # (E,) and the face across it (-1 on boundary)
+        self.edge_other = self.adj[once]
+        self.edge_v0 = F[once]
+        self.edge_v1 = F.roll(-1, dims=1)[once]
+
+
+_TOPOLOGY: dict = {}
+
+
+def _topology(F: torch.Tensor) -> _Topology:
+    key = (tuple(F.shape), F.device)
+    topo = _TOPOLOGY.get(key)
+    if topo is None or not torch.equal(topo.faces, F):  # contents, not identity: F may be rebuilt
+        if len(_TOPOLOGY) > 8:
+            _TOPOLOGY.clear()
+        topo = _TOPOLOGY[key] = _Topology(F)
+    return topo
+
+
+def _near_silhouettes(x, y, facing, topo: _Topology, H: int, W: int) -> torch.Tensor:
+    """(B,H,W) bool: pixels whose centre lies within one pixel of the bounding box of a silhouette
+    edge of its view. Only pairs of such pixels can have a silhouette between their centres.
+    The pixels an edge's bounding box touches are marked, then the marks grow by one pixel."""
+    B, N = x.shape
+    other = topo.edge_other
+    sil = (other < 0)[None, :] | (facing[:, topo.edge_face] != facing[:, other.clamp(min=0)])  # (B,E)
+    b, e = torch.nonzero(sil, as_tuple=True)
+    xf, yf = x.reshape(-1), y.reshape(-1)
+    v0, v1 = b * N + topo.edge_v0[e], b * N + topo.edge_v1[e]
+    x0, x1, y0, y1 = xf[v0], xf[v1], yf[v0], yf[v1]
+    j0 = torch.floor(torch.minimum(x0, x1).clamp(-1.0, W + 1.0)).clamp_(min=0).to(torch.int64)
+    j1 = torch.floor(torch.maximum(x0, x1).clamp(-1.0, W + 1.0)).clamp_(max=W - 1).to(torch.int64)
+    i0 = torch.floor(torch.minimum(y0, y1).clamp(-1.0, H + 1.0)).clamp_(min=0).to(torch.int64)
+    i1 = torch.floor(torch.maximum(y0, y1).clamp(-1.0, H + 1.0)).clamp_(max=H - 1).to(torch.int64)
+    nx = (j1 - j0 + 1).clamp_(min=0)
+    cnt = nx * (i1 - i0 + 1).clamp_(min=0)
+    M = int(cnt.sum())
+    owner = torch.repeat_interleave(torch.arange(cnt.numel(), device=x.device), cnt, output_size=M)
+    local = torch.arange(M, device=x.device) - (torch.cumsum(cnt, 0) - cnt)[owner]
+    nxo = nx[owner]
+    dy = torch.div(local, nxo, rounding_mode="floor")
+    pix = (b[owner] * H + i0[owner] + dy) * W + j0[owner] + (local - dy * nxo)
+    mark = torch.zeros(B * H * W, dtype=x.dtype, device=x.device)
+    mark[pix] = 1.0
+    return Fn.max_pool2d(mark.reshape(B, 1, H, W), 3, stride=1, padding=1)[:, 0] > 0
+
+
+_MAX_WALK = 8  # faces crossed between two pixel centres; measured here: enough at 56k faces, 128^2
+
+
+def antialias(img: torch.Tensor, frags: Fragments, clip: torch.Tensor, F: torch.Tensor) -> torch.Tensor:
+    """Analytic silhouette antialiasing of a flat (B*H*W, C) image (nvdiffrast-style).
+
+    For every horizontally or vertically adjacent pixel pair that sees different faces, take the
+    front one (smaller depth; background is infinitely far) and walk from its face along the segment
+    between the two pixel centres, through neighbouring faces, to the first silhouette edge (a
+    boundary edge, or one whose neighbour faces the other way in this view). Walking, rather than
+    testing only the front pixel's own face, finds the outline of fine meshes, where it belongs to
+    thin faces at the rim that cover no pixel centre. If that edge crosses at fraction s from the
+    front centre, add (s - 1/2)(c_front - c_other) to the back pixel when s > 1/2 (the surface spills
+    into it) or to the front pixel when s < 1/2 (it does not reach the midpoint). Each edge is used
+    only by the pairs most perpendicular to it, so a diagonal edge is not blended twice. Colour and
+    coverage then move continuously with the outline, which gives d(image)/d(vertices) there.
+    """
+    B, H, W = frags.face_id.shape
+    dev = img.device
+    F = F.to(device=dev, dtype=torch.int64)
+    targets, deltas = [], []
+    with torch.no_grad():
+        topo = _topology(F)
+        adj = topo.adj
+        x, y, _, _ = _screen(clip.detach(), H, W)  # (B,N)
+        nF = F.shape[0]
+        X, Y = _corner_table([x, y], F)  # 3 corners of (B*F,) each
+        facing = (((X[1] - X[0]) * (Y[2] - Y[0]) - (X[2] - X[0]) * (Y[1] - Y[0])) < 0).reshape(B, nF)
+        corners = torch.stack(X + Y)  # (6, B*F): [x0 x1 x2 y0 y1 y2], the table the walk reads
+        near = _near_silhouettes(x, y, facing, topo, H, W).reshape(-1)
+        depth = torch.full((B * H * W,), float("inf"), dtype=img.dtype, device=dev)
+        depth.index_put_((frags.pix,), frags.pix_depth.detach())
+        fid_flat = frags.face_id.reshape(-1)
+        cand = torch.nonzero(near).squeeze(1)
+        cand_row = torch.div(cand, W, rounding_mode="floor")
+        cand_col = cand - cand_row * W
+        cand_row = cand_row - torch.div(cand_row, H, rounding_mode="floor") * H
+    for axis in (0, 1):  # 0: neighbour to the right, 1: neighbour below
+        with torch.no_grad():
+            step = 1 if axis == 0 else W
+            pa = cand[(cand_col < W - 1) if axis == 0 else (cand_row < H - 1)]
+            pb = pa + step
+            keep = torch.nonzero(near[pb] & (fid_flat[pa] != fid_flat[pb])).squeeze(1)
+            pa, pb = pa[keep], pb[keep]
+            bb = torch.div(pa, H * W, rounding_mode="floor")
+            rem = pa - bb * (H * W)
+            ii = torch.div(rem, W, rounding_mode="floor")
+            jj = rem - ii * W
+            a_front = depth[pa] < depth[pb]
+            front = torch.where(a_front, pa, pb)
+            other = torch.where(a_front, pb, pa)
+            sign = torch.where(a_front, 1.0, -1.0).to(img.dtype)  # front -> other along the axis
+            # along (u) and across (v) coordinates of the two pixel centres' line
+            if axis == 0:
+                uc = jj.to(img.dtype) + 0.5 + torch.where(a_front, 0.0, 1.0).to(img.dtype)
+                vc = ii.to(img.dtype) + 0.5
+            else:
+                uc = ii.to(img.dtype) + 0.5 + torch.where(a_front, 0.0, 1.0).to(img.dtype)
+                vc = jj.to(img.dtype) + 0.5
+            hit_pair, hit_face, hit_edge = _walk(bb, fid_flat[front], fid_flat[other], uc, vc, sign,
+                                                 corners, axis, adj, facing)
+        if hit_pair.numel() == 0:
+            continue
+        # differentiable crossing of the silhouette edge found, from the clip-space vertices
+        bh = bb[hit_pair]
+        ends = F[hit_face[:, None], torch.stack([hit_edge, (hit_edge + 1) % 3], 1)]  # (P,2)
+        ex, ey, _, _ = _screen(clip[bh[:, None], ends], H, W)  # (P,2)
+        eu, ev = (ex, ey) if axis == 0 else (ey, ex)
+        with torch.no_grad():
+            # the pass most perpendicular to the edge handles it
+            du, dv = (eu[:, 1] - eu[:, 0]).abs(), (ev[:, 1] - ev[:, 0]).abs()
+            mine = torch.nonzero((dv >= du) if axis == 0 else (dv > du)).squeeze(1)
+        if mine.numel() == 0:
+            continue
+        eu, ev, hp = eu[mine], ev[mine], hit_pair[mine]
+        u_cross = eu[:, 0] + (vc[hp] - ev[:, 0]) * (eu[:, 1] - eu[:, 0]) / (ev[:, 1] - ev[:, 0])
+        s = (u_cross - uc[hp]) * sign[hp]
+        fpix, opix = front[hp], other[hp]
+        alpha = (s - 0.5)[:, None]
+        targets.append(torch.where(alpha.detach()[:, 0] > 0, opix, fpix))
+        deltas.append(alpha * (img[fpix] - img[opix]))  # both passes blend the un-antialiased colours
+    if not targets:
+        return img
+    return img.index_add(0, torch.cat(targets), torch.cat(deltas))
+
+
+def _walk(bb, start, goal, uc, vc, sign, corners, axis, adj, facing):
+    """Walk from face ``start`` along the line v = vc from u = uc (direction ``sign``) to the first
+    silhouette edge crossed before the other pixel centre (s <= 1). Returns the indices of the pairs
+    that found one, with that face and edge (k: from vertex k to vertex k+1).
+
+    corners : (6,B*F) screen [x0 x1 x2 y0 y1 y2] per face; axis 0 walks along x, 1 along y;
+    facing : (B,F) bool."""
+    nF = facing.shape[1]
+    facing = facing.reshape(-1)
+    adj_flat = adj.reshape(-1)
+    ucol, vcol = (slice(0, 3), slice(3, 6)) if axis == 0 else (slice(3, 6), slice(0, 3))
+    idx = torch.arange(start.numel(), device=start.device)
+    base = bb * nF
+    cur = start
+    found_p, found_f, found_e = [], [], []
+    for _ in range(_MAX_WALK):
+        if idx.numel() == 0:
+            break
+        bs = base[idx]
+        uv = corners.index_select(1, bs + cur)  # (6,P)
+        u, v = uv[ucol], uv[vcol]  # (3,P): corner k, edge k runs from corner k to k+1
+        u1, v1 = u.roll(-1, dims=0), v.roll(-1, dims=0)
+        c = vc[idx]
+        cross = (v - c) * (v1 - c) < 0
+        t = u + (c - v) * (u1 - u) / torch.where(cross, v1 - v, torch.ones_like(v)) - uc[idx]
+        s = torch.where(cross, t * sign[idx], torch.full_like(t, -float("inf")))
+        s_exit, e = s.max(0)
+        nbr = adj_flat[cur * 3 + e]
+        sil = (nbr < 0) | (facing[bs + nbr.clamp(min=0)] != facing[bs + cur])
+        alive = torch.isfinite(s_exit) & (s_exit <= 1.0)  # else the other centre lies inside `cur`
+        done = alive & sil
+        if bool(done.any()):
+            found_p.append(idx[done])
+            found_f.append(cur[done])
+            found_e.append(e[done])
+        go = torch.nonzero(alive & ~sil & (nbr != goal[idx])).squeeze(1)
+        idx, cur = idx[go], nbr[go]
+    if not found_p:
+        empty = torch.zeros(0, dtype=torch.int64, device=start.device)
+        return empty, empty, empty
+    return torch.cat(found_p), torch.cat(found_f), torch.cat(found_e)

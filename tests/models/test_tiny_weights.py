@@ -1,0 +1,58 @@
+"""The shipped weights: offline loading through the public loader, a stored output slice that
+catches accidental changes to weights or architecture, and clear errors for damaged files."""
+import os
+
+import pytest
+import torch
+
+from meshup_nb.guidance import load_denoiser
+from meshup_nb.models.tiny import WEIGHTS_PATH, load_components
+from meshup_nb.models.tiny.evaluate import forward_slice
+
+# Regenerate after retraining: python -m meshup_nb.models.tiny.card --print-slice
+EXPECTED_SLICE = None
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    os.environ["HF_HUB_OFFLINE"] = "1"
+    return load_denoiser("tiny")
+
+
+def test_weights_load_offline_through_the_public_loader(tiny):
+    assert tiny.name == "tiny" and tiny.resolution == 32
+    assert sum(p.numel() for p in tiny.unet.parameters()) > 4_000_000
+    assert tiny.encode(["a cube"]).shape == (1, 12, 64)
+
+
+def test_fixed_seed_forward_matches_the_stored_slice(tiny):
+    assert EXPECTED_SLICE is not None, "store the slice printed by `python -m meshup_nb.models.tiny.card --print-slice`"
+    assert forward_slice(tiny) == pytest.approx(EXPECTED_SLICE, abs=2e-3)
+
+
+def test_truncated_weights_give_a_clear_error(tmp_path):
+    bad = tmp_path / "tiny.safetensors"
+    bad.write_bytes(WEIGHTS_PATH.read_bytes()[: 100_000])
+    with pytest.raises(ValueError, match="corrupt or truncated"):
+        load_components(weights=bad)
+
+
+def test_corrupted_weights_give_a_clear_error(tmp_path):
+    bad = tmp_path / "tiny.safetensors"
+    bad.write_bytes(b"\x00" * 64)
+    with pytest.raises(ValueError, match="corrupt or truncated"):
+        load_components(weights=bad)
+
+
+def test_foreign_weights_give_a_clear_error(tmp_path):
+    from safetensors.torch import save_file
+
+    bad = tmp_path / "other.safetensors"
+    save_file({"unet.something": torch.zeros(3)}, str(bad))
+    with pytest.raises(ValueError, match="does not match"):
+        load_components(weights=bad)
+
+
+def test_missing_weights_say_how_to_get_them(tmp_path):
+    with pytest.raises(FileNotFoundError, match="retrain"):
+        load_components(weights=tmp_path / "absent.safetensors")
