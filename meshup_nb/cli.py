@@ -66,7 +66,7 @@ def prepare_output(out: Path, overwrite: bool, resume: bool) -> None:
     """Refuse to write into a folder holding someone else's files unless --overwrite."""
     if out.exists() and not out.is_dir():
         raise CLIError(f"--out {out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()):
+    if out.is_dir() and any(p.name != OWNER_MARK for p in out.iterdir()):
         ours = (out / OWNER_MARK).is_file()
         if not (ours and resume) and not overwrite:
             owner = "an earlier meshup-nb run" if ours else "files meshup-nb did not write"
@@ -105,11 +105,14 @@ def _build_deformer(args, out: Path):
 
 def _cmd_deform(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    prepare_output(out, args.overwrite, args.resume)
-    deformer = _build_deformer(args, out)
+    if args.resume:
+        prepare_output(out, args.overwrite, resume=True)
+    deformer = _build_deformer(args, out)  # validates every input before anything is written
     src = deformer.source.source
     if src and Path(src).resolve().parent == out.resolve() and Path(src).stem == "deformed":
         raise CLIError(f"the result would be written over the source {src}; choose another --out")
+    if not args.resume:
+        prepare_output(out, args.overwrite, resume=False)
     print(deformer)
     deformer.run(progress=not args.no_progress)
     if deformer.interrupted:

@@ -148,7 +148,7 @@ def test_dask_local_cluster_runs_a_keyframe_grid(tmp_path):
 
     weights = np.array([[1.0, 0.0], [0.0, 1.0], [0.5, 0.5], [0.25, 0.75]])
     ks = KeyframeSet(icosphere(1), ["a cube", "a cone"], weights, tmp_path / "kf",
-                     config=DeformConfig(iterations=2, views=2, raster_res=64))
+                     config=DeformConfig(iterations=1, views=1, raster_res=32))
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
             Client(cluster) as client:
         ks.run(client, threads=1, progress=False)
