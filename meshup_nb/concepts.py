@@ -7,11 +7,20 @@ Weights are not part of a concept: the same concepts are blended at many weights
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-__all__ = ["Concept", "as_concepts"]
+__all__ = [
+    "Concept",
+    "as_concepts",
+    "concept_adapters",
+    "image_concept",
+    "load_concept",
+    "mesh_concept",
+    "prepare_concepts",
+]
 
 
 @dataclass
@@ -64,3 +73,94 @@ def as_concepts(items) -> list[Concept]:
     if not concepts:
         raise ValueError("at least one concept is needed")
     return concepts
+
+
+# ---- learned concepts ----------------------------------------------------------------------------
+def image_concept(denoiser, images, *, name: str = "", control=None, config=None, token: str | None = None,
+                  callbacks=(), progress: bool = True) -> Concept:
+    """An image target: textual inversion of ``images`` into a new token of ``denoiser``.
+
+    images : anything meshup_nb.inversion.prepare_images takes (paths, arrays, tensors; RGB/RGBA).
+    config : an InversionConfig. The token is installed in ``denoiser`` on return;
+    ``concept.extras["embedding"]`` is the LearnedEmbedding (``.save(path)`` to keep it).
+    """
+    from meshup_nb.inversion import invert_images
+
+    emb = invert_images(denoiser, images, name=name, token=token, config=config, callbacks=callbacks, progress=progress)
+    return Concept(prompt=emb.prompt, control=control, kind="image", name=name or emb.token, extras={"embedding": emb})
+
+
+def mesh_concept(denoiser, mesh, *, name: str = "", control=None, config=None, token: str | None = None, prior=None,
+                 callbacks=(), progress: bool = True) -> Concept:
+    """A mesh target: DreamBooth-LoRA on renders of ``mesh`` (Mesh, path or (V, F)) with a rare token.
+
+    config : a LoRAConfig; prior : class images or a class Mesh for ``config.prior_prompt``.
+    ``concept.extras["lora"]`` is the LoRAAdapter (attached to ``denoiser``'s UNet, disabled until a
+    Deformer step uses it; ``.save(path)`` to keep it).
+    """
+    from meshup_nb.lora import fit_mesh_lora
+
+    adapter = fit_mesh_lora(denoiser, mesh, config=config, token=token, prior=prior, callbacks=callbacks,
+                            progress=progress)
+    return Concept(prompt=adapter.prompt, control=control, kind="mesh", name=name or adapter.token,
+                   extras={"lora": adapter})
+
+
+def load_concept(denoiser, path, *, name: str = "", control=None) -> Concept:
+    """A concept from a saved embedding (image concept) or adapter (mesh concept) file, installed
+    into ``denoiser``; a file learned on another base model raises ModelMismatchError."""
+    from safetensors import safe_open
+
+    from meshup_nb.inversion import FILE_FORMAT as EMBEDDING_FORMAT, LearnedEmbedding, install_embedding
+    from meshup_nb.lora import FILE_FORMAT as LORA_FORMAT, LoRAAdapter, attach_adapter
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            file_format = (f.metadata() or {}).get("format")
+    except Exception as exc:  # safetensors raises several types for a missing or damaged file
+        raise ValueError(f"cannot read concept file {path}: {exc}") from exc
+    if file_format == EMBEDDING_FORMAT:
+        emb = install_embedding(denoiser, LearnedEmbedding.load(path))
+        return Concept(prompt=emb.prompt, control=control, kind="image", name=name or emb.name or emb.token,
+                       extras={"embedding": emb})
+    if file_format == LORA_FORMAT:
+        adapter = attach_adapter(denoiser, LoRAAdapter.load(path))
+        return Concept(prompt=adapter.prompt, control=control, kind="mesh", name=name or adapter.token,
+                       extras={"lora": adapter})
+    raise ValueError(f"{path} is neither a meshup_nb embedding nor a LoRA adapter file (format {file_format!r})")
+
+
+def prepare_concepts(denoiser, concepts: list[Concept]) -> list[Concept]:
+    """Install the learned tokens and attach the adapters of ``concepts`` to ``denoiser`` (idempotent);
+    returns the concepts, with prompts updated where a token had to move to a free slot."""
+    from meshup_nb.inversion import install_embedding
+    from meshup_nb.lora import attach_adapter
+
+    out = []
+    for c in concepts:
+        if "embedding" in c.extras:
+            emb = install_embedding(denoiser, c.extras["embedding"])
+            if emb.token != c.extras["embedding"].token:
+                c = replace(c, prompt=c.prompt.replace(c.extras["embedding"].token, emb.token),
+                            extras={**c.extras, "embedding": emb})
+        if "lora" in c.extras:
+            adapter = attach_adapter(denoiser, c.extras["lora"])
+            if adapter.token != c.extras["lora"].token:
+                c = replace(c, prompt=c.prompt.replace(c.extras["lora"].token, adapter.token),
+                            extras={**c.extras, "lora": adapter})
+        out.append(c)
+    return out
+
+
+@contextmanager
+def concept_adapters(denoiser, concepts: list[Concept]):
+    """Activate the LoRA adapters of the mesh concepts among ``concepts`` inside the block (the
+    whole UNet uses them, as the paper's fine-tuned model); outside, the base UNet is unchanged."""
+    adapters = [c.extras["lora"] for c in concepts if "lora" in c.extras]
+    if not adapters:
+        yield
+        return
+    from meshup_nb.lora import use_adapters
+
+    with use_adapters(denoiser, adapters):
+        yield

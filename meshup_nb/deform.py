@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from meshup_nb.concepts import Concept, as_concepts
+from meshup_nb.concepts import Concept, as_concepts, concept_adapters, prepare_concepts
 from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceConfig, load_denoiser
 from meshup_nb.guidance.bsd import validate_weights
 from meshup_nb.mesh import Mesh
@@ -94,8 +94,10 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
 
         tiny = TinyModelConfig.load()
         return dict(
-            iterations=300,  # measured: the bundled model's deformations settle by ~250 steps
-            reg_weight=2000.0,  # measured with the deform benchmark (keeps 32 px SDS from crumpling)
+            # measured here (icosphere -> "a cube", weights at 1.5k steps): lr 0.0025 still improving
+            # at 150 steps (rel. Chamfer 0.73); lr 0.005 collapsed to another shape by 150.
+            iterations=300,
+            reg_weight=500.0,  # the official ratio; smooth, uncrumpled results at 32 px (measured)
             guidance_scale=denoiser.default_guidance_scale,  # the model card's SDS guidance
             t_range=(0.02, 0.98),  # official randint(20, 980)
             camera=CameraConfig(elevation=tiny.elevation, azimuth=tiny.azimuth, distance=tiny.distance, fov=tiny.fov),
@@ -129,6 +131,8 @@ class Deformer:
     control : optional {concept index: vertex ids} (or set Concept.control) for localised control.
     denoiser : a :class:`Denoiser` or a name for ``load_denoiser`` ("tiny", "if-xl", ...).
     checkpoint : path written every ``config.checkpoint_every`` steps (atomically) and on Ctrl-C.
+    source_lora : optional LoRAAdapter fitted to the source (meshup_nb.lora.fit_source_lora); the
+        ROI's self-attention rows are then captured from it (paper: sharper maps).
 
     State to inspect between calls: ``step_count``, ``history`` (list of per-step dicts),
     ``vertices`` ((N,3) numpy, normalised space), ``roi_map(c)``, ``snapshots``.
@@ -145,6 +149,7 @@ class Deformer:
         config: DeformConfig | None = None,
         checkpoint: str | os.PathLike | None = None,
         device: str | torch.device = "cpu",
+        source_lora=None,
     ):
         self.source = source if isinstance(source, Mesh) else Mesh.load(source)
         self.mesh, self.normalization = self.source.normalized()
@@ -161,6 +166,13 @@ class Deformer:
         self.device = torch.device(device)
         self.denoiser = denoiser if isinstance(denoiser, Denoiser) else load_denoiser(denoiser, device=self.device)
         self.config = _resolve(config or DeformConfig(), self.denoiser)
+        # learned tokens into the text encoder, mesh concepts' LoRA adapters onto the UNet (disabled)
+        self.concepts = prepare_concepts(self.denoiser, self.concepts)
+        self.source_lora = None
+        if source_lora is not None:
+            from meshup_nb.lora import attach_adapter
+
+            self.source_lora = attach_adapter(self.denoiser, source_lora)
         for concept in self.concepts:
             self.denoiser.encode([concept.prompt])  # unknown words fail here, not at step 1
         self.guidance = BlendedScoreDistillation(self.denoiser, self._guidance_config())
@@ -257,19 +269,27 @@ class Deformer:
                 for ci in range(len(self.concepts))
             ]
 
-        g = self.guidance(
-            out.images, [cn.prompt for cn in self.concepts], self.weights,
-            masks=masks, capture_pixels=capture_pixels, generator=self.generator, step=self.step_count,
-        )
+        with concept_adapters(den, self.concepts):
+            g = self.guidance(
+                out.images, [cn.prompt for cn in self.concepts], self.weights, masks=masks,
+                capture_pixels=None if self.source_lora is not None else capture_pixels, generator=self.generator,
+                step=self.step_count,
+            )
+        rows = g.attention_rows
+        if capture_pixels is not None and self.source_lora is not None:
+            from meshup_nb.lora import source_attention_rows
+
+            rows = source_attention_rows(den, self.source_lora, out.images, g.t, capture_pixels,
+                                         generator=self.generator, capture_layers=self.guidance.config.capture_layers)
         reg = ((self.J - self._identity) ** 2).mean()
         loss = g.loss + c.reg_weight * reg
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
 
-        if capture_pixels is not None and g.attention_rows:
+        if capture_pixels is not None and rows:
             for ci, sl in slices.items():
-                self._accumulate_roi(ci, g.attention_rows, sl, capture_pixels[:, sl], V.detach(), cameras)
+                self._accumulate_roi(ci, rows, sl, capture_pixels[:, sl], V.detach(), cameras)
 
         self.step_count += 1
         with torch.no_grad():
@@ -405,10 +425,13 @@ class Deformer:
         source: Mesh | str | os.PathLike | None = None,
         denoiser: Denoiser | str | None = None,
         device: str | torch.device = "cpu",
+        source_lora=None,
+        concepts: Sequence[Concept] | None = None,
     ) -> "Deformer":
         """Rebuild a Deformer from a checkpoint and continue where it stopped.
 
         source : the source mesh (default: the file it was loaded from, else the stored geometry).
+        source_lora : the source LoRA the run used, if any (adapters are not stored in checkpoints).
         """
         state = cls.read_checkpoint(path)
         m = state["mesh"]
@@ -423,10 +446,24 @@ class Deformer:
                 f"checkpoint {path} was written for a mesh with {len(m['vertices'])} vertices / {len(m['faces'])} "
                 f"faces, not this one ({mesh.n_vertices} / {mesh.n_faces})"
             )
-        concepts = [Concept(prompt=c["prompt"], control=None if c["control"] is None else np.asarray(c["control"]),
-                            kind=c["kind"], name=c["name"]) for c in state["concepts"]]
+        if concepts is None:
+            learned = [c["name"] for c in state["concepts"] if c["kind"] != "text"]
+            if learned:
+                raise CheckpointError(
+                    f"checkpoint {path} uses learned concepts {learned}, whose tokens and adapters are not "
+                    f"stored in it; pass concepts=[...] (the Concept objects from image_concept / mesh_concept "
+                    f"/ load_concept) to resume"
+                )
+            concepts = [Concept(prompt=c["prompt"], control=None if c["control"] is None else np.asarray(c["control"]),
+                                kind=c["kind"], name=c["name"]) for c in state["concepts"]]
+        elif [c.prompt for c in concepts] != [c["prompt"] for c in state["concepts"]]:
+            raise CheckpointError(
+                f"concepts {[c.prompt for c in concepts]} differ from the checkpoint's "
+                f"{[c['prompt'] for c in state['concepts']]}"
+            )
         deformer = cls(mesh, concepts, state["weights"], denoiser=denoiser or state["denoiser"],
-                       config=DeformConfig.from_dict(state["config"]), checkpoint=path, device=device)
+                       config=DeformConfig.from_dict(state["config"]), checkpoint=path, device=device,
+                       source_lora=source_lora)
         deformer.load_state_dict(state)
         return deformer
 

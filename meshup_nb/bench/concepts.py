@@ -1,0 +1,97 @@
+"""`meshup-nb bench concepts`: image concepts (textual inversion) and mesh concepts (DreamBooth-LoRA)
+on the bundled model, CPU.
+
+image : invert 4 renders of a cube (a shape-world object, not an icosphere), deform an icosphere
+    towards "a <token>" at weight 1; Chamfer distance to the cube relative to the start.
+mesh : fit a LoRA to a stretched icosphere, deform the icosphere at weights 0.3 / 0.7 / 1.0
+    (self-blending: modified CFG below 1); Chamfer to the target relative to the start, per weight.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+IMAGE_WORD = "cube"
+IMAGE_VIEWS = 4
+MESH_WEIGHTS = (0.3, 0.7, 1.0)
+STRETCH = (0.75, 1.5, 0.75)  # the mesh target: an icosphere stretched along y
+
+
+def _points(V, F):
+    from meshup_nb.metrics import normalize_to_unit_box, sample_surface
+
+    return sample_surface(normalize_to_unit_box(V), F, 4000, seed=2)
+
+
+def _relative(deformer, source, reference) -> float:
+    from meshup_nb.metrics import chamfer_distance
+
+    start = chamfer_distance(_points(source.vertices, source.faces), reference)
+    return chamfer_distance(_points(deformer.result_vertices(), source.faces), reference) / start
+
+
+def run(quick: bool = False) -> dict:
+    from meshup_nb.concepts import Concept
+    from meshup_nb.deform import DeformConfig, Deformer
+    from meshup_nb.guidance import load_denoiser
+    from meshup_nb.inversion import InversionConfig, invert_images
+    from meshup_nb.lora import LoRAConfig, camera_distribution, fit_mesh_lora, remove_adapters
+    from meshup_nb.mesh import Mesh, icosphere
+    from meshup_nb.models.tiny.shapes import shape_mesh
+    from meshup_nb.render import RenderConfig, render, sample_cameras
+
+    den = load_denoiser("tiny")
+    deform = DeformConfig(iterations=4 if quick else None)  # None: the bundled model's default
+    source = icosphere(2 if quick else 3)
+
+    # ---- image concept ---------------------------------------------------------------------
+    V, F = shape_mesh(IMAGE_WORD, subdivisions=3)
+    Vt, Ft = torch.as_tensor(V, dtype=torch.float32), torch.as_tensor(F)
+    cams = sample_cameras(IMAGE_VIEWS, Vt, camera_distribution(den), generator=torch.Generator().manual_seed(11))
+    with torch.no_grad():
+        images = render(Vt, Ft, cams, RenderConfig(raster_res=128, out_res=den.resolution)).images
+    assert float((images[0] - images[1]).abs().max()) > 0.05, "the inversion views do not differ"
+    t0 = time.perf_counter()
+    emb = invert_images(den, images, name=IMAGE_WORD, config=InversionConfig(steps=5 if quick else None),
+                        progress=False)
+    inversion_s = time.perf_counter() - t0
+    cube = _points(V, F)
+    d = Deformer(source, [Concept(emb.prompt, kind="image")], [1.0], denoiser=den, config=deform).run(progress=False)
+    image_rel = _relative(d, source, cube)
+    text = Deformer(source, [f"a {IMAGE_WORD}"], [1.0], denoiser=den, config=deform).run(progress=False)
+    text_rel = _relative(text, source, cube)
+
+    # ---- mesh concept ----------------------------------------------------------------------
+    target = Mesh.from_arrays(source.vertices * np.asarray(STRETCH), source.faces, name="stretched icosphere")
+    reference = _points(target.vertices, target.faces)
+    lora_config = LoRAConfig(iterations=3, views=4) if quick else LoRAConfig()
+    t0 = time.perf_counter()
+    adapter = fit_mesh_lora(den, target, config=lora_config, progress=False)
+    lora_s = time.perf_counter() - t0
+    concept = Concept(adapter.prompt, kind="mesh", name="stretched", extras={"lora": adapter})
+    mesh_rel = []
+    for w in MESH_WEIGHTS:
+        d = Deformer(source, [concept], [w], denoiser=den, config=deform).run(progress=False)
+        mesh_rel.append(_relative(d, source, reference))
+    remove_adapters(den)
+    lora_config = lora_config.resolved(den)
+
+    return {
+        "image.rel_chamfer": round(image_rel, 4),
+        "image.text_rel_chamfer": round(text_rel, 4),  # the same run towards the word "a cube", for scale
+        "image.inversion_s": round(inversion_s, 2),
+        "image.inversion_steps": len(emb.losses),
+        "image.final_loss": round(float(np.mean(emb.losses[-20:])), 5),
+        "mesh.weights": list(MESH_WEIGHTS),
+        "mesh.rel_chamfer": [round(r, 4) for r in mesh_rel],
+        "mesh.monotone": bool(all(a > b for a, b in zip(mesh_rel, mesh_rel[1:]))),
+        "mesh.lora_s": round(lora_s, 2),
+        "mesh.lora_iterations": lora_config.iterations,
+        "mesh.lora_views": lora_config.views,
+        "mesh.final_loss": round(float(np.mean(adapter.losses[-10:])), 5),
+        "deform_iterations": d.config.iterations,
+        "source_faces": int(source.n_faces),
+        "quick": quick,
+    }

@@ -1,0 +1,561 @@
+"""Textual inversion: learn a new word of the denoiser's text encoder from a few images.
+
+Gal et al. 2022, as the paper uses it for image targets: a new token's input embedding v (D,) is
+optimised with the denoising objective  E_{x0, t, eps} |eps_theta(x_t, t, c(v)) - eps|^2  while the
+text encoder and the UNet stay frozen. The learned token then works anywhere a word does
+("a <concept0>", blends with text prompts), because the only thing that changes is one row of the
+encoder's token-embedding table.
+
+During optimisation v lives in a separate parameter that a forward hook substitutes for the
+token's slot in the embedding lookup, so gradients reach v alone and no other row can move; at the
+end v is written into its row (which also invalidates the denoiser's prompt cache).
+
+Token slots. The bundled model reserves ``<concept0>`` ... ``<concept15>``; a concept claims the
+first free one. T5 (DeepFloyd IF) and CLIP (Stable Diffusion) tokenizers get a new added token and
+the embedding table grows by a row when it has no spare one.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from meshup_nb.guidance import Denoiser
+
+__all__ = [
+    "InversionConfig",
+    "LearnedEmbedding",
+    "ModelMismatchError",
+    "TextualInversion",
+    "claim_token",
+    "install_embedding",
+    "invert_images",
+    "load_embedding",
+    "model_fingerprint",
+    "prepare_images",
+    "release_token",
+]
+
+FILE_FORMAT = "meshup_nb.embedding"
+FILE_VERSION = "1"
+MIN_IMAGE_SIDE = 8  # here: below this an image carries no shape to learn
+_REGISTRY = "_meshup_tokens"  # attribute on the text encoder: {token: owner} of claimed tokens
+
+
+class ModelMismatchError(ValueError):
+    """A learned embedding or adapter belongs to another base model than the one given."""
+
+
+@dataclass
+class InversionConfig:
+    """Settings of one textual inversion."""
+
+    steps: int | None = None  # None: 400 bundled model (measured here: held-out loss flat after ~100); 3000 otherwise (diffusers README)
+    lr: float = 5e-3  # Adam: Gal et al.'s base rate (2e-2 measured no better on the bundled model)
+    batch_size: int = 8  # images per step, drawn with replacement: here
+    t_range: tuple[float, float] = (0.02, 0.98)  # x T; the SDS range the token will be used at (official randint(20, 980))
+    template: str = "a {}"  # prompt the token is learned in; the denoiser adds its suffix
+    init: str | None = None  # start from this word's embedding; None: mean of the table (here)
+    flip: float = 0.5  # probability of a horizontal flip: diffusers textual_inversion flip_p
+    crop_scale: tuple[float, float] = (0.85, 1.0)  # random zoom (side fraction kept): here, light augmentation
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if "{}" not in self.template:
+            raise ValueError(f"template must contain '{{}}' where the token goes, got {self.template!r}")
+        if self.lr <= 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        lo, hi = self.t_range
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise ValueError(f"t_range must satisfy 0 <= lo <= hi <= 1, got {self.t_range}")
+        lo, hi = self.crop_scale
+        if not 0.0 < lo <= hi <= 1.0:
+            raise ValueError(f"crop_scale must satisfy 0 < lo <= hi <= 1, got {self.crop_scale}")
+        if not 0.0 <= self.flip <= 1.0:
+            raise ValueError(f"flip is a probability, got {self.flip}")
+
+    def resolved(self, denoiser: Denoiser) -> "InversionConfig":
+        if self.steps is not None:
+            return self
+        return replace(self, steps=400 if denoiser.name == "tiny" else 3000)
+
+
+# ---- images ------------------------------------------------------------------------------------
+def _one_image(item, where: str) -> torch.Tensor:
+    """Any single image -> (C,H,W) float32 in [0,1], C in 1|3|4."""
+    if isinstance(item, (str, os.PathLike)):
+        from PIL import Image
+
+        path = Path(item)
+        if not path.is_file():
+            raise FileNotFoundError(f"{where}: no image file at {path}")
+        with Image.open(path) as im:
+            im = im.convert("RGBA" if ("A" in im.getbands() or "transparency" in im.info) else "RGB")
+            item = np.asarray(im)
+    if type(item).__module__.startswith("PIL."):
+        item = np.asarray(item.convert("RGBA" if "A" in item.getbands() else "RGB"))
+    if isinstance(item, np.ndarray):
+        arr = item
+        if arr.dtype != np.uint8 and not np.issubdtype(arr.dtype, np.floating):
+            raise TypeError(f"{where}: unsupported dtype {arr.dtype}; use uint8 (0..255) or float (0..1)")
+        if arr.ndim == 3 and arr.shape[-1] in (1, 3, 4):
+            arr = np.moveaxis(arr, -1, 0)  # numpy images are (H,W,C)
+        x = torch.from_numpy(np.ascontiguousarray(arr))
+    elif isinstance(item, torch.Tensor):
+        x = item.detach().cpu()
+    else:
+        raise TypeError(
+            f"{where}: expected an image path, PIL image, numpy array or torch tensor, got {type(item).__name__}"
+        )
+    if x.ndim == 2:
+        x = x[None]
+    if x.ndim != 3 or x.shape[0] not in (1, 3, 4):
+        raise ValueError(
+            f"{where}: image has shape {tuple(x.shape)}; expected (H,W), (H,W,C) for numpy or (C,H,W) for "
+            f"torch, with C = 1 (grey), 3 (RGB) or 4 (RGBA)"
+        )
+    if x.numel() == 0:
+        raise ValueError(f"{where}: image is empty (shape {tuple(x.shape)})")
+    if x.dtype == torch.uint8:
+        x = x.float() / 255.0
+    elif x.dtype in (torch.float16, torch.bfloat16, torch.float32, torch.float64):
+        x = x.float()
+        if not torch.isfinite(x).all():
+            raise ValueError(f"{where}: image contains NaN or inf")
+        if float(x.min()) < 0.0 or float(x.max()) > 1.0:
+            raise ValueError(
+                f"{where}: float image values lie in [{float(x.min()):.3g}, {float(x.max()):.3g}]; expected "
+                f"[0, 1] (divide uint8-range floats by 255)"
+            )
+    else:
+        raise TypeError(f"{where}: unsupported dtype {x.dtype}; use uint8 (0..255) or float (0..1)")
+    if min(x.shape[-2:]) < MIN_IMAGE_SIDE:
+        raise ValueError(
+            f"{where}: image is {x.shape[-2]}x{x.shape[-1]} pixels; need at least "
+            f"{MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE} to learn a shape from it"
+        )
+    return x
+
+
+def prepare_images(images, resolution: int, background: float = 1.0) -> torch.Tensor:
+    """Images -> (N,3,R,R) float32 in [0,1], ready for textual inversion or DreamBooth.
+
+    images : a path, PIL image, numpy array ((H,W), (H,W,C) or (N,H,W,C); uint8 or float in [0,1]),
+        torch tensor ((C,H,W) or (N,C,H,W)), or a list of these; any size, grey, RGB or RGBA.
+    RGBA is composited over ``background`` (white, like the renders); non-square images are padded
+    to a square with the background; then resized to ``resolution`` with antialiasing.
+    """
+    if isinstance(images, (np.ndarray, torch.Tensor)) and images.ndim == 4:
+        items = list(images)
+    elif isinstance(images, (list, tuple)):
+        items = list(images)
+    else:
+        items = [images]
+    if not items:
+        raise ValueError("no images given; pass at least one image")
+    out = []
+    for k, item in enumerate(items):
+        x = _one_image(item, f"image {k}")
+        if x.shape[0] == 1:
+            x = x.expand(3, -1, -1)
+        elif x.shape[0] == 4:
+            alpha = x[3:]
+            x = x[:3] * alpha + background * (1.0 - alpha)
+        h, w = x.shape[-2:]
+        side = max(h, w)
+        if h != w:  # pad to a square: a crop could cut the object off
+            top, left = (side - h) // 2, (side - w) // 2
+            x = F.pad(x, (left, side - w - left, top, side - h - top), value=background)
+        if side != resolution:
+            x = F.interpolate(x[None], size=(resolution, resolution), mode="bilinear", align_corners=False,
+                              antialias=True)[0]
+        out.append(x.clamp(0.0, 1.0))
+    return torch.stack(out)
+
+
+# ---- identity of the base model ----------------------------------------------------------------
+def model_fingerprint(denoiser: Denoiser) -> str:
+    """Short hex digest identifying the base model: the first text-encoder weights after the token
+    table (never touched by learning tokens) and the UNet's input convolution, rounded to float16 so
+    fp16 and fp32 loads of one model agree."""
+    h = hashlib.sha256()
+    enc = denoiser.text_encoder
+    table = enc.embedding.weight
+    h.update(type(enc).__name__.encode())
+    h.update(str(table.shape[1]).encode())
+    root = enc if isinstance(enc, nn.Module) else enc.model
+    text = next((p for p in root.parameters() if p is not table), table[:0])
+    unet = dict(denoiser.unet.named_parameters())
+    conv = unet.get("conv_in.weight", next(iter(unet.values())))
+    for p in (text, conv):
+        h.update(p.detach().flatten()[:512].to("cpu", torch.float16).numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def _check_identity(denoiser: Denoiser, model: str | None, fingerprint: str, what: str) -> None:
+    mine = model_fingerprint(denoiser)
+    if fingerprint != mine:
+        raise ModelMismatchError(
+            f"{what} was learned on model {model!r} (fingerprint {fingerprint}), but this denoiser is "
+            f"{denoiser.name!r} (fingerprint {mine}). Learned tokens and adapters only mean something to "
+            f"the model they were learned on: load that model, or learn the concept again on this one."
+        )
+
+
+# ---- token slots -------------------------------------------------------------------------------
+def _registry(denoiser: Denoiser) -> dict[str, str]:
+    enc = denoiser.text_encoder
+    if not hasattr(enc, _REGISTRY):
+        setattr(enc, _REGISTRY, {})
+    return getattr(enc, _REGISTRY)
+
+
+def _reserved(tokenizer) -> list[str] | None:
+    return list(tokenizer.reserved_tokens) if hasattr(tokenizer, "reserved_tokens") else None
+
+
+def _token_id(denoiser: Denoiser, token: str) -> int:
+    tok = denoiser.text_encoder.tokenizer
+    if hasattr(tok, "index"):  # the bundled WordTokenizer
+        return tok.index[token]
+    return int(tok.convert_tokens_to_ids(token))
+
+
+def claim_token(denoiser: Denoiser, owner: str = "", token: str | None = None, init: str | None = None) -> str:
+    """Reserve a token slot for a new concept and return the token ("<concept0>").
+
+    Bundled model: the first free reserved ``<conceptK>`` (or ``token`` if it is a free reserved
+    one). Hugging Face tokenizers: ``token`` (default the first ``<conceptK>`` not yet in the
+    vocabulary) is added, the embedding table grows if it has no spare row, and the row starts at
+    ``init``'s embedding (a word; None: the mean of the table).
+    """
+    registry = _registry(denoiser)
+    if token is not None and token != token.lower():
+        raise ValueError(f"tokens must be lower case (the text encoders lower-case prompts), got {token!r}")
+    if token is not None and token in registry:
+        raise ValueError(f"token {token!r} is already claimed by {registry[token]!r}; release_token() it first")
+    tok = denoiser.text_encoder.tokenizer
+    reserved = _reserved(tok)
+    if reserved is not None:
+        if token is None:
+            free = [t for t in reserved if t not in registry]
+            if not free:
+                raise RuntimeError(
+                    f"all {len(reserved)} reserved concept tokens of this model are claimed "
+                    f"({', '.join(f'{t}: {o}' for t, o in registry.items())}); release_token() one or load a "
+                    f"fresh denoiser"
+                )
+            token = free[0]
+        elif token not in reserved:
+            raise ValueError(f"the bundled model can only learn its reserved tokens {reserved[0]} ... {reserved[-1]}, "
+                             f"got {token!r}")
+    else:
+        if not hasattr(tok, "add_tokens"):
+            raise TypeError(f"cannot add a token to a tokenizer of type {type(tok).__name__}: it has neither reserved "
+                            f"concept tokens nor add_tokens()")
+        if token is None:
+            vocab = tok.get_vocab()
+            k = 0
+            while f"<concept{k}>" in vocab or f"<concept{k}>" in registry:
+                k += 1
+            token = f"<concept{k}>"
+        _add_hf_token(denoiser, token, init)
+    registry[token] = owner or token
+    return token
+
+
+def _add_hf_token(denoiser: Denoiser, token: str, init: str | None) -> None:
+    enc = denoiser.text_encoder
+    tok = enc.tokenizer
+    with torch.no_grad():
+        start = _init_vector(denoiser, init)
+    if token in tok.get_vocab() and token not in tok.get_added_vocab():
+        raise ValueError(f"{token!r} is a word of the tokenizer's own vocabulary; learning it would change every "
+                         f"prompt that uses it. Pick a new token such as '<my-concept>'")
+    if token not in tok.get_vocab():
+        tok.add_tokens([token])
+    token_id = _token_id(denoiser, token)
+    if token_id >= enc.embedding.num_embeddings:
+        enc.model.resize_token_embeddings(token_id + 1, mean_resizing=False)
+    with torch.no_grad():
+        enc.embedding.weight[token_id] = start.to(enc.embedding.weight)
+    denoiser.clear_cache()
+
+
+def _init_vector(denoiser: Denoiser, init: str | None) -> torch.Tensor:
+    weight = denoiser.text_encoder.embedding.weight
+    if init is None:
+        return weight.detach().float().mean(0)
+    tok = denoiser.text_encoder.tokenizer
+    ids = tok.encode(init) if hasattr(tok, "index") else tok(init, add_special_tokens=False).input_ids
+    ids = [i for i in ids if i != 0]
+    if len(ids) != 1:
+        raise ValueError(f"init must be a single known word of the tokenizer, got {init!r} ({len(ids)} tokens)")
+    return weight[ids[0]].detach().float().clone()
+
+
+def release_token(denoiser: Denoiser, token: str) -> None:
+    """Free a claimed token slot (its embedding row keeps its value until it is claimed again)."""
+    registry = _registry(denoiser)
+    if token not in registry:
+        raise KeyError(f"token {token!r} is not claimed; claimed: {sorted(registry)}")
+    del registry[token]
+
+
+# ---- the learned embedding ---------------------------------------------------------------------
+@dataclass
+class LearnedEmbedding:
+    """A textual-inversion result.
+
+    token : the token it is installed as ("<concept0>"); prompt : e.g. "a <concept0>".
+    vector : (D,) float32 embedding row.  model / fingerprint : the base model it belongs to.
+    losses : per-step training losses.
+    """
+
+    token: str
+    vector: torch.Tensor
+    model: str | None
+    fingerprint: str
+    name: str = ""
+    template: str = "a {}"
+    losses: list[float] = field(default_factory=list, repr=False)
+
+    @property
+    def prompt(self) -> str:
+        return self.template.format(self.token)
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write a small safetensors file: the (D,) vector plus the base model's identity."""
+        from safetensors.torch import save_file
+
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = dict(format=FILE_FORMAT, version=FILE_VERSION, token=self.token, model=json.dumps(self.model),
+                    fingerprint=self.fingerprint, name=self.name, template=self.template)
+        save_file({"embedding": self.vector.detach().float().cpu().contiguous()}, str(path), metadata=meta)
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "LearnedEmbedding":
+        """Read a file written by :meth:`save` (not installed anywhere yet: see install_embedding)."""
+        tensors, meta = _read_safetensors(path, FILE_FORMAT, "textual-inversion embedding")
+        if set(tensors) != {"embedding"} or tensors["embedding"].ndim != 1:
+            raise ValueError(f"{path} does not hold one (D,) 'embedding' tensor; it is not a meshup_nb embedding file")
+        return cls(token=meta["token"], vector=tensors["embedding"].float(), model=json.loads(meta["model"]),
+                   fingerprint=meta["fingerprint"], name=meta.get("name", ""), template=meta.get("template", "a {}"))
+
+
+def _read_safetensors(path, file_format: str, what: str) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    from safetensors import SafetensorError, safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no {what} file at {path}")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise ValueError(f"{path} is not a readable safetensors file ({exc}); was it truncated?") from exc
+    if meta.get("format") != file_format:
+        raise ValueError(f"{path} is not a meshup_nb {what} file (format {meta.get('format')!r}, "
+                         f"expected {file_format!r})")
+    if meta.get("version") != FILE_VERSION:
+        raise ValueError(f"{path} has {what} file version {meta.get('version')!r}; this meshup_nb reads {FILE_VERSION}")
+    return tensors, meta
+
+
+def _write_row(denoiser: Denoiser, token: str, vector: torch.Tensor) -> None:
+    weight = denoiser.text_encoder.embedding.weight
+    with torch.no_grad():
+        weight[_token_id(denoiser, token)] = vector.to(weight)  # in place: bumps the version the cache watches
+    denoiser.clear_cache()
+
+
+def install_embedding(denoiser: Denoiser, embedding: LearnedEmbedding) -> LearnedEmbedding:
+    """Write a learned embedding into ``denoiser``'s table; returns it with the token it got.
+
+    Raises :class:`ModelMismatchError` if it was learned on another base model. Its own token is
+    reused when free (or already holding this very vector); otherwise a free slot is claimed.
+    """
+    _check_identity(denoiser, embedding.model, embedding.fingerprint, f"embedding {embedding.name or embedding.token!r}")
+    dim = denoiser.text_encoder.embedding.embedding_dim
+    if embedding.vector.shape != (dim,):
+        raise ModelMismatchError(f"embedding has shape {tuple(embedding.vector.shape)}, this text encoder needs ({dim},)")
+    registry = _registry(denoiser)
+    owner = embedding.name or embedding.token
+    token = embedding.token
+    if token in registry:
+        if registry[token] == owner and _holds(denoiser, token, embedding.vector):
+            return embedding  # already installed
+        token = claim_token(denoiser, owner)
+    else:
+        try:
+            claim_token(denoiser, owner, token=token)
+        except ValueError:  # not a valid slot on this tokenizer
+            token = claim_token(denoiser, owner)
+    _write_row(denoiser, token, embedding.vector)
+    return replace(embedding, token=token)
+
+
+def _holds(denoiser: Denoiser, token: str, vector: torch.Tensor) -> bool:
+    row = denoiser.text_encoder.embedding.weight[_token_id(denoiser, token)].detach().cpu()
+    return bool(torch.equal(row, vector.detach().to(row.dtype).cpu()))
+
+
+def load_embedding(denoiser: Denoiser, path: str | os.PathLike) -> LearnedEmbedding:
+    """Read an embedding file and install it into ``denoiser`` (see :func:`install_embedding`)."""
+    return install_embedding(denoiser, LearnedEmbedding.load(path))
+
+
+# ---- optimisation ------------------------------------------------------------------------------
+def _lookup_modules(denoiser: Denoiser) -> list[nn.Embedding]:
+    """Every embedding module that reads the token table (T5 keeps two modules on one weight)."""
+    enc = denoiser.text_encoder
+    weight = enc.embedding.weight
+    root = enc if isinstance(enc, nn.Module) else getattr(enc, "model", None)
+    found = [m for m in root.modules() if isinstance(m, nn.Embedding) and m.weight is weight] if root is not None else []
+    return found or [enc.embedding]
+
+
+@contextmanager
+def _substitute(denoiser: Denoiser, token_id: int, vector: torch.Tensor):
+    """Inside the block, lookups of ``token_id`` return ``vector`` (with its gradient)."""
+
+    def hook(module, args, out):
+        ids = args[0]
+        return torch.where((ids == token_id)[..., None], vector.to(out.dtype), out)
+
+    handles = [m.register_forward_hook(hook) for m in _lookup_modules(denoiser)]
+    try:
+        yield
+    finally:
+        for h in handles:
+            h.remove()
+
+
+def _augment(x: torch.Tensor, config: InversionConfig, g: torch.Generator, background: float = 1.0) -> torch.Tensor:
+    """Random horizontal flip and a light random zoom-in (crop then resize back), per image."""
+    B, _, H, W = x.shape
+    flip = torch.rand(B, generator=g) < config.flip
+    x = torch.where(flip[:, None, None, None], x.flip(-1), x)
+    lo, hi = config.crop_scale
+    if lo == hi == 1.0:
+        return x
+    out = []
+    for i in range(B):
+        s = lo + (hi - lo) * float(torch.rand(1, generator=g))
+        h, w = max(1, round(H * s)), max(1, round(W * s))
+        top = int(torch.randint(0, H - h + 1, (1,), generator=g))
+        left = int(torch.randint(0, W - w + 1, (1,), generator=g))
+        crop = x[i : i + 1, :, top : top + h, left : left + w]
+        out.append(F.interpolate(crop, size=(H, W), mode="bilinear", align_corners=False, antialias=True))
+    return torch.cat(out)
+
+
+class TextualInversion:
+    """One textual inversion as a state object (step it, inspect ``losses``, then ``finish()``).
+
+    denoiser : the frozen model; images : anything :func:`prepare_images` takes.
+    token : a slot to claim (default: the next free one); name : a label for the token registry.
+    After ``finish()`` the vector is written into the token's row and a :class:`LearnedEmbedding`
+    is returned.
+    """
+
+    def __init__(self, denoiser: Denoiser, images, *, token: str | None = None, name: str = "",
+                 config: InversionConfig | None = None):
+        self.denoiser = denoiser
+        self.config = (config or InversionConfig()).resolved(denoiser)
+        self.images = prepare_images(images, denoiser.resolution)
+        self.name = name
+        self.token = claim_token(denoiser, name, token=token, init=self.config.init)
+        self.token_id = _token_id(denoiser, self.token)
+        start = _init_vector(denoiser, self.config.init)
+        self.vector = nn.Parameter(start.to(denoiser.text_encoder.embedding.weight.device, torch.float32))
+        self.optimizer = torch.optim.Adam([self.vector], lr=self.config.lr)
+        self.generator = torch.Generator().manual_seed(self.config.seed)
+        self.prompt = self.config.template.format(self.token)
+        self.losses: list[float] = []
+        self.step_count = 0
+
+    def loss(self, images: torch.Tensor, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """Denoising loss of the current vector: images (B,3,R,R) in [0,1], t (B,) long, noise like
+        the model input (B,C,h,w). Differentiable in ``self.vector`` only."""
+        den = self.denoiser
+        with torch.no_grad():
+            x_t = den.add_noise(den.prepare(images), noise.to(den.device), t)
+        with _substitute(den, self.token_id, self.vector):
+            emb = den.text_encoder([den.prompt_text(self.prompt)])
+        eps = den.predict_noise(x_t, t, emb.expand(len(images), -1, -1))
+        return F.mse_loss(eps, noise.to(eps))
+
+    def sample_batch(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """A training batch (images, t, noise) drawn from the inversion's generator."""
+        c, den, g = self.config, self.denoiser, self.generator
+        idx = torch.randint(0, len(self.images), (c.batch_size,), generator=g)
+        x = _augment(self.images[idx], c, g)
+        T = den.num_train_timesteps
+        lo, hi = min(T - 1, int(round(c.t_range[0] * T))), min(T - 1, int(round(c.t_range[1] * T)))
+        t = torch.randint(lo, hi + 1, (c.batch_size,), generator=g)
+        side = den.model_resolution
+        channels = den.unet.config.in_channels
+        noise = torch.randn(c.batch_size, channels, side, side, generator=g)
+        return x, t, noise
+
+    def step(self) -> float:
+        loss = self.loss(*self.sample_batch())
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.step_count += 1
+        self.losses.append(float(loss.detach()))
+        return self.losses[-1]
+
+    def run(self, steps: int | None = None, *, callbacks: Sequence[Callable[["TextualInversion", float], object]] = (),
+            progress: bool = True) -> LearnedEmbedding:
+        """Run ``steps`` more steps (default: until config.steps), then :meth:`finish`.
+
+        Each callback gets (inversion, loss) after every step; returning False stops early.
+        """
+        from tqdm.auto import tqdm
+
+        target = self.config.steps if steps is None else self.step_count + int(steps)
+        bar = tqdm(total=target, initial=self.step_count, desc=f"inversion {self.token}", disable=not progress)
+        try:
+            while self.step_count < target:
+                loss = self.step()
+                bar.update(1)
+                bar.set_postfix(loss=f"{np.mean(self.losses[-20:]):.4f}")
+                if any(cb(self, loss) is False for cb in callbacks):
+                    break
+        finally:
+            bar.close()
+        return self.finish()
+
+    def finish(self) -> LearnedEmbedding:
+        """Write the vector into the token's row and return the result."""
+        vector = self.vector.detach().float().cpu().clone()
+        _write_row(self.denoiser, self.token, vector)
+        return LearnedEmbedding(token=self.token, vector=vector, model=self.denoiser.name,
+                                fingerprint=model_fingerprint(self.denoiser), name=self.name,
+                                template=self.config.template, losses=list(self.losses))
+
+
+def invert_images(denoiser: Denoiser, images, *, name: str = "", token: str | None = None,
+                  config: InversionConfig | None = None,
+                  callbacks: Sequence[Callable[[TextualInversion, float], object]] = (),
+                  progress: bool = True) -> LearnedEmbedding:
+    """Learn a token for ``images`` (see :class:`TextualInversion`); it is installed on return."""
+    return TextualInversion(denoiser, images, token=token, name=name, config=config).run(
+        callbacks=callbacks, progress=progress)

@@ -1,0 +1,173 @@
+"""DreamBooth-LoRA through peft on tiny seeded UNets: adapters attach, run and leave the base UNet
+bit-for-bit unchanged, round-trip through files, and drive the Deformer (mesh concepts, source LoRA)."""
+import numpy as np
+import pytest
+import torch
+from guidance.guidance_components import if_denoiser
+
+from meshup_nb.concepts import Concept, load_concept, mesh_concept
+from meshup_nb.deform import DeformConfig, Deformer
+from meshup_nb.guidance import Denoiser
+from meshup_nb.inversion import ModelMismatchError
+from meshup_nb.lora import (
+    LoRAAdapter,
+    LoRAConfig,
+    attach_adapter,
+    fit_mesh_lora,
+    fit_source_lora,
+    remove_adapters,
+    sample_images,
+    use_adapters,
+)
+from meshup_nb.mesh import Mesh, icosphere
+from meshup_nb.models.tiny import TinyModelConfig, alphas_cumprod, build_text_encoder, build_unet
+
+
+def _tiny(seed: int = 0) -> Denoiser:
+    torch.manual_seed(seed)
+    config = TinyModelConfig(block_out_channels=(16, 32, 32), norm_num_groups=8)
+    unet, text = build_unet(config).eval().requires_grad_(False), build_text_encoder(config).eval().requires_grad_(False)
+    return Denoiser(unet, text, alphas_cumprod(config), resolution=32, suffix=config.suffix,
+                    default_guidance_scale=10.0, name="tiny")
+
+
+@pytest.fixture(scope="module")
+def target() -> Mesh:
+    sphere = icosphere(1)
+    return Mesh.from_arrays(sphere.vertices * np.array([0.6, 1.6, 0.6]), sphere.faces)
+
+
+def _config(**kw) -> LoRAConfig:
+    return LoRAConfig(**{"iterations": 2, "views": 3, "raster_res": 32, "lr": 1e-2, **kw})
+
+
+def _probe(den: Denoiser, prompt: str = "a cube") -> torch.Tensor:
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(2, 3, 32, 32, generator=g)
+    with torch.no_grad():
+        return den.predict_noise(x, 500, den.encode([prompt]).expand(2, -1, -1))
+
+
+def _peft_layers(unet) -> int:
+    from peft.tuners.tuners_utils import BaseTunerLayer
+
+    return sum(isinstance(m, BaseTunerLayer) for m in unet.modules())
+
+
+def test_adapters_attach_run_and_unload_leaving_the_base_unet_unchanged(target):
+    den = _tiny()
+    base = _probe(den)
+    n_params = sum(p.numel() for p in den.unet.parameters())
+    adapter = fit_mesh_lora(den, target, config=_config(), progress=False)
+    assert adapter.token == "<concept0>" and adapter.prompt == "a <concept0>" and len(adapter.losses) == 2
+    assert torch.equal(_probe(den), base)  # attached but disabled
+    with use_adapters(den, [adapter]):
+        active = _probe(den)
+    assert not torch.allclose(active, base)
+    assert torch.equal(_probe(den), base)
+    remove_adapters(den)
+    assert _peft_layers(den.unet) == 0
+    assert sum(p.numel() for p in den.unet.parameters()) == n_params
+    assert torch.equal(_probe(den), base)
+    assert not any(p.requires_grad for p in den.unet.parameters())
+
+
+def test_adapter_file_round_trip(target, tmp_path):
+    den = _tiny()
+    adapter = fit_mesh_lora(den, target, config=_config(), progress=False)
+    with use_adapters(den, [adapter]):
+        active = _probe(den, adapter.prompt)
+    path = adapter.save(tmp_path / "target.safetensors")
+    loaded = LoRAAdapter.load(path)
+    assert loaded.weights.keys() == adapter.weights.keys()
+    assert all(torch.equal(loaded.weights[k], adapter.weights[k]) for k in adapter.weights)
+    assert (loaded.token, loaded.rank, loaded.target_modules) == (adapter.token, adapter.rank, adapter.target_modules)
+
+    fresh = _tiny()
+    base = _probe(fresh, adapter.prompt)
+    attached = attach_adapter(fresh, loaded)
+    assert attach_adapter(fresh, attached) == attached  # idempotent
+    with use_adapters(fresh, [attached]):
+        assert torch.equal(_probe(fresh, attached.prompt), active)
+    remove_adapters(fresh, [attached])
+    assert torch.equal(_probe(fresh, adapter.prompt), base)
+
+    concept = load_concept(_tiny(), path)
+    assert concept.kind == "mesh" and concept.prompt == adapter.prompt
+
+
+def test_mismatched_adapter_is_refused(target, tmp_path):
+    path = fit_mesh_lora(_tiny(0), target, config=_config(iterations=1), progress=False).save(tmp_path / "a.safetensors")
+    other = _tiny(5)
+    with pytest.raises(ModelMismatchError, match="fingerprint"):
+        attach_adapter(other, LoRAAdapter.load(path))
+    assert _peft_layers(other.unet) == 0
+
+
+def test_prior_preservation_and_bad_settings(target):
+    den = _tiny()
+    sphere = icosphere(1)
+    adapter = fit_mesh_lora(den, target, config=_config(prior_prompt="a sphere"), prior=sphere, progress=False)
+    images = torch.rand(4, 3, 20, 20, generator=torch.Generator().manual_seed(0))
+    second = fit_mesh_lora(den, target, config=_config(prior_prompt="a sphere"), prior=images, progress=False)
+    assert adapter.token != second.token and len(second.losses) == 2
+    with pytest.raises(ValueError, match="prior_prompt is None"):
+        fit_mesh_lora(den, target, config=_config(), prior=images, progress=False)
+    with pytest.raises(ValueError, match="does not know"):
+        fit_mesh_lora(den, target, config=_config(prior_prompt="a giraffe"), progress=False)
+    with pytest.raises(ValueError, match="match no module"):
+        fit_mesh_lora(den, target, config=_config(target_modules=("nonexistent",)), progress=False)
+    with pytest.raises(ValueError, match="not attached"):
+        with use_adapters(den, ["nope"]):
+            pass
+
+
+def test_sample_images_for_the_prior():
+    den = _tiny()
+    x = sample_images(den, "a sphere", 3, steps=3, generator=torch.Generator().manual_seed(0), batch=2)
+    assert x.shape == (3, 3, 32, 32) and x.min() >= 0 and x.max() <= 1
+    y = sample_images(den, "a sphere", 3, steps=3, generator=torch.Generator().manual_seed(0), batch=2)
+    assert torch.equal(x, y)
+
+
+def test_added_kv_unet_gets_adapters_too(target):
+    den = if_denoiser()  # IF-style attention: added K/V projections get adapters as well
+    x = torch.randn(1, 3, 16, 16, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        base = den.predict_noise(x, 400, den.encode(["a dog"]))
+    adapter = fit_mesh_lora(den, target, config=_config(iterations=1, views=2), progress=False)
+    assert "add_k_proj" in adapter.target_modules and adapter.token == "<concept0>"
+    remove_adapters(den)
+    with torch.no_grad():
+        assert torch.equal(den.predict_noise(x, 400, den.encode(["a dog"])), base)
+
+
+def _deform_config(**kw) -> DeformConfig:
+    return DeformConfig(**{"iterations": 3, "views": 2, "raster_res": 64, **kw})
+
+
+def test_deformer_uses_a_mesh_concept_only_during_its_steps(target):
+    den = _tiny()
+    concept = mesh_concept(den, target, name="stretched", config=_config(), progress=False)
+    assert concept.kind == "mesh" and concept.extras["lora"].token in concept.prompt
+    base = _probe(den)
+    source = icosphere(2)
+    with_lora = Deformer(source, [concept], [0.7], denoiser=den, config=_deform_config()).run(progress=False)
+    assert torch.equal(_probe(den), base)
+    plain = Deformer(source, [Concept(concept.prompt)], [0.7], denoiser=den, config=_deform_config()).run(progress=False)
+    assert not np.allclose(with_lora.vertices, plain.vertices)
+
+
+def test_source_lora_feeds_the_roi_capture():
+    den = _tiny()
+    source = icosphere(2)
+    src = fit_source_lora(den, source, config=LoRAConfig.source(iterations=2, views=2, raster_res=32, lr=1e-2),
+                          progress=False)
+    assert src.kind == "source" and src.name.startswith("source_")
+    control = {0: np.arange(12)}
+    runs = [Deformer(source, ["a cube"], [1.0], control=control, denoiser=den, config=_deform_config(),
+                     source_lora=lora).run(progress=False) for lora in (src, None)]
+    assert all(int(r.roi.updates[0]) > 0 for r in runs)
+    assert not np.allclose(runs[0].roi_map(0), runs[1].roi_map(0))
+    remove_adapters(den)
+    assert _peft_layers(den.unet) == 0
