@@ -90,9 +90,6 @@ class DeformConfig:
 def denoiser_defaults(denoiser: Denoiser) -> dict:
     """Defaults that depend on the denoiser, with where each comes from."""
     if denoiser.name == "tiny":
-        from meshup_nb.models.tiny import TinyModelConfig
-
-        tiny = TinyModelConfig.load()
         return dict(
             # measured here (icosphere -> "a cube", weights at 1.5k steps): lr 0.0025 still improving
             # at 150 steps (rel. Chamfer 0.73); lr 0.005 collapsed to another shape by 150.
@@ -100,14 +97,14 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
             reg_weight=500.0,  # the official ratio; smooth, uncrumpled results at 32 px (measured)
             guidance_scale=denoiser.default_guidance_scale,  # the model card's SDS guidance
             t_range=(0.02, 0.98),  # official randint(20, 980)
-            camera=CameraConfig(elevation=tiny.elevation, azimuth=tiny.azimuth, distance=tiny.distance, fov=tiny.fov),
+            camera=denoiser.camera_config(),  # the model's training view distribution
         )
     return dict(
         iterations=2400,  # paper
         reg_weight=500.0,  # official: 50000 * mean((J-I)^2) + 100 * sds
         guidance_scale=denoiser.default_guidance_scale,  # IF: 100 (paper)
         t_range=(0.02, 0.98),  # official randint(20, 980)
-        camera=CameraConfig(),  # official ranges
+        camera=denoiser.camera_config(),  # official ranges
     )
 
 
@@ -270,11 +267,16 @@ class Deformer:
             ]
 
         with concept_adapters(den, self.concepts):
-            g = self.guidance(
-                out.images, [cn.prompt for cn in self.concepts], self.weights, masks=masks,
-                capture_pixels=None if self.source_lora is not None else capture_pixels, generator=self.generator,
-                step=self.step_count,
-            )
+            if len(self.concepts) == 1 and self.weights[0] == 1.0 and capture_pixels is None:
+                # w = 1: the blending branch equals the target branch, so plain SDS gives the same
+                # gradient with one UNet branch fewer
+                g = self.guidance.sds(out.images, self.concepts[0].prompt, generator=self.generator, step=self.step_count)
+            else:
+                g = self.guidance(
+                    out.images, [cn.prompt for cn in self.concepts], self.weights, masks=masks,
+                    capture_pixels=None if self.source_lora is not None else capture_pixels,
+                    generator=self.generator, step=self.step_count,
+                )
         rows = g.attention_rows
         if capture_pixels is not None and self.source_lora is not None:
             from meshup_nb.lora import source_attention_rows

@@ -37,7 +37,7 @@ def run(quick: bool = False) -> dict:
     from meshup_nb.deform import DeformConfig, Deformer
     from meshup_nb.guidance import load_denoiser
     from meshup_nb.inversion import InversionConfig, invert_images
-    from meshup_nb.lora import LoRAConfig, camera_distribution, fit_mesh_lora, remove_adapters
+    from meshup_nb.lora import LoRAConfig, fit_mesh_lora, remove_adapters
     from meshup_nb.mesh import Mesh, icosphere
     from meshup_nb.models.tiny.shapes import shape_mesh
     from meshup_nb.render import RenderConfig, render, sample_cameras
@@ -49,7 +49,7 @@ def run(quick: bool = False) -> dict:
     # ---- image concept ---------------------------------------------------------------------
     V, F = shape_mesh(IMAGE_WORD, subdivisions=3)
     Vt, Ft = torch.as_tensor(V, dtype=torch.float32), torch.as_tensor(F)
-    cams = sample_cameras(IMAGE_VIEWS, Vt, camera_distribution(den), generator=torch.Generator().manual_seed(11))
+    cams = sample_cameras(IMAGE_VIEWS, Vt, den.camera_config(), generator=torch.Generator().manual_seed(11))
     with torch.no_grad():
         images = render(Vt, Ft, cams, RenderConfig(raster_res=128, out_res=den.resolution)).images
     assert float((images[0] - images[1]).abs().max()) > 0.05, "the inversion views do not differ"

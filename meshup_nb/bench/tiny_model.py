@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import torch
 
 MESH_WORDS = ("cube", "cone", "capsule")
@@ -19,7 +18,7 @@ def _mesh_sds_own_closest(denoiser, iterations: int) -> dict:
     for w in MESH_WORDS:
         V, F = shape_mesh(w)
         refs[w] = sample_surface(normalize_to_unit_box(V), F, 4000, seed=1)
-    source = icosphere(3)
+    source = icosphere(3)  # 1280 faces
     distances, own = {}, 0
     for w in MESH_WORDS:
         d = Deformer(source, [f"a {w}"], [1.0], denoiser=denoiser, config=DeformConfig(iterations=iterations))
@@ -54,8 +53,11 @@ def run(quick: bool = False) -> dict:
         sampling[g] = float((classify(clf, samples) == labels).float().mean())
     best_g = max(sampling, key=sampling.get)
 
+    sds_per_word = 2 if quick else 8
+    prompts = [f"a {w}" for w in OBJECT_WORDS for _ in range(sds_per_word)]
+    labels = torch.tensor([i for i in range(len(OBJECT_WORDS)) for _ in range(sds_per_word)])
     V, F = shape_mesh("sphere")
-    cams = sample_cameras(len(prompts), torch.tensor(V, dtype=torch.float32), generator=torch.Generator().manual_seed(5))
+    cams = sample_cameras(len(prompts), torch.tensor(V, dtype=torch.float32), den.camera_config(), generator=torch.Generator().manual_seed(5))
     with torch.no_grad():
         start = render(torch.tensor(V, dtype=torch.float32), torch.tensor(F), cams,
                        RenderConfig(raster_res=128, out_res=den.resolution)).images

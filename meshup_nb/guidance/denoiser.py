@@ -126,6 +126,7 @@ class Denoiser:
         inside the guidance processors (memory for IF-XL on small GPUs).
     device : where inputs are put; with CPU offload the modules live on the CPU and move there
         on demand.
+    camera : render.CameraConfig of the model's training views, or None (official MeshUp ranges).
     """
 
     def __init__(
@@ -142,6 +143,7 @@ class Denoiser:
         attention_slice: str | None = None,
         device: str | torch.device | None = None,
         name: str | None = None,
+        camera=None,
     ):
         if prediction_type not in ("epsilon", "v_prediction"):
             raise ValueError(
@@ -161,10 +163,18 @@ class Denoiser:
         self.prediction_type = prediction_type
         self.attention_slice = attention_slice
         self.name = name
+        self.camera = camera
         self._cache: dict[str, torch.Tensor] = {}
         self._cache_key: tuple[int, int] | None = None
 
     # ---- properties -------------------------------------------------------------------------
+    def camera_config(self):
+        """The view distribution renders for this model come from: its training cameras where known
+        (the bundled model), the official MeshUp ranges otherwise."""
+        from meshup_nb.render import CameraConfig
+
+        return self.camera if self.camera is not None else CameraConfig()
+
     @property
     def dtype(self) -> torch.dtype:
         return self.unet.dtype
@@ -346,6 +356,7 @@ def load_denoiser(
             default_guidance_scale=parts["guidance_scale"] if guidance_scale is None else guidance_scale,
             device=device,
             name="tiny",
+            camera=parts.get("camera"),
         )
     else:
         source = MODEL_IDS.get(name, name)

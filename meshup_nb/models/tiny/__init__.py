@@ -53,6 +53,12 @@ class TinyModelConfig:
                 known[key] = tuple(known[key])
         return cls(**known)
 
+    def camera_config(self):
+        """The render CameraConfig of the training distribution (the Deformer samples the same)."""
+        from meshup_nb.render import CameraConfig
+
+        return CameraConfig(elevation=self.elevation, azimuth=self.azimuth, distance=self.distance, fov=self.fov)
+
     def save(self, path: Path = CONFIG_PATH) -> None:
         from dataclasses import asdict
 
@@ -121,7 +127,7 @@ def load_components(
     """The bundled model's parts for ``meshup_nb.guidance.load_denoiser("tiny")``.
 
     Returns dict(unet, text_encoder, alphas_cumprod (T,), resolution, guidance_scale, suffix,
-    config); both modules are in eval mode with gradients off.
+    camera (render.CameraConfig), config); both modules are in eval mode with gradients off.
     """
     config = config or TinyModelConfig.load()
     state = read_weights(Path(weights) if weights is not None else WEIGHTS_PATH)
@@ -146,6 +152,7 @@ def load_components(
         resolution=config.resolution,
         guidance_scale=config.guidance_scale,
         suffix=config.suffix,
+        camera=config.camera_config(),
         config=config,
     )
 

@@ -36,7 +36,7 @@ def make_figures(denoiser, sample_guidance: float, sds_guidance: float, per_word
     _grid(ddim_sample(denoiser, mods, sample_guidance, seed=2), 3).save(PACKAGE_DIR / "samples_modifiers.png")
     V, F = shape_mesh("sphere")
     Vt = torch.tensor(V, dtype=torch.float32)
-    cams = sample_cameras(len(OBJECT_WORDS) * 2, Vt, generator=torch.Generator().manual_seed(3))
+    cams = sample_cameras(len(OBJECT_WORDS) * 2, Vt, denoiser.camera_config(), generator=torch.Generator().manual_seed(3))
     with torch.no_grad():
         start = render(Vt, torch.tensor(F), cams, RenderConfig(raster_res=128, out_res=denoiser.resolution)).images
     sds_prompts = [f"a {w}" for w in OBJECT_WORDS for _ in range(2)]
@@ -59,10 +59,10 @@ def write_card(metrics: dict, training: dict, config: TinyModelConfig) -> str:
         "  `a [modifier] word`, optionally with the suffix `, a 3d rendering` (the official code's).",
         "- Every shape is an icosphere (5120 faces) pushed out radially to a star-shaped surface, with",
         "  random per-axis proportions (0.85-1.15) and modifier strength (0.7-1).",
-        f"- Renders by meshup_nb's own renderer (grey 0.5 Lambert, headlight, white background), 128 px",
+        "- Renders by meshup_nb's own renderer (grey 0.5 Lambert, headlight, white background), 128 px",
         f"  area-averaged to {config.resolution} px; cameras elevation {config.elevation}, azimuth {config.azimuth},",
         f"  distance {config.distance} x bbox half-extent, fov {config.fov} degrees (the Deformer uses the same).",
-        f"- Reserved tokens `<concept0>` ... `<concept15>` for textual inversion and DreamBooth.",
+        "- Reserved tokens `<concept0>` ... `<concept15>` for textual inversion and DreamBooth.",
         "",
         "## Model and training",
         f"- diffusers `UNet2DConditionModel`, block channels {list(config.block_out_channels)}, one layer per",

@@ -141,3 +141,4 @@ def forward_slice(denoiser) -> list[float]:
     x = torch.randn(2, 3, 32, 32, generator=g)
     eps = denoiser.predict_noise(x, 500, denoiser.encode(["a cube", ""]))
     return [round(v, 4) for v in eps[:, :, 16, 16:19].flatten().tolist()]
+

@@ -1,0 +1,434 @@
+"""MeshUpApp: one notebook panel that picks, steers, runs and watches a Deformer.
+
+Threading. The optimisation runs in a background thread (``Deformer.run`` with a callback);
+everything that touches VTK, the trame server or ipywidgets stays on the kernel's main thread.
+Why a thread and not an asyncio task that yields between steps: a step holds the CPU for 0.1 s
+(bundled model) to seconds (DeepFloyd IF); torch releases the GIL inside its kernels, so with a
+thread the kernel answers cells, button clicks and the trame view *during* a step, while a task
+would freeze them for each step's full length. VTK's OpenGL context belongs to one thread, hence
+the split: after each step the worker publishes a snapshot (positions, and every few steps the ROI
+map) under a lock and schedules ``refresh()`` on the kernel's event loop
+(``loop.call_soon_threadsafe``); ``refresh()`` draws the newest snapshot, so slow drawing drops
+frames instead of queueing them. Outside a kernel (scripts, tests) ``wait()`` pumps the refreshes.
+
+Run / Pause / Stop. Pause ends the current ``Deformer.run`` after the step in progress (the
+callback returns False); Run continues the same Deformer. Stop does the same and marks the run
+finished: the viewer shows the final result (with the masked re-solve where it applies), and the
+next Run starts a new Deformer from the sliders' weights and the picked control vertices. Either
+way the Deformer stays resumable (``app.deformer.run()``, ``save_checkpoint``).
+"""
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import io
+import threading
+import time
+import warnings
+from collections.abc import Sequence
+
+import numpy as np
+
+from meshup_nb.concepts import as_concepts
+from meshup_nb.mesh import Mesh
+from meshup_nb.widgets.overlay import ROIOverlay
+from meshup_nb.widgets.picking import ControlPicker
+from meshup_nb.widgets.sliders import WeightSliders
+from meshup_nb.widgets.viewer import Viewer, png_bytes
+
+__all__ = ["MeshUpApp", "STATES"]
+
+STATES = ("idle", "running", "paused", "stopped", "finished", "error")
+
+
+class MeshUpApp:
+    """Viewer + control-vertex picking + ROI overlay + weight sliders + Run/Pause/Stop + loss plot.
+
+    source : Mesh or mesh file; concepts : prompts or Concept objects (their ``control`` sets seed
+    the picker, as does ``control={index: ids}``); weights : initial slider values.
+    config : DeformConfig for every run started here; denoiser : a Denoiser or a name (loaded once).
+    viewer : default ``PyVistaViewer()`` (backend per :func:`default_backend`).
+    refresh_every : ROI overlay refresh throttle, in steps.
+    min_refresh_s : the 3D view is redrawn at most this often while running (plus at the end).
+
+    The viewer shows the Deformer's normalised space (unit box), so picked vertex ids and brush
+    radii refer to it; ids are the source mesh's geometry vertex ids.
+    """
+
+    def __init__(self, source: Mesh | str, concepts, weights: Sequence[float] | None = None, *,
+                 control: dict[int, Sequence[int]] | None = None, denoiser="tiny", config=None,
+                 viewer: Viewer | None = None, device: str = "cpu", checkpoint=None,
+                 refresh_every: int = 5, min_refresh_s: float = 0.25, plot_every_s: float = 1.0):
+        from meshup_nb.deform import DeformConfig
+
+        self.source = source if isinstance(source, Mesh) else Mesh.load(source)
+        self.mesh, self.normalization = self.source.normalized()
+        self.concepts = as_concepts(concepts)
+        self.config = config or DeformConfig()
+        self.device = device
+        self.checkpoint = checkpoint
+        self.min_refresh_s = float(min_refresh_s)
+        self.plot_every_s = float(plot_every_s)
+        self._denoiser = denoiser
+        if viewer is None:
+            from meshup_nb.widgets.viewer import PyVistaViewer
+
+            viewer = PyVistaViewer()
+        self.viewer = viewer
+        viewer.set_mesh(self.mesh.vertices, self.mesh.faces)
+        self.picker = ControlPicker(viewer, self.mesh.vertices, self.mesh.faces, self.concepts)
+        for i, c in enumerate(self.concepts):
+            if c.control is not None:
+                self.picker.set(i, c.control)
+        for i, ids in (control or {}).items():
+            self.picker.set(i, ids)
+        self.sliders = WeightSliders([c.name for c in self.concepts], weights)
+        self.overlay = ROIOverlay(viewer, threshold=self.config.roi.threshold, every=refresh_every)
+        self.overlay_concept: int | None = None
+
+        self.deformer = None
+        self.state = "idle"
+        self.error: BaseException | None = None
+        self._run_settings = None
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._pause_requested = False
+        self._stop_requested = False
+        self._refresh_pending = False
+        self._latest: dict = {}
+        self._shown = dict(step=-1, roi_step=None, final=False, drawn_at=0.0, plotted_at=0.0, plotted_step=-1)
+        self._ui: dict = {}
+        self._widget = None
+
+    # ------------------------------------------------------------------ runs
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def _settings(self) -> tuple:
+        return tuple(self.sliders.weights), tuple((c, tuple(ids.tolist())) for c, ids in self.picker.control().items())
+
+    def _denoiser_object(self):
+        from meshup_nb.guidance import Denoiser, load_denoiser
+
+        if not isinstance(self._denoiser, Denoiser):
+            self._denoiser = load_denoiser(self._denoiser, device=self.device)
+        return self._denoiser
+
+    def new_deformer(self):
+        """A fresh Deformer from the sliders' weights and the picked control vertices."""
+        from meshup_nb.deform import Deformer
+
+        if self.running:
+            raise RuntimeError("a run is in progress; pause or stop it before starting a new one")
+        concepts = [dataclasses.replace(c, control=None) for c in self.concepts]  # the picker is the source of truth
+        # the source itself (not self.mesh): exports come out in its units; the Deformer normalises
+        # it exactly as self.mesh was, so picked ids and viewer positions line up
+        self.deformer = Deformer(self.source, concepts, self.sliders.weights, control=self.picker.control(),
+                                 denoiser=self._denoiser_object(), config=self.config, checkpoint=self.checkpoint,
+                                 device=self.device)
+        self._run_settings = self._settings()
+        localized = self.deformer.localized
+        if self.overlay_concept not in localized:
+            self.overlay_concept = localized[0] if localized else None
+        self.overlay.clear()
+        with self._lock:
+            self._latest = dict(step=0, vertices=self.deformer.vertices, roi=None, final=None)
+        self._shown.update(step=-1, roi_step=None, final=False, plotted_step=-1)
+        self.state = "idle"
+        self.error = None
+        return self.deformer
+
+    def run(self, iterations: int | None = None, *, block: bool = False) -> None:
+        """Start or continue the run in the background: ``iterations`` more steps (default: up to
+        ``config.iterations``). A paused run continues with its own weights when the sliders and
+        picks are unchanged; otherwise (or after Stop / the end) a new Deformer starts from them.
+        ``block=True`` waits for the end (scripts)."""
+        if self.running:
+            raise RuntimeError("already running; press Pause or Stop (app.pause() / app.stop()) first")
+        fresh = (self.deformer is None or self.state in ("stopped", "finished", "error")
+                 or self._settings() != self._run_settings)
+        if fresh:
+            self.new_deformer()
+        try:
+            self._loop = asyncio.get_running_loop()  # the kernel's loop when called from a cell
+        except RuntimeError:
+            self._loop = None
+        self._pause_requested = self._stop_requested = False
+        self.state = "running"
+        self._thread = threading.Thread(target=self._work, args=(self.deformer, iterations), name="meshup-run",
+                                        daemon=True)
+        self._thread.start()
+        self._update_ui()
+        if block:
+            self.wait()
+
+    def pause(self) -> None:
+        """Stop after the current step; ``run()`` continues the same Deformer."""
+        if self.running:
+            self._pause_requested = True
+
+    def stop(self) -> None:
+        """Stop after the current step and finish: show the final result; the next run is new."""
+        if self.running:
+            self._stop_requested = True
+            self.deformer.stop()
+        elif self.deformer is not None and self.state in ("idle", "paused"):
+            self._finish(self.deformer, "stopped")
+            self.refresh()
+
+    def wait(self, timeout: float | None = None):
+        """Block until the run ends, drawing its progress; a kernel interrupt pauses the run.
+        Returns the Deformer (raises if the run failed)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        try:
+            while self.running and (deadline is None or time.monotonic() < deadline):
+                self._thread.join(0.1)
+                self.refresh()
+        except KeyboardInterrupt:
+            self.pause()
+            self._thread.join()
+            warnings.warn(f"interrupted: paused at step {self.deformer.step_count}; app.run() continues",
+                          RuntimeWarning, stacklevel=2)
+        self.refresh()
+        return self._result()
+
+    async def wait_async(self, poll_s: float = 0.1):
+        """``await app.wait_async()`` in a cell: like wait(), but the kernel's event loop keeps
+        running (the trame view stays live)."""
+        while self.running:
+            await asyncio.sleep(poll_s)
+        self.refresh()
+        return self._result()
+
+    def _result(self):
+        if self.error is not None:
+            raise RuntimeError(f"the run failed at step {self.deformer.step_count}: "
+                               f"{type(self.error).__name__}: {self.error}") from self.error
+        return self.deformer
+
+    # ------------------------------------------------------------------ worker thread
+    def _work(self, deformer, iterations) -> None:
+        try:
+            deformer.run(iterations, callbacks=[self._after_step], progress=False)
+            if self._stop_requested:
+                end = "stopped"
+            elif deformer.step_count >= deformer.config.iterations and not deformer.interrupted:
+                end = "finished"
+            else:
+                end = "paused"
+        except Exception as exc:  # shown in the panel and re-raised by wait()
+            self.error, end = exc, "error"
+        if end in ("stopped", "finished"):
+            self._finish(deformer, end)
+        else:
+            with self._lock:
+                self.state = end
+        self._schedule_refresh()
+
+    def _finish(self, deformer, end: str) -> None:
+        final = deformer.result_vertices(source_units=False).astype(np.float32)
+        roi = self._roi_snapshot(deformer)
+        with self._lock:
+            self._latest.update(step=deformer.step_count, vertices=deformer.vertices, final=final)
+            if roi is not None:
+                self._latest["roi"] = (deformer.step_count, roi)
+            self.state = end
+
+    def _roi_snapshot(self, deformer) -> np.ndarray | None:
+        c = self.overlay_concept
+        if c is None or int(deformer.roi.updates[c]) == 0:
+            return None
+        return deformer.roi_map(c)
+
+    def _after_step(self, deformer, record) -> bool:
+        roi = self._roi_snapshot(deformer) if self.overlay.due(deformer.step_count) else None
+        with self._lock:
+            self._latest.update(step=deformer.step_count, vertices=deformer.vertices)
+            if roi is not None:
+                self._latest["roi"] = (deformer.step_count, roi)
+        self._schedule_refresh()
+        return not (self._pause_requested or self._stop_requested)
+
+    def _schedule_refresh(self) -> None:
+        loop = self._loop
+        if loop is None or self._refresh_pending or loop.is_closed():
+            return
+        self._refresh_pending = True
+        try:
+            loop.call_soon_threadsafe(self._refresh_from_loop)
+        except RuntimeError:  # the loop closed under us (kernel shutting down)
+            self._refresh_pending = False
+
+    def _refresh_from_loop(self) -> None:
+        self._refresh_pending = False
+        self.refresh()
+
+    # ------------------------------------------------------------------ drawing (main thread)
+    def refresh(self) -> None:
+        """Draw the newest published state: positions, ROI overlay, progress, loss plot."""
+        if self.deformer is None:
+            return
+        with self._lock:
+            snap = dict(self._latest)
+            state = self.state
+        shown, now = self._shown, time.monotonic()
+        final = snap.get("final") is not None
+        changed = False
+        if final and not shown["final"]:
+            self.viewer.set_positions(snap["final"])
+            self.viewer.reset_camera()  # the result may have moved or shrunk out of the source's framing
+            shown["final"], changed = True, True
+        elif not final and snap["step"] != shown["step"] and (
+                now - shown["drawn_at"] >= self.min_refresh_s or state != "running"):
+            self.viewer.set_positions(snap["vertices"])
+            changed = True
+        if changed:
+            shown["step"] = snap["step"]
+        roi = snap.get("roi")
+        if roi is not None and roi[0] != shown["roi_step"] and (changed or state != "running"):
+            self.overlay.update(roi[1], step=roi[0], force=True, refresh=False)
+            shown["roi_step"] = roi[0]
+            changed = True
+        if changed:
+            self.viewer.refresh()
+            shown["drawn_at"] = now
+        self._update_ui(plot=state != "running" or now - shown["plotted_at"] >= self.plot_every_s)
+
+    def loss_figure(self, figsize=(5.0, 2.6)):
+        """A matplotlib Figure of the loss terms over the steps so far."""
+        from matplotlib.figure import Figure
+
+        fig = Figure(figsize=figsize, dpi=90)
+        ax = fig.add_subplot(111)
+        history = list(self.deformer.history) if self.deformer is not None else []
+        if history:
+            steps = [h["step"] for h in history]
+            for key, label in (("loss", "total"), ("sds", "SDS"), ("reg", "reg x weight")):
+                values = np.array([h[key] for h in history], dtype=np.float64)
+                if key == "reg":
+                    values = values * self.deformer.config.reg_weight
+                ax.plot(steps, values, label=label, lw=1.2)
+            ax.legend(loc="upper right", fontsize=8)
+        ax.set_xlabel("step")
+        ax.set_ylabel("loss")
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        return fig
+
+    def snapshot(self):
+        """An IPython PNG image of the 3D view (headless notebook output)."""
+        from IPython.display import Image
+
+        return Image(data=png_bytes(self.viewer.screenshot()), format="png")
+
+    def save_screenshot(self, path) -> str:
+        from pathlib import Path
+
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(png_bytes(self.viewer.screenshot()))
+        return str(path)
+
+    # ------------------------------------------------------------------ widget
+    @property
+    def widget(self):
+        if self._widget is None:
+            self._widget = self._build_widget()
+        return self._widget
+
+    def _build_widget(self):
+        import ipywidgets as w
+
+        run = w.Button(description="Run", icon="play", button_style="success")
+        pause = w.Button(description="Pause", icon="pause")
+        stop = w.Button(description="Stop", icon="stop", button_style="danger")
+
+        def guarded(action):
+            def handler(_):
+                try:
+                    action()
+                except Exception as exc:  # a button has nowhere to raise to: show it
+                    self._ui["status"].value = f"<span style='color:#c00'>{type(exc).__name__}: {exc}</span>"
+            return handler
+
+        run.on_click(guarded(self.run))
+        pause.on_click(guarded(self.pause))
+        stop.on_click(guarded(self.stop))
+        progress = w.IntProgress(value=0, min=0, max=max(1, self._iterations()), description="step")
+        concept = w.Dropdown(options=[(c.name, i) for i, c in enumerate(self.concepts)],
+                             value=self.overlay_concept if self.overlay_concept is not None else 0,
+                             description="ROI of")
+        concept.observe(lambda ch: self._set_overlay_concept(ch["new"]), names="value")
+        status, plot = w.HTML(), w.Image(format="png")
+        self._ui = dict(run=run, pause=pause, stop=stop, progress=progress, status=status, plot=plot, concept=concept)
+        side = w.VBox([
+            w.HTML("<b>weights</b>"), self.sliders.widget,
+            w.HTML("<b>control vertices</b>"), self.picker.widget,
+            w.HTML("<b>ROI map</b>"), w.HBox([concept, self.overlay.widget]),
+            w.HBox([run, pause, stop]), progress, status, plot,
+        ])
+        self._update_ui(plot=True)
+        return w.HBox([self.viewer.widget(), side])
+
+    def _iterations(self) -> int:
+        if self.deformer is not None:
+            return int(self.deformer.config.iterations)
+        if self.config.iterations is not None:
+            return int(self.config.iterations)
+        from meshup_nb.deform import denoiser_defaults
+
+        return int(denoiser_defaults(self._denoiser_object())["iterations"])
+
+    def _set_overlay_concept(self, c: int) -> None:
+        self.overlay_concept = c
+        if self.deformer is None or c not in self.deformer.localized:
+            self.overlay.clear()
+            return
+        if self.running:
+            self.overlay.last_step = None  # the worker sends this concept's map after its next step
+        else:
+            roi = self._roi_snapshot(self.deformer)
+            if roi is not None:
+                self.overlay.update(roi, force=True)
+
+    def _update_ui(self, plot: bool = False) -> None:
+        ui = self._ui
+        if not ui:
+            return
+        d, state = self.deformer, self.state
+        ui["run"].disabled = state == "running"
+        ui["run"].description = "Continue" if state == "paused" else "Run"
+        ui["pause"].disabled = state != "running"
+        ui["stop"].disabled = state not in ("running", "paused")
+        steps = d.step_count if d is not None else 0
+        ui["progress"].max = max(1, self._iterations())
+        ui["progress"].value = min(steps, ui["progress"].max)
+        parts = [f"<b>{state}</b>", f"step {steps}/{self._iterations()}"]
+        if d is not None and d.history:
+            last = d.history[-1]
+            parts.append(f"loss {last['loss']:.4g}")
+            parts.append(f"{np.mean([h['seconds'] for h in d.history[-20:]]):.2f} s/step")
+        if state in ("stopped", "finished") and d is not None:
+            parts.append("showing the result" + (" (masked re-solve)" if d.uses_final_masked_solve else ""))
+        if d is not None and state == "paused" and self._settings() != self._run_settings:
+            parts.append("weights or picks changed: Run starts a new run with them")
+        if self.error is not None:
+            parts.append(f"<span style='color:#c00'>{type(self.error).__name__}: {self.error}</span>")
+        ui["status"].value = " · ".join(parts)
+        if plot and d is not None and self._shown["plotted_step"] != steps:
+            buf = io.BytesIO()
+            self.loss_figure().savefig(buf, format="png")
+            ui["plot"].value = buf.getvalue()
+            self._shown.update(plotted_at=time.monotonic(), plotted_step=steps)
+
+    def _ipython_display_(self) -> None:
+        from IPython.display import display
+
+        display(self.widget)
+
+    def __repr__(self) -> str:
+        names = ", ".join(f"{c.name}:{w:.2f}" for c, w in zip(self.concepts, self.sliders.weights))
+        steps = self.deformer.step_count if self.deformer is not None else 0
+        return f"MeshUpApp({names}; {self.state}, step {steps}/{self._iterations()}; viewer {self.viewer.backend!r})"

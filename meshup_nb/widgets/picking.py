@@ -1,0 +1,319 @@
+"""Control-vertex selection per concept: click (or call) to add/remove, brush by radius, save/load.
+
+The selections are what ``Deformer(control=...)`` and ``meshup-nb deform --control I:FILE`` take:
+vertex ids of the mesh given here (the Deformer's geometry vertices). Files: ``.txt`` one id per
+line (whitespace or commas also read), ``.json`` a list, ``.npy`` an int64 array.
+"""
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from meshup_nb.widgets.viewer import PickingUnavailableError, Viewer
+
+__all__ = ["CONCEPT_COLORS", "ControlPicker", "read_vertex_ids", "write_vertex_ids"]
+
+# matplotlib's tab10, minus the greys and the yellow-green that vanish on the ROI colour map
+CONCEPT_COLORS = ("#d62728", "#1f77b4", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf")
+METRICS = ("geodesic", "euclidean")
+
+
+def read_vertex_ids(path: str | os.PathLike) -> np.ndarray:
+    """(K,) int64 vertex ids from a .txt / .json / .npy file (the formats the CLI reads)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"vertex id file {p} does not exist")
+    if p.suffix == ".npy":
+        ids = np.load(p)
+    elif p.suffix == ".json":
+        ids = np.asarray(json.loads(p.read_text()))
+    else:
+        words = p.read_text().replace(",", " ").split()
+        try:
+            ids = np.asarray([int(w) for w in words], dtype=np.int64)
+        except ValueError as exc:
+            raise ValueError(f"vertex id file {p} must hold integer vertex ids: {exc}") from exc
+    ids = np.asarray(ids)
+    if ids.size and not np.issubdtype(ids.dtype, np.integer):
+        raise ValueError(f"vertex id file {p} holds {ids.dtype} values; vertex ids are integers")
+    return ids.astype(np.int64).ravel()
+
+
+def write_vertex_ids(path: str | os.PathLike, ids: np.ndarray) -> Path:
+    """Write vertex ids as .txt (one per line), .json or .npy, chosen by the suffix."""
+    p = Path(path)
+    ids = np.asarray(ids, dtype=np.int64).ravel()
+    p.parent.mkdir(parents=True, exist_ok=True)
+    if p.suffix == ".npy":
+        np.save(p, ids)
+    elif p.suffix == ".json":
+        p.write_text(json.dumps(ids.tolist()) + "\n")
+    elif p.suffix in (".txt", ""):
+        p.write_text("".join(f"{i}\n" for i in ids))
+    else:
+        raise ValueError(f"cannot write vertex ids to {p}: use a .txt, .json or .npy file name")
+    return p
+
+
+class ControlPicker:
+    """Per-concept control-vertex sets over one mesh, drawn as coloured markers on a viewer.
+
+    vertices : (N,3) float  positions picks and brush radii refer to (the Deformer's normalised
+        space when used with a Deformer: the mesh fits a unit box, so radius 0.1 is a tenth of it).
+    faces : (F,3) int
+    concepts : names (or Concept objects) in the Deformer's order.
+    interactive : "auto" attaches to the viewer's clicks when it can pick (otherwise the widget
+        says why not and how to switch); True insists (raises); False never attaches.
+
+    A click (or :meth:`handle_pick`) brushes around the clicked vertex for the ``active`` concept,
+    adding or removing (``mode``) everything within ``radius`` (0: just that vertex).
+    """
+
+    def __init__(self, viewer: Viewer, vertices: np.ndarray, faces: np.ndarray, concepts: Sequence,
+                 *, colors: Sequence[str] | None = None, radius: float = 0.0, metric: str = "geodesic",
+                 interactive: bool | str = "auto"):
+        self.viewer = viewer
+        self.vertices = np.asarray(vertices, dtype=np.float64)
+        self.faces = np.asarray(faces, dtype=np.int64)
+        if self.vertices.ndim != 2 or self.vertices.shape[1] != 3 or self.faces.ndim != 2 or self.faces.shape[1] != 3:
+            raise ValueError(f"ControlPicker needs vertices (N,3) and faces (F,3), got {self.vertices.shape} "
+                             f"and {self.faces.shape}")
+        self.names = [getattr(c, "name", None) or str(c) for c in concepts]
+        if not self.names:
+            raise ValueError("ControlPicker needs at least one concept")
+        palette = list(colors) if colors is not None else list(CONCEPT_COLORS)
+        self.colors = [palette[i % len(palette)] for i in range(len(self.names))]
+        self._sets = [np.zeros(0, dtype=np.int64) for _ in self.names]
+        self.active = 0
+        self.mode = "add"
+        self.radius = float(radius)
+        self.metric = self._check_metric(metric)
+        self._graph = None
+        self._widget = None
+        self._ui: dict = {}
+        self.status = ""
+        if interactive not in ("auto", True, False):
+            raise ValueError(f"interactive must be 'auto', True or False, got {interactive!r}")
+        self.interactive = False
+        if interactive is False:
+            self.status = "picking by click is off (interactive=False); select vertices in code"
+        else:
+            try:
+                viewer.on_pick(self.handle_pick)
+                self.interactive = True
+                self.status = f"click the mesh to pick (backend {viewer.backend!r})"
+            except PickingUnavailableError as exc:
+                if interactive is True:
+                    raise
+                self.status = str(exc)
+        for c in range(len(self.names)):
+            self._draw(c)
+
+    # ------------------------------------------------------------------ state
+    @property
+    def n_vertices(self) -> int:
+        return len(self.vertices)
+
+    def ids(self, concept: int) -> np.ndarray:
+        """(K,) sorted int64 control vertex ids of a concept."""
+        return self._sets[self._check_concept(concept)].copy()
+
+    def control(self) -> dict[int, np.ndarray]:
+        """{concept index: ids} for the concepts with a non-empty selection (``Deformer(control=...)``)."""
+        return {c: ids.copy() for c, ids in enumerate(self._sets) if ids.size}
+
+    def add(self, concept: int, ids) -> np.ndarray:
+        c = self._check_concept(concept)
+        self._sets[c] = np.union1d(self._sets[c], self._check_ids(ids))
+        self._changed(c)
+        return self.ids(c)
+
+    def remove(self, concept: int, ids) -> np.ndarray:
+        c = self._check_concept(concept)
+        self._sets[c] = np.setdiff1d(self._sets[c], self._check_ids(ids))
+        self._changed(c)
+        return self.ids(c)
+
+    def clear(self, concept: int | None = None) -> None:
+        targets = range(len(self.names)) if concept is None else [self._check_concept(concept)]
+        for c in targets:
+            self._sets[c] = np.zeros(0, dtype=np.int64)
+            self._changed(c)
+
+    def set(self, concept: int, ids) -> np.ndarray:
+        c = self._check_concept(concept)
+        self._sets[c] = np.unique(self._check_ids(ids))
+        self._changed(c)
+        return self.ids(c)
+
+    # ------------------------------------------------------------------ brush
+    def nearest(self, point) -> int:
+        """The vertex closest to a 3D point (for picks written as code, e.g. 'the top')."""
+        p = np.asarray(point, dtype=np.float64).ravel()
+        if p.shape != (3,):
+            raise ValueError(f"nearest() takes a 3D point, got {np.asarray(point).tolist()}")
+        return int(np.argmin(((self.vertices - p) ** 2).sum(1)))
+
+    def within(self, center: int, radius: float, metric: str | None = None) -> np.ndarray:
+        """(K,) ids within ``radius`` of vertex ``center``: straight-line distance ("euclidean") or
+        shortest path along mesh edges ("geodesic"; never shorter than the true surface distance,
+        and it never jumps across a gap the way a Euclidean ball does)."""
+        center = int(self._check_ids([center])[0])
+        metric = self._check_metric(metric or self.metric)
+        if radius < 0:
+            raise ValueError(f"brush radius must be >= 0, got {radius}")
+        if radius == 0:
+            return np.array([center], dtype=np.int64)
+        if metric == "euclidean":
+            d = np.linalg.norm(self.vertices - self.vertices[center], axis=1)
+        else:
+            from scipy.sparse.csgraph import dijkstra
+
+            d = dijkstra(self._edge_graph(), directed=False, indices=center, limit=float(radius))
+        return np.flatnonzero(d <= radius).astype(np.int64)
+
+    def brush(self, concept: int, center: int, radius: float | None = None, metric: str | None = None,
+              *, remove: bool = False) -> np.ndarray:
+        """Add (or remove) every vertex within radius of ``center``; returns the affected ids."""
+        region = self.within(center, self.radius if radius is None else float(radius), metric)
+        (self.remove if remove else self.add)(concept, region)
+        return region
+
+    def handle_pick(self, vertex_id: int) -> None:
+        """A click on vertex ``vertex_id``: brush for the active concept in the current mode."""
+        self.brush(self.active, int(vertex_id), remove=self.mode == "remove")
+
+    def _edge_graph(self):
+        if self._graph is None:
+            from scipy.sparse import coo_matrix
+
+            e = np.concatenate([self.faces[:, [0, 1]], self.faces[:, [1, 2]], self.faces[:, [2, 0]]])
+            e = np.unique(np.sort(e, axis=1), axis=0)
+            w = np.linalg.norm(self.vertices[e[:, 0]] - self.vertices[e[:, 1]], axis=1)
+            n = self.n_vertices
+            self._graph = coo_matrix((w, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+        return self._graph
+
+    # ------------------------------------------------------------------ files
+    def save(self, path: str | os.PathLike, concept: int | None = None) -> Path:
+        """Write one concept's ids (default: the active one) for ``meshup-nb deform --control I:FILE``."""
+        c = self.active if concept is None else self._check_concept(concept)
+        if self._sets[c].size == 0:
+            raise ValueError(f"concept {c} ({self.names[c]!r}) has no control vertices to save")
+        return write_vertex_ids(path, self._sets[c])
+
+    def load(self, path: str | os.PathLike, concept: int | None = None) -> np.ndarray:
+        """Replace one concept's selection (default: the active one) with the ids in a file."""
+        c = self.active if concept is None else self._check_concept(concept)
+        return self.set(c, read_vertex_ids(path))
+
+    # ------------------------------------------------------------------ checks and drawing
+    def _check_concept(self, concept: int) -> int:
+        if not isinstance(concept, (int, np.integer)) or not 0 <= concept < len(self.names):
+            raise IndexError(f"concept index {concept!r} out of range: this picker has {len(self.names)} "
+                             f"concepts {self.names}")
+        return int(concept)
+
+    def _check_ids(self, ids) -> np.ndarray:
+        arr = np.asarray(ids).ravel()
+        if arr.size and not np.issubdtype(arr.dtype, np.integer):
+            if not np.all(np.equal(np.mod(arr, 1), 0)):
+                raise ValueError(f"vertex ids must be integers, got {arr[:5].tolist()}")
+        arr = arr.astype(np.int64)
+        bad = arr[(arr < 0) | (arr >= self.n_vertices)]
+        if bad.size:
+            raise ValueError(f"vertex ids {bad[:5].tolist()} are out of range for a mesh with {self.n_vertices} "
+                             f"vertices (valid: 0..{self.n_vertices - 1})")
+        return arr
+
+    @staticmethod
+    def _check_metric(metric: str) -> str:
+        if metric not in METRICS:
+            raise ValueError(f"brush metric must be one of {METRICS}, got {metric!r}")
+        return metric
+
+    def _draw(self, c: int) -> None:
+        self.viewer.set_markers(f"concept{c}", self._sets[c], color=self.colors[c])
+
+    def _changed(self, c: int) -> None:
+        self._draw(c)
+        self.viewer.refresh()
+        self._update_ui()
+
+    # ------------------------------------------------------------------ widget
+    @property
+    def widget(self):
+        """Concept / add-remove / radius / metric controls, Clear, and Save/Load of id files."""
+        if self._widget is None:
+            self._widget = self._build_widget()
+        return self._widget
+
+    def _build_widget(self):
+        import ipywidgets as w
+
+        concept = w.ToggleButtons(options=[(n, i) for i, n in enumerate(self.names)], value=self.active,
+                                  description="concept", style={"button_width": "auto"})
+        mode = w.ToggleButtons(options=["add", "remove"], value=self.mode, description="click")
+        radius = w.FloatSlider(value=self.radius, min=0.0, max=0.5, step=0.01, description="brush radius")
+        metric = w.Dropdown(options=list(METRICS), value=self.metric, description="distance")
+        clear = w.Button(description="Clear concept", icon="trash")
+        path = w.Text(value="control_0.txt", description="file", placeholder="ids.txt | .json | .npy")
+        save, load = w.Button(description="Save", icon="save"), w.Button(description="Load", icon="folder-open")
+        counts, status = w.HTML(), w.HTML()
+
+        def on_concept(change):
+            self.active = change["new"]
+            path.value = f"control_{self.active}.txt"
+            self._update_ui()
+
+        concept.observe(on_concept, names="value")
+        mode.observe(lambda ch: setattr(self, "mode", ch["new"]), names="value")
+        radius.observe(lambda ch: setattr(self, "radius", float(ch["new"])), names="value")
+        metric.observe(lambda ch: setattr(self, "metric", ch["new"]), names="value")
+        clear.on_click(lambda _: self.clear(self.active))
+
+        def on_save(_):
+            try:
+                self.status = f"saved {self.save(path.value)}"
+            except (ValueError, OSError) as exc:
+                self.status = f"not saved: {exc}"
+            self._update_ui()
+
+        def on_load(_):
+            try:
+                n = len(self.load(path.value))
+                self.status = f"loaded {n} ids from {path.value}"
+            except (ValueError, OSError) as exc:
+                self.status = f"not loaded: {exc}"
+            self._update_ui()
+
+        save.on_click(on_save)
+        load.on_click(on_load)
+        self._ui = dict(concept=concept, mode=mode, radius=radius, metric=metric, clear=clear, path=path,
+                        save=save, load=load, counts=counts, status=status)
+        self._update_ui()
+        return w.VBox([concept, w.HBox([mode, clear]), w.HBox([radius, metric]), w.HBox([path, save, load]),
+                       counts, status])
+
+    def _update_ui(self) -> None:
+        if not self._ui:
+            return
+        rows = " ".join(
+            f"<span style='color:{col};font-weight:{'bold' if i == self.active else 'normal'}'>&#9679; {n}: "
+            f"{len(s)}</span>" for i, (n, col, s) in enumerate(zip(self.names, self.colors, self._sets))
+        )
+        self._ui["counts"].value = f"control vertices {rows}"
+        self._ui["status"].value = f"<small>{self.status}</small>"
+
+    def _ipython_display_(self) -> None:
+        from IPython.display import display
+
+        display(self.widget)
+
+    def __repr__(self) -> str:
+        sets = ", ".join(f"{n}: {len(s)}" for n, s in zip(self.names, self._sets))
+        return f"ControlPicker({sets}; active {self.names[self.active]!r}, {self.mode}, radius {self.radius})"

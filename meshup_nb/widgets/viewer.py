@@ -1,0 +1,548 @@
+"""The 3D view the widgets draw into: a small Viewer protocol, a PyVista implementation and a
+recorder for tests.
+
+Every ``set_*`` call only changes the scene's state (positions, per-vertex scalars, markers);
+``refresh()`` renders and pushes the result to the display. Callers that change several things at
+once (the app after a step) pay for one render. All Viewer calls belong on the kernel's main thread:
+VTK's OpenGL context and the trame server live there.
+
+Backends (``PyVistaViewer(backend=...)``, default :func:`default_backend`):
+  "server" / "trame"  interactive in Jupyter, rendered by VTK in the kernel: clicks reach VTK, so
+                      picking works (pyvista's trame backends; needs ``pip install "pyvista[jupyter]"``).
+                      "server" is the default: "trame" adds a client-rendering toggle whose first use
+                      downloads VTK's WebAssembly bundle from the internet.
+  "client"            interactive, rendered by vtk.js in the browser: VTK never sees a click, so no
+                      picking.
+  "static"            a PNG image in the notebook, re-rendered on refresh (headless runs).
+  "offscreen"         no notebook display (scripts, tests, benchmarks); clicks can be simulated.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+from collections.abc import Callable, Sequence
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = [
+    "BACKENDS",
+    "PICKING_BACKENDS",
+    "PickingUnavailableError",
+    "Viewer",
+    "PyVistaViewer",
+    "RecordingViewer",
+    "default_backend",
+    "frontend_present",
+    "png_bytes",
+]
+
+BACKENDS = ("trame", "server", "client", "static", "offscreen")
+PICKING_BACKENDS = ("trame", "server", "offscreen")  # VTK renders and receives the mouse events
+NOTEBOOK_BACKENDS = ("trame", "server", "client")  # shown through pyvista's trame Jupyter support
+ENV_BACKEND = "MESHUP_NB_VIEWER"
+
+
+class PickingUnavailableError(RuntimeError):
+    """Picking was asked for under a backend whose clicks never reach VTK."""
+
+
+def _picking_message(backend: str) -> str:
+    why = {
+        "client": "the 'client' backend renders with vtk.js in the browser, so VTK never sees the click",
+        "static": "the 'static' backend shows still images",
+    }.get(backend, f"backend {backend!r} cannot pick")
+    return (
+        f"picking is not available: {why}. Use a server-side backend: PyVistaViewer(backend='server') "
+        f"(or 'trame'), or set the environment variable {ENV_BACKEND}=server before starting the kernel. "
+        f"Meanwhile, select vertices in code, e.g. picker.brush(0, picker.nearest([0, 0.5, 0]), radius=0.2)."
+    )
+
+
+def _in_kernel() -> bool:
+    try:
+        from IPython import get_ipython
+    except ImportError:
+        return False
+    shell = get_ipython()
+    return shell is not None and hasattr(shell, "kernel")
+
+
+def frontend_present() -> bool:
+    """True inside a kernel that a Jupyter server started for a notebook session (JupyterLab,
+    Notebook: jupyter_server sets JPY_SESSION_NAME), i.e. someone may be looking; False for
+    headless runs (nbclient, nbmake, papermill) and plain Python."""
+    return _in_kernel() and bool(os.environ.get("JPY_SESSION_NAME"))
+
+
+def default_backend() -> str:
+    """The backend a viewer gets when none is named.
+
+    ``$MESHUP_NB_VIEWER`` if set; otherwise "server" (interactive, picking works) when a Jupyter
+    frontend is present and trame-pyvista is installed, "static" in a headless kernel, "offscreen"
+    outside one.
+    """
+    chosen = os.environ.get(ENV_BACKEND)
+    if chosen:
+        if chosen not in BACKENDS:
+            raise ValueError(f"{ENV_BACKEND}={chosen!r} is not a viewer backend; use one of {', '.join(BACKENDS)}")
+        return chosen
+    if not _in_kernel():
+        return "offscreen"
+    if frontend_present():
+        import importlib.util
+
+        if importlib.util.find_spec("trame_pyvista") is not None:
+            return "server"
+    return "static"
+
+
+@contextlib.contextmanager
+def _no_wasm_download():
+    """Start pyvista's trame server without fetching VTK.wasm.
+
+    trame-pyvista always loads trame-vtklocal, which downloads VTK's WebAssembly build from
+    gitlab.kitware.com when a trame server starts (offline: a traceback in the notebook). Server
+    rendering never uses it; an existing, empty VTK_WASM_DIR_OVERRIDE folder skips the download.
+    The one line trame-vtklocal prints about that folder is dropped; other output passes through.
+    """
+    import sys
+    import tempfile
+
+    if "VTK_WASM_DIR_OVERRIDE" not in os.environ:
+        folder = os.path.join(tempfile.gettempdir(), "meshup_nb_no_vtk_wasm")
+        os.makedirs(folder, exist_ok=True)
+        os.environ["VTK_WASM_DIR_OVERRIDE"] = folder
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(captured):
+            yield
+    finally:
+        rest = [line for line in captured.getvalue().splitlines(keepends=True) if not line.startswith("Using wasm_dir:")]
+        sys.stdout.write("".join(rest))
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    """(H,W,3|4) uint8 image -> PNG bytes."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+@runtime_checkable
+class Viewer(Protocol):
+    """What the widgets need from a 3D view. Vertex ids index the vertices given to set_mesh."""
+
+    backend: str
+
+    @property
+    def can_pick(self) -> bool: ...
+
+    def set_mesh(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        """V : (N,3) float, F : (F,3) int. Replaces the scene (overlay and markers cleared)."""
+
+    def set_positions(self, vertices: np.ndarray) -> None:
+        """V : (N,3) new positions of the same vertices (markers follow)."""
+
+    def set_scalars(self, values: np.ndarray | None, *, clim: tuple[float, float] = (0.0, 1.0),
+                    cmap: str | Sequence[str] = "viridis") -> None:
+        """values : (N,) per-vertex overlay with a fixed colour range; None removes it."""
+
+    def set_contour(self, values: np.ndarray | None, level: float = 0.5, *, color: str = "magenta") -> None:
+        """The iso-line values == level drawn on the surface; None removes it."""
+
+    def set_markers(self, name: str, vertex_ids: np.ndarray, *, color: str) -> None:
+        """Show vertices as coloured points (one named set per concept); empty ids remove the set."""
+
+    def on_pick(self, callback: Callable[[int], None]) -> None:
+        """Call callback(vertex_id) when the user clicks the mesh (closest vertex of the face hit)."""
+
+    def reset_camera(self) -> None:
+        """Frame the mesh at its current positions (same viewing direction)."""
+
+    def screenshot(self) -> np.ndarray:
+        """(H,W,3) uint8 image of the current state (renders first)."""
+
+    def refresh(self) -> None:
+        """Render and push the current state to the display."""
+
+    def widget(self):
+        """The ipywidget showing this view in a notebook."""
+
+
+# ------------------------------------------------------------------------------------ PyVista
+class PyVistaViewer:
+    """A Viewer on a pyvista Plotter (off screen: EGL/OSMesa; no X server needed).
+
+    backend : one of BACKENDS (default: :func:`default_backend`).
+    window_size : (width, height) in pixels.
+    """
+
+    def __init__(self, *, backend: str | None = None, window_size: tuple[int, int] = (512, 512),
+                 background: str = "white", color: str = "lightgrey"):
+        backend = default_backend() if backend is None else backend
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown viewer backend {backend!r}; use one of {', '.join(BACKENDS)}")
+        # EGL needs no display; set before VTK creates its first window (ANCHORS: silences the X warning)
+        os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+        import pyvista as pv
+
+        self._pv = pv
+        self.backend = backend
+        self.color = color
+        self._plotter = pv.Plotter(off_screen=True, notebook=backend in NOTEBOOK_BACKENDS,
+                                   window_size=list(window_size))
+        self._plotter.set_background(background)
+        self._poly = None
+        self._faces = None
+        self._markers: dict[str, tuple[np.ndarray, str]] = {}
+        self._contour: tuple[np.ndarray, float, str] | None = None
+        self._cmap: object = None
+        self._pick_callbacks: list[Callable[[int], None]] = []
+        self._picking_on = False
+        self._widget = None
+        self._trame_viewer = None
+        self._image = None
+
+    # ------------------------------------------------------------------ scene
+    @property
+    def plotter(self):
+        """The pyvista Plotter (camera control, simulated clicks in tests)."""
+        return self._plotter
+
+    @property
+    def can_pick(self) -> bool:
+        return self.backend in PICKING_BACKENDS
+
+    @property
+    def n_vertices(self) -> int:
+        return 0 if self._poly is None else self._poly.n_points
+
+    def _require_mesh(self) -> None:
+        if self._poly is None:
+            raise RuntimeError("the viewer has no mesh yet; call set_mesh(vertices, faces) first")
+
+    def set_mesh(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        V = np.asarray(vertices, dtype=np.float64)
+        F = np.asarray(faces, dtype=np.int64)
+        if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
+            raise ValueError(f"set_mesh needs vertices (N,3) and faces (F,3), got {V.shape} and {F.shape}")
+        pv = self._pv
+        cells = np.hstack([np.full((len(F), 1), 3, dtype=np.int64), F]).ravel()
+        poly = pv.PolyData(V.copy(), cells)
+        # NaN scalars draw in the base colour: "no overlay" needs no second actor or mapper switch
+        poly.point_data["overlay"] = np.full(len(V), np.nan)
+        poly.point_data["contour_source"] = np.zeros(len(V))
+        poly.set_active_scalars("overlay")
+        for name in list(self._markers):
+            self._hide(f"markers:{name}")
+        self._markers.clear()
+        self._hide("contour")
+        self._contour = None
+        self._poly, self._faces = poly, F
+        self._mesh_actor = self._plotter.add_mesh(
+            poly, name="mesh", scalars="overlay", clim=(0.0, 1.0), cmap="viridis", nan_color=self.color,
+            show_scalar_bar=False, smooth_shading=False, pickable=True, reset_camera=True,
+        )
+        # polygons step back in depth so the contour lines drawn on them are not half hidden
+        self._mesh_actor.mapper.SetResolveCoincidentTopologyToPolygonOffset()
+        self._cmap = "viridis"
+        # meshup_nb's renderer and the bundled model use +y up; VTK's default view is z-up
+        self._plotter.view_vector((1.0, 0.7, 1.6), viewup=(0.0, 1.0, 0.0))
+        self._plotter.reset_camera()
+
+    def set_positions(self, vertices: np.ndarray) -> None:
+        self._require_mesh()
+        V = np.asarray(vertices)
+        if V.shape != (self._poly.n_points, 3):
+            raise ValueError(f"set_positions needs ({self._poly.n_points}, 3) vertices, got {V.shape}")
+        self._poly.points[:] = V  # in place: the VTK array is marked modified, no re-upload of faces
+        for name, (ids, color) in self._markers.items():
+            self._draw_markers(name, ids, color)
+        if self._contour is not None:
+            self._draw_contour(*self._contour)
+
+    def set_scalars(self, values: np.ndarray | None, *, clim: tuple[float, float] = (0.0, 1.0),
+                    cmap: str | Sequence[str] = "viridis") -> None:
+        self._require_mesh()
+        overlay = self._poly.point_data["overlay"]
+        if values is None:
+            overlay[:] = np.nan
+        else:
+            values = np.asarray(values, dtype=np.float64).ravel()
+            if values.shape != (self._poly.n_points,):
+                raise ValueError(f"set_scalars needs one value per vertex ({self._poly.n_points}), got {values.shape}")
+            overlay[:] = values
+        mapper = self._mesh_actor.mapper
+        mapper.scalar_range = tuple(float(c) for c in clim)
+        key = cmap if isinstance(cmap, str) else tuple(cmap)
+        if key != self._cmap:
+            lut = self._pv.LookupTable(cmap=cmap if isinstance(cmap, str) else list(cmap),
+                                       n_values=256 if isinstance(cmap, str) else len(cmap))
+            lut.scalar_range = mapper.scalar_range
+            lut.nan_color = self.color
+            mapper.lookup_table = lut
+            self._cmap = key
+        else:
+            mapper.lookup_table.scalar_range = mapper.scalar_range
+
+    def set_contour(self, values: np.ndarray | None, level: float = 0.5, *, color: str = "magenta") -> None:
+        self._require_mesh()
+        if values is None:
+            self._contour = None
+            self._hide("contour")
+            return
+        values = np.asarray(values, dtype=np.float64).ravel()
+        if values.shape != (self._poly.n_points,):
+            raise ValueError(f"set_contour needs one value per vertex ({self._poly.n_points}), got {values.shape}")
+        self._contour = (values, float(level), color)
+        self._draw_contour(values, float(level), color)
+
+    def _draw_contour(self, values: np.ndarray, level: float, color: str) -> None:
+        self._poly.point_data["contour_source"][:] = values
+        lines = self._poly.contour([level], scalars="contour_source")
+        self._show_polydata("contour", lines, color=color, line_width=4, render_lines_as_tubes=True)
+
+    def _show_polydata(self, name: str, data, **style) -> None:
+        """Show ``data`` under actor ``name``, reusing the actor: a new add_mesh costs ~0.2 s at
+        any size (measured here), swapping the data of an existing actor well under 1 ms."""
+        actor = self._plotter.actors.get(name)
+        if data.n_points == 0:
+            if actor is not None:
+                actor.visibility = False
+            return
+        if actor is None:
+            self._plotter.add_mesh(data.copy(), name=name, pickable=False, reset_camera=False, scalars=None,
+                                   show_scalar_bar=False, **style)
+        else:
+            actor.mapper.dataset.copy_from(data, deep=False)
+            actor.prop.color = style["color"]
+            actor.visibility = True
+
+    def _hide(self, name: str) -> None:
+        actor = self._plotter.actors.get(name)
+        if actor is not None:
+            actor.visibility = False
+
+    @property
+    def contour_points(self) -> int:
+        """Points on the drawn threshold contour (0 when none is drawn)."""
+        actor = self._plotter.actors.get("contour")
+        return 0 if actor is None or not actor.visibility else actor.mapper.dataset.n_points
+
+    def set_markers(self, name: str, vertex_ids: np.ndarray, *, color: str) -> None:
+        self._require_mesh()
+        ids = np.asarray(vertex_ids, dtype=np.int64).ravel()
+        if ids.size == 0:
+            self._markers.pop(name, None)
+            self._hide(f"markers:{name}")
+            return
+        self._markers[name] = (ids, color)
+        self._draw_markers(name, ids, color)
+
+    def _draw_markers(self, name: str, ids: np.ndarray, color: str) -> None:
+        points = self._pv.PolyData(np.asarray(self._poly.points)[ids])
+        self._show_polydata(f"markers:{name}", points, color=color, point_size=11, render_points_as_spheres=True)
+
+    @property
+    def scalars(self) -> np.ndarray:
+        """(N,) the overlay values the mesh is drawn with (NaN: no overlay)."""
+        self._require_mesh()
+        return np.asarray(self._poly.point_data["overlay"])
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(N,3) the positions the mesh is drawn with."""
+        self._require_mesh()
+        return np.asarray(self._poly.points)
+
+    # ------------------------------------------------------------------ picking
+    def on_pick(self, callback: Callable[[int], None]) -> None:
+        if not self.can_pick:
+            raise PickingUnavailableError(_picking_message(self.backend))
+        self._pick_callbacks.append(callback)
+        if not self._picking_on:
+            self._plotter.enable_point_picking(
+                self._on_vtk_pick, use_picker=True, picker="cell", left_clicking=True,
+                show_point=False, show_message=False, tolerance=0.0,
+            )
+            self._picking_on = True
+
+    def _on_vtk_pick(self, point, picker) -> None:
+        face = int(picker.GetCellId())
+        if self._poly is None or face < 0 or face >= len(self._faces):
+            return
+        corners = self._faces[face]
+        d = np.linalg.norm(np.asarray(self._poly.points)[corners] - np.asarray(point), axis=1)
+        vertex = int(corners[int(np.argmin(d))])
+        for callback in list(self._pick_callbacks):
+            callback(vertex)  # the callbacks refresh the view after they change it
+
+    def display_position(self, vertex_id: int) -> tuple[int, int]:
+        """Window coordinates (VTK convention: origin bottom-left) where a vertex is drawn."""
+        self._require_mesh()
+        renderer = self._plotter.renderer
+        renderer.SetWorldPoint(*np.asarray(self._poly.points)[int(vertex_id)], 1.0)
+        renderer.WorldToDisplay()
+        x, y, _ = renderer.GetDisplayPoint()
+        return int(round(x)), int(round(y))
+
+    # ------------------------------------------------------------------ output
+    def reset_camera(self) -> None:
+        self._plotter.reset_camera()
+
+    def screenshot(self) -> np.ndarray:
+        self._plotter.render()  # without it, screenshot() returns the previous frame (ANCHORS)
+        return np.asarray(self._plotter.screenshot(return_img=True))[..., :3].copy()
+
+    def png(self) -> bytes:
+        return png_bytes(self.screenshot())
+
+    def save_png(self, path: str | os.PathLike) -> str:
+        from pathlib import Path
+
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(self.png())
+        return str(path)
+
+    def snapshot(self):
+        """An IPython PNG image of the current view (for headless notebook output)."""
+        from IPython.display import Image
+
+        return Image(data=self.png(), format="png")
+
+    def refresh(self) -> None:
+        if self._trame_viewer is not None:
+            self._plotter.render()
+            self._trame_viewer.update()
+        elif self._image is not None:
+            self._image.value = self.png()
+
+    def widget(self):
+        """The notebook widget: pyvista's trame view (interactive backends) or an image (static)."""
+        if self._widget is not None:
+            return self._widget
+        if self.backend in NOTEBOOK_BACKENDS:
+            width, height = self._plotter.window_size
+            with _no_wasm_download():
+                self._widget = self._plotter.show(
+                    jupyter_backend=self.backend, return_viewer=True,
+                    jupyter_kwargs=dict(add_menu=False, width=f"{width}px", height=f"{height}px"),
+                )
+            self._trame_viewer = getattr(self._widget, "viewer", None)
+            # keep the requested size inside flex boxes (an HBox would squeeze the iframe)
+            self._widget.layout.min_width = f"{width + 4}px"
+            self._widget.layout.min_height = f"{height + 4}px"
+        else:
+            import ipywidgets as widgets
+
+            self._image = widgets.Image(value=self.png(), format="png")
+            self._widget = self._image
+        return self._widget
+
+    def _ipython_display_(self) -> None:
+        from IPython.display import display
+
+        # interactive backends show the live view; the others a PNG that stays in the saved notebook
+        display(self.widget() if self.backend in NOTEBOOK_BACKENDS else self.snapshot())
+
+    def close(self) -> None:
+        self._plotter.close()
+
+    def __repr__(self) -> str:
+        return f"PyVistaViewer(backend={self.backend!r}, vertices={self.n_vertices})"
+
+
+# ---------------------------------------------------------------------------------- recorder
+class RecordingViewer:
+    """A Viewer that keeps the state it is given and logs every call, for widget tests.
+
+    ``calls`` : list of (method name, dict of arguments); ``simulate_pick(vertex_id)`` acts like
+    a click on that vertex. ``can_pick=False`` imitates a backend that cannot pick.
+    """
+
+    def __init__(self, *, can_pick: bool = True, backend: str = "recording", image_size: tuple[int, int] = (8, 8)):
+        self.backend = backend
+        self._can_pick = can_pick
+        self.calls: list[tuple[str, dict]] = []
+        self.vertices: np.ndarray | None = None
+        self.faces: np.ndarray | None = None
+        self.scalars: np.ndarray | None = None
+        self.clim: tuple[float, float] | None = None
+        self.cmap = None
+        self.contour: tuple[np.ndarray, float] | None = None
+        self.markers: dict[str, tuple[np.ndarray, str]] = {}
+        self.refreshes = 0
+        self._callbacks: list[Callable[[int], None]] = []
+        self._image_size = image_size
+
+    @property
+    def can_pick(self) -> bool:
+        return self._can_pick
+
+    def _log(self, method: str, /, **kwargs) -> None:
+        self.calls.append((method, {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in kwargs.items()}))
+
+    def names(self) -> list[str]:
+        """The method names called, in order."""
+        return [name for name, _ in self.calls]
+
+    def set_mesh(self, vertices, faces) -> None:
+        self._log("set_mesh", vertices=np.asarray(vertices), faces=np.asarray(faces))
+        self.vertices = np.array(vertices, dtype=np.float64)
+        self.faces = np.array(faces, dtype=np.int64)
+        self.scalars, self.contour, self.markers = None, None, {}
+
+    def set_positions(self, vertices) -> None:
+        V = np.asarray(vertices)
+        if self.vertices is None or V.shape != self.vertices.shape:
+            raise ValueError(f"set_positions needs {None if self.vertices is None else self.vertices.shape}, got {V.shape}")
+        self._log("set_positions", vertices=V)
+        self.vertices = np.array(V, dtype=np.float64)
+
+    def set_scalars(self, values, *, clim=(0.0, 1.0), cmap="viridis") -> None:
+        self._log("set_scalars", values=None if values is None else np.asarray(values), clim=clim, cmap=cmap)
+        self.scalars = None if values is None else np.array(values, dtype=np.float64)
+        self.clim, self.cmap = tuple(clim), cmap
+
+    def set_contour(self, values, level=0.5, *, color="magenta") -> None:
+        self._log("set_contour", values=None if values is None else np.asarray(values), level=level, color=color)
+        self.contour = None if values is None else (np.array(values, dtype=np.float64), float(level))
+
+    def set_markers(self, name, vertex_ids, *, color) -> None:
+        ids = np.asarray(vertex_ids, dtype=np.int64)
+        self._log("set_markers", name=name, vertex_ids=ids, color=color)
+        if ids.size:
+            self.markers[name] = (ids.copy(), color)
+        else:
+            self.markers.pop(name, None)
+
+    def on_pick(self, callback) -> None:
+        if not self._can_pick:
+            raise PickingUnavailableError(_picking_message(self.backend))
+        self._log("on_pick")
+        self._callbacks.append(callback)
+
+    def simulate_pick(self, vertex_id: int) -> None:
+        for callback in list(self._callbacks):
+            callback(int(vertex_id))
+
+    def reset_camera(self) -> None:
+        self._log("reset_camera")
+
+    def screenshot(self) -> np.ndarray:
+        self._log("screenshot")
+        return np.zeros((*self._image_size, 3), dtype=np.uint8)
+
+    def refresh(self) -> None:
+        self._log("refresh")
+        self.refreshes += 1
+
+    def widget(self):
+        import ipywidgets as widgets
+
+        return widgets.HTML(f"<i>recording viewer ({0 if self.vertices is None else len(self.vertices)} vertices)</i>")
