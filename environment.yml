@@ -23,4 +23,12 @@ dependencies:
       - transformers>=5.0
       - peft>=0.10
       - pygltflib>=1.16
+      # notebooks (pyproject's [viz] extra)
+      - pyvista[jupyter]>=0.49
+      - ipywidgets>=8.0
+      - anywidget>=0.9
+      - trame>=3.5
+      - trame-vtk>=2.8
+      - trame-vuetify>=2.4
+      - jupyterlab>=4.0
       - -e .

@@ -10,3 +10,9 @@ if [ "${MESHUP_TORCH:-torch==2.13.0}" != "none" ]; then
     python -m pip install "${MESHUP_TORCH:-torch==2.13.0}"
 fi
 python -m pip install -e ".[dev]"
+# The end-to-end notebook test drives Debian's Chromium through Playwright (a browser download does
+# not work offline). Installed when missing and apt-get is usable; MESHUP_BROWSER=none skips it.
+if [ "${MESHUP_BROWSER:-auto}" != "none" ] && ! command -v chromium >/dev/null 2>&1 \
+        && command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium
+fi

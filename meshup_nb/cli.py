@@ -32,22 +32,15 @@ def _load_source(spec: str):
 
 
 def _read_ids(path: str) -> np.ndarray:
-    p = Path(path)
-    if not p.is_file():
-        raise CLIError(f"control vertex file {path} does not exist")
-    if p.suffix == ".npy":
-        ids = np.load(p)
-    elif p.suffix == ".json":
-        ids = np.asarray(json.loads(p.read_text()))
-    else:
-        text = p.read_text().replace(",", " ").split()
-        try:
-            ids = np.asarray([int(x) for x in text])
-        except ValueError as exc:
-            raise CLIError(f"control vertex file {path} must hold integer vertex ids: {exc}") from exc
+    from meshup_nb.concepts import read_vertex_ids
+
+    try:
+        ids = read_vertex_ids(path)
+    except (FileNotFoundError, ValueError) as exc:
+        raise CLIError(f"control vertex file: {exc}") from exc
     if ids.size == 0:
         raise CLIError(f"control vertex file {path} holds no vertex ids")
-    return ids.astype(np.int64).ravel()
+    return ids
 
 
 def _parse_control(items: list[str], n_concepts: int) -> dict[int, np.ndarray]:

@@ -7,12 +7,17 @@ Weights are not part of a concept: the same concepts are blended at many weights
 """
 from __future__ import annotations
 
+import json
+import os
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
 __all__ = [
+    "read_vertex_ids",
+    "write_vertex_ids",
     "Concept",
     "as_concepts",
     "concept_adapters",
@@ -21,6 +26,42 @@ __all__ = [
     "mesh_concept",
     "prepare_concepts",
 ]
+
+
+def read_vertex_ids(path: str | os.PathLike) -> np.ndarray:
+    """(K,) int64 control-vertex ids from a .txt (whitespace/comma separated), .json or .npy file."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"vertex id file {p} does not exist")
+    if p.suffix == ".npy":
+        ids = np.load(p)
+    elif p.suffix == ".json":
+        ids = np.asarray(json.loads(p.read_text()))
+    else:
+        words = p.read_text().replace(",", " ").split()
+        try:
+            ids = np.asarray([int(w) for w in words], dtype=np.int64)
+        except ValueError as exc:
+            raise ValueError(f"vertex id file {p} must hold integer vertex ids: {exc}") from exc
+    if ids.size and not np.issubdtype(ids.dtype, np.integer):
+        raise ValueError(f"vertex id file {p} holds {ids.dtype} values; vertex ids are integers")
+    return ids.astype(np.int64).ravel()
+
+
+def write_vertex_ids(path: str | os.PathLike, ids) -> Path:
+    """Write vertex ids as .txt (one per line), .json or .npy, chosen by the suffix."""
+    p = Path(path)
+    ids = np.asarray(ids, dtype=np.int64).ravel()
+    p.parent.mkdir(parents=True, exist_ok=True)
+    if p.suffix == ".npy":
+        np.save(p, ids)
+    elif p.suffix == ".json":
+        p.write_text(json.dumps(ids.tolist()) + "\n")
+    elif p.suffix in (".txt", ""):
+        p.write_text("".join(f"{i}\n" for i in ids))
+    else:
+        raise ValueError(f"cannot write vertex ids to {p}: use a .txt, .json or .npy file name")
+    return p
 
 
 @dataclass

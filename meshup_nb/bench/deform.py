@@ -37,7 +37,7 @@ def run(quick: bool = False) -> dict:
     den = load_denoiser("tiny")
     refs = _refs()
     iters = 4 if quick else None  # None: the bundled model's default iterations
-    blend_iters = 4 if quick else 200
+    blend_iters = 4 if quick else 150
 
     # single targets on a ~5k-face icosphere
     source = icosphere(2 if quick else 4)

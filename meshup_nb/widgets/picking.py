@@ -6,7 +6,6 @@ line (whitespace or commas also read), ``.json`` a list, ``.npy`` an int64 array
 """
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -15,48 +14,13 @@ import numpy as np
 
 from meshup_nb.widgets.viewer import PickingUnavailableError, Viewer
 
+from meshup_nb.concepts import read_vertex_ids, write_vertex_ids  # re-exported: the files the CLI reads
+
 __all__ = ["CONCEPT_COLORS", "ControlPicker", "read_vertex_ids", "write_vertex_ids"]
 
 # matplotlib's tab10, minus the greys and the yellow-green that vanish on the ROI colour map
 CONCEPT_COLORS = ("#d62728", "#1f77b4", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 METRICS = ("geodesic", "euclidean")
-
-
-def read_vertex_ids(path: str | os.PathLike) -> np.ndarray:
-    """(K,) int64 vertex ids from a .txt / .json / .npy file (the formats the CLI reads)."""
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"vertex id file {p} does not exist")
-    if p.suffix == ".npy":
-        ids = np.load(p)
-    elif p.suffix == ".json":
-        ids = np.asarray(json.loads(p.read_text()))
-    else:
-        words = p.read_text().replace(",", " ").split()
-        try:
-            ids = np.asarray([int(w) for w in words], dtype=np.int64)
-        except ValueError as exc:
-            raise ValueError(f"vertex id file {p} must hold integer vertex ids: {exc}") from exc
-    ids = np.asarray(ids)
-    if ids.size and not np.issubdtype(ids.dtype, np.integer):
-        raise ValueError(f"vertex id file {p} holds {ids.dtype} values; vertex ids are integers")
-    return ids.astype(np.int64).ravel()
-
-
-def write_vertex_ids(path: str | os.PathLike, ids: np.ndarray) -> Path:
-    """Write vertex ids as .txt (one per line), .json or .npy, chosen by the suffix."""
-    p = Path(path)
-    ids = np.asarray(ids, dtype=np.int64).ravel()
-    p.parent.mkdir(parents=True, exist_ok=True)
-    if p.suffix == ".npy":
-        np.save(p, ids)
-    elif p.suffix == ".json":
-        p.write_text(json.dumps(ids.tolist()) + "\n")
-    elif p.suffix in (".txt", ""):
-        p.write_text("".join(f"{i}\n" for i in ids))
-    else:
-        raise ValueError(f"cannot write vertex ids to {p}: use a .txt, .json or .npy file name")
-    return p
 
 
 class ControlPicker:

@@ -1,0 +1,55 @@
+"""Every notebook runs top to bottom, headless, on the bundled model with the small settings
+(MESHUP_NB_SMALL=1), in a fresh kernel whose working folder is a temporary directory.
+
+Each notebook also writes a PNG of its main view; the test checks it shows something and copies
+it to docs/screenshots/ for people to look at. (`pytest --nbmake notebooks/` runs them as well,
+with whatever MESHUP_NB_SMALL the shell has.)
+"""
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
+SCREENSHOTS = ROOT / "docs" / "screenshots"
+
+
+def test_the_five_notebooks_are_there():
+    assert [p.stem for p in NOTEBOOKS] == [
+        "01_quickstart", "02_blending", "03_local_control", "04_image_and_mesh_concepts", "05_blend_space"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_notebook_runs_headless(path, tmp_path, monkeypatch):
+    import nbformat
+    from nbclient import NotebookClient
+    from PIL import Image
+
+    shots = tmp_path / "shots"
+    shots.mkdir()
+    # the kernel inherits this process's environment
+    monkeypatch.setenv("MESHUP_NB_SMALL", "1")
+    monkeypatch.setenv("MESHUP_NB_SCREENSHOTS", str(shots))
+    monkeypatch.setenv("MESHUP_NB_VIEWER", "static")  # headless: PNG output, no trame server
+    monkeypatch.setenv("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+    monkeypatch.delenv("JPY_SESSION_NAME", raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "1"))
+    book = nbformat.read(path, as_version=4)
+    client = NotebookClient(book, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}})
+    client.execute()  # raises CellExecutionError with the failing cell and its traceback
+
+    outputs = [o for c in book.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    assert any("image/png" in o.get("data", {}) for o in outputs), "the notebook shows no image"
+    shot = shots / f"{path.stem}.png"
+    assert shot.is_file(), f"{path.name} wrote no screenshot of its main view"
+    pixels = np.asarray(Image.open(shot).convert("RGB")).astype(int)
+    background = pixels[0, 0]
+    assert (np.abs(pixels - background).sum(axis=2) > 30).mean() > 0.02, "the main view is blank"
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(shot, SCREENSHOTS / shot.name)

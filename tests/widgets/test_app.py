@@ -1,0 +1,146 @@
+"""MeshUpApp: background runs that keep the caller free, Run/Pause/Stop, resumability."""
+import asyncio
+import threading
+
+import numpy as np
+import pytest
+
+from meshup_nb.deform import Deformer
+from meshup_nb.widgets import MeshUpApp
+
+
+@pytest.fixture
+def make_app(recorder, sphere, random_denoiser, small_config):
+    def make(**kw):
+        kw.setdefault("config", small_config)
+        return MeshUpApp(sphere, ["a cube", "a cone"], [0.6, 0.4], denoiser=random_denoiser, viewer=recorder,
+                         refresh_every=2, min_refresh_s=0.0, **kw)
+    return make
+
+
+def test_a_full_run_shows_the_final_result(make_app, recorder):
+    app = make_app()
+    app.run(block=True)
+    assert app.state == "finished" and app.deformer.step_count == 6
+    np.testing.assert_array_equal(recorder.vertices, app.deformer.result_vertices(source_units=False).astype(np.float32))
+    names = recorder.names()
+    last_move = len(names) - 1 - names[::-1].index("set_positions")
+    assert names[last_move + 1] == "reset_camera"  # the result is framed, whatever its new size
+    assert "showing the result" in (app.widget and app._ui["status"].value)
+
+
+def test_run_returns_at_once_and_the_caller_stays_free(make_app):
+    app = make_app()
+    app.run(50)
+    assert app.running and app.state == "running"
+    assert threading.current_thread() is threading.main_thread()  # this thread carries on
+    app.stop()
+    app.wait()
+    assert app.state == "stopped" and 1 <= app.deformer.step_count < 50
+
+
+def test_pause_then_continue_equals_one_uninterrupted_run(make_app, sphere, random_denoiser, small_config):
+    app = make_app()
+    app.run()
+    app.pause()
+    app.wait()
+    assert app.state == "paused" and 1 <= app.deformer.step_count < 6
+    paused_deformer = app.deformer
+    app.run(block=True)  # Continue
+    assert app.deformer is paused_deformer and app.state == "finished"
+    straight = Deformer(app.mesh, ["a cube", "a cone"], [0.6, 0.4], denoiser=random_denoiser, config=small_config)
+    straight.run(progress=False)
+    np.testing.assert_allclose(app.deformer.vertices, straight.vertices, atol=1e-6)
+
+
+def test_stop_leaves_a_resumable_deformer_and_the_next_run_is_new(make_app):
+    app = make_app()
+    app.run(2, block=True)
+    assert app.state == "paused"
+    app.stop()
+    assert app.state == "stopped"
+    d = app.deformer
+    d.run(progress=False)  # resumable as it is
+    assert d.step_count == 6
+    app.sliders.set(0, 0.2)
+    app.run(1, block=True)
+    assert app.deformer is not d and app.deformer.weights == [0.2, 0.4]
+
+
+def test_changed_weights_while_paused_start_a_new_run(make_app):
+    app = make_app()
+    app.run(1, block=True)
+    first = app.deformer
+    app.sliders.set(1, 0.1)
+    assert "Run starts a new run" in (app.widget and app._ui["status"].value)
+    app.run(1, block=True)
+    assert app.deformer is not first and app.deformer.weights == [0.6, 0.1]
+
+
+def test_picks_localise_the_run_and_the_roi_overlay_follows(make_app, recorder):
+    app = make_app()
+    app.picker.brush(0, app.picker.nearest([0, 0.5, 0]), radius=0.3)
+    picked = app.picker.ids(0)
+    app.run(block=True)
+    d = app.deformer
+    np.testing.assert_array_equal(d.concepts[0].control, picked)
+    assert d.concepts[1].control is None
+    assert app.overlay_concept == 0 and app.overlay.refreshes >= 2
+    np.testing.assert_allclose(recorder.scalars, d.roi_map(0))  # the final map is on the mesh
+    assert recorder.contour[1] == d.config.roi.threshold
+
+
+def test_refreshes_run_on_the_event_loop_thread_while_the_run_goes_on(make_app, recorder):
+    app = make_app()
+    threads = []
+    original = app.refresh
+
+    def spy():
+        threads.append((threading.current_thread(), app.running))
+        original()
+
+    app.refresh = spy
+
+    async def main():
+        app.run()  # from inside a running loop, as from a notebook cell
+        ticks = 0
+        while app.running:
+            ticks += 1
+            await asyncio.sleep(0.005)
+        await app.wait_async()
+        return ticks
+
+    ticks = asyncio.run(main())
+    assert ticks > 1  # the loop kept turning during the run
+    assert any(running for _, running in threads)  # scheduled by the worker, not only by wait_async
+    assert all(t is threading.main_thread() for t, _ in threads)
+    assert app.state == "finished"
+
+
+def test_buttons_drive_the_run(make_app):
+    app = make_app()
+    ui = app.widget and app._ui
+    assert not ui["run"].disabled and ui["pause"].disabled and ui["stop"].disabled
+    ui["run"].click()
+    assert ui["run"].disabled and not ui["pause"].disabled
+    ui["pause"].click()
+    app.wait()
+    assert app.state == "paused" and ui["run"].description == "Continue"
+    ui["stop"].click()
+    assert app.state == "stopped" and ui["stop"].disabled
+    assert ui["progress"].value == app.deformer.step_count
+    assert ui["plot"].value[:4] == b"\x89PNG"
+
+
+def test_a_failing_run_is_reported(make_app):
+    app = make_app()
+    app.new_deformer()
+
+    def broken():
+        raise RuntimeError("boom")
+
+    app.deformer.step = broken
+    app.run()
+    with pytest.raises(RuntimeError, match="boom"):
+        app.wait()
+    assert app.state == "error" and "boom" in (app.widget and app._ui["status"].value)

@@ -1,0 +1,131 @@
+"""The PyVista viewer off screen (EGL, no X server): simulated clicks, overlay scalars, contour,
+markers, screenshots, and the backend rules for picking."""
+import numpy as np
+import pytest
+
+from meshup_nb.widgets import (
+    ControlPicker,
+    PickingUnavailableError,
+    PyVistaViewer,
+    RecordingViewer,
+    ROIOverlay,
+    Viewer,
+    default_backend,
+)
+
+
+@pytest.fixture
+def viewer(unit_sphere):
+    v = PyVistaViewer(backend="offscreen", window_size=(320, 320))
+    v.set_mesh(unit_sphere.vertices, unit_sphere.faces)
+    yield v
+    v.close()
+
+
+def _front_vertices(viewer, unit_sphere, k=5):
+    """Vertices facing the camera, well inside the silhouette."""
+    cam = np.asarray(viewer.plotter.camera.position)
+    n = unit_sphere.vertices / np.linalg.norm(unit_sphere.vertices, axis=1, keepdims=True)
+    facing = n @ ((cam - 0) / np.linalg.norm(cam))
+    return np.argsort(-facing)[:k]
+
+
+def test_both_viewers_satisfy_the_protocol(viewer):
+    assert isinstance(viewer, Viewer) and isinstance(RecordingViewer(), Viewer)
+
+
+def test_a_simulated_click_returns_the_vertex_under_the_cursor(viewer, unit_sphere):
+    got = []
+    viewer.on_pick(got.append)
+    viewer.screenshot()  # the first render places the camera
+    targets = _front_vertices(viewer, unit_sphere)
+    for vid in targets:
+        x, y = viewer.display_position(vid)
+        viewer.plotter.iren._mouse_left_button_click(x, y)
+    assert got == [int(v) for v in targets]
+
+
+def test_a_click_off_the_mesh_picks_nothing(viewer):
+    got = []
+    viewer.on_pick(got.append)
+    viewer.screenshot()
+    viewer.plotter.iren._mouse_left_button_click(2, 2)
+    assert got == []
+
+
+def test_clicks_feed_the_picker_and_its_markers(viewer, unit_sphere):
+    picker = ControlPicker(viewer, unit_sphere.vertices, unit_sphere.faces, ["a cube", "a cone"])
+    assert picker.interactive
+    viewer.screenshot()
+    vid = int(_front_vertices(viewer, unit_sphere, 1)[0])
+    viewer.plotter.iren._mouse_left_button_click(*viewer.display_position(vid))
+    assert picker.ids(0).tolist() == [vid]
+    markers = viewer.plotter.actors["markers:concept0"].mapper.dataset
+    np.testing.assert_allclose(markers.points, unit_sphere.vertices[[vid]], atol=1e-6)
+
+
+def test_the_roi_overlay_updates_the_mesh_scalars_and_contour(viewer, unit_sphere):
+    overlay = ROIOverlay(viewer, threshold=0.8)
+    y = unit_sphere.vertices[:, 1]
+    roi = (y - y.min()) / np.ptp(y)
+    before = viewer.screenshot()
+    overlay.update(roi)
+    np.testing.assert_allclose(viewer.scalars, roi)
+    mesh = viewer.plotter.actors["mesh"].mapper
+    assert tuple(mesh.scalar_range) == (0.0, 1.0)
+    assert viewer.contour_points > 0
+    after = viewer.screenshot()
+    assert np.abs(after.astype(int) - before.astype(int)).sum() > 0
+    overlay.set_mode("mask")
+    np.testing.assert_array_equal(viewer.scalars, (roi >= 0.8).astype(float))
+    assert viewer.contour_points == 0
+    overlay.set_mode("off")
+    assert np.isnan(viewer.scalars).all()
+
+
+def test_positions_move_the_mesh_and_its_markers(viewer, unit_sphere):
+    viewer.set_markers("c", [3, 4], color="red")
+    V = unit_sphere.vertices * 0.5
+    viewer.set_positions(V)
+    np.testing.assert_allclose(viewer.positions, V)
+    np.testing.assert_allclose(viewer.plotter.actors["markers:c"].mapper.dataset.points, V[[3, 4]], atol=1e-6)
+    viewer.set_markers("c", [], color="red")
+    assert not viewer.plotter.actors["markers:c"].visibility
+
+
+def test_screenshots_follow_camera_moves(viewer):
+    a = viewer.screenshot()
+    viewer.plotter.camera.azimuth += 90
+    b = viewer.screenshot()
+    assert a.shape == (320, 320, 3) and (a != 255).any()
+    assert np.abs(a.astype(int) - b.astype(int)).sum() > 0
+
+
+@pytest.mark.parametrize("backend", ["client", "static"])
+def test_backends_that_cannot_pick_say_how_to_switch(backend):
+    v = PyVistaViewer(backend=backend, window_size=(64, 64))
+    assert not v.can_pick
+    with pytest.raises(PickingUnavailableError, match=r"backend='server'.*MESHUP_NB_VIEWER=server"):
+        v.on_pick(print)
+    v.close()
+
+
+def test_default_backend_and_its_override(monkeypatch):
+    monkeypatch.delenv("MESHUP_NB_VIEWER", raising=False)
+    assert default_backend() == "offscreen"  # not inside a kernel
+    monkeypatch.setenv("MESHUP_NB_VIEWER", "server")
+    assert default_backend() == "server"
+    monkeypatch.setenv("MESHUP_NB_VIEWER", "webgl")
+    with pytest.raises(ValueError, match="MESHUP_NB_VIEWER='webgl'"):
+        default_backend()
+
+
+def test_static_widget_is_the_current_image(viewer, unit_sphere):
+    v = PyVistaViewer(backend="static", window_size=(64, 64))
+    v.set_mesh(unit_sphere.vertices, unit_sphere.faces)
+    image = v.widget()
+    first = image.value
+    v.set_scalars(np.ones(len(unit_sphere.vertices)))
+    v.refresh()
+    assert image.value[:4] == b"\x89PNG" and image.value != first
+    v.close()

@@ -1,0 +1,12 @@
+"""`meshup-nb bench ui` runs and reports its figures (times are measured, not asserted)."""
+import pytest
+
+
+@pytest.mark.slow
+def test_ui_bench_quick_reports_the_issue_keys():
+    from meshup_nb.bench import run_benchmark
+
+    result = run_benchmark("ui", quick=True)
+    assert {"slider_to_viewer_s", "roi_refresh_s"} <= set(result)
+    assert result["vertices"] == 30_000
+    assert all(result[k] > 0 for k in ("slider_to_viewer_s", "pad_to_viewer_s", "roi_refresh_s", "slider_to_render_s"))
