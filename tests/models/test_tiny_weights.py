@@ -10,7 +10,7 @@ from meshup_nb.models.tiny import WEIGHTS_PATH, load_components
 from meshup_nb.models.tiny.evaluate import forward_slice
 
 # Regenerate after retraining: python -m meshup_nb.models.tiny.card --print-slice
-EXPECTED_SLICE = None
+EXPECTED_SLICE = [-0.9965, 0.363, -1.833, -2.8456, -1.3115, -0.2788, -0.2664, 0.553, 2.0099, 0.171, -0.9345, -0.598, 1.08, 0.5278, -0.3298, 0.101, 0.1246, -1.5158]
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +26,6 @@ def test_weights_load_offline_through_the_public_loader(tiny):
 
 
 def test_fixed_seed_forward_matches_the_stored_slice(tiny):
-    assert EXPECTED_SLICE is not None, "store the slice printed by `python -m meshup_nb.models.tiny.card --print-slice`"
     assert forward_slice(tiny) == pytest.approx(EXPECTED_SLICE, abs=2e-3)
 
 
