@@ -33,8 +33,8 @@ class TinyModelConfig:
     vocabulary: list[str] = field(default_factory=default_vocabulary)
     num_train_timesteps: int = 1000
     beta_schedule: str = "squaredcos_cap_v2"  # cosine schedule (ANCHORS feasibility run)
-    guidance_scale: float = 10.0  # SDS guidance measured on this model (MODEL_CARD.md)
-    sample_guidance_scale: float = 3.0  # DDIM sampling guidance measured on this model
+    guidance_scale: float = 10.0  # SDS guidance: ANCHORS 7.5-20; 0.81 SDS image consistency here (MODEL_CARD.md)
+    sample_guidance_scale: float = 5.0  # DDIM sampling guidance: best of 2 / 3 / 5 at 3k steps (MODEL_CARD.md)
     suffix: str = SUFFIX
     # The camera distribution the training renders were drawn from; the Deformer uses the same.
     elevation: tuple[float, float] = (0.0, 60.0)  # official MeshUp code
