@@ -83,3 +83,15 @@ def test_read_ids_formats(tmp_path):
     (tmp_path / "d.txt").write_text("x")
     with pytest.raises(cli.CLIError):
         cli._read_ids(str(tmp_path / "d.txt"))
+
+
+def test_demo_quick_runs_and_reports_where_everything_went(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert cli.main(["demo", "--quick", "--out", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    for run in ("single", "blend"):
+        assert (out / run / "deformed_before_after.png").is_file()
+        assert (out / run / "metrics.json").is_file() and (out / run / "deformed.obj").is_file()
+        assert str(out / run) in printed
+    # a second run replaces the demo's own output, never a foreign folder
+    assert cli.main(["demo", "--quick", "--out", str(out), "--no-progress"]) == 0
