@@ -31,9 +31,10 @@ def test_interpolation_is_exact_at_keyframes(weights):
 
 def test_interpolation_is_linear_inside_a_cell_and_continuous_across_cells():
     space = _space(simplex_grid(3, 2))
-    a, b, c = space.weights[0], space.weights[1], space.weights[3]
+    a, b = space.weights[0], space.weights[1]  # a corner and an edge midpoint: a boundary edge
     lam = space.coefficients((a + b) / 2)
     assert np.isclose(lam.sum(), 1) and (lam >= -1e-12).all()
+    np.testing.assert_allclose(space.interpolate((a + b) / 2), (space.vertices[0] + space.vertices[1]) / 2, atol=1e-6)
     # crossing a cell border: tiny steps give tiny changes
     w0 = np.array([0.5, 0.25, 0.25])
     eps = np.array([1e-6, -1e-6, 0.0])

@@ -1,5 +1,4 @@
 """ROI accumulator: normalisation, threshold, and concentration on a synthetic attention field."""
-import numpy as np
 import pytest
 import torch
 
