@@ -16,3 +16,15 @@ if [ "${MESHUP_BROWSER:-auto}" != "none" ] && ! command -v chromium >/dev/null 2
         && command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium
 fi
+# CHOLMOD (optional, faster Poisson factorisations than SuperLU) needs Debian's SuiteSparse headers to
+# build scikit-sparse. Installed when apt-get is usable; a failure leaves the SuperLU backend, which
+# needs nothing. MESHUP_CHOLMOD=none skips it.
+if [ "${MESHUP_CHOLMOD:-auto}" != "none" ] && command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+    if [ ! -e /usr/include/suitesparse/cholmod.h ]; then
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libsuitesparse-dev \
+            || echo "install.sh: libsuitesparse-dev not installed; PoissonSolver uses SuperLU"
+    fi
+    if [ -e /usr/include/suitesparse/cholmod.h ]; then
+        python -m pip install -e ".[cholmod]" || echo "install.sh: scikit-sparse did not build; PoissonSolver uses SuperLU"
+    fi
+fi

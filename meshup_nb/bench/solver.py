@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import copy
 import functools
+import json
 import resource
 import statistics
+import subprocess
 import sys
 import time
 
@@ -22,7 +24,7 @@ import torch
 import trimesh
 
 from meshup_nb.mesh import Mesh
-from meshup_nb.solver import PoissonSolver
+from meshup_nb.solver import PoissonSolver, _factorise
 
 # (label, builder): tori give exact face counts 2*a*b, icospheres 20*4**k
 _FULL = [
@@ -35,20 +37,50 @@ _QUICK = [("torus 50x20", lambda: trimesh.creation.torus(1.0, 0.4, major_section
 
 
 def run(quick: bool = False) -> dict:
+    """``meshes``: PoissonSolver's default backend ("auto"); ``by_backend``: every installed one."""
     repeats = 5 if quick else 15
-    _measure("warm-up", lambda: trimesh.creation.icosphere(1), 1)  # torch/scipy first-call set-up stays out of peak_mb
-    meshes = [_measure(label, build, repeats) for label, build in (_QUICK if quick else _FULL)]
-    return {"meshes": meshes, "backend": meshes[0]["backend"], "dtype": "float32", "repeats": repeats}
+    default = PoissonSolver(*_unit_box(trimesh.creation.icosphere(1))).backend
+    # one fresh process per backend: otherwise the second reuses pages the first freed and its
+    # resident-memory growth (peak_mb) reads near zero
+    by_backend = {}
+    for backend in _installed_backends():
+        command = [sys.executable, "-m", __name__, backend, str(repeats)] + (["--quick"] if quick else [])
+        out = subprocess.run(command, check=True, capture_output=True, text=True).stdout
+        by_backend[backend] = json.loads(out.strip().splitlines()[-1])
+    return {
+        "meshes": by_backend[default],
+        "backend": default,
+        "by_backend": by_backend,
+        "dtype": "float32",
+        "repeats": repeats,
+    }
 
 
-def _measure(label: str, build, repeats: int) -> dict:
-    tm = build()
-    mesh, _ = Mesh.from_arrays(tm.vertices, tm.faces, name=label).normalized()
+def _measure_backend(backend: str, repeats: int, quick: bool) -> list:
+    _measure("warm-up", lambda: trimesh.creation.icosphere(1), 1, backend)  # first-call set-up stays out of peak_mb
+    return [_measure(label, build, repeats, backend) for label, build in (_QUICK if quick else _FULL)]
+
+
+def _installed_backends() -> list:
+    try:
+        import sksparse.cholmod  # noqa: F401
+    except ImportError:
+        return ["splu"]
+    return ["splu", "cholmod"]
+
+
+def _unit_box(tm):
+    mesh, _ = Mesh.from_arrays(tm.vertices, tm.faces).normalized()
+    return mesh.vertices, mesh.faces
+
+
+def _measure(label: str, build, repeats: int, backend: str) -> dict:
+    vertices, faces = _unit_box(build())
     generator = torch.Generator().manual_seed(0)
 
     memory = _PeakMemory()
     t0 = time.perf_counter()
-    solver = PoissonSolver(mesh.vertices, mesh.faces)
+    solver = PoissonSolver(vertices, faces, backend=backend)
     setup_s = time.perf_counter() - t0
     J = solver.identity_jacobians(torch.float32) + 0.05 * torch.randn(solver.n_faces, 3, 3, generator=generator)
     J.requires_grad_(True)
@@ -56,7 +88,7 @@ def _measure(label: str, build, repeats: int) -> dict:
     _fwd_bwd(solver, J, weights)
     peak_mb = memory.peak_mb()
 
-    factor_s = _median(lambda: spla.splu(solver._L_free), 3)
+    factor_s = _median(lambda: _factorise(solver._L_free, solver.backend), 3)
     fwd_bwd_s = _median(lambda: _fwd_bwd(solver, J, weights), repeats)
 
     naive = copy.copy(solver)
@@ -135,3 +167,7 @@ def _status_kb(key: str) -> int:
             if line.startswith(key + ":"):
                 return int(line.split()[1])
     raise OSError(f"{key} not in /proc/self/status")
+
+
+if __name__ == "__main__":  # the per-backend worker run() starts
+    print(json.dumps(_measure_backend(sys.argv[1], int(sys.argv[2]), "--quick" in sys.argv)))
