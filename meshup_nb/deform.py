@@ -32,7 +32,7 @@ from meshup_nb.render import (
     sample_cameras,
     vertex_pixel_map,
 )
-from meshup_nb.roi import ROIAccumulator, ROIConfig, roi_from_attention_rows
+from meshup_nb.roi import ROIAccumulator, ROIConfig, proximity_prior, roi_from_attention_rows
 from meshup_nb.solver import PoissonSolver
 
 __all__ = ["DeformConfig", "Deformer", "CheckpointError", "denoiser_defaults"]
@@ -57,8 +57,15 @@ class DeformConfig:
     camera: CameraConfig | None = None  # None: the denoiser's training distribution / official ranges
     raster_res: int = 128  # measured here; the paper rasterises at 512
     roi: ROIConfig = field(default_factory=ROIConfig)
+    # geodesic falloff (sigma, in units of the normalised mesh's longest side) multiplied into V_R
+    # around the control vertices; 0: off (paper). None: the denoiser's default (see roi.py)
+    roi_proximity: float | None = None
     roi_warmup: float = 0.25  # fraction of iterations V_R accumulates before masks are applied: here
+    inverse_mask_weight: float = 0.8  # paper supplement (w_lora); 0: off. See _cross_attention_mask
     final_masked_solve: str = "auto"  # "auto": single localised target (paper) | "always" | "never"
+    # outside the mask: "fixed" holds the vertices at the source exactly (measured drift 0); "identity"
+    # is the paper's J = I re-solve in least squares (outside/inside displacement 0.41 measured)
+    masked_solve_outside: str = "fixed"
     checkpoint_every: int = 50  # steps between checkpoints when a checkpoint path is set
     snapshot_every: int = 0  # keep vertex snapshots every k steps (0: none) for notebooks
     seed: int = 0
@@ -66,10 +73,16 @@ class DeformConfig:
     def __post_init__(self) -> None:
         if self.final_masked_solve not in ("auto", "always", "never"):
             raise ValueError(f"final_masked_solve must be 'auto', 'always' or 'never', got {self.final_masked_solve!r}")
+        if self.masked_solve_outside not in ("fixed", "identity"):
+            raise ValueError(f"masked_solve_outside must be 'fixed' or 'identity', got {self.masked_solve_outside!r}")
         if self.views < 1:
             raise ValueError(f"views must be >= 1, got {self.views}")
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if not 0.0 <= self.inverse_mask_weight <= 1.0:
+            raise ValueError(f"inverse_mask_weight must be in [0, 1] (0: off), got {self.inverse_mask_weight}")
+        if self.roi_proximity is not None and self.roi_proximity < 0:
+            raise ValueError(f"roi_proximity must be >= 0 (0: off), got {self.roi_proximity}")
         if not 0.0 <= self.roi_warmup < 1.0:
             raise ValueError(f"roi_warmup is a fraction of the iterations in [0, 1), got {self.roi_warmup}")
 
@@ -98,6 +111,9 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
             guidance_scale=denoiser.default_guidance_scale,  # the model card's SDS guidance
             t_range=(0.02, 0.98),  # official randint(20, 980)
             camera=denoiser.camera_config(),  # the model's training view distribution
+            # its self-attention is not local (roi.py), so V_R gets a geodesic prior; 0.15 keeps
+            # a flat V_R's mask within ~0.1 of the control vertices (threshold 0.8)
+            roi_proximity=0.15,
         )
     return dict(
         iterations=2400,  # paper
@@ -105,6 +121,7 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
         guidance_scale=denoiser.default_guidance_scale,  # IF: 100 (paper)
         t_range=(0.02, 0.98),  # official randint(20, 980)
         camera=denoiser.camera_config(),  # official ranges
+        roi_proximity=0.0,  # paper: the ROI comes from self-attention alone
     )
 
 
@@ -181,6 +198,10 @@ class Deformer:
         self.optimizer = torch.optim.Adam([self.J], lr=self.config.lr)
         self.generator = torch.Generator(device="cpu").manual_seed(self.config.seed)
         self.roi = ROIAccumulator(self.mesh.n_vertices, len(self.concepts), self.config.roi, device=self.device)
+        if self.config.roi_proximity > 0:
+            for ci in self.localized:
+                self.roi.set_prior(ci, proximity_prior(self.mesh.vertices, self.mesh.faces, self.concepts[ci].control,
+                                                       self.config.roi_proximity))
         self.step_count = 0
         self.history: list[dict] = []
         self.snapshots: list[tuple[int, np.ndarray]] = []
@@ -230,6 +251,8 @@ class Deformer:
                 keep = torch.zeros(self.mesh.n_faces, dtype=torch.bool, device=self.device)
                 for c in self.localized:
                     keep |= self.roi.face_mask(c, self.faces)
+                if self.config.masked_solve_outside == "fixed":
+                    return self.solver.solve_fixed_outside(self.J.detach(), keep)
                 return self.solver.solve(self.J.detach(), keep=keep)
             return self.solver.solve(self.J.detach())
 
@@ -261,7 +284,7 @@ class Deformer:
         masks = None
         if self.uses_attention_masks and self.step_count >= int(c.roi_warmup * c.iterations):
             masks = [
-                self.roi.view_masks(ci, V.detach(), self.faces, cameras, den.model_resolution)
+                self._cross_attention_mask(ci, V.detach(), cameras)
                 if ci in slices and int(self.roi.updates[ci]) > 0 else None
                 for ci in range(len(self.concepts))
             ]
@@ -302,6 +325,25 @@ class Deformer:
         if c.snapshot_every and self.step_count % c.snapshot_every == 0:
             self.snapshots.append((self.step_count, self._vertices.copy()))
         return record
+
+    @property
+    def uses_inverse_mask(self) -> bool:
+        """Paper supplement: when one weight is extreme, 1 - max(w) < 0.2, the low-weight targets'
+        localised cross-attention would get almost no signal and the blend turns unstable."""
+        return self.config.inverse_mask_weight > 0 and 1.0 - max(self.weights) < 0.2
+
+    def _cross_attention_mask(self, concept: int, V: torch.Tensor, cameras) -> torch.Tensor:
+        """(B,h,w) R'_m of one concept, plus the stabilising inverse-mask term where it applies.
+
+        The paper adds w_inv x (~R'_m)-masked cross-attention of its source-fine-tuned UNet to the
+        low-weight target's cross-attention. Here every branch runs through one UNet (the source
+        LoRA serves the ROI capture pass only), so the term uses that target's own probabilities:
+        outside its ROI a low-weight target keeps w_inv of its attention instead of none."""
+        mask = self.roi.view_masks(concept, V, self.faces, cameras, self.denoiser.model_resolution)
+        if self.uses_inverse_mask and self.weights[concept] < max(self.weights):
+            w_inv = self.config.inverse_mask_weight
+            mask = mask + w_inv * (1.0 - mask)
+        return mask
 
     def _accumulate_roi(self, concept: int, rows: dict, sl: slice, pixels: torch.Tensor, V, cameras) -> None:
         visible = pixels >= 0  # (B,K)

@@ -4,17 +4,26 @@ Per concept with control vertices: the self-attention rows of the control vertic
 averaged over layers, give a 2D ROI R_m per view; P^-1 splats R_m onto the vertices and the
 splats accumulate over iterations into V_R; min-max normalising and thresholding (0.8) gives the
 3D mask, which is rasterised back into every view (R'_m) to mask that concept's cross-attention.
+
+An optional proximity prior (``ROIAccumulator.set_prior``, built by ``proximity_prior``) multiplies
+V_R by a geodesic falloff around the control vertices. It is off for IF/SD (the paper has none) and
+on for the bundled model, whose self-attention is not local: measured on icosphere renders, the
+mean attention that control pixels give to their own region over what they give to the rest of the
+object is 0.8-1.2 at every layer and timestep, so V_R alone is flat over the visible surface.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+import scipy.sparse as sp
 import torch
 import torch.nn.functional as F
+from scipy.sparse.csgraph import dijkstra
 
 from meshup_nb.render import Cameras, rasterize_vertex_field, splat_to_vertices
 
-__all__ = ["ROIConfig", "ROIAccumulator", "roi_from_attention_rows"]
+__all__ = ["ROIConfig", "ROIAccumulator", "roi_from_attention_rows", "proximity_prior"]
 
 
 @dataclass
@@ -60,6 +69,15 @@ class ROIAccumulator:
         self.sums = torch.zeros(n_concepts, n_vertices, dtype=torch.float64, device=device)
         self.counts = torch.zeros_like(self.sums)
         self.updates = torch.zeros(n_concepts, dtype=torch.long, device=device)
+        self.priors = torch.ones_like(self.sums)
+
+    def set_prior(self, concept: int, prior) -> None:
+        """Multiply concept's V_R by a fixed per-vertex prior (N,) in [0, 1] (see proximity_prior)."""
+        self._check_concept(concept)
+        prior = torch.as_tensor(prior, dtype=self.priors.dtype, device=self.priors.device)
+        if prior.shape != self.priors.shape[1:]:
+            raise ValueError(f"ROI prior has shape {tuple(prior.shape)}, expected ({self.priors.shape[1]},): one value per vertex")
+        self.priors[concept] = prior
 
     @property
     def n_concepts(self) -> int:
@@ -76,17 +94,23 @@ class ROIAccumulator:
     def raw(self, concept: int) -> torch.Tensor:
         """(N,) V_R before normalisation (per the configured reduction)."""
         self._check_concept(concept)
-        if self.config.reduction == "sum":
-            return self.sums[concept]
-        return self.sums[concept] / self.counts[concept].clamp(min=1)
+        v = self.sums[concept] if self.config.reduction == "sum" else self.sums[concept] / self.counts[concept].clamp(min=1)
+        return v * self.priors[concept]
 
     def normalized(self, concept: int) -> torch.Tensor:
-        """(N,) min-max normalised V_R in [0, 1]; all zeros before the first update."""
+        """(N,) min-max normalised V_R in [0, 1]; all zeros before the first update.
+
+        The min and max are taken over the vertices seen at least once: a never-seen vertex (raw 0)
+        would otherwise set the minimum and lift every seen vertex of a flat map over the threshold.
+        Never-seen vertices map to 0."""
         v = self.raw(concept)
-        lo, hi = v.min(), v.max()
-        if float(hi - lo) <= 0:
+        seen = self.counts[concept] > 0
+        if not bool(seen.any()):
             return torch.zeros_like(v)
-        return (v - lo) / (hi - lo)
+        lo, hi = v[seen].min(), v[seen].max()
+        if float(hi - lo) <= 0:
+            return seen.to(v.dtype)
+        return torch.where(seen, (v - lo) / (hi - lo), torch.zeros_like(v)).clamp_(0.0, 1.0)
 
     def vertex_mask(self, concept: int) -> torch.Tensor:
         """(N,) bool: vertices whose normalised ROI reaches the threshold."""
@@ -106,10 +130,13 @@ class ROIAccumulator:
         return rasterize_vertex_field(field, V.detach(), faces, cameras, resolution).clamp_(0.0, 1.0)
 
     def state_dict(self) -> dict:
-        return {"sums": self.sums.clone(), "counts": self.counts.clone(), "updates": self.updates.clone()}
+        return {"sums": self.sums.clone(), "counts": self.counts.clone(), "updates": self.updates.clone(),
+                "priors": self.priors.clone()}
 
     def load_state_dict(self, state: dict) -> None:
-        for key in ("sums", "counts", "updates"):
+        for key in ("sums", "counts", "updates", "priors"):
+            if key == "priors" and key not in state:
+                continue  # saved before priors existed: keep the ones set from the config
             if state[key].shape != getattr(self, key).shape:
                 raise ValueError(f"ROI state {key} has shape {tuple(state[key].shape)}, expected "
                                  f"{tuple(getattr(self, key).shape)}: was it saved for another mesh?")
@@ -118,3 +145,21 @@ class ROIAccumulator:
     def _check_concept(self, concept: int) -> None:
         if not 0 <= concept < self.n_concepts:
             raise IndexError(f"concept index {concept} out of range for {self.n_concepts} concepts")
+
+
+def proximity_prior(vertices: np.ndarray, faces: np.ndarray, control, radius: float) -> np.ndarray:
+    """(N,) exp(-d^2 / (2 radius^2)) with d the geodesic distance (along mesh edges) to the nearest
+    control vertex: 1 on the control vertices, 0 on components without one.
+
+    vertices (N,3), faces (F,3), control : vertex ids, radius > 0 in the vertices' units."""
+    if radius <= 0:
+        raise ValueError(f"ROI proximity radius must be > 0, got {radius}")
+    control = np.asarray(control, dtype=np.int64)
+    if control.size == 0:
+        raise ValueError("ROI proximity prior needs at least one control vertex")
+    V = np.asarray(vertices, dtype=np.float64)
+    E = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
+    lengths = np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)
+    graph = sp.coo_matrix((lengths, (E[:, 0], E[:, 1])), shape=(len(V), len(V))).tocsr()
+    d = dijkstra(graph, directed=False, indices=np.unique(control), min_only=True)
+    return np.exp(-0.5 * (d / radius) ** 2)  # inf -> 0

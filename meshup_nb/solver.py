@@ -78,6 +78,7 @@ class PoissonSolver:
         GtM = (G.T @ sp.diags(weights)).tocsr()
         L = (GtM @ G).tocsr()
 
+        self._L, self._GtM = L, GtM  # kept for solve_fixed_outside
         self.vertex_components, self.n_components = _vertex_components(F, self.n_vertices)  # (N,), -1: no face
         self.isolated = np.flatnonzero(self.vertex_components < 0)
 
@@ -152,6 +153,42 @@ class PoissonSolver:
         batched = J.ndim == 4
         V = _PoissonSolve.apply(J if batched else J[None], self)
         return V if batched else V[0]
+
+    def solve_fixed_outside(self, J: torch.Tensor, keep) -> torch.Tensor:
+        """Vertices with every vertex outside ``keep`` held at its source position (not differentiable).
+
+        J : (F,3,3); keep : (F,) bool. The vertices of kept faces solve eq. 1 with the others as
+        Dirichlet boundary, so the region outside the mask stays exactly where it was and the kept
+        region joins it continuously. This enforces "J = I outside" exactly, where ``solve(J, keep)``
+        (the paper) only fits it in least squares and lets the surface next to the mask drift
+        (measured on the bundled model, icosphere, top cap: mean displacement outside / inside 0.41).
+        A component with no vertex outside the mask has no boundary and is solved as in ``solve``.
+        Returns (N,3) with J's dtype and device.
+        """
+        keep = torch.as_tensor(keep).cpu().numpy()
+        if keep.dtype != bool or keep.shape != (self.n_faces,) or tuple(J.shape) != (self.n_faces, 3, 3):
+            raise ValueError(
+                f"PoissonSolver.solve_fixed_outside: J must be ({self.n_faces},3,3) and keep a ({self.n_faces},) "
+                f"bool mask, got J {tuple(J.shape)}, keep {keep.dtype} {keep.shape}"
+            )
+        with torch.no_grad():
+            V = self.solve(J, keep=torch.as_tensor(keep, device=J.device)).double().cpu().numpy()
+        inside = np.zeros(self.n_vertices, dtype=bool)
+        inside[self.faces[keep].reshape(-1)] = True
+        fixed = ~inside & self._in_component
+        bounded = np.zeros(self.n_components, dtype=bool)
+        bounded[self.vertex_components[fixed]] = True
+        free = inside & bounded[np.maximum(self.vertex_components, 0)]
+        if free.any():
+            Jn = np.where(keep[:, None, None], J.detach().double().cpu().numpy(), np.eye(3))
+            b = self._GtM @ Jn.transpose(0, 2, 1).reshape(3 * self.n_faces, 3)  # (N,3)
+            L_ff = self._L[free][:, free].tocsc()
+            rhs = b[free] - self._L[free][:, fixed] @ self.vertices[fixed]
+            V[free] = _factorise(L_ff, self.backend)(rhs)
+        V[fixed] = self.vertices[fixed]
+        if not np.isfinite(V).all():
+            _raise_non_finite("forward", "J", "faces", J)
+        return torch.as_tensor(V, dtype=J.dtype, device=J.device)
 
     def identity_jacobians(self, dtype=torch.float32, device=None) -> torch.Tensor:
         """(F,3,3) identities: ``solve`` maps them to the source mesh exactly."""

@@ -8,6 +8,7 @@ from meshup_nb.deform import CheckpointError, DeformConfig, Deformer
 from meshup_nb.guidance import Denoiser
 from meshup_nb.mesh import icosphere
 from meshup_nb.models.tiny import TinyModelConfig, alphas_cumprod, build_text_encoder, build_unet
+from meshup_nb.render import ring_cameras
 
 
 @pytest.fixture(scope="module")
@@ -149,3 +150,39 @@ def test_export_writes_mesh_with_source_connectivity(sphere, random_denoiser, tm
     np.testing.assert_allclose(back.vertices, d.result_vertices(), atol=1e-5)
     for key in ("preview", "metrics", "config", "correspondence"):
         assert paths[key].is_file()
+
+
+def test_bundled_model_default_roi_prior_keeps_the_mask_near_the_control_vertices(sphere, random_denoiser):
+    top = np.flatnonzero(sphere.vertices[:, 1] > 0.8)
+    d = Deformer(sphere, ["a cube"], [1.0], control={0: top}, denoiser=random_denoiser, config=_config(iterations=3))
+    assert d.config.roi_proximity > 0  # a "tiny" denoiser: non-local self-attention (roi.py)
+    d.run(progress=False)
+    mask = d.roi.vertex_mask(0).numpy()
+    assert mask[top].all()
+    assert not mask[d.mesh.vertices[:, 1] < 0.0].any()  # the lower half is far from the top cap
+    off = Deformer(sphere, ["a cube"], [1.0], control={0: top}, denoiser=random_denoiser,
+                   config=_config(iterations=1, roi_proximity=0.0))
+    assert torch.all(off.roi.priors == 1.0)
+
+
+def test_inverse_mask_term_only_when_one_weight_is_extreme(sphere, random_denoiser):
+    top = np.flatnonzero(sphere.vertices[:, 1] > 0.5)
+    bottom = np.flatnonzero(sphere.vertices[:, 1] < -0.5)
+    masks = {}
+    for weights in ([0.9, 0.1], [0.5, 0.5]):
+        d = Deformer(sphere, ["a cube", "a cone"], weights, control={0: top, 1: bottom},
+                     denoiser=random_denoiser, config=_config(iterations=2, roi_warmup=0.0))
+        d.run(progress=False)
+        V = torch.as_tensor(d.vertices)
+        cameras = ring_cameras(2, V)
+        plain = d.roi.view_masks(1, V, d.faces, cameras, random_denoiser.model_resolution)
+        masks[tuple(weights)] = (d.uses_inverse_mask, plain, d._cross_attention_mask(1, V, cameras),
+                                 d.roi.view_masks(0, V, d.faces, cameras, 32), d._cross_attention_mask(0, V, cameras))
+    extreme, plain, low, plain_hi, high = masks[(0.9, 0.1)]
+    assert extreme
+    assert torch.allclose(low, plain + 0.8 * (1 - plain)) and float(low.min()) >= 0.8 - 1e-6
+    assert torch.equal(high, plain_hi)  # the dominant target keeps its plain mask
+    balanced, plain, same, _, _ = masks[(0.5, 0.5)]
+    assert not balanced and torch.equal(same, plain)
+    with pytest.raises(ValueError, match="inverse_mask_weight"):
+        DeformConfig(inverse_mask_weight=1.5)

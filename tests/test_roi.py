@@ -85,3 +85,52 @@ def test_state_round_trip_and_shape_check(sphere):
     assert torch.equal(a.sums, b.sums)
     with pytest.raises(ValueError, match="another mesh"):
         ROIAccumulator(10, 1).load_state_dict(a.state_dict())
+
+
+def test_normalisation_ignores_never_seen_vertices():
+    # a flat map over the seen vertices plus one never-seen vertex: the unseen one must not set the
+    # minimum (that put every seen vertex over the threshold)
+    a = ROIAccumulator(5, 1, ROIConfig(reduction="mean"))
+    a.sums[0] = torch.tensor([1.0, 1.1, 1.2, 1.05, 0.0], dtype=torch.float64)
+    a.counts[0] = torch.tensor([1.0, 1.0, 1.0, 1.0, 0.0], dtype=torch.float64)
+    a.updates[0] = 1
+    norm = a.normalized(0)
+    assert torch.allclose(norm, torch.tensor([0.0, 0.5, 1.0, 0.25, 0.0], dtype=torch.float64))
+    assert a.vertex_mask(0).tolist() == [False, False, True, False, False]
+
+
+def test_proximity_prior_falls_off_geodesically(sphere):
+    import numpy as np
+
+    from meshup_nb.roi import proximity_prior
+
+    V, F = sphere
+    Vn, Fn = V.numpy().astype(np.float64), F.numpy()
+    top = np.flatnonzero(Vn[:, 1] > 0.9)
+    prior = proximity_prior(Vn, Fn, top, radius=0.3)
+    assert np.allclose(prior[top], 1.0)
+    # monotone in height on a sphere: geodesic distance to the top cap grows towards the bottom
+    bottom = np.argmin(Vn[:, 1])
+    middle = np.argmin(np.abs(Vn[:, 1]))
+    assert prior[bottom] < prior[middle] < 1.0
+    # a second, disconnected component never gets any ROI
+    two_V = np.concatenate([Vn, Vn + 5.0])
+    two_F = np.concatenate([Fn, Fn + len(Vn)])
+    assert np.all(proximity_prior(two_V, two_F, top, radius=0.3)[len(Vn):] == 0.0)
+    with pytest.raises(ValueError, match="radius"):
+        proximity_prior(Vn, Fn, top, radius=0.0)
+
+
+def test_prior_multiplies_the_map_and_survives_a_round_trip(sphere):
+    V, _ = sphere
+    a = ROIAccumulator(len(V), 1)
+    a.sums += 2.0
+    a.counts += 1.0
+    prior = torch.linspace(0.0, 1.0, len(V))
+    a.set_prior(0, prior)
+    assert torch.allclose(a.raw(0), 2.0 * prior.double())
+    b = ROIAccumulator(len(V), 1)
+    b.load_state_dict(a.state_dict())
+    assert torch.equal(a.raw(0), b.raw(0))
+    with pytest.raises(ValueError, match="one value per vertex"):
+        a.set_prior(0, torch.ones(3))

@@ -260,3 +260,27 @@ def test_benchmark_quick_reports_the_issue_fields():
     for key in ("faces", "factor_s", "fwd_bwd_s", "naive_fwd_bwd_s", "speedup", "peak_mb"):
         assert key in row and row[key] > 0, key
     assert row["faces"] == 2000 and row["max_abs_diff"] <= 1e-6
+
+
+def test_fixed_outside_solve_holds_the_outside_and_joins_it(normalised_icosphere):
+    V, F = normalised_icosphere.vertices, normalised_icosphere.faces
+    solver = PoissonSolver(V, F)
+    centres = V[F].mean(axis=1)
+    keep = centres[:, 1] > 0.1
+    generator = torch.Generator().manual_seed(0)
+    J = solver.identity_jacobians(torch.float64) + 0.3 * torch.randn(solver.n_faces, 3, 3, generator=generator, dtype=torch.float64)
+    out = solver.solve_fixed_outside(J, torch.as_tensor(keep)).numpy()
+    inside = np.zeros(len(V), dtype=bool)
+    inside[F[keep].reshape(-1)] = True
+    assert np.abs(out[~inside] - V[~inside]).max() == 0.0
+    assert np.abs(out[inside] - V[inside]).max() > 1e-3  # the kept region did deform
+    # the kept vertices minimise eq. 1 given the fixed ones: the free rows of L V - b vanish
+    Jn = np.where(keep[:, None, None], J.numpy(), np.eye(3))
+    b = solver._GtM @ Jn.transpose(0, 2, 1).reshape(-1, 3)
+    residual = (solver._L @ out - b)[inside]
+    assert np.abs(residual).max() < 1e-9
+    # all faces kept: no boundary, the same as the plain solve
+    everything = torch.ones(solver.n_faces, dtype=torch.bool)
+    assert torch.allclose(solver.solve_fixed_outside(J, everything), solver.solve(J), atol=1e-10)
+    with pytest.raises(ValueError, match="bool mask"):
+        solver.solve_fixed_outside(J, torch.ones(3, dtype=torch.bool))

@@ -28,6 +28,14 @@ def _points(V, F):
     return sample_surface(normalize_to_unit_box(V), F, 4000, seed=2)
 
 
+def _outside_over_inside(d, inside: np.ndarray) -> float:
+    """Mean displacement of the final solve outside the 3D mask over that inside."""
+    final, src = d.result_vertices(source_units=False), d.mesh.vertices
+    offset = (final[~inside] - src[~inside]).mean(0)  # the solve keeps the centroid, not each part
+    disp = np.linalg.norm(final - src - offset, axis=1)
+    return float(disp[~inside].mean() / max(disp[inside].mean(), 1e-12))
+
+
 def run(quick: bool = False) -> dict:
     from meshup_nb.deform import DeformConfig, Deformer
     from meshup_nb.guidance import load_denoiser
@@ -69,12 +77,10 @@ def run(quick: bool = False) -> dict:
     d = Deformer(small, [f"a {WORDS[0]}"], [1.0], control={0: top}, denoiser=den,
                  config=DeformConfig(iterations=blend_iters))
     d.run(progress=False)
-    final = d.result_vertices(source_units=False)
-    src = d.mesh.vertices
     inside = d.roi.vertex_mask(0).numpy()
-    offset = (final[~inside] - src[~inside]).mean(0)  # the solve keeps the centroid, not each part
-    disp = np.linalg.norm(final - src - offset, axis=1)
-    local = float(disp[~inside].mean() / max(disp[inside].mean(), 1e-12))
+    local = _outside_over_inside(d, inside)
+    d.config.masked_solve_outside = "identity"  # the paper's least-squares J = I, for comparison
+    local_identity = _outside_over_inside(d, inside)
 
     # interrupted at the half and resumed == uninterrupted
     n = 4 if quick else 40
@@ -98,5 +104,9 @@ def run(quick: bool = False) -> dict:
                   "words": list(BLEND), "faces": small.n_faces, "iterations": blend_iters},
         "local": round(local, 4),
         "local_mask_vertices": int(inside.sum()),
+        "local_control_vertices": len(top),
+        "local_vertices": small.n_vertices,
+        "local_control_in_mask": round(float(inside[top].mean()), 4),
+        "local_identity_outside": round(local_identity, 4),
         "resume": resume,
     }
