@@ -3,22 +3,16 @@ behaviours that need the bundled model's real guidance."""
 import numpy as np
 import pytest
 import torch
+from tiny_random import random_tiny_denoiser
 
 from meshup_nb.deform import CheckpointError, DeformConfig, Deformer
-from meshup_nb.guidance import Denoiser
 from meshup_nb.mesh import icosphere
-from meshup_nb.models.tiny import TinyModelConfig, alphas_cumprod, build_text_encoder, build_unet
 from meshup_nb.render import ring_cameras
 
 
 @pytest.fixture(scope="module")
 def random_denoiser():
-    """The bundled model's architecture with seeded random weights: same code paths, no training."""
-    torch.manual_seed(0)
-    config = TinyModelConfig(block_out_channels=(16, 32, 32), norm_num_groups=8)
-    unet, text = build_unet(config).eval().requires_grad_(False), build_text_encoder(config).eval().requires_grad_(False)
-    return Denoiser(unet, text, alphas_cumprod(config), resolution=32, suffix=config.suffix,
-                    default_guidance_scale=10.0, name="tiny")
+    return random_tiny_denoiser(0)
 
 
 @pytest.fixture(scope="module")

@@ -3,11 +3,12 @@ T5 / CLIP adapters (added tokens), image preparation, and embedding files."""
 import numpy as np
 import pytest
 import torch
+from tiny_random import random_tiny_denoiser
 from guidance.guidance_components import if_denoiser, sd_denoiser
 
 from meshup_nb.concepts import image_concept, load_concept, prepare_concepts
 from meshup_nb.deform import DeformConfig, Deformer
-from meshup_nb.guidance import BlendedScoreDistillation, Denoiser
+from meshup_nb.guidance import BlendedScoreDistillation
 from meshup_nb.inversion import (
     InversionConfig,
     LearnedEmbedding,
@@ -19,18 +20,11 @@ from meshup_nb.inversion import (
     prepare_images,
 )
 from meshup_nb.mesh import icosphere
-from meshup_nb.models.tiny import TinyModelConfig, alphas_cumprod, build_text_encoder, build_unet
 
 PROMPTS = ["a cube", "", "a tall cone", "a sphere, a 3d rendering"]
 
 
-def _tiny(seed: int = 0) -> Denoiser:
-    """The bundled model's architecture with seeded random weights."""
-    torch.manual_seed(seed)
-    config = TinyModelConfig(block_out_channels=(16, 32, 32), norm_num_groups=8)
-    unet, text = build_unet(config).eval().requires_grad_(False), build_text_encoder(config).eval().requires_grad_(False)
-    return Denoiser(unet, text, alphas_cumprod(config), resolution=32, suffix=config.suffix,
-                    default_guidance_scale=10.0, name="tiny")
+_tiny = random_tiny_denoiser
 
 
 def _images(n: int = 2, side: int = 40) -> torch.Tensor:

@@ -3,6 +3,7 @@ bit-for-bit unchanged, round-trip through files, and drive the Deformer (mesh co
 import numpy as np
 import pytest
 import torch
+from tiny_random import random_tiny_denoiser
 from guidance.guidance_components import if_denoiser
 
 from meshup_nb.concepts import Concept, load_concept, mesh_concept
@@ -20,15 +21,9 @@ from meshup_nb.lora import (
     use_adapters,
 )
 from meshup_nb.mesh import Mesh, icosphere
-from meshup_nb.models.tiny import TinyModelConfig, alphas_cumprod, build_text_encoder, build_unet
 
 
-def _tiny(seed: int = 0) -> Denoiser:
-    torch.manual_seed(seed)
-    config = TinyModelConfig(block_out_channels=(16, 32, 32), norm_num_groups=8)
-    unet, text = build_unet(config).eval().requires_grad_(False), build_text_encoder(config).eval().requires_grad_(False)
-    return Denoiser(unet, text, alphas_cumprod(config), resolution=32, suffix=config.suffix,
-                    default_guidance_scale=10.0, name="tiny")
+_tiny = random_tiny_denoiser
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,6 @@ import os
 
 import numpy as np
 import pytest
-import torch
 
 # EGL needs no X server; must be set before VTK makes its first window
 os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
@@ -34,15 +33,9 @@ def unit_sphere(sphere):
 
 @pytest.fixture(scope="session")
 def random_denoiser():
-    from meshup_nb.guidance import Denoiser
-    from meshup_nb.models.tiny import TinyModelConfig, alphas_cumprod, build_text_encoder, build_unet
+    from tiny_random import random_tiny_denoiser
 
-    torch.manual_seed(0)
-    config = TinyModelConfig(block_out_channels=(16, 32, 32), norm_num_groups=8)
-    unet = build_unet(config).eval().requires_grad_(False)
-    text = build_text_encoder(config).eval().requires_grad_(False)
-    return Denoiser(unet, text, alphas_cumprod(config), resolution=32, suffix=config.suffix,
-                    default_guidance_scale=10.0, name="tiny")
+    return random_tiny_denoiser(0)
 
 
 @pytest.fixture

@@ -1,0 +1,15 @@
+"""The bundled model's architecture, narrowed, with seeded random weights: the same code paths as
+the shipped model without its weights, for tests that check mechanics rather than quality."""
+import torch
+
+from meshup_nb.guidance import Denoiser
+from meshup_nb.models.tiny import TinyModelConfig, alphas_cumprod, build_text_encoder, build_unet
+
+
+def random_tiny_denoiser(seed: int = 0) -> Denoiser:
+    torch.manual_seed(seed)
+    config = TinyModelConfig(block_out_channels=(16, 32, 32), norm_num_groups=8)
+    unet = build_unet(config).eval().requires_grad_(False)
+    text = build_text_encoder(config).eval().requires_grad_(False)
+    return Denoiser(unet, text, alphas_cumprod(config), resolution=32, suffix=config.suffix,
+                    default_guidance_scale=10.0, name="tiny")
