@@ -95,3 +95,25 @@ def test_demo_quick_runs_and_reports_where_everything_went(tmp_path, capsys):
         assert str(out / run) in printed
     # a second run replaces the demo's own output, never a foreign folder
     assert cli.main(["demo", "--quick", "--out", str(out), "--no-progress"]) == 0
+
+
+def test_set_overrides_deform_config_and_names_bad_keys():
+    import argparse
+
+    args = argparse.Namespace(iters=7, seed=3, set=["guidance_scale=20", "t_range=[0.2, 0.9]", "roi.threshold=0.7",
+                                                     "masked_solve_outside=identity"])
+    config = cli._config_from_args(args)
+    assert (config.iterations, config.seed, config.guidance_scale) == (7, 3, 20)
+    assert config.t_range == (0.2, 0.9) and config.roi.threshold == 0.7
+    assert config.masked_solve_outside == "identity"
+    for bad, message in [("guidance=20", "not a setting"), ("views", "KEY=VALUE"), ("views=0", "views must be >= 1"),
+                         ("roi.threshold=2", "threshold")]:
+        with pytest.raises(cli.CLIError, match=message):
+            cli._config_from_args(argparse.Namespace(iters=None, seed=0, set=[bad]))
+
+
+def test_set_reaches_the_run(tmp_path, capsys):
+    code, err = _run(["deform", "icosphere:1", "--concept", "a cube", "--set", "views=nope", "--out", str(tmp_path / "o")],
+                     capsys)
+    assert code == 2 and "views" in err
+    assert not (tmp_path / "o").exists()
