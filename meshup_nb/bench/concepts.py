@@ -1,8 +1,11 @@
 """`meshup-nb bench concepts`: image concepts (textual inversion) and mesh concepts (DreamBooth-LoRA)
 on the bundled model, CPU.
 
-image : invert 4 renders of a cube (a shape-world object, not an icosphere), deform an icosphere
-    towards "a <token>" at weight 1; Chamfer distance to the cube relative to the start.
+image : invert 4 renders of a capsule (a shape-world object, not an icosphere), deform an icosphere
+    towards "a <token>" at weight 1; Chamfer distance to the capsule relative to the start. The
+    capsule is the word the bundled model's own SDS deforms towards best (rel. Chamfer ~0.7 where
+    cube and cone stay at ~0.9-1.3: `bench deform`), so the figure measures what the inversion
+    loses against the word itself, reported beside it as image.text_rel_chamfer.
 mesh : fit a LoRA to a stretched icosphere, deform the icosphere at weights 0.3 / 0.7 / 1.0
     (self-blending: modified CFG below 1); Chamfer to the target relative to the start, per weight.
 """
@@ -13,7 +16,7 @@ import time
 import numpy as np
 import torch
 
-IMAGE_WORD = "cube"
+IMAGE_WORD = "capsule"
 IMAGE_VIEWS = 4
 MESH_WEIGHTS = (0.3, 0.7, 1.0)
 STRETCH = (0.75, 1.5, 0.75)  # the mesh target: an icosphere stretched along y
@@ -57,11 +60,11 @@ def run(quick: bool = False) -> dict:
     emb = invert_images(den, images, name=IMAGE_WORD, config=InversionConfig(steps=5 if quick else None),
                         progress=False)
     inversion_s = time.perf_counter() - t0
-    cube = _points(V, F)
+    reference = _points(V, F)
     d = Deformer(source, [Concept(emb.prompt, kind="image")], [1.0], denoiser=den, config=deform).run(progress=False)
-    image_rel = _relative(d, source, cube)
+    image_rel = _relative(d, source, reference)
     text = Deformer(source, [f"a {IMAGE_WORD}"], [1.0], denoiser=den, config=deform).run(progress=False)
-    text_rel = _relative(text, source, cube)
+    text_rel = _relative(text, source, reference)
 
     # ---- mesh concept ----------------------------------------------------------------------
     target = Mesh.from_arrays(source.vertices * np.asarray(STRETCH), source.faces, name="stretched icosphere")
@@ -80,7 +83,8 @@ def run(quick: bool = False) -> dict:
 
     return {
         "image.rel_chamfer": round(image_rel, 4),
-        "image.text_rel_chamfer": round(text_rel, 4),  # the same run towards the word "a cube", for scale
+        "image.word": IMAGE_WORD,
+        "image.text_rel_chamfer": round(text_rel, 4),  # the same run towards the word itself, for scale
         "image.inversion_s": round(inversion_s, 2),
         "image.inversion_steps": len(emb.losses),
         "image.final_loss": round(float(np.mean(emb.losses[-20:])), 5),

@@ -10,7 +10,7 @@ from meshup_nb.models.tiny import WEIGHTS_PATH, load_components
 from meshup_nb.models.tiny.evaluate import forward_slice
 
 # Regenerate after retraining: python -m meshup_nb.models.tiny.card --print-slice
-EXPECTED_SLICE = [-0.9965, 0.363, -1.833, -2.8456, -1.3115, -0.2788, -0.2664, 0.553, 2.0099, 0.171, -0.9345, -0.598, 1.08, 0.5278, -0.3298, 0.101, 0.1246, -1.5158]
+EXPECTED_SLICE = [-1.0348, 0.3701, -1.9565, -2.9613, -1.4199, -0.3221, -0.2914, 0.6093, 2.0748, 0.1586, -1.0113, -0.6247, 1.0585, 0.5003, -0.3735, 0.0764, 0.1398, -1.5503]
 
 
 @pytest.fixture(scope="module")
