@@ -3,7 +3,7 @@
 Opens notebooks/03_local_control.ipynb, runs all cells (small settings), and checks in the page
 that the 3D viewer (pyvista's trame 'server' view, rendered by VTK in the kernel) shows the mesh
 with the ROI overlay; that the overlay toggle, clicked in the page, takes the colours away; and
-that a click on the mesh picks a control vertex. Screenshots go to docs/screenshots/.
+that a click on the mesh picks a control vertex. Screenshots go to $MESHUP_NB_DOC_SCREENSHOTS when set.
 
 Needs /usr/bin/chromium (`apt-get install -y chromium`) and the playwright Python package; no
 browser download (`playwright install` is never run).
@@ -26,7 +26,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 NOTEBOOK = ROOT / "notebooks" / "03_local_control.ipynb"
-SCREENSHOTS = ROOT / "docs" / "screenshots"
+# screenshots are written only where asked, so a test run never changes tracked files; refresh
+# the ones in the repository with MESHUP_NB_DOC_SCREENSHOTS=docs/screenshots python -m pytest tests/notebooks
+SCREENSHOTS = Path(os.environ["MESHUP_NB_DOC_SCREENSHOTS"]) if os.environ.get("MESHUP_NB_DOC_SCREENSHOTS") else None
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update", "--disable-sync"]
@@ -142,9 +144,10 @@ def test_notebook_03_in_jupyterlab_shows_the_viewer_and_the_roi_overlay(jupyterl
                 page.wait_for_timeout(1000)
             assert drawn > 0.1, f"the viewer shows almost nothing ({drawn:.3f} of its pixels drawn)"
             assert overlay > 0.05, f"no ROI overlay colours in the viewer ({overlay:.3f})"
-            SCREENSHOTS.mkdir(parents=True, exist_ok=True)
-            (SCREENSHOTS / "03_local_control_viewer.png").write_bytes(shot)
-            page.screenshot(path=str(SCREENSHOTS / "03_local_control_jupyterlab.png"))
+            if SCREENSHOTS is not None:
+                SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+                (SCREENSHOTS / "03_local_control_viewer.png").write_bytes(shot)
+                page.screenshot(path=str(SCREENSHOTS / "03_local_control_jupyterlab.png"))
 
             # the overlay toggle, clicked in the page, reaches the kernel and the view
             page.get_by_role("button", name="off", exact=True).click()

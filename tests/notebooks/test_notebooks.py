@@ -2,8 +2,8 @@
 (MESHUP_NB_SMALL=1), in a fresh kernel whose working folder is a temporary directory.
 
 Each notebook also writes a PNG of its main view; the test checks it shows something and copies
-it to docs/screenshots/ for people to look at. (`pytest --nbmake notebooks/` runs them as well,
-with whatever MESHUP_NB_SMALL the shell has.)
+it to $MESHUP_NB_DOC_SCREENSHOTS when set (docs/screenshots/ to refresh the ones people look at).
+(`pytest --nbmake notebooks/` runs them as well, with whatever MESHUP_NB_SMALL the shell has.)
 """
 from __future__ import annotations
 
@@ -16,7 +16,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
-SCREENSHOTS = ROOT / "docs" / "screenshots"
+# screenshots are written only where asked, so a test run never changes tracked files; refresh
+# the ones in the repository with MESHUP_NB_DOC_SCREENSHOTS=docs/screenshots python -m pytest tests/notebooks
+SCREENSHOTS = Path(os.environ["MESHUP_NB_DOC_SCREENSHOTS"]) if os.environ.get("MESHUP_NB_DOC_SCREENSHOTS") else None
 
 
 def test_the_five_notebooks_are_there():
@@ -51,5 +53,6 @@ def test_notebook_runs_headless(path, tmp_path, monkeypatch):
     pixels = np.asarray(Image.open(shot).convert("RGB")).astype(int)
     background = pixels[0, 0]
     assert (np.abs(pixels - background).sum(axis=2) > 30).mean() > 0.02, "the main view is blank"
-    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(shot, SCREENSHOTS / shot.name)
+    if SCREENSHOTS is not None:
+        SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(shot, SCREENSHOTS / shot.name)
