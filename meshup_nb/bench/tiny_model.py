@@ -48,7 +48,7 @@ def run(quick: bool = False) -> dict:
     prompts = [f"a {w}" for w in OBJECT_WORDS for _ in range(per_word)]
     labels = torch.tensor([i for i in range(len(OBJECT_WORDS)) for _ in range(per_word)])
     sampling = {}
-    for g in ((3.0,) if quick else (3.0, 5.0, 7.5)):  # consistency rose with g up to 5 at 3k steps
+    for g in ((3.0,) if quick else (1.5, 2.0, 3.0, 5.0)):  # best 2.0 at 5.5k steps (5 at 3k)
         samples = ddim_sample(den, prompts, g, steps=10 if quick else 50, seed=0)
         sampling[g] = float((classify(clf, samples) == labels).float().mean())
     best_g = max(sampling, key=sampling.get)
