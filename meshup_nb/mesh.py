@@ -33,6 +33,7 @@ __all__ = [
     "MeshError",
     "Normalization",
     "RepairReport",
+    "edge_length_graph",
     "icosphere",
 ]
 
@@ -425,6 +426,18 @@ def _vertex_components(F: np.ndarray, n_vertices: int) -> tuple[np.ndarray, int]
     labels = np.full(n_vertices, -1, dtype=np.int64)
     labels[used] = compact.reshape(-1)
     return labels, len(kept)
+
+
+def edge_length_graph(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
+    """(N,N) sparse graph of the mesh's edges, each stored once and weighted by its length, for
+    shortest paths along the surface (``scipy.sparse.csgraph.dijkstra(..., directed=False)``).
+
+    Shared by the ROI's proximity prior and the control-vertex brush."""
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    e = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    lengths = np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1)
+    return sp.coo_matrix((lengths, (e[:, 0], e[:, 1])), shape=(len(V), len(V))).tocsr()
 
 
 def _face_components(F: np.ndarray, n_vertices: int) -> np.ndarray:

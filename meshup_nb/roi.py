@@ -16,11 +16,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 import torch
 import torch.nn.functional as F
 from scipy.sparse.csgraph import dijkstra
 
+from meshup_nb.mesh import edge_length_graph
 from meshup_nb.render import Cameras, rasterize_vertex_field, splat_to_vertices
 
 __all__ = ["ROIConfig", "ROIAccumulator", "roi_from_attention_rows", "proximity_prior"]
@@ -157,9 +157,5 @@ def proximity_prior(vertices: np.ndarray, faces: np.ndarray, control, radius: fl
     control = np.asarray(control, dtype=np.int64)
     if control.size == 0:
         raise ValueError("ROI proximity prior needs at least one control vertex")
-    V = np.asarray(vertices, dtype=np.float64)
-    E = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
-    lengths = np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)
-    graph = sp.coo_matrix((lengths, (E[:, 0], E[:, 1])), shape=(len(V), len(V))).tocsr()
-    d = dijkstra(graph, directed=False, indices=np.unique(control), min_only=True)
+    d = dijkstra(edge_length_graph(vertices, faces), directed=False, indices=np.unique(control), min_only=True)
     return np.exp(-0.5 * (d / radius) ** 2)  # inf -> 0

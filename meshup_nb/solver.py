@@ -182,8 +182,9 @@ class PoissonSolver:
         if free.any():
             Jn = np.where(keep[:, None, None], J.detach().double().cpu().numpy(), np.eye(3))
             b = self._GtM @ Jn.transpose(0, 2, 1).reshape(3 * self.n_faces, 3)  # (N,3)
-            L_ff = self._L[free][:, free].tocsc()
-            rhs = b[free] - self._L[free][:, fixed] @ self.vertices[fixed]
+            L_free_rows = self._L[free]
+            rhs = b[free] - L_free_rows[:, fixed] @ self.vertices[fixed]
+            L_ff = L_free_rows[:, free].tocsc()
             V[free] = _factorise(L_ff, self.backend)(rhs)
         V[fixed] = self.vertices[fixed]
         if not np.isfinite(V).all():

@@ -153,13 +153,9 @@ class ControlPicker:
 
     def _edge_graph(self):
         if self._graph is None:
-            from scipy.sparse import coo_matrix
+            from meshup_nb.mesh import edge_length_graph
 
-            e = np.concatenate([self.faces[:, [0, 1]], self.faces[:, [1, 2]], self.faces[:, [2, 0]]])
-            e = np.unique(np.sort(e, axis=1), axis=0)
-            w = np.linalg.norm(self.vertices[e[:, 0]] - self.vertices[e[:, 1]], axis=1)
-            n = self.n_vertices
-            self._graph = coo_matrix((w, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+            self._graph = edge_length_graph(self.vertices, self.faces)
         return self._graph
 
     # ------------------------------------------------------------------ files
