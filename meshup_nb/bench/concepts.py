@@ -7,7 +7,10 @@ image : invert 4 renders of a capsule (a shape-world object, not an icosphere), 
     cube and cone stay at ~0.9-1.3: `bench deform`), so the figure measures what the inversion
     loses against the word itself, reported beside it as image.text_rel_chamfer.
 mesh : fit a LoRA to a stretched icosphere, deform the icosphere at weights 0.3 / 0.7 / 1.0
-    (self-blending: modified CFG below 1); Chamfer to the target relative to the start, per weight.
+    (self-blending: modified CFG below 1); Chamfer to the target relative to the start, per weight,
+    averaged over MESH_SEEDS deformation seeds. One seed's spread (measured: 0.86 / 0.90 / 0.80, a
+    reversal between 0.3 and 0.7) is as large as the step between neighbouring weights, so a single
+    run cannot tell whether the weight orders the result; the per-seed figures are reported too.
 """
 from __future__ import annotations
 
@@ -19,6 +22,7 @@ import torch
 IMAGE_WORD = "capsule"
 IMAGE_VIEWS = 4
 MESH_WEIGHTS = (0.3, 0.7, 1.0)
+MESH_SEEDS = (0, 1, 2)
 STRETCH = (0.75, 1.5, 0.75)  # the mesh target: an icosphere stretched along y
 
 
@@ -74,10 +78,16 @@ def run(quick: bool = False) -> dict:
     adapter = fit_mesh_lora(den, target, config=lora_config, progress=False)
     lora_s = time.perf_counter() - t0
     concept = Concept(adapter.prompt, kind="mesh", name="stretched", extras={"lora": adapter})
-    mesh_rel = []
+    seeds = MESH_SEEDS[:1] if quick else MESH_SEEDS
+    per_seed = []  # [weight][seed]
     for w in MESH_WEIGHTS:
-        d = Deformer(source, [concept], [w], denoiser=den, config=deform).run(progress=False)
-        mesh_rel.append(_relative(d, source, reference))
+        runs = []
+        for seed in seeds:
+            config = DeformConfig(iterations=deform.iterations, seed=seed)
+            d = Deformer(source, [concept], [w], denoiser=den, config=config).run(progress=False)
+            runs.append(_relative(d, source, reference))
+        per_seed.append(runs)
+    mesh_rel = [float(np.mean(r)) for r in per_seed]
     remove_adapters(den)
     lora_config = lora_config.resolved(den)
 
@@ -91,6 +101,8 @@ def run(quick: bool = False) -> dict:
         "mesh.weights": list(MESH_WEIGHTS),
         "mesh.rel_chamfer": [round(r, 4) for r in mesh_rel],
         "mesh.monotone": bool(all(a > b for a, b in zip(mesh_rel, mesh_rel[1:]))),
+        "mesh.rel_chamfer_per_seed": [[round(r, 4) for r in runs] for runs in per_seed],
+        "mesh.seeds": list(seeds),
         "mesh.lora_s": round(lora_s, 2),
         "mesh.lora_iterations": lora_config.iterations,
         "mesh.lora_views": lora_config.views,
