@@ -35,3 +35,44 @@ def chamfer_distance(A: np.ndarray, B: np.ndarray) -> float:
     dA, _ = cKDTree(B).query(A)
     dB, _ = cKDTree(A).query(B)
     return float(np.mean(dA ** 2) + np.mean(dB ** 2))
+
+
+
+def normalize_points(P: np.ndarray) -> np.ndarray:
+    """(n,3) points centred on their mean and scaled to an RMS radius of 0.5.
+
+    Unlike :func:`normalize_to_unit_box` this commutes with rotations, so a shape and any turn of
+    it normalise to the same size (a box's extent grows by up to sqrt(2) when the shape turns).
+    """
+    P = np.asarray(P, dtype=np.float64)
+    P = P - P.mean(axis=0)
+    return P * (0.5 / max(float(np.sqrt((P ** 2).sum(axis=1).mean())), 1e-12))
+
+
+def yaw_aligned_references(P: np.ndarray, angles: int = 36) -> list[np.ndarray]:
+    """``angles`` copies of the point set P (n,3) turned about the vertical (+y) axis through its
+    mean, in equal steps over 360 degrees.
+
+    The bundled model is trained on shapes at random turns about the vertical axis (its cameras
+    cover every azimuth), so any turn of a reference is an equally correct result: compare against
+    all of them with :func:`yaw_aligned_chamfer`, after :func:`normalize_points` on both sides.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    centre = P.mean(axis=0)
+    out = []
+    for theta in np.linspace(0.0, 2.0 * np.pi, angles, endpoint=False):
+        c, s = np.cos(theta), np.sin(theta)
+        R = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+        out.append((P - centre) @ R.T + centre)
+    return out
+
+
+def yaw_aligned_chamfer(A: np.ndarray, references: list[np.ndarray]) -> float:
+    """The smallest :func:`chamfer_distance` from A (n,3) to any of ``references`` (turns of one shape)."""
+    tree = cKDTree(A)
+    best = np.inf
+    for B in references:
+        dA, _ = cKDTree(B).query(A)
+        dB, _ = tree.query(B)
+        best = min(best, float(np.mean(dA ** 2) + np.mean(dB ** 2)))
+    return best

@@ -26,17 +26,12 @@ MESH_SEEDS = (0, 1, 2)
 STRETCH = (0.75, 1.5, 0.75)  # the mesh target: an icosphere stretched along y
 
 
-def _points(V, F):
-    from meshup_nb.metrics import normalize_to_unit_box, sample_surface
-
-    return sample_surface(normalize_to_unit_box(V), F, 4000, seed=2)
-
-
 def _relative(deformer, source, reference) -> float:
+    from meshup_nb.bench.shapes import surface_points
     from meshup_nb.metrics import chamfer_distance
 
-    start = chamfer_distance(_points(source.vertices, source.faces), reference)
-    return chamfer_distance(_points(deformer.result_vertices(), source.faces), reference) / start
+    start = chamfer_distance(surface_points(source.vertices, source.faces), reference)
+    return chamfer_distance(surface_points(deformer.result_vertices(), source.faces), reference) / start
 
 
 def run(quick: bool = False) -> dict:
@@ -64,7 +59,7 @@ def run(quick: bool = False) -> dict:
     emb = invert_images(den, images, name=IMAGE_WORD, config=InversionConfig(steps=5 if quick else None),
                         progress=False)
     inversion_s = time.perf_counter() - t0
-    reference = _points(V, F)
+    reference = surface_points(V, F)
     d = Deformer(source, [Concept(emb.prompt, kind="image")], [1.0], denoiser=den, config=deform).run(progress=False)
     image_rel = _relative(d, source, reference)
     text = Deformer(source, [f"a {IMAGE_WORD}"], [1.0], denoiser=den, config=deform).run(progress=False)
@@ -72,7 +67,7 @@ def run(quick: bool = False) -> dict:
 
     # ---- mesh concept ----------------------------------------------------------------------
     target = Mesh.from_arrays(source.vertices * np.asarray(STRETCH), source.faces, name="stretched icosphere")
-    reference = _points(target.vertices, target.faces)
+    reference = surface_points(target.vertices, target.faces)
     lora_config = LoRAConfig(iterations=3, views=4) if quick else LoRAConfig()
     t0 = time.perf_counter()
     adapter = fit_mesh_lora(den, target, config=lora_config, progress=False)

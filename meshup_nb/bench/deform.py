@@ -11,23 +11,6 @@ BLEND = ("cube", "cone")
 BLEND_WEIGHTS = (0.0, 0.3, 0.5, 0.7, 1.0)
 
 
-def _refs():
-    from meshup_nb.metrics import normalize_to_unit_box, sample_surface
-    from meshup_nb.models.tiny.shapes import shape_mesh
-
-    out = {}
-    for w in WORDS:
-        V, F = shape_mesh(w)
-        out[w] = sample_surface(normalize_to_unit_box(V), F, 4000, seed=1)
-    return out
-
-
-def _points(V, F):
-    from meshup_nb.metrics import normalize_to_unit_box, sample_surface
-
-    return sample_surface(normalize_to_unit_box(V), F, 4000, seed=2)
-
-
 def _outside_over_inside(d, inside: np.ndarray) -> float:
     """Mean displacement of the final solve outside the 3D mask over that inside."""
     final, src = d.result_vertices(source_units=False), d.mesh.vertices
@@ -40,24 +23,29 @@ def run(quick: bool = False) -> dict:
     from meshup_nb.deform import DeformConfig, Deformer
     from meshup_nb.guidance import load_denoiser
     from meshup_nb.mesh import icosphere
-    from meshup_nb.metrics import chamfer_distance
+    from meshup_nb.bench.shapes import (distances, surface_points, unit_box_distances, unit_box_references,
+                                        word_references)
 
     den = load_denoiser("tiny")
-    refs = _refs()
+    refs = word_references(WORDS)  # every turn about the vertical axis: see bench.shapes
     iters = 4 if quick else None  # None: the bundled model's default iterations
     blend_iters = 4 if quick else 150
 
     # single targets on a ~5k-face icosphere
     source = icosphere(2 if quick else 4)
-    start = _points(source.vertices, source.faces)
-    rel, own, step_s = [], 0, []
+    start = distances(surface_points(source.vertices, source.faces), refs)
+    box_refs = unit_box_references(WORDS)
+    box_start = unit_box_distances(source.vertices, source.faces, box_refs)
+    rel, own, step_s, box_rel, box_own = [], 0, [], [], 0
     for w in WORDS:
         d = Deformer(source, [f"a {w}"], [1.0], denoiser=den, config=DeformConfig(iterations=iters))
         d.run(progress=False)
-        pts = _points(d.result_vertices(), source.faces)
-        dist = {r: chamfer_distance(pts, refs[r]) for r in WORDS}
-        rel.append(dist[w] / chamfer_distance(start, refs[w]))
+        dist = distances(surface_points(d.result_vertices(), source.faces), refs)
+        rel.append(dist[w] / start[w])
         own += int(min(dist, key=dist.get) == w)
+        box = unit_box_distances(d.result_vertices(), source.faces, box_refs)
+        box_rel.append(box[w] / box_start[w])
+        box_own += int(min(box, key=box.get) == w)
         step_s.append(float(np.median([h["seconds"] for h in d.history])))
         single_iterations = d.config.iterations
 
@@ -68,8 +56,8 @@ def run(quick: bool = False) -> dict:
         d = Deformer(small, [f"a {BLEND[0]}", f"a {BLEND[1]}"], [wa, 1.0 - wa], denoiser=den,
                      config=DeformConfig(iterations=blend_iters))
         d.run(progress=False)
-        pts = _points(d.result_vertices(), small.faces)
-        ratios.append(chamfer_distance(pts, refs[BLEND[0]]) / chamfer_distance(pts, refs[BLEND[1]]))
+        dist = distances(surface_points(d.result_vertices(), small.faces), refs)
+        ratios.append(dist[BLEND[0]] / dist[BLEND[1]])
     monotone = bool(all(b < a for a, b in zip(ratios, ratios[1:])))
 
     # localised single target: control vertices on the top cap
@@ -99,7 +87,8 @@ def run(quick: bool = False) -> dict:
     return {
         "single": {"rel_chamfer": [round(r, 4) for r in rel], "own_closest": own, "n": len(WORDS),
                    "words": list(WORDS), "step_s": round(float(np.median(step_s)), 4), "faces": source.n_faces,
-                   "iterations": single_iterations},
+                   "iterations": single_iterations,
+                   "unit_box": {"rel_chamfer": [round(r, 4) for r in box_rel], "own_closest": box_own}},
         "blend": {"ratios": [round(r, 4) for r in ratios], "monotone": monotone, "w_a": list(BLEND_WEIGHTS),
                   "words": list(BLEND), "faces": small.n_faces, "iterations": blend_iters},
         "local": round(local, 4),

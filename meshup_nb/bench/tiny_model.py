@@ -11,20 +11,15 @@ MESH_WORDS = ("cube", "cone", "capsule")
 def _mesh_sds_own_closest(denoiser, iterations: int) -> dict:
     from meshup_nb.deform import DeformConfig, Deformer
     from meshup_nb.mesh import icosphere
-    from meshup_nb.metrics import chamfer_distance, normalize_to_unit_box, sample_surface
-    from meshup_nb.models.tiny.shapes import shape_mesh
+    from meshup_nb.bench.shapes import distances as distances_to, surface_points, word_references
 
-    refs = {}
-    for w in MESH_WORDS:
-        V, F = shape_mesh(w)
-        refs[w] = sample_surface(normalize_to_unit_box(V), F, 4000, seed=1)
+    refs = word_references(MESH_WORDS)  # every turn about the vertical axis: see bench.shapes
     source = icosphere(3)  # 1280 faces
     distances, own = {}, 0
     for w in MESH_WORDS:
         d = Deformer(source, [f"a {w}"], [1.0], denoiser=denoiser, config=DeformConfig(iterations=iterations))
         d.run(progress=False)
-        pts = sample_surface(normalize_to_unit_box(d.result_vertices(source_units=False)), source.faces, 4000, seed=2)
-        distances[w] = {r: chamfer_distance(pts, refs[r]) for r in MESH_WORDS}
+        distances[w] = distances_to(surface_points(d.result_vertices(), source.faces), refs)
         own += int(min(distances[w], key=distances[w].get) == w)
     return dict(count=own, distances=distances)
 

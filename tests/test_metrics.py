@@ -1,0 +1,39 @@
+"""Shape metrics used by the benchmarks: Chamfer distance and its turn-about-the-vertical form."""
+import numpy as np
+
+from meshup_nb.bench.shapes import distances, surface_points
+from meshup_nb.metrics import chamfer_distance, yaw_aligned_chamfer, yaw_aligned_references
+from meshup_nb.models.tiny.shapes import shape_mesh
+
+
+def _turn(V, degrees):
+    t = np.deg2rad(degrees)
+    R = np.array([[np.cos(t), 0, np.sin(t)], [0, 1, 0], [-np.sin(t), 0, np.cos(t)]])
+    return V @ R.T
+
+
+def test_a_turned_cube_is_near_the_cube_only_when_turns_are_compared():
+    V, F = shape_mesh("cube")
+    refs = yaw_aligned_references(surface_points(V, F, seed=1), angles=36)
+    turned = surface_points(_turn(V, 40.0), F)
+    plain = chamfer_distance(turned, refs[0])
+    aligned = yaw_aligned_chamfer(turned, refs)
+    assert aligned < 0.1 * plain
+    # the match is a 40 degree turn or one of the cube's quarter-turn equivalents (130, 220, 310)
+    assert aligned == min(chamfer_distance(turned, refs[i]) for i in (4, 13, 22, 31))
+
+
+def test_points_normalise_to_the_same_size_at_any_turn():
+    V, F = shape_mesh("cube")
+    P = surface_points(V, F)
+    Q = surface_points(_turn(V, 45.0) * 3.0 + 1.0, F)
+    assert np.allclose(np.sqrt((P ** 2).sum(1).mean()), 0.5) and np.allclose(Q.mean(0), 0.0)
+    assert np.allclose(np.linalg.norm(P, axis=1), np.linalg.norm(Q, axis=1))  # same samples, turned
+
+
+def test_turns_do_not_make_different_shapes_alike():
+    cube, cone = shape_mesh("cube"), shape_mesh("cone")
+    refs = {"cube": yaw_aligned_references(surface_points(*cube, seed=1), angles=12),
+            "cone": yaw_aligned_references(surface_points(*cone, seed=1), angles=12)}
+    d = distances(surface_points(_turn(cube[0], 25.0), cube[1]), refs)
+    assert d["cube"] < 0.2 * d["cone"]
