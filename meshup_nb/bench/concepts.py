@@ -3,9 +3,9 @@ on the bundled model, CPU.
 
 image : invert 4 renders of a capsule (a shape-world object, not an icosphere), deform an icosphere
     towards "a <token>" at weight 1; Chamfer distance to the capsule relative to the start. The
-    capsule is the word the bundled model's own SDS deforms towards best (rel. Chamfer ~0.7 where
-    cube and cone stay at ~0.9-1.3: `bench deform`), so the figure measures what the inversion
-    loses against the word itself, reported beside it as image.text_rel_chamfer.
+    capsule is the word the bundled model's own SDS deforms towards best (`bench deform`,
+    single.rel_chamfer), so the figure measures what the inversion loses against the word
+    itself, reported beside it as image.text_rel_chamfer.
 mesh : fit a LoRA to a stretched icosphere, deform the icosphere at weights 0.3 / 0.7 / 1.0
     (self-blending: modified CFG below 1); Chamfer to the target relative to the start, per weight,
     averaged over MESH_SEEDS deformation seeds. One seed's spread (measured: 0.86 / 0.90 / 0.80, a

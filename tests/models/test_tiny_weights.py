@@ -10,7 +10,7 @@ from meshup_nb.models.tiny import WEIGHTS_PATH, load_components
 from meshup_nb.models.tiny.evaluate import forward_slice
 
 # Regenerate after retraining: python -m meshup_nb.models.tiny.card --print-slice
-EXPECTED_SLICE = [-1.0348, 0.3701, -1.9565, -2.9613, -1.4199, -0.3221, -0.2914, 0.6093, 2.0748, 0.1586, -1.0113, -0.6247, 1.0585, 0.5003, -0.3735, 0.0764, 0.1398, -1.5503]
+EXPECTED_SLICE = [-1.0372, 0.3816, -1.9928, -2.9867, -1.4409, -0.3354, -0.2905, 0.6406, 2.0989, 0.1615, -1.0371, -0.6433, 1.0652, 0.4979, -0.3847, 0.0726, 0.1319, -1.5758]
 
 
 @pytest.fixture(scope="module")
