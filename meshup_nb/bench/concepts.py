@@ -35,6 +35,7 @@ def _relative(deformer, source, reference) -> float:
 
 
 def run(quick: bool = False) -> dict:
+    from meshup_nb.bench.shapes import surface_points
     from meshup_nb.concepts import Concept
     from meshup_nb.deform import DeformConfig, Deformer
     from meshup_nb.guidance import load_denoiser

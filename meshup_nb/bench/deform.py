@@ -51,13 +51,15 @@ def run(quick: bool = False) -> dict:
 
     # two-concept blends: d(A)/d(B) should fall as w_A rises
     small = icosphere(2 if quick else 3)
-    ratios = []
+    ratios, box_ratios = [], []
     for wa in BLEND_WEIGHTS:
         d = Deformer(small, [f"a {BLEND[0]}", f"a {BLEND[1]}"], [wa, 1.0 - wa], denoiser=den,
                      config=DeformConfig(iterations=blend_iters))
         d.run(progress=False)
         dist = distances(surface_points(d.result_vertices(), small.faces), refs)
         ratios.append(dist[BLEND[0]] / dist[BLEND[1]])
+        box = unit_box_distances(d.result_vertices(), small.faces, box_refs)
+        box_ratios.append(box[BLEND[0]] / box[BLEND[1]])
     monotone = bool(all(b < a for a, b in zip(ratios, ratios[1:])))
 
     # localised single target: control vertices on the top cap
@@ -90,7 +92,9 @@ def run(quick: bool = False) -> dict:
                    "iterations": single_iterations,
                    "unit_box": {"rel_chamfer": [round(r, 4) for r in box_rel], "own_closest": box_own}},
         "blend": {"ratios": [round(r, 4) for r in ratios], "monotone": monotone, "w_a": list(BLEND_WEIGHTS),
-                  "words": list(BLEND), "faces": small.n_faces, "iterations": blend_iters},
+                  "words": list(BLEND), "faces": small.n_faces, "iterations": blend_iters,
+                  "unit_box": {"ratios": [round(r, 4) for r in box_ratios],
+                               "monotone": bool(all(b < a for a, b in zip(box_ratios, box_ratios[1:])))}},
         "local": round(local, 4),
         "local_mask_vertices": int(inside.sum()),
         "local_control_vertices": len(top),
