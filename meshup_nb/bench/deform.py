@@ -8,6 +8,9 @@ import numpy as np
 
 WORDS = ("cube", "cone", "capsule")
 BLEND = ("cube", "cone")
+# a second pair, both round about the vertical axis: the bundled model's SDS cannot reach the
+# cube from a sphere (MODEL_CARD.md), which the cube-cone blend inherits at high w_cube
+BLEND_ROUND = ("capsule", "cone")
 BLEND_WEIGHTS = (0.0, 0.3, 0.5, 0.7, 1.0)
 
 
@@ -17,6 +20,31 @@ def _outside_over_inside(d, inside: np.ndarray) -> float:
     offset = (final[~inside] - src[~inside]).mean(0)  # the solve keeps the centroid, not each part
     disp = np.linalg.norm(final - src - offset, axis=1)
     return float(disp[~inside].mean() / max(disp[inside].mean(), 1e-12))
+
+
+def _falling(values) -> bool:
+    return bool(all(b < a for a, b in zip(values, values[1:])))
+
+
+def blend_ratios(den, source, pair, iterations: int, refs, box_refs) -> dict:
+    """Deform ``source`` towards the two words of ``pair`` at w_A in BLEND_WEIGHTS; d(A)/d(B) per
+    weight (turn-aligned, and unit-box under "unit_box"), and whether it falls as w_A rises."""
+    from meshup_nb.bench.shapes import distances, surface_points, unit_box_distances
+    from meshup_nb.deform import DeformConfig, Deformer
+
+    a, b = pair
+    ratios, box_ratios = [], []
+    for wa in BLEND_WEIGHTS:
+        d = Deformer(source, [f"a {a}", f"a {b}"], [wa, 1.0 - wa], denoiser=den,
+                     config=DeformConfig(iterations=iterations))
+        d.run(progress=False)
+        dist = distances(surface_points(d.result_vertices(), source.faces), refs)
+        box = unit_box_distances(d.result_vertices(), source.faces, box_refs)
+        ratios.append(dist[a] / dist[b])
+        box_ratios.append(box[a] / box[b])
+    return {"ratios": [round(r, 4) for r in ratios], "monotone": _falling(ratios), "w_a": list(BLEND_WEIGHTS),
+            "words": list(pair), "faces": source.n_faces, "iterations": iterations,
+            "unit_box": {"ratios": [round(r, 4) for r in box_ratios], "monotone": _falling(box_ratios)}}
 
 
 def run(quick: bool = False) -> dict:
@@ -51,16 +79,8 @@ def run(quick: bool = False) -> dict:
 
     # two-concept blends: d(A)/d(B) should fall as w_A rises
     small = icosphere(2 if quick else 3)
-    ratios, box_ratios = [], []
-    for wa in BLEND_WEIGHTS:
-        d = Deformer(small, [f"a {BLEND[0]}", f"a {BLEND[1]}"], [wa, 1.0 - wa], denoiser=den,
-                     config=DeformConfig(iterations=blend_iters))
-        d.run(progress=False)
-        dist = distances(surface_points(d.result_vertices(), small.faces), refs)
-        ratios.append(dist[BLEND[0]] / dist[BLEND[1]])
-        box = unit_box_distances(d.result_vertices(), small.faces, box_refs)
-        box_ratios.append(box[BLEND[0]] / box[BLEND[1]])
-    monotone = bool(all(b < a for a, b in zip(ratios, ratios[1:])))
+    blend = blend_ratios(den, small, BLEND, blend_iters, refs, box_refs)
+    blend_round = blend_ratios(den, small, BLEND_ROUND, blend_iters, refs, box_refs)
 
     # localised single target: control vertices on the top cap
     top = np.flatnonzero(small.vertices[:, 1] > 0.7)
@@ -91,10 +111,8 @@ def run(quick: bool = False) -> dict:
                    "words": list(WORDS), "step_s": round(float(np.median(step_s)), 4), "faces": source.n_faces,
                    "iterations": single_iterations,
                    "unit_box": {"rel_chamfer": [round(r, 4) for r in box_rel], "own_closest": box_own}},
-        "blend": {"ratios": [round(r, 4) for r in ratios], "monotone": monotone, "w_a": list(BLEND_WEIGHTS),
-                  "words": list(BLEND), "faces": small.n_faces, "iterations": blend_iters,
-                  "unit_box": {"ratios": [round(r, 4) for r in box_ratios],
-                               "monotone": bool(all(b < a for a, b in zip(box_ratios, box_ratios[1:])))}},
+        "blend": blend,
+        "blend_round": blend_round,
         "local": round(local, 4),
         "local_mask_vertices": int(inside.sum()),
         "local_control_vertices": len(top),

@@ -43,7 +43,8 @@ def run(quick: bool = False) -> dict:
     prompts = [f"a {w}" for w in OBJECT_WORDS for _ in range(per_word)]
     labels = torch.tensor([i for i in range(len(OBJECT_WORDS)) for _ in range(per_word)])
     sampling = {}
-    for g in ((3.0,) if quick else (1.5, 2.0, 3.0, 5.0)):  # best 2.0 at 5.5k steps (5 at 3k)
+    # measured best: 5 at 3k steps, 2 at 5.5k, 1.5 at 7k (1.0: 0.68, 1.5: 0.80, 2: 0.66, 5: 0.23)
+    for g in ((3.0,) if quick else (1.0, 1.5, 2.0, 3.0)):
         samples = ddim_sample(den, prompts, g, steps=10 if quick else 50, seed=0)
         sampling[g] = float((classify(clf, samples) == labels).float().mean())
     best_g = max(sampling, key=sampling.get)

@@ -1,0 +1,38 @@
+"""`meshup-nb bench NAME --quick --json` prints the keys the issues name, with finite values.
+
+Quick runs only (a few steps): this checks the contract and that every part of a benchmark runs,
+not the figures, which belong to the full benchmarks.
+"""
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+
+
+def _bench(name: str) -> dict:
+    out = subprocess.run([sys.executable, "-m", "meshup_nb.cli", "bench", name, "--quick", "--json"],
+                         capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _finite_list(values, n):
+    return isinstance(values, list) and len(values) == n and all(math.isfinite(v) for v in values)
+
+
+def test_concepts_bench_keys():
+    r = _bench("concepts")
+    assert math.isfinite(r["image.rel_chamfer"]) and r["image.inversion_s"] > 0
+    assert _finite_list(r["mesh.rel_chamfer"], 3) and isinstance(r["mesh.monotone"], bool)
+    assert r["mesh.lora_s"] > 0 and len(r["mesh.rel_chamfer_per_seed"]) == 3
+
+
+def test_deform_bench_keys():
+    r = _bench("deform")
+    single, blend = r["single"], r["blend"]
+    assert _finite_list(single["rel_chamfer"], 3) and 0 <= single["own_closest"] <= single["n"] == 3
+    assert single["step_s"] > 0 and _finite_list(single["unit_box"]["rel_chamfer"], 3)
+    assert _finite_list(blend["ratios"], 5) and isinstance(blend["monotone"], bool)
+    assert _finite_list(blend["unit_box"]["ratios"], 5) and _finite_list(r["blend_round"]["ratios"], 5)
+    assert math.isfinite(r["local"]) and r["resume"] == pytest.approx(0.0, abs=1e-5)
