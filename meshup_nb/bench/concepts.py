@@ -8,9 +8,9 @@ image : invert 4 renders of a capsule (a shape-world object, not an icosphere), 
     itself, reported beside it as image.text_rel_chamfer.
 mesh : fit a LoRA to a stretched icosphere, deform the icosphere at weights 0.3 / 0.7 / 1.0
     (self-blending: modified CFG below 1); Chamfer to the target relative to the start, per weight,
-    averaged over MESH_SEEDS deformation seeds. One seed's spread (measured: 0.86 / 0.90 / 0.80, a
-    reversal between 0.3 and 0.7) is as large as the step between neighbouring weights, so a single
-    run cannot tell whether the weight orders the result; the per-seed figures are reported too.
+    averaged over MESH_SEEDS deformation seeds, since the spread over seeds (measured at 7000
+    steps: up to 0.066 at one weight) is as large as the step between neighbouring weights; the
+    per-seed figures are reported too.
 """
 from __future__ import annotations
 
