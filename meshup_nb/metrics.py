@@ -32,8 +32,12 @@ def sample_surface(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0) -> np.nd
 def chamfer_distance(A: np.ndarray, B: np.ndarray) -> float:
     """Symmetric Chamfer distance between point sets A (n,3) and B (m,3): mean squared nearest
     distance both ways, summed."""
+    return _chamfer(A, cKDTree(A), B)
+
+
+def _chamfer(A: np.ndarray, tree_A: cKDTree, B: np.ndarray) -> float:
     dA, _ = cKDTree(B).query(A)
-    dB, _ = cKDTree(A).query(B)
+    dB, _ = tree_A.query(B)
     return float(np.mean(dA ** 2) + np.mean(dB ** 2))
 
 
@@ -69,10 +73,5 @@ def yaw_aligned_references(P: np.ndarray, angles: int = 36) -> list[np.ndarray]:
 
 def yaw_aligned_chamfer(A: np.ndarray, references: list[np.ndarray]) -> float:
     """The smallest :func:`chamfer_distance` from A (n,3) to any of ``references`` (turns of one shape)."""
-    tree = cKDTree(A)
-    best = np.inf
-    for B in references:
-        dA, _ = cKDTree(B).query(A)
-        dB, _ = tree.query(B)
-        best = min(best, float(np.mean(dA ** 2) + np.mean(dB ** 2)))
-    return best
+    tree = cKDTree(A)  # built once for all turns
+    return min(_chamfer(A, tree, B) for B in references)

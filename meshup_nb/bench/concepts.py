@@ -14,6 +14,7 @@ mesh : fit a LoRA to a stretched icosphere, deform the icosphere at weights 0.3 
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -79,7 +80,7 @@ def run(quick: bool = False) -> dict:
     for w in MESH_WEIGHTS:
         runs = []
         for seed in seeds:
-            config = DeformConfig(iterations=deform.iterations, seed=seed)
+            config = dataclasses.replace(deform, seed=seed)
             d = Deformer(source, [concept], [w], denoiser=den, config=config).run(progress=False)
             runs.append(_relative(d, source, reference))
         per_seed.append(runs)
