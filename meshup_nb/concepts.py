@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -20,7 +19,6 @@ __all__ = [
     "write_vertex_ids",
     "Concept",
     "as_concepts",
-    "concept_adapters",
     "image_concept",
     "load_concept",
     "mesh_concept",
@@ -191,17 +189,3 @@ def prepare_concepts(denoiser, concepts: list[Concept]) -> list[Concept]:
                             extras={**c.extras, "lora": adapter})
         out.append(c)
     return out
-
-
-@contextmanager
-def concept_adapters(denoiser, concepts: list[Concept]):
-    """Activate the LoRA adapters of the mesh concepts among ``concepts`` inside the block (the
-    whole UNet uses them, as the paper's fine-tuned model); outside, the base UNet is unchanged."""
-    adapters = [c.extras["lora"] for c in concepts if "lora" in c.extras]
-    if not adapters:
-        yield
-        return
-    from meshup_nb.lora import use_adapters
-
-    with use_adapters(denoiser, adapters):
-        yield

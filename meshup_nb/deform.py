@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from meshup_nb.concepts import Concept, as_concepts, concept_adapters, prepare_concepts
+from meshup_nb.concepts import Concept, as_concepts, prepare_concepts
 from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceConfig, load_denoiser
 from meshup_nb.guidance.bsd import validate_weights
 from meshup_nb.mesh import Mesh
@@ -289,17 +289,18 @@ class Deformer:
                 for ci in range(len(self.concepts))
             ]
 
-        with concept_adapters(den, self.concepts):
-            if len(self.concepts) == 1 and self.weights[0] == 1.0 and capture_pixels is None:
-                # w = 1: the blending branch equals the target branch, so plain SDS gives the same
-                # gradient with one UNet branch fewer
-                g = self.guidance.sds(out.images, self.concepts[0].prompt, generator=self.generator, step=self.step_count)
-            else:
-                g = self.guidance(
-                    out.images, [cn.prompt for cn in self.concepts], self.weights, masks=masks,
-                    capture_pixels=None if self.source_lora is not None else capture_pixels,
-                    generator=self.generator, step=self.step_count,
-                )
+        adapters = [cn.extras["lora"].name if "lora" in cn.extras else None for cn in self.concepts]
+        if len(self.concepts) == 1 and self.weights[0] == 1.0 and capture_pixels is None:
+            # w = 1: the blending branch equals the target branch, so plain SDS gives the same
+            # gradient with one UNet branch fewer
+            g = self.guidance.sds(out.images, self.concepts[0].prompt, adapter=adapters[0], generator=self.generator,
+                                  step=self.step_count)
+        else:
+            g = self.guidance(
+                out.images, [cn.prompt for cn in self.concepts], self.weights, masks=masks,
+                capture_pixels=None if self.source_lora is not None else capture_pixels,
+                adapters=adapters, generator=self.generator, step=self.step_count,
+            )
         rows = g.attention_rows
         if capture_pixels is not None and self.source_lora is not None:
             from meshup_nb.lora import source_attention_rows

@@ -4,13 +4,16 @@ Mesh concepts (paper, mesh-to-mesh interpolation): every iteration renders many 
 paper) of the target mesh from the denoiser's camera distribution and fine-tunes LoRA adapters on
 the UNet with the DreamBooth objective  |eps_theta'(x_t, t, "a <token>") - eps|^2, optionally plus
 the prior-preservation term on class images (Ruiz et al. 2023). The Deformer then deforms the
-source towards "a <token>" with self-blending weights, with the adapter active during its steps.
+source towards "a <token>" with self-blending weights; the adapter acts on the token's own branch
+and, scaled by its weight, on the blending branch, never on the plain branch
+(:mod:`meshup_nb.guidance.adapters` says why).
 
 Source LoRA (paper supplement): the same objective on 16 renders of the *source* for 150
 iterations; the Deformer captures the ROI's self-attention rows with it for sharper maps.
 
-Adapters are attached to the UNet once and stay *disabled* outside :func:`use_adapters`, where
-peft's layers return exactly the base layer's output; :func:`remove_adapters` takes the peft
+Adapters are attached to the UNet once and stay *disabled* outside :func:`use_adapters` (the whole
+UNet; used for fitting and the source LoRA's capture), where peft's layers return exactly the base
+layer's output; :func:`remove_adapters` takes the peft
 layers out again when the last adapter goes.
 """
 from __future__ import annotations

@@ -8,7 +8,7 @@ from guidance.guidance_components import if_denoiser
 
 from meshup_nb.concepts import Concept, load_concept, mesh_concept
 from meshup_nb.deform import DeformConfig, Deformer
-from meshup_nb.guidance import Denoiser
+from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceConfig
 from meshup_nb.inversion import ModelMismatchError
 from meshup_nb.lora import (
     LoRAAdapter,
@@ -135,6 +135,32 @@ def test_added_kv_unet_gets_adapters_too(target):
     remove_adapters(den)
     with torch.no_grad():
         assert torch.equal(den.predict_noise(x, 400, den.encode(["a dog"])), base)
+
+
+def test_mesh_concept_adapter_acts_on_its_own_and_the_blending_branch_only(target):
+    den = _tiny()
+    adapter = fit_mesh_lora(den, target, config=_config(iterations=3, lr=5e-2), progress=False)
+    guidance = BlendedScoreDistillation(den, GuidanceConfig())
+    x_t = torch.randn(2, 3, 32, 32, generator=torch.Generator().manual_seed(1))
+    targets = [den.encode([adapter.prompt]), den.encode(["a cube"])]
+    without = guidance.predict(x_t, 500, targets, [0.3, 0.4])
+    with_lora = guidance.predict(x_t, 500, targets, [0.3, 0.4], adapters=[adapter.name, None])
+    assert torch.allclose(with_lora.plain, without.plain, atol=1e-6)  # the unconditional branch stays base
+    assert torch.allclose(with_lora.targets[1], without.targets[1], atol=1e-6)  # so does the text concept
+    assert not torch.allclose(with_lora.targets[0], without.targets[0], atol=1e-4)
+    assert not torch.allclose(with_lora.blend, without.blend, atol=1e-4)
+    with use_adapters(den, [adapter]):  # its own branch sees the adapter exactly as the whole-UNet switch
+        whole = den.predict_noise(x_t, 500, targets[0].expand(2, -1, -1))
+        with pytest.raises(RuntimeError, match="enabled"):
+            guidance.predict(x_t, 500, targets, [0.3, 0.4], adapters=[adapter.name, None])
+    assert torch.allclose(with_lora.targets[0], whole, atol=1e-5)
+    # at weight 1 every blended activation is the target's, and the adapter is fully on there too
+    full = guidance.predict(x_t, 500, targets[:1], [1.0], adapters=[adapter.name])
+    assert torch.allclose(full.blend, full.targets[0], atol=1e-5)
+    with pytest.raises(ValueError, match="one \\(or None\\) per target"):
+        guidance.predict(x_t, 500, targets, [0.3, 0.4], adapters=[adapter.name])
+    with pytest.raises(ValueError, match="not attached"):
+        guidance.predict(x_t, 500, targets, [0.3, 0.4], adapters=["mesh_nothing", None])
 
 
 def _deform_config(**kw) -> DeformConfig:

@@ -20,10 +20,12 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import torch
 
+from meshup_nb.guidance.adapters import RowScaledAdapters
 from meshup_nb.guidance.attention import AttentionControl, Segment, controlled_attention
 from meshup_nb.guidance.denoiser import Denoiser
 
@@ -170,6 +172,7 @@ class BlendedScoreDistillation:
         *,
         masks: Sequence[torch.Tensor | None] | None = None,
         capture_pixels: torch.Tensor | None = None,
+        adapters: Sequence[str | None] | None = None,
         generator: torch.Generator | None = None,
         step: int | None = None,
     ) -> GuidanceOutput:
@@ -181,6 +184,8 @@ class BlendedScoreDistillation:
         masks : per target None or a (B,H',W') / (B,1,H',W') cross-attention mask in [0,1].
         capture_pixels : (B,P) long flat indices into the UNet input grid
             (``denoiser.model_resolution``^2), -1 for none; their self-attention rows are returned.
+        adapters : per target None or the name of an attached, disabled LoRA adapter (a mesh
+            concept) that acts on that target's branch and, with its weight, on the blending branch.
         generator : drives t and the noise; step : optimisation step (t_max annealing).
         """
         embeddings = self._target_embeddings(targets, images.shape[0])
@@ -188,7 +193,8 @@ class BlendedScoreDistillation:
         masks = self._validate_masks(masks, len(embeddings), images.shape[0])
 
         def predict(x_t, t):
-            return self.predict(x_t, t, embeddings, weights, masks=masks, capture_pixels=capture_pixels)
+            return self.predict(x_t, t, embeddings, weights, masks=masks, capture_pixels=capture_pixels,
+                                adapters=adapters)
 
         return self._distill(images, predict, generator, step)
 
@@ -197,19 +203,24 @@ class BlendedScoreDistillation:
         images: torch.Tensor,
         target: str | torch.Tensor,
         *,
+        adapter: str | None = None,
         generator: torch.Generator | None = None,
         step: int | None = None,
     ) -> GuidanceOutput:
-        """Plain SDS towards one prompt: equal to BSD with weight 1, with one branch less."""
+        """Plain SDS towards one prompt: equal to BSD with weight 1, with one branch less.
+        adapter : an attached LoRA adapter acting on the conditional branch only (see __call__)."""
         (emb,) = self._target_embeddings([target], images.shape[0])
 
         def predict(x_t, t):
             null = self.denoiser.encode([""])
-            with torch.no_grad():
+            B = len(x_t)
+            with torch.no_grad(), _branch_adapters(self.denoiser.unet, [adapter]) as rows:
+                if rows is not None:
+                    rows.set_rows({adapter: torch.cat([torch.ones(B), torch.zeros(B)])})
                 eps = self.denoiser.predict_noise(
-                    torch.cat([x_t, x_t]), t, torch.cat([emb.expand(len(x_t), -1, -1), null.expand(len(x_t), -1, -1)])
+                    torch.cat([x_t, x_t]), t, torch.cat([emb.expand(B, -1, -1), null.expand(B, -1, -1)])
                 )
-            return BranchPredictions(blend=eps[: len(x_t)], plain=eps[len(x_t) :])
+            return BranchPredictions(blend=eps[:B], plain=eps[B:])
 
         return self._distill(images, predict, generator, step)
 
@@ -261,16 +272,21 @@ class BlendedScoreDistillation:
         *,
         masks: Sequence[torch.Tensor | None] | None = None,
         capture_pixels: torch.Tensor | None = None,
+        adapters: Sequence[str | None] | None = None,
     ) -> BranchPredictions:
         """Run the branches on x_t (B,C,h,w) at timestep t under no_grad.
 
         target_embeddings : per target (1,L,D) or (B,L,D).  Targets with weight 0 are not run
         (they contribute nothing) unless their self-attention is captured; with all weights 0
         the blending branch equals the plain branch and is not run either.
+        adapters : per target None or an attached LoRA adapter's name (see __call__).
         """
         den, c = self.denoiser, self.config
         B = x_t.shape[0]
         weights = validate_weights(weights, len(target_embeddings))
+        adapters = list(adapters) if adapters is not None else [None] * len(target_embeddings)
+        if len(adapters) != len(target_embeddings):
+            raise ValueError(f"got {len(adapters)} adapters for {len(target_embeddings)} targets; give one (or None) per target")
         masks = self._validate_masks(masks, len(target_embeddings), B)
         blend_weights = {j: w for j, w in enumerate(weights) if w > 0}
         capture = self._capture_branch(bool(blend_weights), len(target_embeddings))
@@ -296,10 +312,12 @@ class BlendedScoreDistillation:
         )
         calls = _plan_calls(branches, B, c.max_batch)
         outputs = {b: [None] * B for b in branches}
-        with torch.no_grad(), controlled_attention(den.unet, control):
+        with torch.no_grad(), controlled_attention(den.unet, control), _branch_adapters(den.unet, adapters) as rows:
             for segments in calls:
                 xs = torch.cat([x_t[s.start : s.stop] for s in segments])
                 emb = torch.cat([embeddings[(s.role, s.target)].expand(B, -1, -1)[s.start : s.stop] for s in segments])
+                if rows is not None:
+                    rows.set_rows(_adapter_rows(segments, adapters, blend_weights))
                 with control.call(segments, x_t.shape[-2:], persist=len(calls) > 1):
                     eps = den.predict_noise(xs, t, emb)
                 for s in segments:
@@ -359,6 +377,33 @@ class BlendedScoreDistillation:
                     raise ValueError(f"mask {j} has values in [{float(m.min())}, {float(m.max())}]; expected [0, 1]")
             out.append(m)
         return out
+
+
+@contextmanager
+def _branch_adapters(unet, adapters: Sequence[str | None]):
+    names = {a for a in adapters if a is not None}
+    if not names:
+        yield None
+        return
+    with RowScaledAdapters(unet, names).installed() as rows:
+        yield rows
+
+
+def _adapter_rows(segments: list[Segment], adapters: Sequence[str | None], blend_weights: dict[int, float]
+                  ) -> dict[str, torch.Tensor]:
+    """{adapter: (rows,) scale} for one call: 1 on its target's rows, the summed blend weight of its
+    targets on the blending rows, 0 on the plain rows and on other targets' rows."""
+    rows = sum(s.size for s in segments)
+    out = {}
+    for name in {a for a in adapters if a is not None}:
+        scale = torch.zeros(rows)
+        for s in segments:
+            if s.role == "target" and adapters[s.target] == name:
+                scale[s.row : s.row + s.size] = 1.0
+            elif s.role == "blend":
+                scale[s.row : s.row + s.size] = sum(w for j, w in blend_weights.items() if adapters[j] == name)
+        out[name] = scale
+    return out
 
 
 def _plan_calls(branches: list[tuple[str, int]], n_images: int, max_batch: int | None) -> list[list[Segment]]:
