@@ -66,7 +66,10 @@ class InversionConfig:
     template: str = "a {}"  # prompt the token is learned in; the denoiser adds its suffix
     init: str | None = None  # start from this word's embedding; None: mean of the table (here)
     flip: float = 0.5  # probability of a horizontal flip: diffusers textual_inversion flip_p
-    crop_scale: tuple[float, float] = (0.85, 1.0)  # random zoom (side fraction kept): here, light augmentation
+    # random zoom (side fraction kept); off, as diffusers textual_inversion (center crop only). A zoom
+    # of (0.85, 1) measured harmful on the bundled model, whose objects' size on screen is a cue:
+    # held-out capsule loss 0.0100 with it vs 0.00745 without ("a capsule" itself: 0.00756)
+    crop_scale: tuple[float, float] = (1.0, 1.0)
     seed: int = 0
 
     def __post_init__(self) -> None:
