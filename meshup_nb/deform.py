@@ -51,7 +51,10 @@ class DeformConfig:
     iterations: int | None = None  # IF: 2400 (paper); tiny: measured, see denoiser_defaults
     lr: float = 0.0025  # Adam on J: official code
     views: int = 8  # renders per step: official code (paper: 16)
-    reg_weight: float | None = None  # x mean((J-I)^2); IF: 500 = official 50000 / 100 (its SDS weight)
+    # x mean((J-I)^2); IF: 500 = official 50000 / 100 (its SDS weight). Self-blending weights set how far
+    # the mesh goes only where this binds (Adam evens out the step size): raise it to interpolate
+    # (bench concepts: 1500 on the bundled model)
+    reg_weight: float | None = None
     guidance_scale: float | None = None  # IF: 100 (paper); tiny: its model card
     t_range: tuple[float, float] | None = None  # x T; official randint(20, 980)
     camera: CameraConfig | None = None  # None: the denoiser's training distribution / official ranges

@@ -25,6 +25,11 @@ IMAGE_VIEWS = 4
 MESH_WEIGHTS = (0.3, 0.7, 1.0)
 MESH_SEEDS = (0, 1, 2)
 STRETCH = (0.75, 1.5, 0.75)  # the mesh target: an icosphere stretched along y
+# Self-blending interpolates only where the regulariser binds: Adam normalises the step, so a
+# weight-scaled gradient alone barely changes how far the mesh goes. At the bundled model's
+# default 500 every weight reached the target (seed 0: 0.036 / 0.036 / 0.039); 1500 measured
+# 0.177 / 0.101 / 0.099, 5000: 0.707 at w=0.3 and 0.446 at w=1.
+MESH_REG_WEIGHT = 1500.0
 
 
 def _relative(deformer, source, reference) -> float:
@@ -80,7 +85,7 @@ def run(quick: bool = False) -> dict:
     for w in MESH_WEIGHTS:
         runs = []
         for seed in seeds:
-            config = dataclasses.replace(deform, seed=seed)
+            config = dataclasses.replace(deform, seed=seed, reg_weight=MESH_REG_WEIGHT)
             d = Deformer(source, [concept], [w], denoiser=den, config=config).run(progress=False)
             runs.append(_relative(d, source, reference))
         per_seed.append(runs)
@@ -100,6 +105,7 @@ def run(quick: bool = False) -> dict:
         "mesh.monotone": bool(all(a > b for a, b in zip(mesh_rel, mesh_rel[1:]))),
         "mesh.rel_chamfer_per_seed": [[round(r, 4) for r in runs] for runs in per_seed],
         "mesh.seeds": list(seeds),
+        "mesh.reg_weight": MESH_REG_WEIGHT,
         "mesh.lora_s": round(lora_s, 2),
         "mesh.lora_iterations": lora_config.iterations,
         "mesh.lora_views": lora_config.views,
