@@ -154,6 +154,10 @@ def test_mesh_concept_adapter_acts_on_its_own_and_the_blending_branch_only(targe
         with pytest.raises(RuntimeError, match="enabled"):
             guidance.predict(x_t, 500, targets, [0.3, 0.4], adapters=[adapter.name, None])
     assert torch.allclose(with_lora.targets[0], whole, atol=1e-5)
+    split = BlendedScoreDistillation(den, GuidanceConfig(max_batch=3)).predict(  # calls that cut branches apart
+        x_t, 500, targets, [0.3, 0.4], adapters=[adapter.name, None])
+    for a, b in ((split.plain, with_lora.plain), (split.blend, with_lora.blend), (split.targets[0], with_lora.targets[0])):
+        assert torch.allclose(a, b, atol=1e-5)
     # at weight 1 every blended activation is the target's, and the adapter is fully on there too
     full = guidance.predict(x_t, 500, targets[:1], [1.0], adapters=[adapter.name])
     assert torch.allclose(full.blend, full.targets[0], atol=1e-5)
