@@ -56,6 +56,10 @@ class DeformConfig:
     # (bench concepts: 1500 on the bundled model)
     reg_weight: float | None = None
     guidance_scale: float | None = None  # IF: 100 (paper); tiny: its model card
+    # "auto": modified CFG for one target below weight 1 (self-blending), standard otherwise (this
+    # project's rule); "modified" for a whole self-blending sweep, weight 1 included, as the paper's
+    # ablation (its Fig. "Modifying the classifier-free guidance", 0% to 100%); "standard"
+    cfg: str = "auto"
     t_range: tuple[float, float] | None = None  # x T; official randint(20, 980)
     camera: CameraConfig | None = None  # None: the denoiser's training distribution / official ranges
     raster_res: int = 128  # measured here; the paper rasterises at 512
@@ -80,6 +84,8 @@ class DeformConfig:
             raise ValueError(f"masked_solve_outside must be 'fixed' or 'identity', got {self.masked_solve_outside!r}")
         if self.views < 1:
             raise ValueError(f"views must be >= 1, got {self.views}")
+        if self.cfg not in ("auto", "modified", "standard"):
+            raise ValueError(f"cfg must be 'auto', 'modified' or 'standard', got {self.cfg!r}")
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if not 0.0 <= self.inverse_mask_weight <= 1.0:
@@ -218,7 +224,9 @@ class Deformer:
         c = self.config
         # A single target below full weight is self-blending: the modified CFG gives zero
         # gradient at weight 0 and scales with w (paper supplement).
-        cfg = "modified" if len(self.concepts) == 1 and self.weights[0] < 1.0 else "standard"
+        cfg = c.cfg
+        if cfg == "auto":
+            cfg = "modified" if len(self.concepts) == 1 and self.weights[0] < 1.0 else "standard"
         return GuidanceConfig(guidance_scale=c.guidance_scale, cfg=cfg, t_min=c.t_range[0], t_max=c.t_range[1])
 
     @property

@@ -44,6 +44,10 @@ def test_step_records_losses_and_moves_vertices(sphere, random_denoiser):
 def test_single_target_below_one_uses_modified_cfg(sphere, random_denoiser):
     assert Deformer(sphere, ["a cube"], [0.4], denoiser=random_denoiser, config=_config()).guidance.config.cfg == "modified"
     assert Deformer(sphere, ["a cube"], [1.0], denoiser=random_denoiser, config=_config()).guidance.config.cfg == "standard"
+    sweep = _config(cfg="modified")  # a self-blending sweep keeps one CFG up to weight 1
+    assert Deformer(sphere, ["a cube"], [1.0], denoiser=random_denoiser, config=sweep).guidance.config.cfg == "modified"
+    with pytest.raises(ValueError, match="cfg must be"):
+        _config(cfg="plain")
 
 
 def test_weight_zero_self_blending_leaves_the_mesh_alone(sphere, random_denoiser):

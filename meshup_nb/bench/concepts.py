@@ -4,10 +4,12 @@ on the bundled model, CPU.
 image : invert 4 renders of a capsule (a shape-world object, not an icosphere), deform an icosphere
     towards "a <token>" at weight 1; Chamfer distance to the capsule relative to the start. The
     capsule is the word the bundled model's own SDS deforms towards best (`bench deform`,
-    single.rel_chamfer), so the figure measures what the inversion loses against the word
-    itself, reported beside it as image.text_rel_chamfer.
-mesh : fit a LoRA to a stretched icosphere, deform the icosphere at weights 0.3 / 0.7 / 1.0
-    (self-blending: modified CFG below 1); Chamfer to the target relative to the start, per weight,
+    single.rel_chamfer), so the same run towards the word itself is reported beside it for scale
+    (image.text_rel_chamfer).
+mesh : fit a LoRA to a stretched icosphere, deform the icosphere at weights 0.3 / 0.7 / 1.0 with
+    the modified CFG at every weight, 1 included, as the paper's self-blending ablation (with
+    standard CFG, w = 1 came out worse than w = 0.7 in every seed at 10000 steps: 0.074 / 0.067 /
+    0.067 against 0.066 / 0.059 / 0.061). Chamfer to the target relative to the start, per weight,
     averaged over MESH_SEEDS deformation seeds, since the spread over seeds (measured at 7000
     steps: up to 0.066 at one weight) is as large as the step between neighbouring weights; the
     per-seed figures are reported too.
@@ -85,7 +87,7 @@ def run(quick: bool = False) -> dict:
     for w in MESH_WEIGHTS:
         runs = []
         for seed in seeds:
-            config = dataclasses.replace(deform, seed=seed, reg_weight=MESH_REG_WEIGHT)
+            config = dataclasses.replace(deform, seed=seed, reg_weight=MESH_REG_WEIGHT, cfg="modified")
             d = Deformer(source, [concept], [w], denoiser=den, config=config).run(progress=False)
             runs.append(_relative(d, source, reference))
         per_seed.append(runs)
@@ -106,6 +108,7 @@ def run(quick: bool = False) -> dict:
         "mesh.rel_chamfer_per_seed": [[round(r, 4) for r in runs] for runs in per_seed],
         "mesh.seeds": list(seeds),
         "mesh.reg_weight": MESH_REG_WEIGHT,
+        "mesh.cfg": "modified",
         "mesh.lora_s": round(lora_s, 2),
         "mesh.lora_iterations": lora_config.iterations,
         "mesh.lora_views": lora_config.views,
