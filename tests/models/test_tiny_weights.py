@@ -10,7 +10,7 @@ from meshup_nb.models.tiny import WEIGHTS_PATH, load_components
 from meshup_nb.models.tiny.evaluate import forward_slice
 
 # Regenerate after retraining: python -m meshup_nb.models.tiny.card --print-slice
-EXPECTED_SLICE = [-1.0372, 0.3816, -1.9928, -2.9867, -1.4409, -0.3354, -0.2905, 0.6406, 2.0989, 0.1615, -1.0371, -0.6433, 1.0652, 0.4979, -0.3847, 0.0726, 0.1319, -1.5758]
+EXPECTED_SLICE = [-1.0379, 0.3867, -2.0208, -3.0173, -1.468, -0.3404, -0.2971, 0.6598, 2.1184, 0.17, -1.0617, -0.6679, 1.0807, 0.4971, -0.4043, 0.0666, 0.1148, -1.6068]
 
 
 @pytest.fixture(scope="module")

@@ -73,6 +73,7 @@ def write_card(metrics: dict, training: dict, config: TinyModelConfig) -> str:
         f"  (classifier-free guidance), {training.get('images')} training renders, horizontal flips.",
         f"- Trained for **{training.get('steps')} steps** in {training.get('train_seconds', 0) / 3600:.2f} CPU hours",
         f"  (2 cores, shared), final training loss {training.get('loss_recent')}. Weights: EMA, fp16 safetensors.",
+        *([f"- Schedule of the shipped weights: {training['history']}."] if training.get("history") else []),
         "- Reproduce: `python -m meshup_nb.models.tiny.train --steps N` (seeded; `--resume` continues).",
         "",
         "## Measured (`meshup-nb bench tiny-model --json`)",
