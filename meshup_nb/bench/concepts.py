@@ -6,13 +6,13 @@ image : invert 4 renders of a capsule (a shape-world object, not an icosphere), 
     capsule is the word the bundled model's own SDS deforms towards best (`bench deform`,
     single.rel_chamfer), so the same run towards the word itself is reported beside it for scale
     (image.text_rel_chamfer).
-mesh : fit a LoRA to a stretched icosphere, deform the icosphere at weights 0.3 / 0.7 / 1.0 with
-    the modified CFG at every weight, 1 included, as the paper's self-blending ablation (with
-    standard CFG, w = 1 came out worse than w = 0.7 in every seed at 10000 steps: 0.074 / 0.067 /
-    0.067 against 0.066 / 0.059 / 0.061). Chamfer to the target relative to the start, per weight,
-    averaged over MESH_SEEDS deformation seeds, since the spread over seeds (measured at 7000
-    steps: up to 0.066 at one weight) is as large as the step between neighbouring weights; the
-    per-seed figures are reported too.
+mesh : fit a LoRA to a stretched icosphere, deform the icosphere at weights 0.3 / 0.7 / 1.0
+    (self-blending: modified CFG below 1, standard at 1, the Deformer's default); Chamfer to the
+    target relative to the start, per weight, averaged over MESH_SEEDS deformation seeds; the
+    per-seed figures are reported too. Measured at 10000 steps, reg 1500: standard CFG at w = 1
+    gave 0.101 / 0.062 / 0.069, the modified CFG at w = 1 (DeformConfig.cfg="modified", as the
+    paper's self-blending ablation) 0.110 / 0.072 / 0.087; the same settings differed by up to
+    0.012 per seed between two processes, so near the target 0.7 and 1 are not told apart.
 """
 from __future__ import annotations
 
@@ -28,10 +28,10 @@ MESH_WEIGHTS = (0.3, 0.7, 1.0)
 MESH_SEEDS = (0, 1, 2)
 STRETCH = (0.75, 1.5, 0.75)  # the mesh target: an icosphere stretched along y
 # Self-blending interpolates only where the regulariser binds: Adam normalises the step, so a
-# weight-scaled gradient alone barely changes how far the mesh goes. At the bundled model's
-# default 500 every weight reached the target (seed 0: 0.036 / 0.036 / 0.039); 1500 measured
-# 0.177 / 0.101 / 0.099, 5000: 0.707 at w=0.3 and 0.446 at w=1.
-MESH_REG_WEIGHT = 1500.0
+# weight-scaled gradient alone barely changes how far the mesh goes. Seed 0, 7000-step weights: at
+# the bundled model's default 500 every weight reached the target (0.036 / 0.036 / 0.039); 1500
+# gave 0.177 / 0.101 / 0.099, 5000 gave 0.707 at w = 0.3 and 0.446 at w = 1.
+MESH_REG_WEIGHT = 3000.0
 
 
 def _relative(deformer, source, reference) -> float:
@@ -87,7 +87,7 @@ def run(quick: bool = False) -> dict:
     for w in MESH_WEIGHTS:
         runs = []
         for seed in seeds:
-            config = dataclasses.replace(deform, seed=seed, reg_weight=MESH_REG_WEIGHT, cfg="modified")
+            config = dataclasses.replace(deform, seed=seed, reg_weight=MESH_REG_WEIGHT)
             d = Deformer(source, [concept], [w], denoiser=den, config=config).run(progress=False)
             runs.append(_relative(d, source, reference))
         per_seed.append(runs)
@@ -108,7 +108,6 @@ def run(quick: bool = False) -> dict:
         "mesh.rel_chamfer_per_seed": [[round(r, 4) for r in runs] for runs in per_seed],
         "mesh.seeds": list(seeds),
         "mesh.reg_weight": MESH_REG_WEIGHT,
-        "mesh.cfg": "modified",
         "mesh.lora_s": round(lora_s, 2),
         "mesh.lora_iterations": lora_config.iterations,
         "mesh.lora_views": lora_config.views,
