@@ -30,7 +30,8 @@ STRETCH = (0.75, 1.5, 0.75)  # the mesh target: an icosphere stretched along y
 # Self-blending interpolates only where the regulariser binds: Adam normalises the step, so a
 # weight-scaled gradient alone barely changes how far the mesh goes. Seed 0, 7000-step weights: at
 # the bundled model's default 500 every weight reached the target (0.036 / 0.036 / 0.039); 1500
-# gave 0.177 / 0.101 / 0.099, 5000 gave 0.707 at w = 0.3 and 0.446 at w = 1.
+# gave 0.177 / 0.101 / 0.099, 5000 gave 0.707 at w = 0.3 and 0.446 at w = 1. Full bench, 10000 steps,
+# 3000: 0.3996 / 0.1535 / 0.1541 (w = 1, standard CFG, lands where w = 0.7 does).
 MESH_REG_WEIGHT = 3000.0
 
 
