@@ -53,7 +53,7 @@ class DeformConfig:
     views: int = 8  # renders per step: official code (paper: 16)
     # x mean((J-I)^2); IF: 500 = official 50000 / 100 (its SDS weight). Self-blending weights set how far
     # the mesh goes only where this binds (Adam evens out the step size): raise it to interpolate
-    # (bench concepts: 1500 on the bundled model)
+    # (bench concepts: MESH_REG_WEIGHT on the bundled model)
     reg_weight: float | None = None
     guidance_scale: float | None = None  # IF: 100 (paper); tiny: its model card
     # "auto": modified CFG for one target below weight 1 (self-blending), standard otherwise (this
