@@ -158,13 +158,34 @@ def test_mesh_concept_adapter_acts_on_its_own_and_the_blending_branch_only(targe
         x_t, 500, targets, [0.3, 0.4], adapters=[adapter.name, None])
     for a, b in ((split.plain, with_lora.plain), (split.blend, with_lora.blend), (split.targets[0], with_lora.targets[0])):
         assert torch.allclose(a, b, atol=1e-5)
-    # at weight 1 every blended activation is the target's, and the adapter is fully on there too
+    # at weight 1 every blended activation is the target's, adapter included
     full = guidance.predict(x_t, 500, targets[:1], [1.0], adapters=[adapter.name])
     assert torch.allclose(full.blend, full.targets[0], atol=1e-5)
     with pytest.raises(ValueError, match="one \\(or None\\) per target"):
         guidance.predict(x_t, 500, targets, [0.3, 0.4], adapters=[adapter.name])
     with pytest.raises(ValueError, match="not attached"):
         guidance.predict(x_t, 500, targets, [0.3, 0.4], adapters=["mesh_nothing", None])
+
+
+def test_mesh_concept_enters_the_blending_branch_linearly_in_its_weight(target):
+    """The first attention layer sees the same input in every branch, so its blended output must be
+    exactly w * target + (1 - w) * plain: the adapter's share enters at the concept's weight once,
+    not again through an adapter of its own on the blending branch."""
+    den = _tiny()
+    adapter = fit_mesh_lora(den, target, config=_config(iterations=3, lr=5e-2), progress=False)
+    first = next(name for name in dict(den.unet.named_modules()) if name.endswith("attn1"))
+    outputs = []
+    handle = den.unet.get_submodule(first).register_forward_hook(lambda m, a, out: outputs.append(out.detach()))
+    x_t = torch.randn(2, 3, 32, 32, generator=torch.Generator().manual_seed(1))
+    try:
+        BlendedScoreDistillation(den, GuidanceConfig()).predict(
+            x_t, 500, [den.encode([adapter.prompt])], [0.4], adapters=[adapter.name])
+    finally:
+        handle.remove()
+    (rows,) = outputs  # one call: [target | blend | plain], two images each
+    tgt, blend, plain = rows.chunk(3)
+    assert not torch.allclose(tgt, plain, atol=1e-4)  # the adapter acts on the target branch
+    assert torch.allclose(blend, 0.4 * tgt + 0.6 * plain, atol=1e-5)
 
 
 def _deform_config(**kw) -> DeformConfig:

@@ -4,9 +4,15 @@ A mesh concept is a LoRA adapter plus a rare token. If the adapter were on for t
 it would also move the plain (unconditional) branch towards the target, and that pull does not
 scale with the concept's weight: measured on the bundled model, deforming towards a LoRA concept
 at weights 0.3 / 0.7 / 1.0 was not monotone, and only w = 1 with standard CFG reached the target.
-So here the adapter acts per row of the batch: fully on its own target branch, with the concept's
-blend weight on the blending branch, and not at all on the plain branch. At w = 0 the blending
-branch is then exactly the plain branch, as for text concepts.
+So here the adapter acts per row of the batch: on its own target branch only. The blending branch
+receives the concept through the blended activations, exactly as it receives a text concept
+(attention.py blends after the output projection, so the adapter's share of every layer's output
+enters at the concept's weight): at w = 0 the blending branch is the plain branch, at w = 1 the
+target branch. The first version also ran the adapter at scale w on the blending branch, on top of
+the blended activations, so the concept entered twice. Measured on the bundled model (icosphere
+renders, t = 300 / 500 / 700): projecting eps_blend(w) - eps_plain on its value at w = 1 gave
+0.81-0.87 at w = 0.7 that way, 0.73-0.80 now, and 0.71-0.72 for a text concept; at regulariser 3000
+w = 0.7 and w = 1 then deformed the mesh equally far (bench concepts, 0.1535 / 0.1541).
 
 How: the adapters stay *disabled* on the UNet (peft's layers return their base output) and a
 forward hook on each peft LoRA layer adds ``scale[row] * scaling * B(A(x))`` - the vanilla LoRA

@@ -9,9 +9,14 @@ layer the processors here can
 * **mask**: multiply a target branch's cross-attention probabilities by a per-pixel mask;
 * **capture**: keep self-attention rows of chosen pixels, averaged over heads.
 
-phi, the activation, is the attention output ``M V`` (heads merged, before the output projection
-and the residual), as in the paper's supplement.  Blending before or after the (affine) output
-projection is the same thing, because the blend weights sum to one.
+phi, the activation, is the attention layer's output after its output projection (before the
+residual).  The paper's supplement blends ``M V`` before the projection; for text concepts that is
+the same thing, because the projection is affine, equal in every branch, and the blend weights sum
+to one.  A mesh concept's LoRA changes the projection in its own branch only
+(:mod:`meshup_nb.guidance.adapters`), and blending after it is what keeps
+``phi_blend = w phi_j + (1 - w) phi_null`` linear in w: before it, the blending branch would need the
+adapter at some scale of its own, and any scale but 0 breaks w = 0 (no deformation) while 0 breaks
+w = 1 (the target's output).
 
 Masks. Separate cross-attention (SD-style ``attn2``): probabilities are multiplied by the mask and
 *not* renormalised (a row over text tokens only would just be undone); a masked pixel gets no text
@@ -320,9 +325,7 @@ class ControlledAttnProcessor:
         n_text = key.shape[1] if text_keys else 0
         phi = self._attend(attn, query, key, value, attention_mask, n_text=n_text, joint=False)
         phi = attn.batch_to_head_dim(phi)
-        if self.do_blend and self.control.active:
-            phi = self.control.blend(self.name, phi)
-        hidden_states = attn.to_out[1](attn.to_out[0](phi))
+        hidden_states = self._project(attn, phi)
         if input_ndim == 4:
             hidden_states = hidden_states.transpose(-1, -2).reshape(batch_size, channel, height, width)
         if attn.residual_connection:
@@ -353,11 +356,16 @@ class ControlledAttnProcessor:
             attn, query, key, value, attention_mask, n_text=n_text, joint=not attn.only_cross_attention
         )
         phi = attn.batch_to_head_dim(phi)
-        if self.do_blend and self.control.active:
-            phi = self.control.blend(self.name, phi)
-        hidden_states = attn.to_out[1](attn.to_out[0](phi))
+        hidden_states = self._project(attn, phi)
         hidden_states = hidden_states.transpose(-1, -2).reshape(residual.shape)
         return hidden_states + residual
+
+    def _project(self, attn, phi: torch.Tensor) -> torch.Tensor:
+        """The output projection, with the blending branch's rows blended after it (module docstring)."""
+        out = attn.to_out[0](phi)
+        if self.do_blend and self.control.active:
+            out = self.control.blend(self.name, out)
+        return attn.to_out[1](out)
 
     def _attend(self, attn, query, key, value, bias, *, n_text: int, joint: bool) -> torch.Tensor:
         """M V with masks applied and rows captured; (N*heads, Lq, d)."""

@@ -185,7 +185,8 @@ class BlendedScoreDistillation:
         capture_pixels : (B,P) long flat indices into the UNet input grid
             (``denoiser.model_resolution``^2), -1 for none; their self-attention rows are returned.
         adapters : per target None or the name of an attached, disabled LoRA adapter (a mesh
-            concept) that acts on that target's branch and, with its weight, on the blending branch.
+            concept) that acts on that target's branch; the blending branch receives it, like a
+            text concept, through the blended activations.
         generator : drives t and the noise; step : optimisation step (t_max annealing).
         """
         embeddings = self._target_embeddings(targets, images.shape[0])
@@ -317,7 +318,7 @@ class BlendedScoreDistillation:
                 xs = torch.cat([x_t[s.start : s.stop] for s in segments])
                 emb = torch.cat([embeddings[(s.role, s.target)].expand(B, -1, -1)[s.start : s.stop] for s in segments])
                 if rows is not None:
-                    rows.set_rows(_adapter_rows(segments, adapters, blend_weights))
+                    rows.set_rows(_adapter_rows(segments, adapters))
                 with control.call(segments, x_t.shape[-2:], persist=len(calls) > 1):
                     eps = den.predict_noise(xs, t, emb)
                 for s in segments:
@@ -389,10 +390,10 @@ def _branch_adapters(unet, adapters: Sequence[str | None]):
         yield rows
 
 
-def _adapter_rows(segments: list[Segment], adapters: Sequence[str | None], blend_weights: dict[int, float]
-                  ) -> dict[str, torch.Tensor]:
-    """{adapter: (rows,) scale} for one call: 1 on its target's rows, the summed blend weight of its
-    targets on the blending rows, 0 on the plain rows and on other targets' rows."""
+def _adapter_rows(segments: list[Segment], adapters: Sequence[str | None]) -> dict[str, torch.Tensor]:
+    """{adapter: (rows,) scale} for one call: 1 on its own target's rows, 0 elsewhere. The blending
+    branch gets the concept through the blended activations alone, as a text concept's does
+    (attention.py: they are blended after the output projection)."""
     rows = sum(s.size for s in segments)
     out = {}
     for name in {a for a in adapters if a is not None}:
@@ -400,8 +401,6 @@ def _adapter_rows(segments: list[Segment], adapters: Sequence[str | None], blend
         for s in segments:
             if s.role == "target" and adapters[s.target] == name:
                 scale[s.row : s.row + s.size] = 1.0
-            elif s.role == "blend":
-                scale[s.row : s.row + s.size] = sum(w for j, w in blend_weights.items() if adapters[j] == name)
         out[name] = scale
     return out
 

@@ -1,8 +1,9 @@
 """Attention processors checked against diffusers' own processors, layer by layer.
 
 Every check reads the UNet from outside through ordinary torch hooks: the inputs of each attention
-module, and the activation phi = M V fed to its output projection ``to_out[0]``.  References come
-from diffusers' ``AttnProcessor`` / ``AttnAddedKVProcessor`` run on the recorded inputs.
+module, phi = M V fed to its output projection ``to_out[0]`` (what masks act on), and the projected
+activation fed on to ``to_out[1]`` (what blending acts on).  References come from diffusers'
+``AttnProcessor`` / ``AttnAddedKVProcessor`` run on the recorded inputs.
 """
 from __future__ import annotations
 
@@ -27,9 +28,10 @@ T = 500
 
 @contextmanager
 def recorder(unet):
-    """Record per attention layer: module inputs (hidden_states, encoder_hidden_states) and phi."""
+    """Record per attention layer: module inputs (hidden_states, encoder_hidden_states), phi and
+    the projected (and blended) activation."""
     modules = dict(unet.named_modules())
-    record = {"inputs": {}, "phi": {}, "temb": None, "on": True}
+    record = {"inputs": {}, "phi": {}, "projected": {}, "temb": None, "on": True}
     handles = []
     for name in attention_layers(unet):
         attn = modules[name]
@@ -43,8 +45,13 @@ def recorder(unet):
             if record["on"]:
                 record["phi"][name] = args[0]
 
+        def projected_pre(module, args, name=name):
+            if record["on"]:
+                record["projected"][name] = args[0]
+
         handles.append(attn.register_forward_pre_hook(pre, with_kwargs=True))
         handles.append(attn.to_out[0].register_forward_pre_hook(out_pre))
+        handles.append(attn.to_out[1].register_forward_pre_hook(projected_pre))
 
     def temb_pre(module, args):
         if record["on"]:
@@ -99,10 +106,12 @@ def test_two_target_blend_is_linear_in_weights_at_every_layer(make, images):
     modules = dict(den.unet.named_modules())
     with recorder(den.unet) as rec:
         bsd.predict(x_t, T, embs, w)
-    assert set(rec["phi"]) == set(attention_layers(den.unet))
+    assert set(rec["projected"]) == set(attention_layers(den.unet))
     for name, (hs, enc) in rec["inputs"].items():
-        attn, fed = modules[name], rec["phi"][name]
-        ref = [reference_phi(rec, attn, hs[rows(b, B)], None if enc is None else enc[rows(b, B)]) for b in range(4)]
+        attn, fed = modules[name], rec["projected"][name]
+        with torch.no_grad():
+            ref = [attn.to_out[0](reference_phi(rec, attn, hs[rows(b, B)], None if enc is None else enc[rows(b, B)]))
+                   for b in range(4)]
         # branches [target 0, target 1, blend, plain]: targets and plain are untouched by blending
         for b in (0, 1, 3):
             close(fed[rows(b, B)], ref[b])
@@ -251,9 +260,11 @@ def test_layer_selection_limits_blending(images):
     with recorder(den.unet) as rec:
         bsd.predict(x_t, T, [den.encode(["a dog"])], [1.0])
     for name, (hs, enc) in rec["inputs"].items():
-        blend = rec["phi"][name][rows(1, B)]
-        ref = reference_phi(rec, modules[name], hs[rows(1, B)], None if enc is None else enc[rows(1, B)])
+        blend = rec["projected"][name][rows(1, B)]
+        with torch.no_grad():
+            ref = modules[name].to_out[0](
+                reference_phi(rec, modules[name], hs[rows(1, B)], None if enc is None else enc[rows(1, B)]))
         if name.startswith("up_blocks") and name.endswith("attn2"):
-            close(blend, rec["phi"][name][rows(0, B)])  # w = 1: the target's activation
+            close(blend, rec["projected"][name][rows(0, B)])  # w = 1: the target's activation
         else:
             close(blend, ref)  # not selected: the blending branch's own activation
