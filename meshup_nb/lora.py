@@ -5,7 +5,7 @@ paper) of the target mesh from the denoiser's camera distribution and fine-tunes
 the UNet with the DreamBooth objective  |eps_theta'(x_t, t, "a <token>") - eps|^2, optionally plus
 the prior-preservation term on class images (Ruiz et al. 2023). The Deformer then deforms the
 source towards "a <token>" with self-blending weights; the adapter acts on the token's own branch
-and, scaled by its weight, on the blending branch, never on the plain branch
+only, and reaches the blending branch through the blended activations, like a text concept
 (:mod:`meshup_nb.guidance.adapters` says why).
 
 Source LoRA (paper supplement): the same objective on 16 renders of the *source* for 150
