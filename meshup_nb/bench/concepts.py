@@ -9,10 +9,10 @@ image : invert 4 renders of a capsule (a shape-world object, not an icosphere), 
 mesh : fit a LoRA to a stretched icosphere, deform the icosphere at weights 0.3 / 0.7 / 1.0
     (self-blending: modified CFG below 1, standard at 1, the Deformer's default); Chamfer to the
     target relative to the start, per weight, averaged over MESH_SEEDS deformation seeds; the
-    per-seed figures are reported too. Measured at 10000 steps, reg 1500: standard CFG at w = 1
-    gave 0.101 / 0.062 / 0.069, the modified CFG at w = 1 (DeformConfig.cfg="modified", as the
-    paper's self-blending ablation) 0.110 / 0.072 / 0.087; the same settings differed by up to
-    0.012 per seed between two processes, so near the target 0.7 and 1 are not told apart.
+    per-seed figures are reported too. Measured at 10000 steps, reg 3000, with the adapter acting on
+    its own target branch only (guidance/adapters.py): 0.5014 / 0.1705 / 0.1639, w = 1 below w = 0.7
+    at every seed (0.1709 / 0.1789, 0.1647 / 0.1705, 0.156 / 0.1623). The adapter's earlier extra
+    scale-w share on the blending branch gave 0.3996 / 0.1535 / 0.1541.
 """
 from __future__ import annotations
 
@@ -31,7 +31,8 @@ STRETCH = (0.75, 1.5, 0.75)  # the mesh target: an icosphere stretched along y
 # weight-scaled gradient alone barely changes how far the mesh goes. Seed 0, 7000-step weights: at
 # the bundled model's default 500 every weight reached the target (0.036 / 0.036 / 0.039); 1500
 # gave 0.177 / 0.101 / 0.099, 5000 gave 0.707 at w = 0.3 and 0.446 at w = 1. Full bench, 10000 steps,
-# 3000: 0.3996 / 0.1535 / 0.1541 (w = 1, standard CFG, lands where w = 0.7 does).
+# 3000: 0.3996 / 0.1535 / 0.1541 before the adapter fix, 0.5014 / 0.1705 / 0.1639 after it; seed 0,
+# 5000, after it: 0.414 at w = 0.7, 0.360 at w = 1 (wider gaps, less movement).
 MESH_REG_WEIGHT = 3000.0
 
 
@@ -55,7 +56,10 @@ def run(quick: bool = False) -> dict:
     from meshup_nb.render import RenderConfig, render, sample_cameras
 
     den = load_denoiser("tiny")
-    deform = DeformConfig(iterations=4 if quick else None)  # None: the bundled model's default
+    # the settings the figures below were measured with: the model card's SDS guidance, 8 views, 300
+    # steps (the bundled model's Deformer defaults since moved to guidance 3 x 16 views x 600 steps
+    # for the cube, 4x the compute; see deform.denoiser_defaults)
+    deform = DeformConfig(iterations=4 if quick else 300, views=8, guidance_scale=den.default_guidance_scale)
     source = icosphere(2 if quick else 3)
 
     # ---- image concept ---------------------------------------------------------------------
