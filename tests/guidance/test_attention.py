@@ -113,10 +113,11 @@ def test_two_target_blend_is_linear_in_weights_at_every_layer(make, images):
             ref = [attn.to_out[0](reference_phi(rec, attn, hs[rows(b, B)], None if enc is None else enc[rows(b, B)]))
                    for b in range(4)]
         # branches [target 0, target 1, blend, plain]: targets and plain are untouched by blending
+        # the projection's matmul sums in a thread-dependent order: 3e-6 seen on 2 cores
         for b in (0, 1, 3):
-            close(fed[rows(b, B)], ref[b])
+            close(fed[rows(b, B)], ref[b], atol=1e-5)
         expected = w[0] * fed[rows(0, B)] + w[1] * fed[rows(1, B)] + (1 - sum(w)) * ref[2]
-        close(fed[rows(2, B)], expected)
+        close(fed[rows(2, B)], expected, atol=1e-5)
     temb = rec["temb"]
     if den.unet.config.addition_embed_type == "text":  # IF: pooled text embedding blended too
         close(temb[rows(2, B)], w[0] * temb[rows(0, B)] + w[1] * temb[rows(1, B)] + (1 - sum(w)) * temb[rows(3, B)])
@@ -265,6 +266,6 @@ def test_layer_selection_limits_blending(images):
             ref = modules[name].to_out[0](
                 reference_phi(rec, modules[name], hs[rows(1, B)], None if enc is None else enc[rows(1, B)]))
         if name.startswith("up_blocks") and name.endswith("attn2"):
-            close(blend, rec["projected"][name][rows(0, B)])  # w = 1: the target's activation
+            close(blend, rec["projected"][name][rows(0, B)], atol=1e-5)  # w = 1: the target's activation
         else:
-            close(blend, ref)  # not selected: the blending branch's own activation
+            close(blend, ref, atol=1e-5)  # not selected: the blending branch's own activation
