@@ -50,12 +50,12 @@ class DeformConfig:
 
     iterations: int | None = None  # IF: 2400 (paper); tiny: measured, see denoiser_defaults
     lr: float = 0.0025  # Adam on J: official code
-    views: int | None = None  # renders per step; IF: 8 (official code; paper: 16); tiny: 16, see below
+    views: int = 8  # renders per step: official code (paper: 16)
     # x mean((J-I)^2); IF: 500 = official 50000 / 100 (its SDS weight). Self-blending weights set how far
     # the mesh goes only where this binds (Adam evens out the step size): raise it to interpolate
     # (bench concepts: MESH_REG_WEIGHT on the bundled model)
     reg_weight: float | None = None
-    guidance_scale: float | None = None  # IF: 100 (paper); tiny: 3, measured (denoiser_defaults)
+    guidance_scale: float | None = None  # IF: 100 (paper); tiny: its model card
     # "auto": modified CFG for one target below weight 1 (self-blending), standard otherwise (this
     # project's rule); "modified" for a whole self-blending sweep, weight 1 included, as the paper's
     # ablation (its Fig. "Modifying the classifier-free guidance", 0% to 100%); "standard"
@@ -82,8 +82,8 @@ class DeformConfig:
             raise ValueError(f"final_masked_solve must be 'auto', 'always' or 'never', got {self.final_masked_solve!r}")
         if self.masked_solve_outside not in ("fixed", "identity"):
             raise ValueError(f"masked_solve_outside must be 'fixed' or 'identity', got {self.masked_solve_outside!r}")
-        if self.views is not None and self.views < 1:
-            raise ValueError(f"views must be >= 1 (None: the denoiser's default), got {self.views}")
+        if self.views < 1:
+            raise ValueError(f"views must be >= 1, got {self.views}")
         if self.cfg not in ("auto", "modified", "standard"):
             raise ValueError(f"cfg must be 'auto', 'modified' or 'standard', got {self.cfg!r}")
         if self.lr <= 0:
@@ -113,16 +113,14 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
     """Defaults that depend on the denoiser, with where each comes from."""
     if denoiser.name == "tiny":
         return dict(
-            # Measured on a 1280-face icosphere, 10000-step weights (relative turn-aligned Chamfer,
-            # cube / cone / capsule): the model card's SDS guidance 10 with 8 views x 300 steps gave
-            # 1.25 / - / -: CFG at 10 darkens the denoised image, and the mesh darkens by tapering
-            # into a wedge. Guidance 30: 1.69; 5: 1.02; 3: 0.87; 5 with 16 views: 0.83. Guidance 3,
-            # 16 views, 600 steps: 0.455 / 0.637 / 0.156 (cube still falling at 600; lr 0.005
-            # collapsed to another shape at 1.5k-step weights).
-            iterations=600,
-            views=16,
+            # measured here (icosphere -> "a cube", weights at 1.5k steps): lr 0.0025 still improving
+            # at 150 steps (rel. Chamfer 0.73); lr 0.005 collapsed to another shape by 150.
+            # Guidance 3 x 16 views x 600 steps reaches the cube from a sphere (bench deform, 10000-step
+            # weights: cube / cone / capsule 0.4347 / 0.6384 / 0.3888) but loses the others (own
+            # closest 1 of 3, against 3 of 3 here): pass those settings for cube-like targets.
+            iterations=300,
             reg_weight=500.0,  # the official ratio; smooth, uncrumpled results at 32 px (measured)
-            guidance_scale=3.0,
+            guidance_scale=denoiser.default_guidance_scale,  # the model card's SDS guidance
             t_range=(0.02, 0.98),  # official randint(20, 980)
             camera=denoiser.camera_config(),  # the model's training view distribution
             # its self-attention is not local (roi.py), so V_R gets a geodesic prior; 0.15 keeps
@@ -131,7 +129,6 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
         )
     return dict(
         iterations=2400,  # paper
-        views=8,  # official code (paper: 16)
         reg_weight=500.0,  # official: 50000 * mean((J-I)^2) + 100 * sds
         guidance_scale=denoiser.default_guidance_scale,  # IF: 100 (paper)
         t_range=(0.02, 0.98),  # official randint(20, 980)

@@ -56,10 +56,7 @@ def run(quick: bool = False) -> dict:
     from meshup_nb.render import RenderConfig, render, sample_cameras
 
     den = load_denoiser("tiny")
-    # the settings the figures below were measured with: the model card's SDS guidance, 8 views, 300
-    # steps (the bundled model's Deformer defaults since moved to guidance 3 x 16 views x 600 steps
-    # for the cube, 4x the compute; see deform.denoiser_defaults)
-    deform = DeformConfig(iterations=4 if quick else 300, views=8, guidance_scale=den.default_guidance_scale)
+    deform = DeformConfig(iterations=4 if quick else None)  # None: the bundled model's default
     source = icosphere(2 if quick else 3)
 
     # ---- image concept ---------------------------------------------------------------------

@@ -17,10 +17,7 @@ def _mesh_sds_own_closest(denoiser, iterations: int) -> dict:
     source = icosphere(3)  # 1280 faces
     distances, own = {}, 0
     for w in MESH_WORDS:
-        # the model's own SDS at its card guidance, as the metric and the card measure it
-        # (8 views); the Deformer's defaults for this model differ (see deform.denoiser_defaults)
-        config = DeformConfig(iterations=iterations, views=8, guidance_scale=denoiser.default_guidance_scale)
-        d = Deformer(source, [f"a {w}"], [1.0], denoiser=denoiser, config=config)
+        d = Deformer(source, [f"a {w}"], [1.0], denoiser=denoiser, config=DeformConfig(iterations=iterations))
         d.run(progress=False)
         distances[w] = distances_to(surface_points(d.result_vertices(), source.faces), refs)
         own += int(min(distances[w], key=distances[w].get) == w)
