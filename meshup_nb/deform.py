@@ -22,7 +22,7 @@ import torch
 
 from meshup_nb.concepts import Concept, as_concepts, prepare_concepts
 from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceConfig, load_denoiser
-from meshup_nb.guidance.bsd import validate_weights
+from meshup_nb.guidance.bsd import CFG_MODES, validate_weights
 from meshup_nb.mesh import Mesh
 from meshup_nb.render import (
     CameraConfig,
@@ -84,8 +84,8 @@ class DeformConfig:
             raise ValueError(f"masked_solve_outside must be 'fixed' or 'identity', got {self.masked_solve_outside!r}")
         if self.views < 1:
             raise ValueError(f"views must be >= 1, got {self.views}")
-        if self.cfg not in ("auto", "modified", "standard"):
-            raise ValueError(f"cfg must be 'auto', 'modified' or 'standard', got {self.cfg!r}")
+        if self.cfg not in ("auto", *CFG_MODES):
+            raise ValueError(f"cfg must be 'auto' or one of {CFG_MODES}, got {self.cfg!r}")
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if not 0.0 <= self.inverse_mask_weight <= 1.0:

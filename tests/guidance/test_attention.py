@@ -79,6 +79,12 @@ def reference_phi(record, attn, hidden_states, encoder_hidden_states):
     return out["phi"]
 
 
+def reference_projected(record, attn, hidden_states, encoder_hidden_states):
+    """The stock processor's phi through the output projection: what blending acts on."""
+    with torch.no_grad():
+        return attn.to_out[0](reference_phi(record, attn, hidden_states, encoder_hidden_states))
+
+
 def image_only_phi(attn, hidden_states):
     """Added-KV attention with the text keys removed (what a zero mask must leave)."""
     hs = hidden_states.view(*hidden_states.shape[:2], -1).transpose(1, 2)
@@ -109,9 +115,8 @@ def test_two_target_blend_is_linear_in_weights_at_every_layer(make, images):
     assert set(rec["projected"]) == set(attention_layers(den.unet))
     for name, (hs, enc) in rec["inputs"].items():
         attn, fed = modules[name], rec["projected"][name]
-        with torch.no_grad():
-            ref = [attn.to_out[0](reference_phi(rec, attn, hs[rows(b, B)], None if enc is None else enc[rows(b, B)]))
-                   for b in range(4)]
+        ref = [reference_projected(rec, attn, hs[rows(b, B)], None if enc is None else enc[rows(b, B)])
+               for b in range(4)]
         # branches [target 0, target 1, blend, plain]: targets and plain are untouched by blending
         # the projection's matmul sums in a thread-dependent order: 3e-6 seen on 2 cores
         for b in (0, 1, 3):
@@ -262,9 +267,7 @@ def test_layer_selection_limits_blending(images):
         bsd.predict(x_t, T, [den.encode(["a dog"])], [1.0])
     for name, (hs, enc) in rec["inputs"].items():
         blend = rec["projected"][name][rows(1, B)]
-        with torch.no_grad():
-            ref = modules[name].to_out[0](
-                reference_phi(rec, modules[name], hs[rows(1, B)], None if enc is None else enc[rows(1, B)]))
+        ref = reference_projected(rec, modules[name], hs[rows(1, B)], None if enc is None else enc[rows(1, B)])
         if name.startswith("up_blocks") and name.endswith("attn2"):
             close(blend, rec["projected"][name][rows(0, B)], atol=1e-5)  # w = 1: the target's activation
         else:
