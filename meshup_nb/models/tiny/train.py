@@ -115,6 +115,35 @@ def sample_captions(spec_ids: np.ndarray, rng: np.random.Generator, dropout: flo
 
 
 # ------------------------------------------------------------------------------------ training
+def parse_oversample(items: list[str]) -> dict[str, float]:
+    """``["cone=2", "pyramid=1.5"]`` -> ``{"cone": 2.0, "pyramid": 1.5}``, checked against the words."""
+    words = sorted({spec.word for spec in all_specs()})
+    factors = {}
+    for item in items:
+        word, sep, value = item.partition("=")
+        if not sep or word not in words:
+            raise ValueError(f"--oversample {item!r}: expected WORD=FACTOR with WORD one of {words}")
+        try:
+            factor = float(value)
+        except ValueError:
+            factor = -1.0
+        if not factor > 0:
+            raise ValueError(f"--oversample {item!r}: FACTOR must be a positive number, e.g. {word}=2")
+        factors[word] = factor
+    return factors
+
+
+def image_probabilities(spec_ids: np.ndarray, factors: dict[str, float]) -> np.ndarray | None:
+    """Per-image sampling probabilities (N,) that draw each word's images `factors[word]` times as
+    often as the others; None (uniform) when nothing is oversampled."""
+    if not factors:
+        return None
+    specs = all_specs()
+    per_spec = np.array([factors.get(spec.word, 1.0) for spec in specs])
+    weights = per_spec[spec_ids]
+    return weights / weights.sum()
+
+
 def _lr_at(step: int, base: float, warmup: int, total: int) -> float:
     if step < warmup:
         return base * (step + 1) / warmup
@@ -154,6 +183,7 @@ def train(args: argparse.Namespace) -> None:
     images = torch.from_numpy(data["images"])
     spec_ids = data["spec"]
     n = len(spec_ids)
+    probabilities = image_probabilities(spec_ids, parse_oversample(args.oversample))
 
     unet, text = build_unet(config), build_text_encoder(config)
     unet = unet.to(memory_format=torch.channels_last)  # 0.86 vs 1.15 s/step (ANCHORS)
@@ -207,7 +237,7 @@ def train(args: argparse.Namespace) -> None:
     def export() -> None:
         recent = losses[-200:]
         meta = dict(steps=step, train_seconds=round(elapsed, 1), batch=args.batch, lr=args.lr,
-                    ema=args.ema, cond_dropout=args.dropout, images=n,
+                    ema=args.ema, cond_dropout=args.dropout, images=n, oversample=args.oversample,
                     loss_recent=round(float(np.mean(recent)), 5) if recent else None)
         export_weights(ema_unet, ema_text, config, meta)
 
@@ -216,7 +246,10 @@ def train(args: argparse.Namespace) -> None:
     bar = tqdm(total=args.steps, initial=step, desc="training tiny model")
     while step < args.steps:
         t0 = time.perf_counter()
-        idx = rng.integers(0, n, size=args.batch)
+        if probabilities is None:
+            idx = rng.integers(0, n, size=args.batch)
+        else:
+            idx = rng.choice(n, size=args.batch, p=probabilities)
         x0 = images[idx].float() / 127.5 - 1.0
         if rng.random() < 0.5:
             x0 = x0.flip(-1)
@@ -267,6 +300,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--export-every", type=int, default=500)
     p.add_argument("--workdir", default=str(DEFAULT_WORKDIR))
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--oversample", action="append", default=[], metavar="WORD=FACTOR",
+                   help="draw WORD's images FACTOR times as often (repeatable), e.g. for words the "
+                        "samples confuse")
     train(p.parse_args(argv))
 
 
