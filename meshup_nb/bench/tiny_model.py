@@ -43,8 +43,9 @@ def run(quick: bool = False) -> dict:
     prompts = [f"a {w}" for w in OBJECT_WORDS for _ in range(per_word)]
     labels = torch.tensor([i for i in range(len(OBJECT_WORDS)) for _ in range(per_word)])
     sampling = {}
-    # measured best: 5 at 3k steps, 2 at 5.5k, 1.5 at 7k (1.0: 0.68, 1.5: 0.80, 2: 0.66, 5: 0.23)
-    for g in ((3.0,) if quick else (1.0, 1.5, 2.0, 3.0)):
+    # measured best: 5 at 3k steps, 2 at 5.5k, 1.5 at 7k and 10k, 1.25 at 12.5k. Guidance here grows
+    # the object until it fills the frame (samples at 3 read as cubes), so the sweep is fine near 1.
+    for g in ((3.0,) if quick else (1.0, 1.25, 1.5, 2.0, 3.0)):
         samples = ddim_sample(den, prompts, g, steps=10 if quick else 50, seed=0)
         sampling[g] = float((classify(clf, samples) == labels).float().mean())
     best_g = max(sampling, key=sampling.get)

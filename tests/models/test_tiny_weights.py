@@ -10,7 +10,7 @@ from meshup_nb.models.tiny import WEIGHTS_PATH, load_components
 from meshup_nb.models.tiny.evaluate import forward_slice
 
 # Regenerate after retraining: python -m meshup_nb.models.tiny.card --print-slice
-EXPECTED_SLICE = [-1.0379, 0.3867, -2.0208, -3.0173, -1.468, -0.3404, -0.2971, 0.6598, 2.1184, 0.17, -1.0617, -0.6679, 1.0807, 0.4971, -0.4043, 0.0666, 0.1148, -1.6068]
+EXPECTED_SLICE = [-1.0203, 0.4054, -2.0221, -3.0179, -1.4661, -0.3325, -0.2886, 0.6873, 2.1337, 0.1845, -1.0614, -0.6721, 1.0962, 0.5053, -0.4058, 0.072, 0.1136, -1.6139]
 
 
 @pytest.fixture(scope="module")

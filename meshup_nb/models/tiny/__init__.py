@@ -34,7 +34,7 @@ class TinyModelConfig:
     num_train_timesteps: int = 1000
     beta_schedule: str = "squaredcos_cap_v2"  # cosine schedule (ANCHORS feasibility run)
     guidance_scale: float = 10.0  # SDS guidance: ANCHORS 7.5-20; 0.81 SDS image consistency here (MODEL_CARD.md)
-    sample_guidance_scale: float = 1.5  # DDIM sampling guidance: best of 1 / 1.5 / 2 / 3 / 5 at 7k steps (MODEL_CARD.md)
+    sample_guidance_scale: float = 1.25  # DDIM sampling guidance: best of bench tiny-model's sweep at 12.5k steps (MODEL_CARD.md)
     suffix: str = SUFFIX
     # The camera distribution the training renders were drawn from; the Deformer uses the same.
     elevation: tuple[float, float] = (0.0, 60.0)  # official MeshUp code
