@@ -27,7 +27,7 @@ from meshup_nb.models.tiny import (
     build_text_encoder,
     build_unet,
 )
-from meshup_nb.models.tiny.shapes import all_specs, shape_mesh
+from meshup_nb.models.tiny.shapes import OBJECT_WORDS, all_specs, shape_mesh
 from meshup_nb.models.tiny.text import SUFFIX
 
 DEFAULT_WORKDIR = Path(os.environ.get("MESHUP_TINY_WORKDIR", Path.home() / ".cache" / "meshup_nb" / "tiny_train"))
@@ -117,12 +117,11 @@ def sample_captions(spec_ids: np.ndarray, rng: np.random.Generator, dropout: flo
 # ------------------------------------------------------------------------------------ training
 def parse_oversample(items: list[str]) -> dict[str, float]:
     """``["cone=2", "pyramid=1.5"]`` -> ``{"cone": 2.0, "pyramid": 1.5}``, checked against the words."""
-    words = sorted({spec.word for spec in all_specs()})
     factors = {}
     for item in items:
         word, sep, value = item.partition("=")
-        if not sep or word not in words:
-            raise ValueError(f"--oversample {item!r}: expected WORD=FACTOR with WORD one of {words}")
+        if not sep or word not in OBJECT_WORDS:
+            raise ValueError(f"--oversample {item!r}: expected WORD=FACTOR with WORD one of {list(OBJECT_WORDS)}")
         try:
             factor = float(value)
         except ValueError:
