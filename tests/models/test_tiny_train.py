@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from meshup_nb.models.tiny.shapes import all_specs
-from meshup_nb.models.tiny.train import image_probabilities, parse_oversample
+from meshup_nb.models.tiny.train import SUFFIX, image_probabilities, main, parse_oversample, sample_captions
 
 
 def test_oversample_parses_word_factor_pairs():
@@ -33,3 +33,21 @@ def test_image_probabilities_draw_an_oversampled_word_that_many_times_as_often()
     assert cone.any() and (~cone).any()
     np.testing.assert_allclose(p[cone], 2 * p[~cone][0])
     np.testing.assert_allclose(p[~cone], p[~cone][0])
+
+
+@pytest.mark.parametrize("modifier_drop", [0.0, 0.3, 1.0])
+def test_sample_captions_drop_the_modifier_at_the_requested_rate(modifier_drop):
+    specs = all_specs()
+    modified = [s for s, spec in enumerate(specs) if spec.modifier]
+    spec_ids = np.repeat(np.array(modified), 400)
+    captions = sample_captions(spec_ids, np.random.default_rng(0), dropout=0.0, modifier_drop=modifier_drop)
+    bare = [c.removesuffix(SUFFIX) == f"a {specs[s].word}" for c, s in zip(captions, spec_ids)]
+    kept = [c.removesuffix(SUFFIX) == specs[s].caption() for c, s in zip(captions, spec_ids)]
+    assert all(b != k for b, k in zip(bare, kept))
+    assert np.mean(bare) == pytest.approx(modifier_drop, abs=0.03)
+
+
+def test_modifier_drop_outside_zero_one_is_refused_before_training(capsys):
+    with pytest.raises(SystemExit):
+        main(["--modifier-drop", "1.5"])
+    assert "--modifier-drop 1.5" in capsys.readouterr().err

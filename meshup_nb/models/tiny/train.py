@@ -98,9 +98,16 @@ def generate_dataset(
     return data
 
 
-def sample_captions(spec_ids: np.ndarray, rng: np.random.Generator, dropout: float) -> list[str]:
-    """Training captions: the modifier is sometimes dropped (a tall cube is still "a cube"), the
-    official suffix is present half the time, and `dropout` of them are the null prompt (CFG)."""
+def sample_captions(
+    spec_ids: np.ndarray, rng: np.random.Generator, dropout: float, modifier_drop: float = 0.3
+) -> list[str]:
+    """Training captions: `modifier_drop` of the modified shapes lose their modifier (a tall cube is
+    still "a cube"), the official suffix is present half the time, and `dropout` of them are the
+    null prompt (CFG).
+
+    Each word has a bare spec and one per modifier, so the share of "a WORD" images that are bare is
+    1 / (1 + len(MODIFIER_WORDS) * modifier_drop): 53% at 0.3, 87% at 0.05.
+    """
     specs = all_specs()
     captions = []
     for s in spec_ids:
@@ -108,7 +115,7 @@ def sample_captions(spec_ids: np.ndarray, rng: np.random.Generator, dropout: flo
         if rng.random() < dropout:
             captions.append("")
             continue
-        modifier = spec.modifier if (spec.modifier and rng.random() > 0.3) else None
+        modifier = spec.modifier if (spec.modifier and rng.random() >= modifier_drop) else None
         text = f"a {modifier} {spec.word}" if modifier else f"a {spec.word}"
         captions.append(text + SUFFIX if rng.random() < 0.5 else text)
     return captions
@@ -236,7 +243,8 @@ def train(args: argparse.Namespace) -> None:
     def export() -> None:
         recent = losses[-200:]
         meta = dict(steps=step, train_seconds=round(elapsed, 1), batch=args.batch, lr=args.lr,
-                    ema=args.ema, cond_dropout=args.dropout, images=n, oversample=args.oversample,
+                    ema=args.ema, cond_dropout=args.dropout, modifier_drop=args.modifier_drop, images=n,
+                    oversample=args.oversample,
                     loss_recent=round(float(np.mean(recent)), 5) if recent else None)
         export_weights(ema_unet, ema_text, config, meta)
 
@@ -253,7 +261,7 @@ def train(args: argparse.Namespace) -> None:
         if rng.random() < 0.5:
             x0 = x0.flip(-1)
         x0 = x0.contiguous(memory_format=torch.channels_last)
-        captions = sample_captions(spec_ids[idx], rng, args.dropout)
+        captions = sample_captions(spec_ids[idx], rng, args.dropout, args.modifier_drop)
         t = torch.from_numpy(rng.integers(0, config.num_train_timesteps, size=args.batch))
         noise = torch.randn_like(x0)
         a = acp[t].view(-1, 1, 1, 1)
@@ -291,6 +299,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--warmup", type=int, default=200)  # ANCHORS feasibility run
     p.add_argument("--ema", type=float, default=0.999)  # ANCHORS: EMA clearly better
     p.add_argument("--dropout", type=float, default=0.12)  # CFG condition dropout, ANCHORS
+    p.add_argument("--modifier-drop", type=float, default=0.3,
+                   help="share of modified shapes captioned by the bare word; lower makes 'a cube' "
+                        "mean the plain cube")
     p.add_argument("--meshes-per-spec", type=int, default=40)
     p.add_argument("--views-per-mesh", type=int, default=12)
     p.add_argument("--seed", type=int, default=0)
@@ -302,7 +313,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--oversample", action="append", default=[], metavar="WORD=FACTOR",
                    help="draw WORD's images FACTOR times as often (repeatable), e.g. for words the "
                         "samples confuse")
-    train(p.parse_args(argv))
+    args = p.parse_args(argv)
+    if not 0.0 <= args.modifier_drop <= 1.0:
+        p.error(f"--modifier-drop {args.modifier_drop}: must be a probability in [0, 1], e.g. 0.05")
+    train(args)
 
 
 if __name__ == "__main__":
