@@ -122,7 +122,9 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
             reg_weight=500.0,  # the official ratio; smooth, uncrumpled results at 32 px (measured)
             guidance_scale=denoiser.default_guidance_scale,  # the model card's SDS guidance
             t_range=(0.02, 0.98),  # official randint(20, 980)
-            camera=denoiser.camera_config(),  # the model's training view distribution
+            # the model's training views, elevation (0, 60); (30, 60) reaches the cube from a sphere
+            # (0.536 at 5120 faces) but not the cone (0.757): MODEL_CARD.md
+            camera=denoiser.camera_config(),
             # its self-attention is not local (roi.py), so V_R gets a geodesic prior; 0.15 keeps
             # a flat V_R's mask within ~0.1 of the control vertices (threshold 0.8)
             roi_proximity=0.15,
