@@ -62,6 +62,11 @@ class DeformConfig:
     cfg: str = "auto"
     t_range: tuple[float, float] | None = None  # x T; official randint(20, 980)
     camera: CameraConfig | None = None  # None: the denoiser's training distribution / official ranges
+    # A view curriculum: from `late_camera_from` x iterations on, views come from `late_camera`.
+    # None: the denoiser's default (tiny: views from above after the first third, see
+    # denoiser_defaults; IF/SD: no switch). An explicit `camera` alone also means no switch.
+    late_camera: CameraConfig | None = None
+    late_camera_from: float | None = None
     raster_res: int = 128  # measured here; the paper rasterises at 512
     roi: ROIConfig = field(default_factory=ROIConfig)
     # geodesic falloff (sigma, in units of the normalised mesh's longest side) multiplied into V_R
@@ -92,6 +97,9 @@ class DeformConfig:
             raise ValueError(f"inverse_mask_weight must be in [0, 1] (0: off), got {self.inverse_mask_weight}")
         if self.roi_proximity is not None and self.roi_proximity < 0:
             raise ValueError(f"roi_proximity must be >= 0 (0: off), got {self.roi_proximity}")
+        if self.late_camera_from is not None and not 0.0 <= self.late_camera_from <= 1.0:
+            raise ValueError(f"late_camera_from is a fraction of the iterations in [0, 1] (1: no switch), "
+                             f"got {self.late_camera_from}")
         if not 0.0 <= self.roi_warmup < 1.0:
             raise ValueError(f"roi_warmup is a fraction of the iterations in [0, 1), got {self.roi_warmup}")
 
@@ -101,8 +109,9 @@ class DeformConfig:
     @classmethod
     def from_dict(cls, data: dict) -> "DeformConfig":
         data = dict(data)
-        if data.get("camera") is not None:
-            data["camera"] = CameraConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data["camera"].items()})
+        for key in ("camera", "late_camera"):
+            if data.get(key) is not None:
+                data[key] = CameraConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data[key].items()})
         data["roi"] = ROIConfig(**data.get("roi", {}))
         if data.get("t_range") is not None:
             data["t_range"] = tuple(data["t_range"])
@@ -112,19 +121,21 @@ class DeformConfig:
 def denoiser_defaults(denoiser: Denoiser) -> dict:
     """Defaults that depend on the denoiser, with where each comes from."""
     if denoiser.name == "tiny":
+        camera = denoiser.camera_config()
         return dict(
             # measured here (icosphere -> "a cube", weights at 1.5k steps): lr 0.0025 still improving
             # at 150 steps (rel. Chamfer 0.73); lr 0.005 collapsed to another shape by 150.
-            # Guidance 3 x 16 views x 600 steps reaches the cube from a sphere (bench deform, 10000-step
-            # weights: cube / cone / capsule 0.4347 / 0.6384 / 0.3888) but loses the others (own
-            # closest 1 of 3, against 3 of 3 here): pass those settings for cube-like targets.
-            iterations=300,
+            # 450 with the view curriculum below (MODEL_CARD.md: the cube reaches 0.523 at 450, 0.848 at 300)
+            iterations=450,
             reg_weight=500.0,  # the official ratio; smooth, uncrumpled results at 32 px (measured)
             guidance_scale=denoiser.default_guidance_scale,  # the model card's SDS guidance
             t_range=(0.02, 0.98),  # official randint(20, 980)
-            # the model's training views, elevation (0, 60); (30, 60) reaches the cube from a sphere
-            # (0.536 at 5120 faces) but not the cone (0.757): MODEL_CARD.md
-            camera=denoiser.camera_config(),
+            # the model's training views (elevation 0-60) first, then only views from above (30-60):
+            # from a sphere, views from above reach the cube and side views the cone, and this order
+            # reaches both (12500-step weights, 1280 faces: cube 0.523, cone 0.586; MODEL_CARD.md)
+            camera=camera,
+            late_camera=dataclasses.replace(camera, elevation=(30.0, 60.0)),
+            late_camera_from=1 / 3,
             # its self-attention is not local (roi.py), so V_R gets a geodesic prior; 0.15 keeps
             # a flat V_R's mask within ~0.1 of the control vertices (threshold 0.8)
             roi_proximity=0.15,
@@ -135,12 +146,16 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
         guidance_scale=denoiser.default_guidance_scale,  # IF: 100 (paper)
         t_range=(0.02, 0.98),  # official randint(20, 980)
         camera=denoiser.camera_config(),  # official ranges
+        late_camera=denoiser.camera_config(),  # official: one range throughout
+        late_camera_from=1.0,
         roi_proximity=0.0,  # paper: the ROI comes from self-attention alone
     )
 
 
 def _resolve(config: DeformConfig, denoiser: Denoiser) -> DeformConfig:
     defaults = denoiser_defaults(denoiser)
+    if config.camera is not None and config.late_camera is None:
+        defaults.update(late_camera=config.camera, late_camera_from=1.0)  # the user's views throughout
     values = {k: (defaults[k] if getattr(config, k) is None else getattr(config, k)) for k in defaults}
     return dataclasses.replace(config, **values)
 
@@ -283,7 +298,9 @@ class Deformer:
         t0 = time.perf_counter()
         c, den = self.config, self.denoiser
         V = self.solver.solve(self.J)
-        cameras = sample_cameras(c.views, V.detach(), c.camera, generator=self.generator).to(self.device)
+        late = self.step_count >= int(c.late_camera_from * c.iterations)
+        cameras = sample_cameras(c.views, V.detach(), c.late_camera if late else c.camera,
+                                 generator=self.generator).to(self.device)
         out = render(V, self.faces, cameras, RenderConfig(raster_res=max(c.raster_res, den.resolution), out_res=den.resolution))
 
         capture_pixels, slices = None, {}

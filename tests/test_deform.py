@@ -184,3 +184,34 @@ def test_inverse_mask_term_only_when_one_weight_is_extreme(sphere, random_denois
     assert not balanced and torch.equal(same, plain)
     with pytest.raises(ValueError, match="inverse_mask_weight"):
         DeformConfig(inverse_mask_weight=1.5)
+
+
+def _elevation_ranges_per_step(monkeypatch, deformer) -> list[tuple]:
+    import meshup_nb.deform as deform_module
+
+    seen, real = [], deform_module.sample_cameras
+
+    def recording(n, vertices, config, **kw):
+        seen.append(tuple(config.elevation))
+        return real(n, vertices, config, **kw)
+
+    monkeypatch.setattr(deform_module, "sample_cameras", recording)
+    deformer.run(progress=False)
+    return seen
+
+
+def test_bundled_model_views_come_from_above_after_the_first_third(sphere, random_denoiser, monkeypatch):
+    d = Deformer(sphere, ["a cube"], [1.0], denoiser=random_denoiser, config=_config())
+    training = random_denoiser.camera_config().elevation
+    assert d.config.late_camera.elevation == (30.0, 60.0) and training != (30.0, 60.0)
+    assert _elevation_ranges_per_step(monkeypatch, d) == [training] * 2 + [(30.0, 60.0)] * 4
+
+
+def test_an_explicit_camera_is_used_throughout(sphere, random_denoiser, monkeypatch):
+    from dataclasses import replace
+
+    mine = replace(random_denoiser.camera_config(), elevation=(10.0, 20.0))
+    d = Deformer(sphere, ["a cube"], [1.0], denoiser=random_denoiser, config=_config(camera=mine))
+    assert _elevation_ranges_per_step(monkeypatch, d) == [(10.0, 20.0)] * 6
+    with pytest.raises(ValueError, match="late_camera_from"):
+        _config(late_camera_from=1.5)
