@@ -8,8 +8,8 @@ import numpy as np
 
 WORDS = ("cube", "cone", "capsule")
 BLEND = ("cube", "cone")
-# a second pair, both round about the vertical axis: the bundled model's SDS cannot reach the
-# cube from a sphere (MODEL_CARD.md), which the cube-cone blend inherits at high w_cube
+# a second pair, both round about the vertical axis: the cube is the hard word from a sphere
+# (it needs the full default run with its views from above, MODEL_CARD.md)
 BLEND_ROUND = ("capsule", "cone")
 BLEND_WEIGHTS = (0.0, 0.3, 0.5, 0.7, 1.0)
 
@@ -26,9 +26,10 @@ def _falling(values) -> bool:
     return bool(all(b < a for a, b in zip(values, values[1:])))
 
 
-def blend_ratios(den, source, pair, iterations: int, refs, box_refs) -> dict:
-    """Deform ``source`` towards the two words of ``pair`` at w_A in BLEND_WEIGHTS; d(A)/d(B) per
-    weight (turn-aligned, and unit-box under "unit_box"), and whether it falls as w_A rises."""
+def blend_ratios(den, source, pair, iterations: int | None, refs, box_refs) -> dict:
+    """Deform ``source`` towards the two words of ``pair`` at w_A in BLEND_WEIGHTS (``iterations``
+    None: the denoiser's default); d(A)/d(B) per weight (turn-aligned, and unit-box under
+    "unit_box"), and whether it falls as w_A rises."""
     from meshup_nb.bench.shapes import distances, surface_points, unit_box_distances
     from meshup_nb.deform import DeformConfig, Deformer
 
@@ -43,7 +44,7 @@ def blend_ratios(den, source, pair, iterations: int, refs, box_refs) -> dict:
         ratios.append(dist[a] / dist[b])
         box_ratios.append(box[a] / box[b])
     return {"ratios": [round(r, 4) for r in ratios], "monotone": _falling(ratios), "w_a": list(BLEND_WEIGHTS),
-            "words": list(pair), "faces": source.n_faces, "iterations": iterations,
+            "words": list(pair), "faces": source.n_faces, "iterations": d.config.iterations,
             "unit_box": {"ratios": [round(r, 4) for r in box_ratios], "monotone": _falling(box_ratios)}}
 
 
@@ -57,7 +58,10 @@ def run(quick: bool = False) -> dict:
     den = load_denoiser("tiny")
     refs = word_references(WORDS)  # every turn about the vertical axis: see bench.shapes
     iters = 4 if quick else None  # None: the bundled model's default iterations
-    blend_iters = 4 if quick else 150
+    # None: the bundled model's default, as a user's blend gets; at 150 the pure cube (w_A = 1) is
+    # not there yet (ratios 0.2189 at w_A 0.7, 0.2697 at 1)
+    blend_iters = 4 if quick else None
+    local_iters = 4 if quick else 150
 
     # single targets on a ~5k-face icosphere
     source = icosphere(2 if quick else 4)
@@ -85,7 +89,7 @@ def run(quick: bool = False) -> dict:
     # localised single target: control vertices on the top cap
     top = np.flatnonzero(small.vertices[:, 1] > 0.7)
     d = Deformer(small, [f"a {WORDS[0]}"], [1.0], control={0: top}, denoiser=den,
-                 config=DeformConfig(iterations=blend_iters))
+                 config=DeformConfig(iterations=local_iters))
     d.run(progress=False)
     inside = d.roi.vertex_mask(0).numpy()
     local = _outside_over_inside(d, inside)
