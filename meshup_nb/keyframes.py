@@ -477,7 +477,8 @@ def render_morph_animation(
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.suffix.lower() == ".gif":
-        imageio.mimsave(out, frames, duration=1.0 / fps, loop=0)
+        # imageio >= 2.28 (pillow plugin) reads GIF durations in milliseconds, not seconds
+        imageio.mimsave(out, frames, duration=1000.0 / fps, loop=0)
     else:
         with imageio.get_writer(out, fps=fps, codec="libx264", macro_block_size=16) as writer:
             for f in frames:

@@ -110,6 +110,15 @@ def test_morph_animation_gif_and_mp4(tmp_path):
     gif = render_morph_animation(src, space, path, tmp_path / "a.gif", labels=["A", "B"], resolution=64)
     frames = imageio.mimread(gif)
     assert len(frames) == 3 and not np.array_equal(frames[0], frames[2])
+    from PIL import Image
+
+    with Image.open(gif) as im:  # GIF frame durations are stored in milliseconds
+        durations = []
+        for i in range(im.n_frames):
+            im.seek(i)
+            durations.append(im.info["duration"])
+    # GIF stores centiseconds: 1000/12 ms is written as 80 ms
+    assert all(abs(d - 1000 / 12) <= 10 for d in durations), durations
     mp4 = render_morph_animation(src, space, path, tmp_path / "a.mp4", labels=["A", "B"], resolution=64)
     assert mp4.stat().st_size > 0
 
