@@ -296,21 +296,33 @@ class MeshUpApp:
             shown["drawn_at"] = now
         self._update_ui(plot=state != "running" or now - shown["plotted_at"] >= self.plot_every_s)
 
-    def loss_figure(self, figsize=(5.0, 2.6)):
-        """A matplotlib Figure of the loss terms over the steps so far."""
+    def loss_figure(self, figsize=(5.0, 2.6), smoothing: int = 20):
+        """A matplotlib Figure of the loss terms over the steps so far.
+
+        SDS is noisy by nature (its value jumps by orders of magnitude between steps), so each term is
+        drawn faintly as recorded with a running mean over ``smoothing`` steps on top; the
+        regulariser, orders of magnitude smaller, has its own axis on the right.
+        """
         from matplotlib.figure import Figure
 
         fig = Figure(figsize=figsize, dpi=90)
         ax = fig.add_subplot(111)
         history = list(self.deformer.history) if self.deformer is not None else []
         if history:
-            steps = [h["step"] for h in history]
-            for key, label in (("loss", "total"), ("sds", "SDS"), ("reg", "reg x weight")):
+            steps = np.array([h["step"] for h in history])
+            reg_ax = ax.twinx()
+            lines = []
+            for axis, key, label, colour in ((ax, "loss", "total", "C0"), (ax, "sds", "SDS", "C1"),
+                                             (reg_ax, "reg", "reg x weight", "C2")):
                 values = np.array([h[key] for h in history], dtype=np.float64)
                 if key == "reg":
                     values = values * self.deformer.config.reg_weight
-                ax.plot(steps, values, label=label, lw=1.2)
-            ax.legend(loc="upper right", fontsize=8)
+                axis.plot(steps, values, color=colour, lw=0.6, alpha=0.3)
+                lines += axis.plot(steps, running_mean(values, smoothing), color=colour, lw=1.5,
+                                   label=f"{label} (mean of {min(smoothing, len(values))})")
+            reg_ax.set_ylabel("reg x weight", color="C2", fontsize=8)
+            reg_ax.tick_params(axis="y", labelcolor="C2", labelsize=7)
+            ax.legend(lines, [line.get_label() for line in lines], loc="upper right", fontsize=7)
         ax.set_xlabel("step")
         ax.set_ylabel("loss")
         ax.grid(alpha=0.3)
@@ -432,3 +444,12 @@ class MeshUpApp:
         names = ", ".join(f"{c.name}:{w:.2f}" for c, w in zip(self.concepts, self.sliders.weights))
         steps = self.deformer.step_count if self.deformer is not None else 0
         return f"MeshUpApp({names}; {self.state}, step {steps}/{self._iterations()}; viewer {self.viewer.backend!r})"
+
+
+def running_mean(values: np.ndarray, window: int) -> np.ndarray:
+    """values : (T,) -> (T,) trailing mean over the last ``window`` entries (fewer at the start)."""
+    values = np.asarray(values, dtype=np.float64)
+    cumulative = np.concatenate([[0.0], np.cumsum(values)])
+    ends = np.arange(1, len(values) + 1)
+    starts = np.maximum(ends - max(int(window), 1), 0)
+    return (cumulative[ends] - cumulative[starts]) / (ends - starts)

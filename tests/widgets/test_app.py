@@ -144,3 +144,24 @@ def test_a_failing_run_is_reported(make_app):
     with pytest.raises(RuntimeError, match="boom"):
         app.wait()
     assert app.state == "error" and "boom" in (app.widget and app._ui["status"].value)
+
+
+def test_running_mean_is_a_trailing_window_mean():
+    from meshup_nb.widgets.app import running_mean
+
+    np.testing.assert_allclose(running_mean(np.array([2.0, 4.0, 6.0, 8.0]), 2), [2.0, 3.0, 5.0, 7.0])
+    np.testing.assert_allclose(running_mean(np.array([1.0, 3.0]), 10), [1.0, 2.0])
+
+
+def test_loss_plot_smooths_the_noisy_terms_and_gives_the_regulariser_its_own_axis(make_app):
+    app = make_app()
+    app.run(block=True)
+    fig = app.loss_figure(smoothing=3)
+    loss_ax, reg_ax = fig.axes
+    raw_sds, smooth_sds = loss_ax.lines[2].get_ydata(), loss_ax.lines[3].get_ydata()
+    history = app.deformer.history
+    np.testing.assert_allclose(raw_sds, [h["sds"] for h in history])
+    assert np.ptp(smooth_sds) <= np.ptp(raw_sds)
+    reg = [h["reg"] * app.deformer.config.reg_weight for h in history]
+    np.testing.assert_allclose(reg_ax.lines[0].get_ydata(), reg)
+    assert "mean of 3" in loss_ax.get_legend().get_texts()[0].get_text()
