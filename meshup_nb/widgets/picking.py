@@ -57,6 +57,7 @@ class ControlPicker:
         self.radius = float(radius)
         self.metric = self._check_metric(metric)
         self._graph = None
+        self._last_pick: int | None = None
         self._widget = None
         self._ui: dict = {}
         self.status = ""
@@ -67,7 +68,7 @@ class ControlPicker:
             self.status = "picking by click is off (interactive=False); select vertices in code"
         else:
             try:
-                viewer.on_pick(self.handle_pick)
+                viewer.on_pick(self.handle_pick, on_miss=self.handle_miss)
                 self.interactive = True
                 self.status = f"click the mesh to pick (backend {viewer.backend!r})"
             except PickingUnavailableError as exc:
@@ -149,7 +150,30 @@ class ControlPicker:
 
     def handle_pick(self, vertex_id: int) -> None:
         """A click on vertex ``vertex_id``: brush for the active concept in the current mode."""
-        self.brush(self.active, int(vertex_id), remove=self.mode == "remove")
+        self._last_pick = int(vertex_id)
+        before = len(self._sets[self.active])
+        region = self.brush(self.active, int(vertex_id), remove=self.mode == "remove")
+        change = len(self._sets[self.active]) - before
+        self.status = (f"vertex {vertex_id}: brush of {len(region)} vertices, {change:+d} for "
+                       f"{self.names[self.active]!r}")
+        self._update_ui()
+
+    def handle_miss(self) -> None:
+        """A click beside the mesh: nothing is picked, and the status line says so."""
+        self.status = "the click missed the mesh: nothing picked (click on the surface)"
+        self._update_ui()
+
+    def preview_brush(self, center: int | None = None) -> np.ndarray:
+        """Show, as grey markers, the vertices a click at ``center`` (default: the last click) would
+        brush with the current radius and metric; returns their ids (empty: nothing to preview)."""
+        center = self._last_pick if center is None else int(center)
+        region = np.zeros(0, dtype=np.int64) if center is None else self.within(center, self.radius, self.metric)
+        self.viewer.set_markers("brush", region, color="#9e9e9e")
+        self.viewer.refresh()
+        if center is not None:
+            self.status = f"brush radius {self.radius:g} ({self.metric}) covers {len(region)} vertices"
+            self._update_ui()
+        return region
 
     def _edge_graph(self):
         if self._graph is None:
@@ -232,8 +256,12 @@ class ControlPicker:
 
         concept.observe(on_concept, names="value")
         mode.observe(lambda ch: setattr(self, "mode", ch["new"]), names="value")
-        radius.observe(lambda ch: setattr(self, "radius", float(ch["new"])), names="value")
-        metric.observe(lambda ch: setattr(self, "metric", ch["new"]), names="value")
+        def on_brush(attr, value):
+            setattr(self, attr, value)
+            self.preview_brush()
+
+        radius.observe(lambda ch: on_brush("radius", float(ch["new"])), names="value")
+        metric.observe(lambda ch: on_brush("metric", ch["new"]), names="value")
         clear.on_click(lambda _: self.clear(self.active))
 
         def on_save(_):
@@ -266,7 +294,7 @@ class ControlPicker:
             f"<span style='color:{col};font-weight:{'bold' if i == self.active else 'normal'}'>&#9679; {n}: "
             f"{len(s)}</span>" for i, (n, col, s) in enumerate(zip(self.names, self.colors, self._sets))
         )
-        self._ui["counts"].value = f"control vertices {rows}"
+        self._ui["counts"].value = f"control vertices (of {self.n_vertices}) {rows}"
         self._ui["status"].value = f"<small>{self.status}</small>"
 
     def _ipython_display_(self) -> None:

@@ -157,8 +157,9 @@ class Viewer(Protocol):
     def set_markers(self, name: str, vertex_ids: np.ndarray, *, color: str) -> None:
         """Show vertices as coloured points (one named set per concept); empty ids remove the set."""
 
-    def on_pick(self, callback: Callable[[int], None]) -> None:
-        """Call callback(vertex_id) when the user clicks the mesh (closest vertex of the face hit)."""
+    def on_pick(self, callback: Callable[[int], None], on_miss: Callable[[], None] | None = None) -> None:
+        """Call callback(vertex_id) when the user clicks the mesh (closest vertex of the face hit),
+        and on_miss() when a click hits nothing."""
 
     def reset_camera(self) -> None:
         """Frame the mesh at its current positions (same viewing direction)."""
@@ -202,6 +203,7 @@ class PyVistaViewer:
         self._contour: tuple[np.ndarray, float, str] | None = None
         self._cmap: object = None
         self._pick_callbacks: list[Callable[[int], None]] = []
+        self._miss_callbacks: list[Callable[[], None]] = []
         self._picking_on = False
         self._widget = None
         self._trame_viewer = None
@@ -360,16 +362,26 @@ class PyVistaViewer:
         return np.asarray(self._poly.points)
 
     # ------------------------------------------------------------------ picking
-    def on_pick(self, callback: Callable[[int], None]) -> None:
+    def on_pick(self, callback: Callable[[int], None], on_miss: Callable[[], None] | None = None) -> None:
         if not self.can_pick:
             raise PickingUnavailableError(_picking_message(self.backend))
         self._pick_callbacks.append(callback)
+        if on_miss is not None:
+            self._miss_callbacks.append(on_miss)
         if not self._picking_on:
             self._plotter.enable_point_picking(
                 self._on_vtk_pick, use_picker=True, picker="cell", left_clicking=True,
                 show_point=False, show_message=False, tolerance=0.0,
             )
+            # pyvista calls the pick callback only on a hit; the picker's own end event fires on
+            # every click, so misses are reported from there
+            self._plotter.iren.picker.AddObserver("EndPickEvent", self._on_vtk_end_pick)
             self._picking_on = True
+
+    def _on_vtk_end_pick(self, picker, _event) -> None:
+        if picker.GetCellId() < 0:
+            for callback in list(self._miss_callbacks):
+                callback()
 
     def _on_vtk_pick(self, point, picker) -> None:
         face = int(picker.GetCellId())
@@ -478,6 +490,7 @@ class RecordingViewer:
         self.markers: dict[str, tuple[np.ndarray, str]] = {}
         self.refreshes = 0
         self._callbacks: list[Callable[[int], None]] = []
+        self._miss_callbacks: list[Callable[[], None]] = []
         self._image_size = image_size
 
     @property
@@ -521,15 +534,22 @@ class RecordingViewer:
         else:
             self.markers.pop(name, None)
 
-    def on_pick(self, callback) -> None:
+    def on_pick(self, callback, on_miss=None) -> None:
         if not self._can_pick:
             raise PickingUnavailableError(_picking_message(self.backend))
         self._log("on_pick")
         self._callbacks.append(callback)
+        if on_miss is not None:
+            self._miss_callbacks.append(on_miss)
 
     def simulate_pick(self, vertex_id: int) -> None:
         for callback in list(self._callbacks):
             callback(int(vertex_id))
+
+    def simulate_miss(self) -> None:
+        """Act like a click beside the mesh."""
+        for callback in list(self._miss_callbacks):
+            callback()
 
     def reset_camera(self) -> None:
         self._log("reset_camera")

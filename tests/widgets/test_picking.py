@@ -140,3 +140,29 @@ def test_picks_on_a_loaded_mesh_are_geometry_ids(recorder, tmp_path, seamed_cube
     p = ControlPicker(recorder, mesh.vertices, mesh.faces, ["a cube"])
     p.add(0, mesh.to_geometry_ids([0, 5, 23]))
     assert p.ids(0).max() < 8
+
+
+def test_a_missed_click_says_so_and_a_hit_reports_the_brush(picker, recorder):
+    recorder.simulate_miss()
+    assert picker.control() == {} and "missed the mesh" in picker.status
+    picker.radius = 0.0
+    recorder.simulate_pick(4)
+    assert "vertex 4" in picker.status and "+1" in picker.status
+
+
+def test_brush_preview_shows_what_a_click_would_cover_without_selecting(picker, recorder, unit_sphere):
+    assert picker.preview_brush().size == 0  # nothing clicked yet: nothing to preview
+    recorder.simulate_pick(0)
+    picker.radius = 0.4
+    region = picker.preview_brush()
+    np.testing.assert_array_equal(region, picker.within(0, 0.4))
+    assert recorder.markers["brush"][0].tolist() == region.tolist() and len(region) > 1
+    assert picker.ids(0).tolist() == [0] and f"covers {len(region)} vertices" in picker.status
+
+
+def test_the_radius_slider_previews_the_brush(picker, recorder):
+    ui = picker.widget and picker._ui
+    recorder.simulate_pick(3)
+    ui["radius"].value = 0.3
+    assert len(recorder.markers["brush"][0]) == len(picker.within(3, 0.3)) > 1
+    assert f"(of {picker.n_vertices})" in ui["counts"].value

@@ -45,12 +45,14 @@ def test_a_simulated_click_returns_the_vertex_under_the_cursor(viewer, unit_sphe
     assert got == [int(v) for v in targets]
 
 
-def test_a_click_off_the_mesh_picks_nothing(viewer):
-    got = []
-    viewer.on_pick(got.append)
+def test_a_click_off_the_mesh_picks_nothing_and_reports_a_miss(viewer):
+    got, missed = [], []
+    viewer.on_pick(got.append, on_miss=lambda: missed.append(True))
     viewer.screenshot()
     viewer.plotter.iren._mouse_left_button_click(2, 2)
-    assert got == []
+    assert got == [] and missed == [True]
+    viewer.plotter.iren._mouse_left_button_click(160, 160)
+    assert len(got) == 1 and missed == [True]
 
 
 def test_clicks_feed_the_picker_and_its_markers(viewer, unit_sphere):
