@@ -75,7 +75,10 @@ class MeshUpApp:
 
             viewer = PyVistaViewer()
         self.viewer = viewer
-        viewer.set_mesh(self.mesh.vertices, self.mesh.faces)
+        textured = self.mesh.texture is not None and self.mesh.uv is not None
+        viewer.set_mesh(self.mesh.vertices, self.mesh.faces, corner_uv=self.mesh.corner_uv() if textured else None,
+                        texture=self.mesh.texture if textured else None)
+        self.textured = textured
         self.picker = ControlPicker(viewer, self.mesh.vertices, self.mesh.faces, self.concepts)
         for i, c in enumerate(self.concepts):
             if c.control is not None:
@@ -374,11 +377,19 @@ class MeshUpApp:
                              description="ROI of")
         concept.observe(lambda ch: self._set_overlay_concept(ch["new"]), names="value")
         status, plot = w.HTML(), w.Image(format="png")
-        self._ui = dict(run=run, pause=pause, stop=stop, progress=progress, status=status, plot=plot, concept=concept)
+        texture = w.Checkbox(value=self.textured, description="texture", disabled=not self.textured, indent=False)
+
+        def on_texture(change):
+            self.viewer.show_texture(change["new"])
+            self.viewer.refresh()
+
+        texture.observe(on_texture, names="value")
+        self._ui = dict(run=run, pause=pause, stop=stop, progress=progress, status=status, plot=plot, concept=concept,
+                        texture=texture)
         side = w.VBox([
             w.HTML("<b>weights</b>"), self.sliders.widget,
             w.HTML("<b>control vertices</b>"), self.picker.widget,
-            w.HTML("<b>ROI map</b>"), w.HBox([concept, self.overlay.widget]),
+            w.HTML("<b>ROI map</b>"), w.HBox([concept, self.overlay.widget]), texture,
             w.HBox([run, pause, stop]), progress, status, plot,
         ])
         self._update_ui(plot=True)

@@ -141,8 +141,11 @@ class Viewer(Protocol):
     @property
     def can_pick(self) -> bool: ...
 
-    def set_mesh(self, vertices: np.ndarray, faces: np.ndarray) -> None:
-        """V : (N,3) float, F : (F,3) int. Replaces the scene (overlay and markers cleared)."""
+    def set_mesh(self, vertices: np.ndarray, faces: np.ndarray, *, corner_uv: np.ndarray | None = None,
+                 texture=None) -> None:
+        """V : (N,3) float, F : (F,3) int. Replaces the scene (overlay and markers cleared).
+        corner_uv : (F,3,2) float and texture : (H,W,3|4) uint8 image (PIL or array) show the
+        mesh textured, seams kept (``Mesh.corner_uv()``, ``Mesh.texture``)."""
 
     def set_positions(self, vertices: np.ndarray) -> None:
         """V : (N,3) new positions of the same vertices (markers follow)."""
@@ -156,6 +159,9 @@ class Viewer(Protocol):
 
     def set_markers(self, name: str, vertex_ids: np.ndarray, *, color: str) -> None:
         """Show vertices as coloured points (one named set per concept); empty ids remove the set."""
+
+    def show_texture(self, on: bool = True) -> None:
+        """Draw the mesh textured (when set_mesh had a texture) or in the plain base colour."""
 
     def on_pick(self, callback: Callable[[int], None], on_miss: Callable[[], None] | None = None) -> None:
         """Call callback(vertex_id) when the user clicks the mesh (closest vertex of the face hit),
@@ -198,6 +204,7 @@ class PyVistaViewer:
                                    window_size=list(window_size))
         self._plotter.set_background(background)
         self._poly = None
+        self._V = self._display_index = self._texture = None
         self._faces = None
         self._markers: dict[str, tuple[np.ndarray, str]] = {}
         self._contour: tuple[np.ndarray, float, str] | None = None
@@ -221,30 +228,46 @@ class PyVistaViewer:
 
     @property
     def n_vertices(self) -> int:
-        return 0 if self._poly is None else self._poly.n_points
+        return 0 if self._poly is None else len(self._V)
 
     def _require_mesh(self) -> None:
         if self._poly is None:
             raise RuntimeError("the viewer has no mesh yet; call set_mesh(vertices, faces) first")
 
-    def set_mesh(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+    def set_mesh(self, vertices: np.ndarray, faces: np.ndarray, *, corner_uv: np.ndarray | None = None,
+                 texture=None) -> None:
         V = np.asarray(vertices, dtype=np.float64)
         F = np.asarray(faces, dtype=np.int64)
         if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
             raise ValueError(f"set_mesh needs vertices (N,3) and faces (F,3), got {V.shape} and {F.shape}")
+        if (corner_uv is None) != (texture is None):
+            raise ValueError("set_mesh needs corner_uv and texture together (or neither) to show a texture")
         pv = self._pv
-        cells = np.hstack([np.full((len(F), 1), 3, dtype=np.int64), F]).ravel()
-        poly = pv.PolyData(V.copy(), cells)
+        if corner_uv is None:
+            display_index, display_faces = None, F
+        else:
+            corner_uv = np.asarray(corner_uv, dtype=np.float64)
+            if corner_uv.shape != (len(F), 3, 2):
+                raise ValueError(f"corner_uv must be (F,3,2) = ({len(F)}, 3, 2), got {corner_uv.shape}")
+            # UV seams split vertices: draw one point per face corner, mapped back to vertex ids
+            display_index = F.ravel()
+            display_faces = np.arange(3 * len(F), dtype=np.int64).reshape(-1, 3)
+        cells = np.hstack([np.full((len(display_faces), 1), 3, dtype=np.int64), display_faces]).ravel()
+        poly = pv.PolyData((V if display_index is None else V[display_index]).copy(), cells)
+        n_display = poly.n_points
         # NaN scalars draw in the base colour: "no overlay" needs no second actor or mapper switch
-        poly.point_data["overlay"] = np.full(len(V), np.nan)
-        poly.point_data["contour_source"] = np.zeros(len(V))
+        poly.point_data["overlay"] = np.full(n_display, np.nan)
+        poly.point_data["contour_source"] = np.zeros(n_display)
+        if corner_uv is not None:
+            poly.active_texture_coordinates = corner_uv.reshape(-1, 2)
         poly.set_active_scalars("overlay")
         for name in list(self._markers):
             self._hide(f"markers:{name}")
         self._markers.clear()
         self._hide("contour")
         self._contour = None
-        self._poly, self._faces = poly, F
+        self._poly, self._faces, self._V, self._display_index = poly, F, V.copy(), display_index
+        self._texture = None if texture is None else pv.Texture(np.asarray(texture)[::-1].copy())
         self._mesh_actor = self._plotter.add_mesh(
             poly, name="mesh", scalars="overlay", clim=(0.0, 1.0), cmap="viridis", nan_color=self.color,
             show_scalar_bar=False, smooth_shading=False, pickable=True, reset_camera=True,
@@ -252,16 +275,42 @@ class PyVistaViewer:
         # polygons step back in depth so the contour lines drawn on them are not half hidden
         self._mesh_actor.mapper.SetResolveCoincidentTopologyToPolygonOffset()
         self._cmap = "viridis"
+        self.show_texture(self._texture is not None)
         # meshup_nb's renderer and the bundled model use +y up; VTK's default view is z-up
         self._plotter.view_vector((1.0, 0.7, 1.6), viewup=(0.0, 1.0, 0.0))
         self._plotter.reset_camera()
 
+    @property
+    def has_texture(self) -> bool:
+        return getattr(self, "_texture", None) is not None
+
+    @property
+    def texture_shown(self) -> bool:
+        return self._poly is not None and self._mesh_actor.texture is not None
+
+    def show_texture(self, on: bool = True) -> None:
+        """Draw the mesh with its texture (on) or in the plain base colour; the ROI overlay, when
+        shown, colours the surface either way."""
+        self._require_mesh()
+        on = bool(on) and self.has_texture
+        self._mesh_actor.texture = self._texture if on else None
+        self._update_scalar_visibility()
+
+    def _update_scalar_visibility(self) -> None:
+        # with no overlay, the NaN colour would tint the texture: scalars off unless an overlay shows
+        overlay = np.asarray(self._poly.point_data["overlay"])
+        self._mesh_actor.mapper.scalar_visibility = not (self.texture_shown and np.isnan(overlay).all())
+
+    def _to_display(self, values: np.ndarray) -> np.ndarray:
+        return values if self._display_index is None else values[self._display_index]
+
     def set_positions(self, vertices: np.ndarray) -> None:
         self._require_mesh()
         V = np.asarray(vertices)
-        if V.shape != (self._poly.n_points, 3):
-            raise ValueError(f"set_positions needs ({self._poly.n_points}, 3) vertices, got {V.shape}")
-        self._poly.points[:] = V  # in place: the VTK array is marked modified, no re-upload of faces
+        if V.shape != self._V.shape:
+            raise ValueError(f"set_positions needs {self._V.shape} vertices, got {V.shape}")
+        self._V = np.array(V, dtype=np.float64)
+        self._poly.points[:] = self._to_display(self._V)  # in place: no re-upload of faces
         for name, (ids, color) in self._markers.items():
             self._draw_markers(name, ids, color)
         if self._contour is not None:
@@ -275,9 +324,10 @@ class PyVistaViewer:
             overlay[:] = np.nan
         else:
             values = np.asarray(values, dtype=np.float64).ravel()
-            if values.shape != (self._poly.n_points,):
-                raise ValueError(f"set_scalars needs one value per vertex ({self._poly.n_points}), got {values.shape}")
-            overlay[:] = values
+            if values.shape != (self.n_vertices,):
+                raise ValueError(f"set_scalars needs one value per vertex ({self.n_vertices}), got {values.shape}")
+            overlay[:] = self._to_display(values)
+        self._update_scalar_visibility()
         mapper = self._mesh_actor.mapper
         mapper.scalar_range = tuple(float(c) for c in clim)
         key = cmap if isinstance(cmap, str) else tuple(cmap)
@@ -298,13 +348,13 @@ class PyVistaViewer:
             self._hide("contour")
             return
         values = np.asarray(values, dtype=np.float64).ravel()
-        if values.shape != (self._poly.n_points,):
-            raise ValueError(f"set_contour needs one value per vertex ({self._poly.n_points}), got {values.shape}")
+        if values.shape != (self.n_vertices,):
+            raise ValueError(f"set_contour needs one value per vertex ({self.n_vertices}), got {values.shape}")
         self._contour = (values, float(level), color)
         self._draw_contour(values, float(level), color)
 
     def _draw_contour(self, values: np.ndarray, level: float, color: str) -> None:
-        self._poly.point_data["contour_source"][:] = values
+        self._poly.point_data["contour_source"][:] = self._to_display(values)
         lines = self._poly.contour([level], scalars="contour_source")
         self._show_polydata("contour", lines, color=color, line_width=4, render_lines_as_tubes=True)
 
@@ -346,20 +396,25 @@ class PyVistaViewer:
         self._draw_markers(name, ids, color)
 
     def _draw_markers(self, name: str, ids: np.ndarray, color: str) -> None:
-        points = self._pv.PolyData(np.asarray(self._poly.points)[ids])
+        points = self._pv.PolyData(self._V[ids])
         self._show_polydata(f"markers:{name}", points, color=color, point_size=11, render_points_as_spheres=True)
 
     @property
     def scalars(self) -> np.ndarray:
         """(N,) the overlay values the mesh is drawn with (NaN: no overlay)."""
         self._require_mesh()
-        return np.asarray(self._poly.point_data["overlay"])
+        overlay = np.asarray(self._poly.point_data["overlay"])
+        if self._display_index is None:
+            return overlay
+        values = np.full(self.n_vertices, np.nan)
+        values[self._display_index] = overlay
+        return values
 
     @property
     def positions(self) -> np.ndarray:
         """(N,3) the positions the mesh is drawn with."""
         self._require_mesh()
-        return np.asarray(self._poly.points)
+        return self._V.copy()
 
     # ------------------------------------------------------------------ picking
     def on_pick(self, callback: Callable[[int], None], on_miss: Callable[[], None] | None = None) -> None:
@@ -388,7 +443,7 @@ class PyVistaViewer:
         if self._poly is None or face < 0 or face >= len(self._faces):
             return
         corners = self._faces[face]
-        d = np.linalg.norm(np.asarray(self._poly.points)[corners] - np.asarray(point), axis=1)
+        d = np.linalg.norm(self._V[corners] - np.asarray(point), axis=1)
         vertex = int(corners[int(np.argmin(d))])
         for callback in list(self._pick_callbacks):
             callback(vertex)  # the callbacks refresh the view after they change it
@@ -397,7 +452,7 @@ class PyVistaViewer:
         """Window coordinates (VTK convention: origin bottom-left) where a vertex is drawn."""
         self._require_mesh()
         renderer = self._plotter.renderer
-        renderer.SetWorldPoint(*np.asarray(self._poly.points)[int(vertex_id)], 1.0)
+        renderer.SetWorldPoint(*self._V[int(vertex_id)], 1.0)
         renderer.WorldToDisplay()
         x, y, _ = renderer.GetDisplayPoint()
         return int(round(x)), int(round(y))
@@ -489,6 +544,7 @@ class RecordingViewer:
         self.contour: tuple[np.ndarray, float] | None = None
         self.markers: dict[str, tuple[np.ndarray, str]] = {}
         self.refreshes = 0
+        self.has_texture = self.texture_shown = False
         self._callbacks: list[Callable[[int], None]] = []
         self._miss_callbacks: list[Callable[[], None]] = []
         self._image_size = image_size
@@ -504,11 +560,17 @@ class RecordingViewer:
         """The method names called, in order."""
         return [name for name, _ in self.calls]
 
-    def set_mesh(self, vertices, faces) -> None:
+    def set_mesh(self, vertices, faces, *, corner_uv=None, texture=None) -> None:
         self._log("set_mesh", vertices=np.asarray(vertices), faces=np.asarray(faces))
         self.vertices = np.array(vertices, dtype=np.float64)
         self.faces = np.array(faces, dtype=np.int64)
         self.scalars, self.contour, self.markers = None, None, {}
+        self.has_texture = texture is not None
+        self.texture_shown = self.has_texture
+
+    def show_texture(self, on: bool = True) -> None:
+        self._log("show_texture", on=bool(on))
+        self.texture_shown = bool(on) and self.has_texture
 
     def set_positions(self, vertices) -> None:
         V = np.asarray(vertices)

@@ -165,3 +165,15 @@ def test_loss_plot_smooths_the_noisy_terms_and_gives_the_regulariser_its_own_axi
     reg = [h["reg"] * app.deformer.config.reg_weight for h in history]
     np.testing.assert_allclose(reg_ax.lines[0].get_ydata(), reg)
     assert "mean of 3" in loss_ax.get_legend().get_texts()[0].get_text()
+
+
+def test_a_textured_source_is_shown_textured_with_a_toggle(recorder, random_denoiser, small_config, seamed_cube):
+    from meshup_nb.mesh import Mesh
+
+    V, F, uv, tex = seamed_cube
+    app = MeshUpApp(Mesh.from_arrays(V, F, uv=uv, texture=tex), ["a cube"], [1.0], denoiser=random_denoiser,
+                    viewer=recorder, config=small_config)
+    ui = app.widget and app._ui
+    assert recorder.texture_shown and ui["texture"].value and not ui["texture"].disabled
+    ui["texture"].value = False
+    assert not recorder.texture_shown

@@ -131,3 +131,47 @@ def test_static_widget_is_the_current_image(viewer, unit_sphere):
     v.refresh()
     assert image.value[:4] == b"\x89PNG" and image.value != first
     v.close()
+
+
+def test_a_textured_mesh_shows_its_texture_and_the_toggle_hides_it(seamed_cube):
+    from meshup_nb.mesh import Mesh
+
+    V, F, uv, tex = seamed_cube
+    mesh = Mesh.from_arrays(V, F, uv=uv, texture=tex)  # 24 file vertices weld to 8 corners
+    v = PyVistaViewer(backend="offscreen", window_size=(160, 160))
+    try:
+        v.set_mesh(mesh.vertices, mesh.faces, corner_uv=mesh.corner_uv(), texture=mesh.texture)
+        assert v.n_vertices == 8 and v.texture_shown
+        textured = v.screenshot().astype(int)
+        v.show_texture(False)
+        plain = v.screenshot().astype(int)
+        assert not v.texture_shown
+        # the random texture gives many colours; the plain grey cube only a few shades
+        assert len(np.unique(textured.reshape(-1, 3), axis=0)) > 4 * len(np.unique(plain.reshape(-1, 3), axis=0))
+        v.show_texture(True)
+        np.testing.assert_array_equal(v.screenshot(), textured)
+        # per-vertex data still addresses the 8 welded vertices
+        v.set_scalars(np.linspace(0, 1, 8))
+        np.testing.assert_allclose(v.scalars, np.linspace(0, 1, 8))
+        v.set_positions(mesh.vertices * 2)
+        np.testing.assert_allclose(v.positions, mesh.vertices * 2)
+        np.testing.assert_allclose(v.plotter.actors["mesh"].mapper.dataset.points, (mesh.vertices * 2)[mesh.faces.ravel()])
+    finally:
+        v.close()
+
+
+def test_clicks_on_a_textured_mesh_return_welded_vertex_ids(seamed_cube):
+    from meshup_nb.mesh import Mesh
+
+    V, F, uv, tex = seamed_cube
+    mesh = Mesh.from_arrays(V, F, uv=uv, texture=tex)
+    v = PyVistaViewer(backend="offscreen", window_size=(320, 320))
+    try:
+        v.set_mesh(mesh.vertices, mesh.faces, corner_uv=mesh.corner_uv(), texture=mesh.texture)
+        got = []
+        v.on_pick(got.append)
+        v.screenshot()
+        v.plotter.iren._mouse_left_button_click(160, 160)
+        assert len(got) == 1 and 0 <= got[0] < 8
+    finally:
+        v.close()
