@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from meshup_nb.geodesic import SurfaceDistance
 from meshup_nb.widgets.viewer import PickingUnavailableError, Viewer
 
 from meshup_nb.concepts import read_vertex_ids, write_vertex_ids  # re-exported: the files the CLI reads
@@ -56,7 +57,7 @@ class ControlPicker:
         self.mode = "add"
         self.radius = float(radius)
         self.metric = self._check_metric(metric)
-        self._graph = None
+        self._distance: SurfaceDistance | None = None
         self._last_pick: int | None = None
         self._widget = None
         self._ui: dict = {}
@@ -125,8 +126,8 @@ class ControlPicker:
 
     def within(self, center: int, radius: float, metric: str | None = None) -> np.ndarray:
         """(K,) ids within ``radius`` of vertex ``center``: straight-line distance ("euclidean") or
-        shortest path along mesh edges ("geodesic"; never shorter than the true surface distance,
-        and it never jumps across a gap the way a Euclidean ball does)."""
+        distance along the surface ("geodesic", the heat method through libigl; it never jumps
+        across a gap the way a Euclidean ball does)."""
         center = int(self._check_ids([center])[0])
         metric = self._check_metric(metric or self.metric)
         if radius < 0:
@@ -136,9 +137,7 @@ class ControlPicker:
         if metric == "euclidean":
             d = np.linalg.norm(self.vertices - self.vertices[center], axis=1)
         else:
-            from scipy.sparse.csgraph import dijkstra
-
-            d = dijkstra(self._edge_graph(), directed=False, indices=center, limit=float(radius))
+            d = self._surface_distance()(center)
         return np.flatnonzero(d <= radius).astype(np.int64)
 
     def brush(self, concept: int, center: int, radius: float | None = None, metric: str | None = None,
@@ -175,12 +174,10 @@ class ControlPicker:
             self._update_ui()
         return region
 
-    def _edge_graph(self):
-        if self._graph is None:
-            from meshup_nb.mesh import edge_length_graph
-
-            self._graph = edge_length_graph(self.vertices, self.faces)
-        return self._graph
+    def _surface_distance(self) -> SurfaceDistance:
+        if self._distance is None:  # one factorisation per mesh, then milliseconds per click
+            self._distance = SurfaceDistance(self.vertices, self.faces, "heat")
+        return self._distance
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | os.PathLike, concept: int | None = None) -> Path:
