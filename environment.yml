@@ -5,7 +5,7 @@ channels:
   - pytorch
   - conda-forge
 dependencies:
-  - python>=3.10
+  - python>=3.11
   - pytorch>=2.1
   - numpy>=1.24
   - scipy>=1.10
@@ -19,16 +19,16 @@ dependencies:
   - safetensors>=0.4
   - pip
   - pip:
-      - diffusers>=0.27
+      - diffusers>=0.27,<0.44
       - transformers>=5.0
-      - peft>=0.10
+      - peft>=0.10,<0.23
+      - huggingface_hub>=0.23
       - pygltflib>=1.16
       # notebooks (pyproject's [viz] extra)
       - pyvista[jupyter]>=0.49
       - ipywidgets>=8.0
       - anywidget>=0.9
-      - trame>=3.5
-      - trame-vtk>=2.8
-      - trame-vuetify>=2.4
+      - ipython>=8.0
+      - traitlets>=5.0
       - jupyterlab>=4.0
       - -e .

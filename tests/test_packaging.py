@@ -44,3 +44,43 @@ def test_ci_runs_the_readme_commands():
     install, test = blocks[0].strip(), blocks[1].strip()
     assert install in ci and test in ci
     assert "torch==2.13.0" in (ROOT / "install.sh").read_text()
+
+
+# imported only inside a try, each with a working path without it
+OPTIONAL_IMPORTS = {
+    "nvdiffrast": "the CUDA rasteriser, built from source by GPU users",
+    "pymeshlab": "bench render: its bundled bunny.obj when installed, else a generated torus",
+    "deodr": "bench render: an extra comparison when installed",
+}
+
+
+def test_every_third_party_import_of_the_package_is_declared():
+    import ast
+    import sys
+    from importlib.metadata import packages_distributions
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    declared = {_name(r) for r in project["dependencies"]}
+    for extra in project["optional-dependencies"].values():
+        declared |= {_name(r) for r in extra}
+    declared = {d.replace("_", "-") for d in declared}
+    distributions = packages_distributions()
+    missing = {}
+    for path in (ROOT / "meshup_nb").rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            else:
+                continue
+            for name in names:
+                top = name.split(".")[0]
+                if top == "meshup_nb" or top in sys.stdlib_module_names:
+                    continue
+                if top in OPTIONAL_IMPORTS:
+                    continue
+                dists = {d.lower().replace("_", "-") for d in distributions.get(top, [top])}
+                if not dists & declared:  # a module in several distributions: one declared is enough
+                    missing.setdefault(top, set()).add(path.relative_to(ROOT).as_posix())
+    assert not missing, f"imported but not declared in pyproject.toml: {missing}"
