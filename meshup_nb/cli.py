@@ -5,8 +5,12 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from meshup_nb.mesh import Mesh
 
 MODEL_ALIASES = {"tiny": "tiny", "if": "if-xl", "sd": "sd-1.5"}
 OWNER_MARK = ".meshup_nb_output"  # marks folders this command wrote, so reruns may replace them
@@ -31,19 +35,29 @@ def _load_source(spec: str):
         raise CLIError(str(exc)) from exc
 
 
-def _read_ids(path: str) -> np.ndarray:
-    from meshup_nb.concepts import read_vertex_ids
+def _read_ids(path: str, source: Mesh, default_numbering: str) -> np.ndarray:
+    """Geometry (welded) vertex ids from a control file, mapped from the file's own numbering when
+    the file says so or states nothing and ``default_numbering`` is "file"."""
+    from meshup_nb.concepts import read_control_file
 
     try:
-        ids = read_vertex_ids(path)
+        ids, numbering = read_control_file(path)
     except (FileNotFoundError, ValueError) as exc:
         raise CLIError(f"control vertex file: {exc}") from exc
     if ids.size == 0:
         raise CLIError(f"control vertex file {path} holds no vertex ids")
-    return ids
+    numbering = numbering or default_numbering
+    n = len(source.index_map) if numbering == "file" else source.n_vertices
+    bad = ids[(ids < 0) | (ids >= n)]
+    if bad.size:
+        raise CLIError(f"control vertex file {path}: {numbering}-numbered ids {bad[:5].tolist()} are out of range "
+                       f"for {n} vertices (valid 0..{n - 1})"
+                       + (" (--control-numbering geometry reads welded ids)" if numbering == "file" else ""))
+    return np.unique(source.to_geometry_ids(ids)) if numbering == "file" else ids
 
 
-def _parse_control(items: list[str], n_concepts: int) -> dict[int, np.ndarray]:
+def _parse_control(items: list[str], n_concepts: int, source: Mesh,
+                   default_numbering: str = "file") -> dict[int, np.ndarray]:
     control = {}
     for item in items or []:
         index, sep, path = item.partition(":")
@@ -51,7 +65,7 @@ def _parse_control(items: list[str], n_concepts: int) -> dict[int, np.ndarray]:
             raise CLIError(f"--control takes CONCEPT_INDEX:FILE (e.g. 0:head_ids.txt), got {item!r}")
         if int(index) >= n_concepts:
             raise CLIError(f"--control {item!r}: concept index {index} out of range for {n_concepts} concept(s)")
-        control[int(index)] = _read_ids(path)
+        control[int(index)] = _read_ids(path, source, default_numbering)
     return control
 
 
@@ -149,7 +163,7 @@ def _build_deformer(args, out: Path):
     weights = args.weights
     if weights is not None and len(weights) != len(concepts):
         raise CLIError(f"got {len(weights)} --weights {weights} for {len(concepts)} --concept(s); give one weight per concept")
-    control = _parse_control(args.control, len(concepts))
+    control = _parse_control(args.control, len(concepts), source, args.control_numbering)
     config = _config_from_args(args)
     try:
         return Deformer(source, concepts, weights, control=control, denoiser=model, config=config, checkpoint=checkpoint)
@@ -257,6 +271,10 @@ def build_parser() -> argparse.ArgumentParser:
     deform.add_argument("--control", action="append", default=[], metavar="CONCEPT_INDEX:FILE",
                         help="localise a concept to the vertex ids in FILE (txt, json or npy)")
     deform.add_argument("--model", default="tiny", help="tiny | if | sd | a model id or diffusers folder")
+    deform.add_argument("--control-numbering", choices=("file", "geometry"), default="file",
+                        help="vertex numbering of --control files that do not state one: 'file' (the mesh "
+                             "file's own order, as Blender and MeshLab number it; default) or 'geometry' "
+                             "(meshup_nb's welded vertices). Files saved by the notebook picker state theirs")
     deform.add_argument("--iters", type=int, default=None, help="iterations (default: the model's)")
     deform.add_argument("--seed", type=int, default=0)
     deform.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

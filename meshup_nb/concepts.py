@@ -26,39 +26,79 @@ __all__ = [
 ]
 
 
-def read_vertex_ids(path: str | os.PathLike) -> np.ndarray:
-    """(K,) int64 control-vertex ids from a .txt (whitespace/comma separated), .json or .npy file."""
+# "file": the vertex order of the mesh file, as Blender or MeshLab number it (UV seams and
+# duplicates give one position several ids); "geometry": the welded vertices meshup_nb works on.
+VERTEX_NUMBERINGS = ("file", "geometry")
+_TXT_HEADER = "# meshup-nb control vertices, numbering: "
+
+
+def read_control_file(path: str | os.PathLike) -> tuple[np.ndarray, str | None]:
+    """Control-vertex ids and the numbering the file states ("file", "geometry", or None when it
+    states none): ``.txt`` whitespace/comma separated ids, ``#`` lines are comments and
+    ``# meshup-nb control vertices, numbering: NAME`` states it; ``.json`` a list, or
+    ``{"numbering": NAME, "ids": [...]}``; ``.npy`` an int array, or one int field named NAME.
+    """
     p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"vertex id file {p} is a directory; give a .txt, .json or .npy file")
     if not p.is_file():
         raise FileNotFoundError(f"vertex id file {p} does not exist")
+    numbering = None
     if p.suffix == ".npy":
         ids = np.load(p)
+        if ids.dtype.names is not None:
+            if len(ids.dtype.names) != 1 or ids.dtype.names[0] not in VERTEX_NUMBERINGS:
+                raise ValueError(f"vertex id file {p} has fields {ids.dtype.names}; expected one of {VERTEX_NUMBERINGS}")
+            numbering = ids.dtype.names[0]
+            ids = ids[numbering]
     elif p.suffix == ".json":
-        ids = np.asarray(json.loads(p.read_text()))
+        data = json.loads(p.read_text())
+        if isinstance(data, dict):
+            if set(data) != {"numbering", "ids"}:
+                raise ValueError(f"vertex id file {p} must hold a list of ids or {{\"numbering\": ..., \"ids\": [...]}}, "
+                                 f"got keys {sorted(data)}")
+            numbering, data = data["numbering"], data["ids"]
+        ids = np.asarray(data)
     else:
-        words = p.read_text().replace(",", " ").split()
+        lines = p.read_text().splitlines()
+        for line in lines:
+            if line.startswith(_TXT_HEADER):
+                numbering = line[len(_TXT_HEADER):].strip()
+        words = " ".join(line for line in lines if not line.lstrip().startswith("#")).replace(",", " ").split()
         try:
             ids = np.asarray([int(w) for w in words], dtype=np.int64)
         except ValueError as exc:
             raise ValueError(f"vertex id file {p} must hold integer vertex ids: {exc}") from exc
+    if numbering is not None and numbering not in VERTEX_NUMBERINGS:
+        raise ValueError(f"vertex id file {p} states numbering {numbering!r}; expected one of {VERTEX_NUMBERINGS}")
     if ids.size and not np.issubdtype(ids.dtype, np.integer):
         raise ValueError(f"vertex id file {p} holds {ids.dtype} values; vertex ids are integers")
-    return ids.astype(np.int64).ravel()
+    return ids.astype(np.int64).ravel(), numbering
 
 
-def write_vertex_ids(path: str | os.PathLike, ids) -> Path:
-    """Write vertex ids as .txt (one per line), .json or .npy, chosen by the suffix."""
+def read_vertex_ids(path: str | os.PathLike) -> np.ndarray:
+    """(K,) int64 control-vertex ids from a file (see :func:`read_control_file`), numbering aside."""
+    return read_control_file(path)[0]
+
+
+def write_vertex_ids(path: str | os.PathLike, ids, numbering: str | None = None) -> Path:
+    """Write vertex ids as .txt (one per line), .json or .npy, chosen by the suffix, stating
+    ``numbering`` ("file" | "geometry") in the file when given."""
     p = Path(path)
     ids = np.asarray(ids, dtype=np.int64).ravel()
+    if numbering is not None and numbering not in VERTEX_NUMBERINGS:
+        raise ValueError(f"numbering must be one of {VERTEX_NUMBERINGS} or None, got {numbering!r}")
+    if p.suffix not in (".npy", ".json", ".txt", ""):
+        raise ValueError(f"cannot write vertex ids to {p}: use a .txt, .json or .npy file name")
     p.parent.mkdir(parents=True, exist_ok=True)
     if p.suffix == ".npy":
-        np.save(p, ids)
+        np.save(p, ids if numbering is None else ids.astype([(numbering, np.int64)]))
     elif p.suffix == ".json":
-        p.write_text(json.dumps(ids.tolist()) + "\n")
-    elif p.suffix in (".txt", ""):
-        p.write_text("".join(f"{i}\n" for i in ids))
+        data = ids.tolist() if numbering is None else {"numbering": numbering, "ids": ids.tolist()}
+        p.write_text(json.dumps(data) + "\n")
     else:
-        raise ValueError(f"cannot write vertex ids to {p}: use a .txt, .json or .npy file name")
+        header = "" if numbering is None else f"{_TXT_HEADER}{numbering}\n"
+        p.write_text(header + "".join(f"{i}\n" for i in ids))
     return p
 
 

@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from meshup_nb import cli
+from meshup_nb.cli import CLIError
 
 
 def _run(argv, capsys):
@@ -117,3 +118,61 @@ def test_set_reaches_the_run(tmp_path, capsys):
                      capsys)
     assert code == 2 and "views" in err
     assert not (tmp_path / "o").exists()
+
+
+@pytest.fixture
+def seamed_cube_file(tmp_path, seamed_cube):
+    from meshup_nb.mesh import Mesh
+
+    V, F, uv, tex = seamed_cube
+    path = Mesh.from_arrays(V, F, uv=uv, texture=tex).save(tmp_path / "cube.obj")
+    mesh = Mesh.load(path)
+    assert len(mesh.index_map) == 24 and mesh.n_vertices == 8  # each corner has three file ids
+    return path, mesh
+
+
+def test_control_files_default_to_the_mesh_files_own_numbering(tmp_path, seamed_cube_file):
+    from meshup_nb.cli import _parse_control
+
+    path, mesh = seamed_cube_file
+    ids = tmp_path / "from_blender.txt"
+    ids.write_text("23\n5\n")
+    expected = np.unique(mesh.index_map[[23, 5]])
+    np.testing.assert_array_equal(_parse_control([f"0:{ids}"], 1, mesh)[0], expected)
+    # the same numbers read as welded ids are other vertices, and 23 is out of range for 8 of them
+    with pytest.raises(CLIError, match="out of range"):
+        _parse_control([f"0:{ids}"], 1, mesh, "geometry")
+    ids.write_text("5 7\n")
+    np.testing.assert_array_equal(_parse_control([f"0:{ids}"], 1, mesh, "geometry")[0], [5, 7])
+
+
+def test_a_file_that_states_its_numbering_is_read_in_it(tmp_path, seamed_cube_file):
+    from meshup_nb.cli import _parse_control
+    from meshup_nb.concepts import read_control_file, write_vertex_ids
+
+    _, mesh = seamed_cube_file
+    for suffix in (".txt", ".json", ".npy"):
+        welded = write_vertex_ids(tmp_path / f"picked{suffix}", [6, 7], numbering="geometry")
+        ids, numbering = read_control_file(welded)
+        assert ids.tolist() == [6, 7] and numbering == "geometry"
+        np.testing.assert_array_equal(_parse_control([f"0:{welded}"], 1, mesh)[0], [6, 7])  # default "file" ignored
+        own = write_vertex_ids(tmp_path / f"own{suffix}", [0, 23], numbering="file")
+        np.testing.assert_array_equal(_parse_control([f"0:{own}"], 1, mesh, "geometry")[0],
+                                      np.unique(mesh.index_map[[0, 23]]))
+
+
+def test_the_pickers_saved_file_drives_the_cli_on_a_seamed_mesh(tmp_path, seamed_cube_file):
+    from meshup_nb.cli import _parse_control
+    from meshup_nb.widgets import ControlPicker, RecordingViewer
+
+    _, mesh = seamed_cube_file
+    picker = ControlPicker(RecordingViewer(), mesh.vertices, mesh.faces, ["a cube"], file_index_map=mesh.index_map)
+    picker.add(0, [1, 6])
+    saved = picker.save(tmp_path / "picked.txt")
+    assert "numbering: geometry" in saved.read_text()
+    np.testing.assert_array_equal(_parse_control([f"0:{saved}"], 1, mesh)[0], [1, 6])
+    # and the picker maps a file-numbered selection (e.g. from Blender) to its welded ids
+    from meshup_nb.concepts import write_vertex_ids
+
+    picker.load(write_vertex_ids(tmp_path / "blender.json", [23], numbering="file"))
+    assert picker.ids(0).tolist() == [int(mesh.index_map[23])]

@@ -79,7 +79,8 @@ class MeshUpApp:
         viewer.set_mesh(self.mesh.vertices, self.mesh.faces, corner_uv=self.mesh.corner_uv() if textured else None,
                         texture=self.mesh.texture if textured else None)
         self.textured = textured
-        self.picker = ControlPicker(viewer, self.mesh.vertices, self.mesh.faces, self.concepts)
+        self.picker = ControlPicker(viewer, self.mesh.vertices, self.mesh.faces, self.concepts,
+                                    file_index_map=self.mesh.index_map)
         for i, c in enumerate(self.concepts):
             if c.control is not None:
                 self.picker.set(i, c.control)

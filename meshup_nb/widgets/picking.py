@@ -1,8 +1,10 @@
 """Control-vertex selection per concept: click (or call) to add/remove, brush by radius, save/load.
 
 The selections are what ``Deformer(control=...)`` and ``meshup-nb deform --control I:FILE`` take:
-vertex ids of the mesh given here (the Deformer's geometry vertices). Files: ``.txt`` one id per
-line (whitespace or commas also read), ``.json`` a list, ``.npy`` an int64 array.
+vertex ids of the mesh given here (the Deformer's welded geometry vertices). Files: ``.txt`` one id
+per line (whitespace or commas also read), ``.json`` a list, ``.npy`` an int64 array; the files the
+picker saves state that they hold geometry ids, so the command line, whose default for files that
+state nothing is the mesh file's own numbering (as Blender or MeshLab number it), reads them right.
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ import numpy as np
 from meshup_nb.geodesic import SurfaceDistance
 from meshup_nb.widgets.viewer import PickingUnavailableError, Viewer
 
-from meshup_nb.concepts import read_vertex_ids, write_vertex_ids  # re-exported: the files the CLI reads
+from meshup_nb.concepts import read_control_file, read_vertex_ids, write_vertex_ids  # the files the CLI reads
 
 __all__ = ["CONCEPT_COLORS", "ControlPicker", "read_vertex_ids", "write_vertex_ids"]
 
@@ -33,6 +35,8 @@ class ControlPicker:
     concepts : names (or Concept objects) in the Deformer's order.
     interactive : "auto" attaches to the viewer's clicks when it can pick (otherwise the widget
         says why not and how to switch); True insists (raises); False never attaches.
+    file_index_map : (M,) int, optional  the mesh file's vertex -> these vertices (``Mesh.index_map``),
+        so that id files in the file's own numbering (from Blender, MeshLab) load correctly.
 
     A click (or :meth:`handle_pick`) brushes around the clicked vertex for the ``active`` concept,
     adding or removing (``mode``) everything within ``radius`` (0: just that vertex).
@@ -40,8 +44,9 @@ class ControlPicker:
 
     def __init__(self, viewer: Viewer, vertices: np.ndarray, faces: np.ndarray, concepts: Sequence,
                  *, colors: Sequence[str] | None = None, radius: float = 0.0, metric: str = "geodesic",
-                 interactive: bool | str = "auto"):
+                 interactive: bool | str = "auto", file_index_map: np.ndarray | None = None):
         self.viewer = viewer
+        self.file_index_map = None if file_index_map is None else np.asarray(file_index_map, dtype=np.int64)
         self.vertices = np.asarray(vertices, dtype=np.float64)
         self.faces = np.asarray(faces, dtype=np.int64)
         if self.vertices.ndim != 2 or self.vertices.shape[1] != 3 or self.faces.ndim != 2 or self.faces.shape[1] != 3:
@@ -181,16 +186,29 @@ class ControlPicker:
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | os.PathLike, concept: int | None = None) -> Path:
-        """Write one concept's ids (default: the active one) for ``meshup-nb deform --control I:FILE``."""
+        """Write one concept's ids (default: the active one) for ``meshup-nb deform --control I:FILE``;
+        the file states that it holds welded ("geometry") ids, so the CLI reads it right."""
         c = self.active if concept is None else self._check_concept(concept)
         if self._sets[c].size == 0:
             raise ValueError(f"concept {c} ({self.names[c]!r}) has no control vertices to save")
-        return write_vertex_ids(path, self._sets[c])
+        return write_vertex_ids(path, self._sets[c], numbering="geometry")
 
     def load(self, path: str | os.PathLike, concept: int | None = None) -> np.ndarray:
-        """Replace one concept's selection (default: the active one) with the ids in a file."""
+        """Replace one concept's selection (default: the active one) with the ids in a file. Files
+        that state the mesh file's own numbering are mapped through ``file_index_map``; files that
+        state none are taken as this picker's (welded) ids, as it writes them."""
         c = self.active if concept is None else self._check_concept(concept)
-        return self.set(c, read_vertex_ids(path))
+        ids, numbering = read_control_file(path)
+        if numbering == "file":
+            if self.file_index_map is None:
+                raise ValueError(f"{path} holds ids in the mesh file's numbering; build the picker with "
+                                 f"file_index_map=mesh.index_map to map them")
+            bad = ids[(ids < 0) | (ids >= len(self.file_index_map))]
+            if bad.size:
+                raise ValueError(f"{path}: file vertex ids {bad[:5].tolist()} are out of range for a file with "
+                                 f"{len(self.file_index_map)} vertices")
+            ids = np.unique(self.file_index_map[ids])
+        return self.set(c, ids)
 
     # ------------------------------------------------------------------ checks and drawing
     def _check_concept(self, concept: int) -> int:

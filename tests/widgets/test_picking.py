@@ -77,19 +77,21 @@ def test_nearest_vertex_of_a_point(picker, unit_sphere):
 
 
 @pytest.mark.parametrize("suffix", [".txt", ".json", ".npy"])
-def test_save_and_load_round_trip_in_the_cli_formats(picker, tmp_path, suffix):
+def test_save_and_load_round_trip_in_the_cli_formats(picker, tmp_path, suffix, unit_sphere):
     from meshup_nb.cli import _read_ids
 
     picker.add(1, [3, 14, 15, 92])
     path = picker.save(tmp_path / f"ids{suffix}", concept=1)
-    np.testing.assert_array_equal(_read_ids(str(path)), [3, 14, 15, 92])  # what `--control 1:FILE` reads
+    # what `--control 1:FILE` reads, whatever the default numbering: the file states its own
+    for default in ("file", "geometry"):
+        np.testing.assert_array_equal(_read_ids(str(path), unit_sphere, default), [3, 14, 15, 92])
     picker.load(path, concept=0)
     np.testing.assert_array_equal(picker.ids(0), [3, 14, 15, 92])
 
 
 def test_txt_file_is_one_id_per_line_and_whitespace_files_load(picker, tmp_path):
     picker.add(0, [2, 10])
-    assert picker.save(tmp_path / "a.txt", 0).read_text() == "2\n10\n"
+    assert picker.save(tmp_path / "a.txt", 0).read_text() == "# meshup-nb control vertices, numbering: geometry\n2\n10\n"
     (tmp_path / "b.txt").write_text("4 5\n6,7\n")
     assert read_vertex_ids(tmp_path / "b.txt").tolist() == [4, 5, 6, 7]
     (tmp_path / "c.json").write_text(json.dumps([1, 2]))
@@ -127,7 +129,7 @@ def test_widget_controls_drive_the_state(picker, recorder, tmp_path):
     assert picker.ids(1).tolist() == [8]
     ui["path"].value = str(tmp_path / "c1.npy")
     ui["save"].click()
-    assert np.load(tmp_path / "c1.npy").tolist() == [8]
+    assert np.load(tmp_path / "c1.npy")["geometry"].tolist() == [8]
     ui["clear"].click()
     assert picker.ids(1).size == 0
     ui["load"].click()
