@@ -75,15 +75,18 @@ def test_source_file_is_never_overwritten(tmp_path, capsys):
 
 
 def test_read_ids_formats(tmp_path):
+    from meshup_nb.mesh import icosphere
+
+    mesh = icosphere(1)
     (tmp_path / "a.txt").write_text("1, 2\n3")
     np.save(tmp_path / "b.npy", np.array([4, 5]))
     (tmp_path / "c.json").write_text("[6, 7]")
-    assert cli._read_ids(str(tmp_path / "a.txt")).tolist() == [1, 2, 3]
-    assert cli._read_ids(str(tmp_path / "b.npy")).tolist() == [4, 5]
-    assert cli._read_ids(str(tmp_path / "c.json")).tolist() == [6, 7]
+    assert cli._read_ids(str(tmp_path / "a.txt"), mesh, "file").tolist() == [1, 2, 3]
+    assert cli._read_ids(str(tmp_path / "b.npy"), mesh, "file").tolist() == [4, 5]
+    assert cli._read_ids(str(tmp_path / "c.json"), mesh, "file").tolist() == [6, 7]
     (tmp_path / "d.txt").write_text("x")
     with pytest.raises(cli.CLIError):
-        cli._read_ids(str(tmp_path / "d.txt"))
+        cli._read_ids(str(tmp_path / "d.txt"), mesh, "file")
 
 
 def test_demo_quick_runs_and_reports_where_everything_went(tmp_path, capsys):
