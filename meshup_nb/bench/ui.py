@@ -6,13 +6,18 @@ slider_to_viewer_s : a blend slider's value changes (the traitlet write a fronte
 pad_to_viewer_s : the same from the three-concept triangle pad.
 roi_refresh_s : ROIOverlay.update with a new ROI map -> overlay scalars written + the 0.8
     threshold contour recomputed. State update only.
-*_render_s : the same plus one full off-screen render (llvmpipe here, so CPU-bound), i.e. what
-    an interactive (trame) view pays before it can push a frame.
+*_render_s : the same plus one off-screen render (llvmpipe here, so CPU-bound), i.e. what
+    an interactive (trame) view pays before it can push a frame. During a drag the viewer draws a
+    vertex-clustered stand-in of the mesh (``PyVistaViewer.preview_faces``) and the full mesh once
+    the drag pauses: ``slider_to_render_s`` is a drag step (what the user sees move),
+    ``slider_to_full_render_s`` the same move drawn with the full mesh, ``settle_render_s`` the
+    full frame after the pause.
 Medians over repeats after warm-up; each repeat writes different values, and the results are
 checked against the library's own output before any time is trusted.
 """
 from __future__ import annotations
 
+import asyncio
 import os
 import time
 
@@ -73,7 +78,24 @@ def run(quick: bool = False) -> dict:
         slider.value = float(v)
         viewer.plotter.render()
 
-    slider_render_s = _median_time(move_slider_render, slider_values[::-1])
+    slider_full_render_s = _median_time(move_slider_render, slider_values[::-1])
+
+    async def drag():  # a kernel's event loop runs, as in a notebook: moves preview, a pause settles
+        ex.settle_after_s = 3600.0
+        drag_s = _median_time(move_slider_render, slider_values)
+        if not viewer.previewing:
+            raise RuntimeError("slider bench: a drag did not draw the preview")
+
+        def settle_render(_):
+            viewer.set_positions(viewer.positions, preview=True)
+            ex.settle()
+            viewer.plotter.render()
+
+        return drag_s, _median_time(settle_render, slider_values[: repeats // 4 + 3])
+
+    slider_render_s, settle_render_s = asyncio.run(drag())
+    if viewer.previewing or not np.allclose(viewer.positions, space.interpolate(ex.sliders.weights, clamp=True), atol=1e-5):
+        raise RuntimeError("slider bench: after settling, the viewer does not show the full interpolated mesh")
 
     pad_ex = BlendExplorer(viewer, space, ["a", "b", "c"], mesh.faces, control="pad")
     pad_points = [list(w) for w in rng.dirichlet(np.ones(3), size=repeats + 3)]
@@ -117,6 +139,9 @@ def run(quick: bool = False) -> dict:
         roi_refresh_s=round(roi_s, 5),
         roi_mask_refresh_s=round(mask_s, 5),
         slider_to_render_s=round(slider_render_s, 5),
+        slider_to_full_render_s=round(slider_full_render_s, 5),
+        settle_render_s=round(settle_render_s, 5),
+        preview_faces=viewer.preview_faces,
         roi_refresh_render_s=round(roi_render_s, 5),
         vertices=n,
         faces=int(mesh.n_faces),

@@ -8,6 +8,7 @@ targets and/or a GIF of a path through them (``meshup_nb.keyframes``).
 """
 from __future__ import annotations
 
+import asyncio
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -197,11 +198,16 @@ class BlendExplorer:
     control : "auto" (the triangle pad for three concepts whose keyframes sum to 1, sliders
         otherwise) | "pad" | "sliders".
     out_dir : where Export writes ``blend_space.glb`` and ``blend_path.gif``.
+    settle_after_s : during a drag, the viewer may draw a coarse stand-in of a large mesh; the
+        full mesh is drawn this long after the last move (None: always the full mesh).
     """
 
     def __init__(self, viewer: Viewer, space, names: Sequence[str], faces: np.ndarray, *, source=None,
-                 control: str = "auto", out_dir: str | os.PathLike = "blend_export", frames_per_leg: int = 8):
+                 control: str = "auto", out_dir: str | os.PathLike = "blend_export", frames_per_leg: int = 8,
+                 settle_after_s: float | None = 0.25):
         self.viewer = viewer
+        self.settle_after_s = settle_after_s
+        self._settle_handle = None
         self.space = space
         self.names = [str(n) for n in names]
         if len(self.names) != space.n_concepts:
@@ -226,12 +232,12 @@ class BlendExplorer:
         self.updates = 0
         if control == "pad":
             self.pad = TrianglePad(weights=self.weights, labels=self.names, keyframes=space.weights.tolist())
-            self.pad.observe(lambda ch: self.show(ch["new"]), names="weights")
+            self.pad.observe(lambda ch: self.show(ch["new"], preview=True), names="weights")
             self.sliders = None
         else:
             self.pad = None
             self.sliders = WeightSliders(self.names, start, total="one" if on_plane else "at_most_one",
-                                         on_change=self.show)
+                                         on_change=lambda w: self.show(w, preview=True))
         self._status = None
         self._widget = None
         viewer.set_mesh(space.vertices[0], self.faces)
@@ -245,12 +251,15 @@ class BlendExplorer:
                    source=keyframes.source, **kwargs)
 
     # ------------------------------------------------------------------ live view
-    def show(self, weights: Sequence[float]) -> np.ndarray:
+    def show(self, weights: Sequence[float], *, preview: bool = False) -> np.ndarray:
         """Interpolate at ``weights`` (projected onto the keyframes' hull when outside it) and show
-        the result; returns the (N,3) positions now in the viewer."""
+        the result; returns the (N,3) positions now in the viewer. preview=True (what a drag of the
+        pad or sliders does) lets the viewer draw a coarse stand-in first; the full mesh follows
+        ``settle_after_s`` after the last move (or at :meth:`settle`)."""
         w = np.asarray(weights, dtype=np.float64)
         V = self.space.interpolate(w, clamp=True, out=self._buffer)
-        self.viewer.set_positions(V)
+        preview = preview and self._schedule_settle()
+        self.viewer.set_positions(V, preview=preview)
         self.weights = w.tolist()
         # the weight vector actually shown: the blend of keyframe weights the interpolation used
         self.shown_weights = (self.space.coefficients(w, clamp=True) @ self.space.weights).tolist()
@@ -258,6 +267,26 @@ class BlendExplorer:
         self.viewer.refresh()
         self._update_status()
         return V
+
+    def settle(self) -> None:
+        """Draw the full mesh after a drag's coarse previews."""
+        self._settle_handle = None
+        if self.viewer.settle():
+            self.viewer.refresh()
+
+    def _schedule_settle(self) -> bool:
+        """(Re)start the timer that draws the full mesh once the drag pauses; False when no event
+        loop runs here to fire it (outside a kernel), so no preview is drawn."""
+        if self.settle_after_s is None:
+            return False
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:
+            return False
+        if self._settle_handle is not None:
+            self._settle_handle.cancel()
+        self._settle_handle = loop.call_later(self.settle_after_s, self.settle)
+        return True
 
     def set(self, weights: Sequence[float]) -> np.ndarray:
         """Move the control (pad or sliders) to ``weights``, as a user would."""

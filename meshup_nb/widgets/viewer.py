@@ -147,8 +147,12 @@ class Viewer(Protocol):
         corner_uv : (F,3,2) float and texture : (H,W,3|4) uint8 image (PIL or array) show the
         mesh textured, seams kept (``Mesh.corner_uv()``, ``Mesh.texture``)."""
 
-    def set_positions(self, vertices: np.ndarray) -> None:
-        """V : (N,3) new positions of the same vertices (markers follow)."""
+    def set_positions(self, vertices: np.ndarray, *, preview: bool = False) -> None:
+        """V : (N,3) new positions of the same vertices (markers follow). preview=True may draw a
+        coarse stand-in until :meth:`settle` (for drags: a frame sooner on large meshes)."""
+
+    def settle(self) -> bool:
+        """Draw the full mesh again after preview positions; True when something changed."""
 
     def set_scalars(self, values: np.ndarray | None, *, clim: tuple[float, float] = (0.0, 1.0),
                     cmap: str | Sequence[str] = "viridis") -> None:
@@ -189,7 +193,7 @@ class PyVistaViewer:
     """
 
     def __init__(self, *, backend: str | None = None, window_size: tuple[int, int] = (512, 512),
-                 background: str = "white", color: str = "lightgrey"):
+                 background: str = "white", color: str = "lightgrey", preview_faces: int = 6000):
         backend = default_backend() if backend is None else backend
         if backend not in BACKENDS:
             raise ValueError(f"unknown viewer backend {backend!r}; use one of {', '.join(BACKENDS)}")
@@ -205,6 +209,11 @@ class PyVistaViewer:
         self._plotter.set_background(background)
         self._poly = None
         self._V = self._display_index = self._texture = None
+        # a drag on a mesh with more faces than this draws a vertex-clustered stand-in until settle()
+        # (llvmpipe's frame time here grows with the face count, not the pixels: see bench ui)
+        self.preview_faces = int(preview_faces)
+        self._proxy: tuple[np.ndarray, object] | None = None
+        self._previewing = False
         self._faces = None
         self._markers: dict[str, tuple[np.ndarray, str]] = {}
         self._contour: tuple[np.ndarray, float, str] | None = None
@@ -267,6 +276,8 @@ class PyVistaViewer:
         self._hide("contour")
         self._contour = None
         self._poly, self._faces, self._V, self._display_index = poly, F, V.copy(), display_index
+        self._hide("preview")
+        self._proxy, self._previewing = None, False
         self._texture = None if texture is None else pv.Texture(np.asarray(texture)[::-1].copy())
         self._mesh_actor = self._plotter.add_mesh(
             poly, name="mesh", scalars="overlay", clim=(0.0, 1.0), cmap="viridis", nan_color=self.color,
@@ -304,17 +315,53 @@ class PyVistaViewer:
     def _to_display(self, values: np.ndarray) -> np.ndarray:
         return values if self._display_index is None else values[self._display_index]
 
-    def set_positions(self, vertices: np.ndarray) -> None:
+    def set_positions(self, vertices: np.ndarray, *, preview: bool = False) -> None:
         self._require_mesh()
         V = np.asarray(vertices)
         if V.shape != self._V.shape:
             raise ValueError(f"set_positions needs {self._V.shape} vertices, got {V.shape}")
         self._V = np.array(V, dtype=np.float64)
         self._poly.points[:] = self._to_display(self._V)  # in place: no re-upload of faces
+        if preview and len(self._faces) > self.preview_faces:
+            self._show_preview()
+        else:
+            self.settle()
         for name, (ids, color) in self._markers.items():
             self._draw_markers(name, ids, color)
+        if self._contour is not None and not self._previewing:
+            self._draw_contour(*self._contour)
+
+    @property
+    def previewing(self) -> bool:
+        """True while the coarse stand-in is drawn instead of the mesh."""
+        return self._previewing
+
+    def _show_preview(self) -> None:
+        if self._proxy is None:
+            keep, faces = cluster_vertices(self._V, self._faces, self.preview_faces)
+            cells = np.hstack([np.full((len(faces), 1), 3, dtype=np.int64), faces]).ravel()
+            self._proxy = (keep, self._pv.PolyData(self._V[keep], cells))
+        keep, proxy = self._proxy
+        proxy.points[:] = self._V[keep]
+        actor = self._plotter.actors.get("preview")
+        if actor is None:
+            self._plotter.add_mesh(proxy, name="preview", color=self.color, pickable=False, reset_camera=False,
+                                   show_scalar_bar=False)
+        else:
+            actor.visibility = True
+        self._mesh_actor.visibility = False
+        self._hide("contour")
+        self._previewing = True
+
+    def settle(self) -> bool:
+        if not self._previewing:
+            return False
+        self._hide("preview")
+        self._mesh_actor.visibility = True
+        self._previewing = False
         if self._contour is not None:
             self._draw_contour(*self._contour)
+        return True
 
     def set_scalars(self, values: np.ndarray | None, *, clim: tuple[float, float] = (0.0, 1.0),
                     cmap: str | Sequence[str] = "viridis") -> None:
@@ -545,6 +592,7 @@ class RecordingViewer:
         self.markers: dict[str, tuple[np.ndarray, str]] = {}
         self.refreshes = 0
         self.has_texture = self.texture_shown = False
+        self.previewing = False
         self._callbacks: list[Callable[[int], None]] = []
         self._miss_callbacks: list[Callable[[], None]] = []
         self._image_size = image_size
@@ -572,12 +620,18 @@ class RecordingViewer:
         self._log("show_texture", on=bool(on))
         self.texture_shown = bool(on) and self.has_texture
 
-    def set_positions(self, vertices) -> None:
+    def set_positions(self, vertices, *, preview: bool = False) -> None:
         V = np.asarray(vertices)
         if self.vertices is None or V.shape != self.vertices.shape:
             raise ValueError(f"set_positions needs {None if self.vertices is None else self.vertices.shape}, got {V.shape}")
-        self._log("set_positions", vertices=V)
+        self._log("set_positions", vertices=V, preview=bool(preview))
         self.vertices = np.array(V, dtype=np.float64)
+        self.previewing = bool(preview)
+
+    def settle(self) -> bool:
+        self._log("settle")
+        was, self.previewing = self.previewing, False
+        return was
 
     def set_scalars(self, values, *, clim=(0.0, 1.0), cmap="viridis") -> None:
         self._log("set_scalars", values=None if values is None else np.asarray(values), clim=clim, cmap=cmap)
@@ -628,3 +682,38 @@ class RecordingViewer:
         import ipywidgets as widgets
 
         return widgets.HTML(f"<i>recording viewer ({0 if self.vertices is None else len(self.vertices)} vertices)</i>")
+
+
+def cluster_vertices(vertices: np.ndarray, faces: np.ndarray, max_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """A coarse stand-in for a mesh by vertex clustering on a grid (one vertex kept per cell), at
+    most ``max_faces`` faces. Its vertices are a subset of the mesh's, so it follows any new
+    positions of the mesh: ``V[keep]``.
+
+    vertices : (N,3), faces : (F,3) -> keep : (K,) vertex ids, faces : (F',3) int over keep.
+    """
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    lo, extent = V.min(0), max(float(np.ptp(V, axis=0).max()), 1e-12)
+
+    def cluster(cells_per_side: float):
+        keys = np.floor((V - lo) / extent * cells_per_side).astype(np.int64)
+        _, first, label = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+        G = label.ravel()[F]
+        G = G[(G[:, 0] != G[:, 1]) & (G[:, 1] != G[:, 2]) & (G[:, 0] != G[:, 2])]
+        _, unique_rows = np.unique(np.sort(G, axis=1), axis=0, return_index=True)
+        return first, G[np.sort(unique_rows)]
+
+    lo_res, hi_res = 1.0, float(np.sqrt(max(len(F), 1)))  # finest useful grid: ~one vertex per cell
+    best = cluster(lo_res)
+    for _ in range(12):  # the face count grows with the grid resolution: bisect for the largest that fits
+        mid = 0.5 * (lo_res + hi_res)
+        first, G = cluster(mid)
+        if len(G) <= max_faces:
+            lo_res, best = mid, (first, G)
+        else:
+            hi_res = mid
+    first, G = best
+    used = np.unique(G)
+    remap = np.full(len(first), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return first[used].astype(np.int64), remap[G]

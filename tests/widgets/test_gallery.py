@@ -93,3 +93,27 @@ def test_export_without_a_source_says_what_is_missing(recorder, sphere, keyframe
     ex = BlendExplorer(recorder, keyframes3[2], ["a", "b", "c"], sphere.faces)
     with pytest.raises(ValueError, match="source="):
         ex.export()
+
+
+def test_a_drag_in_a_running_loop_previews_then_settles_to_the_full_mesh(recorder, sphere, keyframes3):
+    import asyncio
+
+    W, Vk, space = keyframes3
+    ex = BlendExplorer(recorder, space, ["cube", "cone", "star"], sphere.faces, settle_after_s=0.01)
+
+    async def drag():
+        for w in ([0.6, 0.2, 0.2], [0.5, 0.3, 0.2], [0.4, 0.4, 0.2]):
+            ex.pad.weights = w
+        assert recorder.previewing  # moves come faster than the settle delay
+        await asyncio.sleep(0.05)
+
+    asyncio.run(drag())
+    assert not recorder.previewing and recorder.names().count("settle") == 1  # one settle per pause
+    np.testing.assert_allclose(recorder.vertices, space.interpolate([0.4, 0.4, 0.2]), atol=1e-6)
+
+
+def test_without_an_event_loop_moves_draw_the_full_mesh(recorder, sphere, keyframes3):
+    W, Vk, space = keyframes3
+    ex = BlendExplorer(recorder, space, ["cube", "cone", "star"], sphere.faces)
+    ex.pad.weights = [0.6, 0.2, 0.2]
+    assert not recorder.previewing

@@ -175,3 +175,35 @@ def test_clicks_on_a_textured_mesh_return_welded_vertex_ids(seamed_cube):
         assert len(got) == 1 and 0 <= got[0] < 8
     finally:
         v.close()
+
+
+def test_cluster_vertices_keeps_a_subset_within_the_face_budget():
+    from meshup_nb.mesh import icosphere
+    from meshup_nb.widgets.viewer import cluster_vertices
+
+    m = icosphere(4)  # 5120 faces
+    keep, faces = cluster_vertices(m.vertices, m.faces, 600)
+    assert 200 < len(faces) <= 600 and faces.max() == len(keep) - 1
+    assert len(np.unique(keep)) == len(keep) and keep.max() < len(m.vertices)
+    assert (faces[:, 0] != faces[:, 1]).all() and (faces[:, 1] != faces[:, 2]).all()
+
+
+def test_a_preview_draws_a_coarse_stand_in_until_settle(unit_sphere):
+    v = PyVistaViewer(backend="offscreen", window_size=(96, 96), preview_faces=100)
+    try:
+        v.set_mesh(unit_sphere.vertices, unit_sphere.faces)
+        full = v.screenshot()
+        moved = unit_sphere.vertices * [1.0, 0.6, 1.0]
+        v.set_positions(moved, preview=True)
+        assert v.previewing and not v.plotter.actors["mesh"].visibility
+        preview_points = v.plotter.actors["preview"].mapper.dataset.points
+        assert len(preview_points) < len(moved)
+        # the stand-in's vertices are mesh vertices at their new positions
+        assert np.isin(np.round(preview_points, 5), np.round(moved, 5)).all()
+        assert v.settle() and not v.previewing and v.plotter.actors["mesh"].visibility
+        assert not v.plotter.actors["preview"].visibility and not v.settle()
+        np.testing.assert_allclose(v.positions, moved)
+        v.set_positions(unit_sphere.vertices)  # a plain move shows the full mesh at once
+        np.testing.assert_array_equal(v.screenshot(), full)
+    finally:
+        v.close()
