@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import trimesh
 from scipy.spatial import cKDTree
 
 __all__ = ["sample_surface", "chamfer_distance", "normalize_to_unit_box"]
@@ -15,18 +16,13 @@ def normalize_to_unit_box(V: np.ndarray) -> np.ndarray:
 
 
 def sample_surface(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
-    """(n,3) points uniformly distributed over the triangle surface (area-weighted)."""
+    """(n,3) points uniformly distributed over the triangle surface (area-weighted, trimesh's
+    ``sample.sample_surface``), the same points for the same seed."""
     V, F = np.asarray(V, np.float64), np.asarray(F, np.int64)
-    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    if area.sum() <= 0:
+    mesh = trimesh.Trimesh(V, F, process=False)
+    if not mesh.area > 0:
         raise ValueError("cannot sample a surface whose faces all have zero area")
-    rng = np.random.default_rng(seed)
-    face = rng.choice(len(F), size=n, p=area / area.sum())
-    u, v = rng.random(n), rng.random(n)
-    flip = u + v > 1
-    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-    return a[face] + u[:, None] * (b[face] - a[face]) + v[:, None] * (c[face] - a[face])
+    return np.asarray(trimesh.sample.sample_surface(mesh, n, seed=seed)[0])
 
 
 def chamfer_distance(A: np.ndarray, B: np.ndarray) -> float:

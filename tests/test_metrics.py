@@ -37,3 +37,17 @@ def test_turns_do_not_make_different_shapes_alike():
             "cone": yaw_aligned_references(surface_points(*cone, seed=1), angles=12)}
     d = distances(surface_points(_turn(cube[0], 25.0), cube[1]), refs)
     assert d["cube"] < 0.2 * d["cone"]
+
+
+def test_surface_samples_lie_on_the_surface_spread_by_area_and_repeat_per_seed():
+    from meshup_nb.metrics import sample_surface
+
+    # two unit-height triangles in the z=0 plane; the right one has three times the area
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [2, 0, 0], [5, 0, 0], [2, 1, 0]], float)
+    F = np.array([[0, 1, 2], [3, 4, 5]])
+    P = sample_surface(V, F, 4000, seed=3)
+    assert P.shape == (4000, 3) and np.allclose(P[:, 2], 0)
+    right = (P[:, 0] >= 2).mean()
+    assert abs(right - 0.75) < 0.03
+    np.testing.assert_array_equal(P, sample_surface(V, F, 4000, seed=3))
+    assert not np.array_equal(P, sample_surface(V, F, 4000, seed=4))
