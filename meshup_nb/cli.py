@@ -23,6 +23,8 @@ def _load_source(spec: str):
         _, _, level = spec.partition(":")
         try:
             return icosphere(int(level) if level else 4)
+        except MeshError as exc:  # a level out of range
+            raise CLIError(f"bad built-in source {spec!r}: {exc}") from exc
         except ValueError as exc:
             raise CLIError(f"bad built-in source {spec!r}: use icosphere or icosphere:LEVEL (e.g. icosphere:3)") from exc
     try:

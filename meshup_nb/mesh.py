@@ -8,16 +8,23 @@ Two vertex layouts live side by side in a :class:`Mesh`:
   trimesh's reading of it) had them, split at UV seams, with every face of the file. ``uv`` (M,2)
   and ``vertex_colors`` (M,4) are indexed like this, so that a deformed mesh is written back with
   exactly the input's connectivity, UVs and texture (the paper's texture transfer). Without seams or
-  duplicates M == N, ``index_map`` is the identity and ``file_faces`` equals ``faces``.
+  duplicates M == N, ``index_map`` is the identity and ``file_faces`` equals ``faces``. Repair drops
+  vertices no face uses (stray scan points) from both layouts; ``report.dropped_vertices`` lists them.
+
+Every threshold (welding, degeneracy, slivers) and the normalisation use the bounding box of the
+vertices that faces use, so one stray point far away changes nothing.
 
 Nothing here knows about torch.
 """
 from __future__ import annotations
 
+import base64
 import copy
 import dataclasses
 import io
 import os
+import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,6 +41,7 @@ __all__ = [
     "Normalization",
     "RepairReport",
     "edge_length_graph",
+    "face_defects",
     "icosphere",
 ]
 
@@ -47,6 +55,23 @@ _WELD_TOL = 1e-9
 # magnitude below the faces of an 80k-face sphere, so only collapsed faces and needles (whose
 # gradient operator entries blow up) fall under it.
 _DEGENERATE_TOL = 1e-14
+# Slivers: faces with twice their area below this times their longest edge squared (height / longest
+# edge; an equilateral triangle has 0.87). Such a face is kept where all three corners lie in one
+# piece of well-shaped faces (it only adds a positive term there); elsewhere it alone holds a vertex
+# or joins two pieces, and the solve conditions like 1/ratio**2. Measured here (icosphere plus one
+# single-triangle sliver component, J = I solved back, error / diagonal): ratio 1e-4: 2e-10,
+# 1e-5: 2e-9, 1e-6: 7e-7, 1e-8: 9e-3, 1e-9: the factorisation fails (SuperLU and CHOLMOD); a sliver
+# of ratio 1e-10 embedded in the icosphere: 3e-9.
+_SLIVER_TOL = 1e-5
+# Largest bounding-box side a mesh may span: squared areas (side**4) stay inside float64's range
+# (1e-308..1e308) with a wide margin, also in code that works on source units.
+_SCALE_RANGE = (1e-50, 1e50)
+# A vertex no face uses counts as "far" (reported with a warning) beyond this many diagonals of the
+# faces' bounding box: a scan's stray points, not a detail of the model.
+_FAR = 1.0
+# icosphere(level) has 20 * 4**level faces: level 7 is 327,680 faces (about 1 s to build, 40 MB);
+# level 8 (1.3M faces) is past what the renderer and solver handle interactively.
+_MAX_ICOSPHERE_LEVEL = 7
 
 
 class MeshError(ValueError):
@@ -70,20 +95,35 @@ class RepairReport:
     non_manifold_edges: np.ndarray  # (E,2) vertex pairs shared by more than two faces
     n_boundary_edges: int
     n_components: int
-    isolated_vertices: np.ndarray  # (I,) vertices no face references (the solver keeps them fixed)
+    isolated_vertices: np.ndarray  # (I,) vertices no kept face references (the solver keeps them fixed)
+    # (S,) file face ids of slivers (see face_defects); dropped when repaired
+    sliver_faces: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    # (U,) ids (as read) of vertices no face uses: dropped when repaired, kept (isolated) otherwise
+    dropped_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    # (R,) the subset of dropped_vertices farther than one faces' bounding-box diagonal from it
+    far_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     @property
     def merged_vertices(self) -> int:
-        return self.n_file_vertices - self.n_vertices
+        return self.n_file_vertices - len(self.dropped_vertices) * self.repaired - self.n_vertices
+
+    def repairs(self) -> str:
+        """What repair changed (or found, when not repairing), in a few words: 'nothing' if clean."""
+        action = "dropped" if self.repaired else "found"
+        parts = [f"{self.merged_vertices} duplicate vertices merged"] if self.merged_vertices else []
+        for count, what in ((len(self.degenerate_faces), "degenerate faces"), (len(self.sliver_faces), "sliver faces"),
+                            (len(self.dropped_vertices), "vertices no face uses")):
+            if count:
+                parts.append(f"{count} {what} {action}")
+        if len(self.far_vertices):
+            parts.append(f"{len(self.far_vertices)} of them far away")
+        return ", ".join(parts) if parts else "nothing"
 
     def __str__(self) -> str:
-        action = "dropped" if self.repaired else "found (not dropped)"
         return (
-            f"{self.n_vertices} vertices ({self.merged_vertices} duplicates merged), "
-            f"{self.n_faces} faces ({len(self.degenerate_faces)} degenerate {action}), "
-            f"{self.n_components} connected component(s), "
+            f"{self.n_vertices} vertices, {self.n_faces} faces, {self.n_components} connected component(s), "
             f"{len(self.non_manifold_edges)} non-manifold edge(s), {self.n_boundary_edges} boundary edge(s), "
-            f"{len(self.isolated_vertices)} isolated vertex(es)"
+            f"{len(self.isolated_vertices)} isolated vertex(es); repair: {self.repairs()}"
         )
 
 
@@ -169,17 +209,28 @@ class Mesh:
 
     @classmethod
     def load(cls, path, repair: bool = True) -> "Mesh":
-        """Read OBJ, PLY, OFF, STL, GLB or GLTF. ``repair`` welds duplicates and drops degenerate
-        faces (see ``mesh.report``); validation errors are raised either way."""
+        """Read OBJ, PLY, OFF, STL, GLB or GLTF. ``repair`` welds duplicates, drops degenerate and
+        sliver faces and the vertices no face uses (see ``mesh.report``); validation errors are raised
+        either way."""
         path = Path(path)
         where = str(path)
+        if path.is_dir():
+            raise MeshError(f"{where}: is a directory, not a mesh file; give the path of the mesh file inside it")
         if path.suffix.lower() not in FORMATS:
             raise MeshError(f"{where}: unsupported file type {path.suffix!r}; use one of {', '.join(FORMATS)}")
         if not path.is_file():
             raise MeshError(f"{where}: no such file")
         resolver = _RecordingResolver(str(path))
+        source = str(path)
+        kwargs = {}
+        if path.suffix.lower() == ".obj":
+            cleaned = _check_obj(path.read_bytes(), where)
+            if cleaned is not None:  # comments or indentation trimesh misreads: hand it the tidied text
+                source, kwargs = io.BytesIO(cleaned), {"file_type": "obj"}
+        elif path.suffix.lower() == ".ply":
+            _check_ply(path.read_bytes(), where)
         try:
-            loaded = trimesh.load(str(path), process=False, resolver=resolver)
+            loaded = trimesh.load(source, process=False, resolver=resolver, **kwargs)
         except Exception as exc:  # trimesh raises many types for a malformed file
             hint = " (a face may reference a vertex the file does not have)" if isinstance(exc, IndexError) else ""
             raise MeshError(f"{where}: unreadable file{hint}: {type(exc).__name__}: {exc}") from exc
@@ -196,21 +247,46 @@ class Mesh:
 
     @classmethod
     def _assemble(cls, V, F, uv, texture, colors, material, repair, where, source, files) -> "Mesh":
+        used = np.zeros(len(V), dtype=bool)
+        used[F.reshape(-1)] = True
+        lo, hi, diag = _face_frame(V, F, where)
+        unused = np.flatnonzero(~used).astype(np.int64)
+        outside = np.maximum(np.maximum(lo - V[unused], V[unused] - hi), 0.0)
+        far = unused[np.linalg.norm(outside, axis=1) > _FAR * diag]
+        if len(far):
+            action = "dropped" if repair else "kept as isolated vertices (repair=False)"
+            warnings.warn(
+                f"{where}: {len(far)} vertex(es) no face uses lie far outside the surface (first ids "
+                f"{far[:5].tolist()}, e.g. {V[far[0]].tolist()}, surface box {lo.tolist()} .. "
+                f"{hi.tolist()}): stray points, {action}; they take no part in welding, "
+                "repair or normalisation",
+                stacklevel=3,
+            )
+        if repair and len(unused):  # stray points: out of both layouts
+            keep_v = used
+            remap = np.cumsum(keep_v) - 1
+            V, F = V[keep_v], remap[F]
+            uv = None if uv is None else uv[keep_v]
+            colors = None if colors is None else colors[keep_v]
         if repair:
-            index_map, vertices = _weld(V)
+            index_map, vertices = _weld(V, lo, diag)
         else:
             index_map, vertices = np.arange(len(V), dtype=np.int64), V
         geo_faces = index_map[F]
-        degenerate = _degenerate_faces(vertices, geo_faces)
+        degenerate, slivers = _face_defects(vertices, geo_faces, lo, diag)
         keep = np.ones(len(F), dtype=bool)
         if repair:
             keep[degenerate] = False
+            keep[slivers] = False
         if not keep.any():
             raise MeshError(
-                f"{where}: all {len(F)} faces are degenerate (zero area); there is no surface to deform"
+                f"{where}: all {len(F)} faces are degenerate ({len(degenerate)} of zero area) or slivers "
+                f"({len(slivers)} thinner than {_SLIVER_TOL:g} of their longest edge and not part of a "
+                "well-shaped surface); there is no surface to deform"
             )
         faces = geo_faces[keep]
-        report = _diagnose(vertices, faces, len(V), len(F), degenerate, repair)
+        report = _diagnose(vertices, faces, len(V) + len(unused) * repair, len(F), degenerate, repair)
+        report.sliver_faces, report.dropped_vertices, report.far_vertices = slivers, unused, far
         return cls(
             vertices=vertices,
             faces=faces,
@@ -254,18 +330,105 @@ class Mesh:
         return self.uv[self.file_faces[self.face_map]]
 
     def to_geometry_ids(self, file_vertex_ids) -> np.ndarray:
-        """Map file-layout vertex ids (e.g. picked in another tool) to geometry vertex ids."""
-        return self.index_map[np.asarray(file_vertex_ids, dtype=np.int64)]
+        """Map vertex ids as read (e.g. picked in another tool) to geometry vertex ids.
+
+        The ids count every vertex of the file as trimesh reads it, including those repair dropped
+        because no face uses them (``report.dropped_vertices``), which have no geometry id."""
+        ids = np.asarray(file_vertex_ids, dtype=np.int64)
+        dropped = self.report.dropped_vertices if self.report is not None and self.report.repaired else np.zeros(0, np.int64)
+        n_read = len(self.index_map) + len(dropped)
+        if ids.size and (ids.min() < 0 or ids.max() >= n_read):
+            raise MeshError(f"{self._where()}: vertex ids must lie in 0..{n_read - 1}, got {ids.min()}..{ids.max()}")
+        gone = np.isin(ids, dropped)
+        if gone.any():
+            raise MeshError(
+                f"{self._where()}: vertex id(s) {ids[gone][:5].tolist()} belong to no face and were dropped on "
+                "load; pick vertices of the surface (or load with repair=False)"
+            )
+        return self.index_map[ids - np.searchsorted(dropped, ids)]
 
     def normalized(self) -> tuple["Mesh", Normalization]:
         """A copy in the unit box around the bounding-box centre (largest side 1, so coordinates lie in
-        [-0.5, 0.5]) and the :class:`Normalization` that undoes it."""
-        lo, hi = self.vertices.min(axis=0), self.vertices.max(axis=0)
+        [-0.5, 0.5]) and the :class:`Normalization` that undoes it.
+
+        The box is that of the vertices faces use; isolated vertices (kept with repair=False) may lie
+        outside it."""
+        used = self.vertices[np.unique(self.faces)] if len(self.faces) else self.vertices
+        lo, hi = used.min(axis=0), used.max(axis=0)
         side = float((hi - lo).max())
         if side <= 0.0:
             raise MeshError(f"{self._where()}: all vertices coincide; cannot normalise")
         norm = Normalization(center=(lo + hi) / 2.0, scale=1.0 / side)
         return dataclasses.replace(self, vertices=norm.apply(self.vertices)), norm
+
+    # ------------------------------------------------------------------ display
+    def _summary(self) -> list[tuple[str, str]]:
+        report = self.report if self.report is not None else _diagnose(
+            self.vertices, self.faces, len(self.vertices), len(self.faces), np.zeros(0, np.int64), False)
+        uv = "no" if self.uv is None else "yes"
+        texture = "no" if self.texture is None else "yes ({}x{})".format(*getattr(self.texture, "size", ("?", "?")))
+        return [
+            ("vertices", f"{self.n_vertices:,}"),
+            ("faces", f"{self.n_faces:,}"),
+            ("components", str(report.n_components)),
+            ("boundary edges", f"{report.n_boundary_edges:,}"),
+            ("UVs", uv),
+            ("texture", texture),
+            ("vertex colours", "no" if self.vertex_colors is None else "yes"),
+            ("repair", report.repairs() if self.report is not None else "not run"),
+        ]
+
+    def __repr__(self) -> str:
+        items = ", ".join(f"{value} {key}" if key in ("vertices", "faces", "components", "boundary edges")
+                          else f"{key}: {value}" for key, value in self._summary())
+        name = f"{Path(self.source).name!r}, " if self.source else ""
+        return f"Mesh({name}{items})"
+
+    def _repr_html_(self) -> str:
+        import html
+
+        rows = "".join(f"<tr><th style='text-align:left'>{html.escape(k)}</th><td style='text-align:left'>"
+                       f"{html.escape(v)}</td></tr>" for k, v in self._summary())
+        title = html.escape(self.source or "Mesh")
+        image = base64.b64encode(self.thumbnail()).decode()
+        return (
+            f"<div style='display:flex;gap:1em;align-items:flex-start'><img src='data:image/png;base64,{image}' "
+            f"alt='mesh thumbnail' width='128' height='128'/><div><b>{title}</b><table>{rows}</table></div></div>"
+        )
+
+    def thumbnail(self, size: int = 128, vertices=None) -> bytes:
+        """PNG bytes of a small flat-shaded view (from the front-right, slightly above).
+
+        A painter's-algorithm sketch with PIL, for notebook reprs: it needs no torch (this module sits
+        below the renderer). vertices : (N,3) positions to show instead of ``self.vertices``."""
+        from PIL import Image, ImageDraw
+
+        V = self.vertices if vertices is None else self._checked_override(vertices)
+        F = self.faces
+        used = V[np.unique(F)]
+        center = (used.min(axis=0) + used.max(axis=0)) / 2.0
+        scale = float(np.linalg.norm(used.max(axis=0) - used.min(axis=0))) or 1.0
+        azimuth, elevation = np.radians(35.0), np.radians(20.0)  # y up, as the renderer's cameras
+        ca, sa, ce, se = np.cos(azimuth), np.sin(azimuth), np.cos(elevation), np.sin(elevation)
+        rotate = np.array([[ca, 0.0, -sa], [-sa * se, ce, -ca * se], [sa * ce, se, ca * ce]])
+        X = (V - center) / scale @ rotate.T  # view coordinates: x right, y up, z towards the viewer
+        tri = X[F]
+        normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        lengths = np.linalg.norm(normals, axis=1)
+        shade = np.abs(normals[:, 2]) / np.where(lengths > 0, lengths, 1.0)  # two-sided head light
+        order = np.argsort(tri[:, :, 2].mean(axis=1))  # far faces first
+        supersample = 2
+        pixels = size * supersample
+        xy = (tri[:, :, :2] * np.array([1.0, -1.0]) * 0.95 + 0.5) * pixels
+        image = Image.new("RGB", (pixels, pixels), (255, 255, 255))
+        draw = ImageDraw.Draw(image)
+        grey = (60 + 170 * shade).astype(np.uint8)
+        for f in order:
+            g = int(grey[f])
+            draw.polygon([tuple(p) for p in xy[f]], fill=(g, g, min(255, g + 20)))
+        buffer = io.BytesIO()
+        image.resize((size, size), Image.LANCZOS).save(buffer, format="PNG")
+        return buffer.getvalue()
 
     # ------------------------------------------------------------------ output
     def save(self, path, vertices=None, *, overwrite: bool = False) -> Path:
@@ -321,8 +484,12 @@ class Mesh:
 
 def icosphere(subdivisions: int = 3, radius: float = 1.0) -> Mesh:
     """Icosphere centred at the origin, 20 * 4**subdivisions faces."""
-    if subdivisions < 0:
-        raise MeshError(f"icosphere: subdivisions must be >= 0, got {subdivisions}")
+    if not 0 <= subdivisions <= _MAX_ICOSPHERE_LEVEL:
+        raise MeshError(
+            f"icosphere: subdivisions must be 0..{_MAX_ICOSPHERE_LEVEL} (20 * 4**level faces: level "
+            f"{_MAX_ICOSPHERE_LEVEL} has {20 * 4**_MAX_ICOSPHERE_LEVEL:,}), got {subdivisions}; for a denser "
+            "sphere load a mesh file"
+        )
     tm = trimesh.creation.icosphere(subdivisions=int(subdivisions), radius=float(radius))
     return Mesh.from_arrays(tm.vertices, tm.faces, name=f"icosphere({subdivisions})")
 
@@ -388,11 +555,11 @@ def _as_colors(colors, n: int, where: str) -> np.ndarray:
     return c
 
 
-def _weld(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Merge coincident vertices; ids keep the order of first occurrence. Returns (index_map, welded)."""
-    diag = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
-    tol = _WELD_TOL * diag if diag > 0 else 1.0
-    keys = np.round((V - V.min(axis=0)) / tol).astype(np.int64)
+def _weld(V: np.ndarray, lo: np.ndarray, diag: float) -> tuple[np.ndarray, np.ndarray]:
+    """Merge coincident vertices; ids keep the order of first occurrence. Returns (index_map, welded).
+
+    lo : (3,) and diag: the faces' bounding-box corner and diagonal (see :func:`_face_frame`)."""
+    keys = np.round((V - lo) / (_WELD_TOL * diag)).astype(np.int64)
     _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
     order = np.argsort(first, kind="stable")
     rank = np.empty_like(order)
@@ -401,15 +568,61 @@ def _weld(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return index_map, V[first[order]]
 
 
-def _double_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    return np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+def _face_frame(V: np.ndarray, F: np.ndarray, where: str) -> tuple[np.ndarray, np.ndarray, float]:
+    """(lo (3,), hi (3,), diagonal) of the bounding box of the vertices faces use.
+
+    Raises MeshError for a surface too small or too large to compute with (see ``_SCALE_RANGE``) and
+    for faces whose corners all coincide."""
+    used = V[np.unique(F)]
+    lo, hi = used.min(axis=0), used.max(axis=0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        side = float(np.max(hi - lo))
+        diag = float(np.linalg.norm((hi - lo) / side)) * side if 0.0 < side < np.inf else side
+    if side == 0.0:
+        raise MeshError(
+            f"{where}: all {len(F)} faces are degenerate (every corner lies at {lo.tolist()}); there is no "
+            "surface to deform"
+        )
+    small, large = _SCALE_RANGE
+    if not (small <= side <= large and np.isfinite(diag)):
+        raise MeshError(
+            f"{where}: the surface spans {side:.3g} units (largest bounding-box side), outside the "
+            f"{small:g}..{large:g} this package computes with; the coordinates are likely in a wrong unit: "
+            "rescale them (e.g. Mesh.from_arrays(V * s, F) with s bringing the size near 1) before loading"
+        )
+    return lo, hi, diag
 
 
-def _degenerate_faces(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    diag2 = float(np.sum((V.max(axis=0) - V.min(axis=0)) ** 2))
+def _face_defects(V: np.ndarray, F: np.ndarray, lo: np.ndarray, diag: float) -> tuple[np.ndarray, np.ndarray]:
+    """(degenerate, slivers): (D,), (S,) int64 face ids. See :func:`face_defects`."""
+    X = (V - lo) / diag  # scale-free: thresholds relative to the faces' bounding-box diagonal
+    a, b, c = X[F[:, 0]], X[F[:, 1]], X[F[:, 2]]
+    double_areas = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    longest2 = np.max(np.stack([((b - a) ** 2).sum(1), ((c - b) ** 2).sum(1), ((a - c) ** 2).sum(1)]), axis=0)
     repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
-    flat = _double_areas(V, F) <= _DEGENERATE_TOL * diag2
-    return np.flatnonzero(repeated | flat).astype(np.int64)
+    degenerate = repeated | (double_areas <= _DEGENERATE_TOL)
+    thin = ~degenerate & (double_areas < _SLIVER_TOL * longest2)
+    if not thin.any():
+        return np.flatnonzero(degenerate).astype(np.int64), np.zeros(0, np.int64)
+    # a thin face is harmless where its three corners already lie in one piece of well-shaped faces
+    labels = _vertex_components(F[~degenerate & ~thin], len(V))[0]
+    la, lb, lc = labels[F[:, 0]], labels[F[:, 1]], labels[F[:, 2]]
+    embedded = (la >= 0) & (la == lb) & (lb == lc)
+    return np.flatnonzero(degenerate).astype(np.int64), np.flatnonzero(thin & ~embedded).astype(np.int64)
+
+
+def face_defects(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
+    """Faces the Poisson solve cannot use: (degenerate (D,), slivers (S,)) int64 face ids.
+
+    vertices : (N,3) float, faces : (F,3) int. Degenerate: a repeated corner, or twice the area at
+    most 1e-14 of the squared bounding-box diagonal (of the vertices faces use). Sliver: height under
+    1e-5 of the longest edge, unless all three corners lie in one connected piece of well-shaped
+    faces (then the face only stiffens that piece). ``Mesh`` drops both when repairing; the solver
+    refuses them."""
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    lo, _, diag = _face_frame(V, F, "face_defects")
+    return _face_defects(V, F, lo, diag)
 
 
 def _vertex_components(F: np.ndarray, n_vertices: int) -> tuple[np.ndarray, int]:
@@ -465,6 +678,224 @@ def _diagnose(V, F, n_file_vertices, n_file_faces, degenerate, repaired) -> Repa
 
 def _real(path) -> str:
     return os.path.realpath(os.path.expanduser(str(path)))
+
+
+# ---------------------------------------------------------------------- file checks before trimesh
+# trimesh reads OBJ and ASCII PLY data as number blocks, so a malformed line shifts or drops data
+# silently, or fails with a numpy message naming no line. These checks name the line instead.
+_OBJ_COMMENT = re.compile(r"#.*")
+
+
+def _check_obj(data: bytes, where: str) -> bytes | None:
+    """Validate OBJ text line by line; returns a tidied copy when trimesh would misread the layout
+    (indented lines, comments after data), else None. Raises MeshError naming the line."""
+    lines = data.decode("utf-8", errors="replace").splitlines()
+    counts = {"v": 0, "vt": 0, "vn": 0}
+    for line in lines:
+        head = line.lstrip()[:3]
+        for key in ("v ", "vt ", "vn "):
+            if head.startswith(key) or head.startswith(key.strip() + "\t"):
+                counts[key.strip()] += 1
+    seen = {"v": 0, "vt": 0, "vn": 0}
+    v_width = None
+    tidy = False
+    for number, line in enumerate(lines, start=1):
+        stripped = _OBJ_COMMENT.sub("", line).strip()
+        if stripped != line.rstrip("\r\n") and stripped:
+            tidy = True
+        if not stripped:
+            continue
+        key, *tokens = stripped.split()
+        if key in ("v", "vt", "vn"):
+            least, most = {"v": (3, 7), "vt": (1, 3), "vn": (3, 3)}[key]
+            for t in tokens:
+                try:
+                    float(t)
+                except ValueError:
+                    hint = " (a decimal comma? OBJ uses '.')" if "," in t else ""
+                    raise MeshError(f"{where}: line {number} {line.strip()!r}: {t!r} is not a number{hint}") from None
+            if not least <= len(tokens) <= most:
+                raise MeshError(
+                    f"{where}: line {number} {line.strip()!r}: a '{key}' line needs {least}"
+                    f"{'' if least == most else f'..{most}'} numbers, got {len(tokens)}"
+                )
+            if key == "v":
+                if v_width is not None and len(tokens) != v_width:
+                    raise MeshError(
+                        f"{where}: line {number} {line.strip()!r}: {len(tokens)} numbers where the earlier "
+                        f"vertex lines have {v_width}; give every vertex the same fields"
+                    )
+                v_width = len(tokens)
+            seen[key] += 1
+        elif key == "f":
+            if len(tokens) < 3:
+                raise MeshError(
+                    f"{where}: line {number} {line.strip()!r}: a face needs at least 3 vertices, got "
+                    f"{len(tokens)}; remove the line or complete the face"
+                )
+            forms = {tuple(bool(part) for part in t.split("/")) for t in tokens}
+            if len(forms) > 1:
+                raise MeshError(
+                    f"{where}: line {number} {line.strip()!r}: the corners mix index forms (v, v/vt, v//vn, "
+                    "v/vt/vn); give every corner of a face the same form"
+                )
+            for t in tokens:
+                parts = t.split("/")
+                if len(parts) > 3 or not parts[0]:
+                    raise MeshError(f"{where}: line {number} {line.strip()!r}: {t!r} is not a face corner (v[/vt[/vn]])")
+                for part, what in zip(parts, ("v", "vt", "vn")):
+                    if not part:
+                        continue
+                    try:
+                        index = int(part)
+                    except ValueError:
+                        raise MeshError(
+                            f"{where}: line {number} {line.strip()!r}: {part!r} is not an integer index"
+                        ) from None
+                    label = {"v": "vertex", "vt": "texture coordinate", "vn": "normal"}[what]
+                    if index == 0:
+                        raise MeshError(
+                            f"{where}: line {number} {line.strip()!r}: {label} index 0; OBJ indices start at 1 "
+                            "(negative ones count back from the latest)"
+                        )
+                    # positive indices may point ahead (trimesh reads all vertices first); negative
+                    # ones count back from the vertices seen so far
+                    total = counts[what] if index > 0 else seen[what]
+                    if abs(index) > total:
+                        raise MeshError(
+                            f"{where}: line {number} {line.strip()!r}: {label} index {index} but the file has "
+                            f"{counts[what]} {what} line(s)"
+                            + (f" ({seen[what]} before this line)" if index < 0 else f" (valid 1..{counts[what]})")
+                        )
+    if not tidy:
+        return None
+    return "\n".join(_OBJ_COMMENT.sub("", line).strip() for line in lines).encode()
+
+
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
+
+
+def _check_ply(data: bytes, where: str) -> None:
+    """Check that the PLY data holds exactly the elements its header declares (ASCII and binary).
+
+    Raises MeshError naming the counts for a truncated file, data left over, or a line whose number
+    of values does not fit its element; and for a file of edges only. A header this cannot parse is
+    left to trimesh (which then reports it unreadable)."""
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        return
+    body_start = data.find(b"\n", end)
+    body_start = len(data) if body_start < 0 else body_start + 1
+    fmt, elements = None, []  # elements: [name, count, [(kind, types...)]]
+    for raw in data[:end].decode("ascii", errors="replace").splitlines()[1:]:
+        words = raw.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        try:
+            if words[0] == "format":
+                fmt = words[1]
+            elif words[0] == "element":
+                elements.append([words[1], int(words[2]), []])
+            elif words[0] == "property" and words[1] == "list":
+                elements[-1][2].append(("list", _PLY_TYPES[words[2]], _PLY_TYPES[words[3]]))
+            elif words[0] == "property":
+                elements[-1][2].append(("scalar", _PLY_TYPES[words[1]]))
+        except (IndexError, KeyError, ValueError):
+            return
+    declared = ", ".join(f"{count} {name}" for name, count, _ in elements)
+    faces = sum(count for name, count, _ in elements if name == "face")
+    edges = sum(count for name, count, _ in elements if name == "edge")
+    if edges and not faces:
+        raise MeshError(
+            f"{where}: holds {edges} edges and no faces (a wireframe, header: {declared}); MeshUp deforms "
+            "surfaces, export the mesh with its faces"
+        )
+    if fmt == "ascii":
+        _check_ply_ascii(data[body_start:], elements, declared, data[:body_start].count(b"\n"), where)
+    elif fmt in ("binary_little_endian", "binary_big_endian"):
+        _check_ply_binary(data[body_start:], elements, declared, "<" if fmt == "binary_little_endian" else ">", where)
+
+
+def _check_ply_ascii(body: bytes, elements, declared: str, header_lines: int, where: str) -> None:
+    lines = [(n, line.split()) for n, line in enumerate(body.decode("ascii", errors="replace").splitlines(),
+                                                       start=header_lines + 1) if line.strip()]
+    expected = sum(count for _, count, _ in elements)
+    if len(lines) != expected:
+        what = "truncated: the data ends early" if len(lines) < expected else "the header's counts disagree with the data"
+        raise MeshError(
+            f"{where}: {what}: the header declares {declared} ({expected} data lines) but the file has "
+            f"{len(lines)}; fix the element counts in the header or re-export the file"
+        )
+    at = 0
+    for name, count, props in elements:
+        for k in range(count):
+            number, values = lines[at + k]
+            need, i = 0, 0
+            for prop in props:
+                if prop[0] == "scalar":
+                    need += 1
+                else:
+                    try:
+                        length = int(values[need])
+                    except (IndexError, ValueError):
+                        length = -1
+                    if length < 0:
+                        break
+                    need += 1 + length
+            if need != len(values):
+                raise MeshError(
+                    f"{where}: line {number} ({name} {k + 1} of {count}) has {len(values)} values, its "
+                    f"element takes {need if need else 'a list count and'}{'' if need else ' its items'}; the "
+                    f"header's counts ({declared}) disagree with the data"
+                )
+        at += count
+
+
+def _check_ply_binary(body: bytes, elements, declared: str, order: str, where: str) -> None:
+    at = 0
+    for name, count, props in elements:
+        if all(p[0] == "scalar" for p in props):
+            at += count * sum(np.dtype(p[1]).itemsize for p in props)
+        else:
+            at = _walk_ply_lists(body, at, name, count, props, order, declared, where)
+        if at > len(body):
+            raise MeshError(
+                f"{where}: truncated: the header declares {declared} but the data ends inside the "
+                f"{name} element ({len(body)} bytes of data); re-export the file"
+            )
+    extra = body[at:]
+    if extra.strip(b" \t\r\n\x00"):
+        raise MeshError(
+            f"{where}: the header's counts disagree with the data: {len(extra)} bytes left after the "
+            f"{declared} the header declares; fix the element counts or re-export the file"
+        )
+
+
+def _walk_ply_lists(body, at, name, count, props, order, declared, where) -> int:
+    """Byte offset after ``count`` rows of an element with list properties."""
+    sizes = [(p[0], np.dtype(order + p[1]), None if p[0] == "scalar" else np.dtype(order + p[2])) for p in props]
+    if len(sizes) == 1 and count:  # the usual face element: try rows of one length first
+        _, count_t, item_t = sizes[0]
+        if at + count_t.itemsize <= len(body):
+            first = int(np.frombuffer(body, count_t, 1, at)[0])
+            row = count_t.itemsize + first * item_t.itemsize
+            if at + row * count <= len(body):
+                lengths = np.ndarray((count,), count_t, body, at, (row,))
+                if (lengths == first).all():
+                    return at + row * count
+    for _ in range(count):
+        for kind, t, item in sizes:
+            if kind == "scalar":
+                at += t.itemsize
+                continue
+            if at + t.itemsize > len(body):
+                return len(body) + 1
+            at += t.itemsize + int(np.frombuffer(body, t, 1, at)[0]) * item.itemsize
+    return at
 
 
 # ---------------------------------------------------------------------- trimesh glue

@@ -32,9 +32,9 @@ from scipy.sparse.csgraph import reverse_cuthill_mckee
 import torch
 from torch.autograd.function import once_differentiable
 
-# the repair threshold, so that a mesh repaired by meshup_nb.mesh always passes the check here;
-# the same component labelling as Mesh.components()
-from meshup_nb.mesh import _DEGENERATE_TOL, _vertex_components
+# the repair's own test of faces, so that a mesh repaired by meshup_nb.mesh always passes the check
+# here; the same component labelling as Mesh.components()
+from meshup_nb.mesh import MeshError, _vertex_components, face_defects
 
 __all__ = ["PoissonSolver"]
 
@@ -119,7 +119,10 @@ class PoissonSolver:
             shape=(3 * len(self._free), 9 * self.n_faces),
         )
         self.backend = _pick_backend(backend)
-        self._solve_free = _factorise(self._L_free, self.backend)
+        try:
+            self._solve_free = _factorise(self._L_free, self.backend)
+        except Exception as exc:  # CHOLMOD: not positive definite; SuperLU: "Factor is exactly singular"
+            _raise_factorisation_failure(self, exc)
 
     # ------------------------------------------------------------------ public
     def solve(self, J: torch.Tensor, keep=None) -> torch.Tensor:
@@ -337,14 +340,37 @@ def _check_mesh(V: np.ndarray, F: np.ndarray) -> None:
             f"PoissonSolver: faces reference vertex ids {int(F.min())}..{int(F.max())} but there are "
             f"{len(V)} vertices"
         )
-    diag2 = float(np.sum((V.max(axis=0) - V.min(axis=0)) ** 2))
-    double_areas = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
-    bad = np.flatnonzero(double_areas <= _DEGENERATE_TOL * diag2)
-    if len(bad):
+    try:
+        degenerate, slivers = face_defects(V, F)
+    except MeshError as exc:  # a surface of one point, or one too small or too large
+        raise ValueError(f"PoissonSolver: {str(exc).removeprefix('face_defects: ')}") from None
+    if len(degenerate):
         raise ValueError(
-            f"PoissonSolver: {len(bad)} degenerate (zero-area) face(s), first ids {bad[:5].tolist()}; "
+            f"PoissonSolver: {len(degenerate)} degenerate (zero-area) face(s), first ids {degenerate[:5].tolist()}; "
             "their gradient is undefined. Load with meshup_nb.Mesh (repair=True) to drop them"
         )
+    if len(slivers):
+        raise ValueError(
+            f"PoissonSolver: {len(slivers)} sliver face(s) (height under 1e-5 of the longest edge, not inside a "
+            f"piece of well-shaped faces), first ids {slivers[:5].tolist()}; the solve is ill-conditioned "
+            "there and J = I would not give the source back. Load with meshup_nb.Mesh (repair=True) to drop them"
+        )
+
+
+def _raise_factorisation_failure(solver: "PoissonSolver", exc: Exception):
+    """Re-raise a failed factorisation as a ValueError naming the worst-shaped faces and their component."""
+    V, F = solver.vertices, solver.faces
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    longest2 = np.max(np.stack([((b - a) ** 2).sum(1), ((c - b) ** 2).sum(1), ((a - c) ** 2).sum(1)]), axis=0)
+    quality = solver.areas * 2.0 / longest2  # height / longest edge: 0.87 equilateral, 0 collinear
+    worst = np.argsort(quality, kind="stable")[:5]
+    components = solver.vertex_components[F[worst, 0]]
+    raise ValueError(
+        f"PoissonSolver: the {solver.backend} factorisation of the Poisson system failed "
+        f"({type(exc).__name__}: {exc}). The worst-shaped faces are {worst.tolist()} (height / longest edge "
+        f"{', '.join(f'{q:.1e}' for q in quality[worst])}) in component(s) {sorted(set(components.tolist()))}. "
+        "Load the mesh with meshup_nb.Mesh (repair=True drops slivers and degenerate faces) or remesh it there"
+    ) from exc
 
 
 def _hat_gradients(V: np.ndarray, F: np.ndarray):

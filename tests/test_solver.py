@@ -33,7 +33,8 @@ def normalised_icosphere() -> Mesh:
 
 @pytest.fixture
 def multi_component_mesh(multi_component_arrays) -> Mesh:
-    return Mesh.from_arrays(*multi_component_arrays).normalized()[0]
+    # repair=False keeps the vertex no face uses (repair drops it), so the solver sees one isolated vertex
+    return Mesh.from_arrays(*multi_component_arrays, repair=False).normalized()[0]
 
 
 @pytest.fixture
