@@ -379,7 +379,8 @@ class Mesh:
         ]
 
     def __repr__(self) -> str:
-        items = ", ".join(f"{value} {key}" if key in ("vertices", "faces", "components", "boundary edges")
+        counted = ("vertices", "faces", "components", "boundary edges")
+        items = ", ".join(f"{value} {key[:-1] if key == 'components' and value == '1' else key}" if key in counted
                           else f"{key}: {value}" for key, value in self._summary())
         name = f"{Path(self.source).name!r}, " if self.source else ""
         return f"Mesh({name}{items})"
@@ -806,12 +807,12 @@ def _check_ply(data: bytes, where: str) -> None:
                 elements[-1][2].append(("scalar", _PLY_TYPES[words[1]]))
         except (IndexError, KeyError, ValueError):
             return
-    declared = ", ".join(f"{count} {name}" for name, count, _ in elements)
+    declared = "element counts " + ", ".join(f"{name} {count}" for name, count, _ in elements)
     faces = sum(count for name, count, _ in elements if name == "face")
     edges = sum(count for name, count, _ in elements if name == "edge")
     if edges and not faces:
         raise MeshError(
-            f"{where}: holds {edges} edges and no faces (a wireframe, header: {declared}); MeshUp deforms "
+            f"{where}: holds {edges} edges and no faces (a wireframe; header {declared}); MeshUp deforms "
             "surfaces, export the mesh with its faces"
         )
     if fmt == "ascii":
@@ -834,23 +835,21 @@ def _check_ply_ascii(body: bytes, elements, declared: str, header_lines: int, wh
     for name, count, props in elements:
         for k in range(count):
             number, values = lines[at + k]
-            need, i = 0, 0
+            need = 0
             for prop in props:
-                if prop[0] == "scalar":
-                    need += 1
-                else:
-                    try:
-                        length = int(values[need])
-                    except (IndexError, ValueError):
-                        length = -1
-                    if length < 0:
-                        break
-                    need += 1 + length
+                if prop[0] == "list":
+                    length = values[need] if need < len(values) else "nothing"
+                    if not (isinstance(length, str) and length.isdigit()):
+                        raise MeshError(
+                            f"{where}: line {number} ({name} {k + 1} of {count}): the list length is {length!r}, "
+                            f"not a count; the header's {declared} disagree with the data"
+                        )
+                    need += int(length)
+                need += 1
             if need != len(values):
                 raise MeshError(
-                    f"{where}: line {number} ({name} {k + 1} of {count}) has {len(values)} values, its "
-                    f"element takes {need if need else 'a list count and'}{'' if need else ' its items'}; the "
-                    f"header's counts ({declared}) disagree with the data"
+                    f"{where}: line {number} ({name} {k + 1} of {count}) has {len(values)} values where its "
+                    f"element takes {need}; the header's {declared} disagree with the data"
                 )
         at += count
 
@@ -870,8 +869,8 @@ def _check_ply_binary(body: bytes, elements, declared: str, order: str, where: s
     extra = body[at:]
     if extra.strip(b" \t\r\n\x00"):
         raise MeshError(
-            f"{where}: the header's counts disagree with the data: {len(extra)} bytes left after the "
-            f"{declared} the header declares; fix the element counts or re-export the file"
+            f"{where}: the header's counts disagree with the data: {len(extra)} bytes are left after the "
+            f"elements the header declares ({declared}); fix the element counts or re-export the file"
         )
 
 

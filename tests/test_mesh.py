@@ -6,7 +6,8 @@ import pytest
 import torch
 import trimesh
 
-from meshup_nb.mesh import FORMATS, Mesh, MeshError, icosphere
+from meshup_nb.mesh import FORMATS, Mesh, MeshError, face_defects, icosphere
+from meshup_nb.solver import PoissonSolver
 
 # float32 storage in PLY/GLB/GLTF/STL; text with 12 digits in OBJ/OFF
 POSITION_TOL = {".obj": 1e-10, ".off": 1e-6, ".ply": 1e-6, ".stl": 1e-6, ".glb": 1e-6, ".gltf": 1e-6}
@@ -156,7 +157,9 @@ def test_components_labels(multi_component_arrays):
     mesh = Mesh.from_arrays(V, F)
     labels = mesh.components()
     assert labels.shape == (len(F),) and mesh.report.n_components == 3
-    assert len(mesh.report.isolated_vertices) == 1
+    # the vertex no face uses is dropped by repair, kept (isolated) without
+    assert len(mesh.report.isolated_vertices) == 0 and mesh.report.dropped_vertices.tolist() == [len(V) - 1]
+    assert len(Mesh.from_arrays(V, F, repair=False).report.isolated_vertices) == 1
     counts = np.bincount(labels)
     np.testing.assert_array_equal(np.sort(counts), [20, 80, 320])
 
@@ -199,7 +202,7 @@ PLY_HEADER = "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\npropert
         ("cloud.ply", PLY_HEADER + "end_header\n0 0 0\n1 0 0\n0 1 0\n", "point cloud"),
         ("index.ply", PLY_HEADER + "element face 1\nproperty list uchar int vertex_indices\nend_header\n"
                       "0 0 0\n1 0 0\n0 1 0\n3 0 1 5\n", "missing vertices"),
-        ("index.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n", "reference a vertex"),
+        ("index.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n", "line 4 .*vertex index 7"),
         ("index.off", "OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 5\n", "outside the range"),
         ("garbage.ply", "this is not a ply file\n", "unreadable"),
         ("flat.obj", "v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n", "degenerate"),
@@ -245,3 +248,211 @@ def test_vertices_override_is_checked(tmp_path):
         mesh.save(tmp_path / "x.obj", vertices=np.full_like(mesh.vertices, np.nan))
     solved = torch.tensor(mesh.vertices * 2, requires_grad=True)  # the solver's output, as is
     np.testing.assert_allclose(Mesh.load(mesh.save(tmp_path / "x.obj", vertices=solved)).vertices, mesh.vertices * 2)
+
+
+def test_a_directory_is_named_as_such(tmp_path):
+    (tmp_path / "x.obj").mkdir()
+    for path in (tmp_path / "x.obj", tmp_path):
+        with pytest.raises(MeshError, match="is a directory"):
+            Mesh.load(path)
+
+
+V3 = "v 0 0 0\nv 1 0 0\nv 0 1 0\n"
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        (V3 + "f 0 1 2\n", r"line 4 'f 0 1 2': vertex index 0; OBJ indices start at 1"),
+        (V3 + "f 1 2\nf 1 2 3\n", r"line 4 'f 1 2': a face needs at least 3 vertices, got 2"),
+        (V3 + "f 1\nf 1 2 3\n", r"line 4 'f 1': a face needs at least 3 vertices, got 1"),
+        (V3 + "f 1 2 8\n", r"line 4 'f 1 2 8': vertex index 8 but the file has 3 v line\(s\) \(valid 1..3\)"),
+        (V3 + "f -1 -2 -4\n", r"line 4 .*index -4"),
+        (V3 + "vt 0 0\nf 1/1 2/1 3/2\n", r"line 5 .*texture coordinate index 2"),
+        ("v 0,5 0 0\n" + V3 + "f 1 2 3\n", r"line 1 'v 0,5 0 0': '0,5' is not a number \(a decimal comma"),
+        ("v 0 0 0 x\n" + V3 + "f 1 2 3\n", r"line 1 'v 0 0 0 x': 'x' is not a number"),
+        (V3 + "v 1 2\nf 1 2 3\n", r"line 4 'v 1 2': a 'v' line needs 3..7 numbers, got 2"),
+        (V3 + "v 1 2 3 1\nf 1 2 3\n", r"line 4 .*4 numbers where the earlier vertex lines have 3"),
+        (V3 + "vt 0 0\nf 1/1 2 3/1\n", r"line 5 .*mix index forms"),
+        (V3 + "f 1 2 a\n", r"line 4 .*'a' is not an integer index"),
+    ],
+)
+def test_malformed_obj_lines_are_named(tmp_path, text, message):
+    # today's code reads index 0 as the last vertex, drops 1-2 index faces and mixed corners silently,
+    # and names no line for the others
+    with pytest.raises(MeshError, match=message):
+        Mesh.load(_write(tmp_path, "bad.obj", text))
+
+
+def test_obj_comments_and_indentation_are_read(tmp_path):
+    text = "# a cube corner\nv 0 0 0 # origin\n  v 1 0 0\nv 0 1 0\n\tf 1 2 3 # the face\nf -3 -1 -2\n"
+    mesh = Mesh.load(_write(tmp_path, "tidy.obj", text))
+    np.testing.assert_array_equal(mesh.file_faces, [[0, 1, 2], [0, 2, 1]])
+
+
+def _ply(n_vertices, n_faces, body):
+    return (f"ply\nformat ascii 1.0\nelement vertex {n_vertices}\nproperty float x\nproperty float y\n"
+            f"property float z\nelement face {n_faces}\nproperty list uchar int vertex_indices\nend_header\n{body}")
+
+
+SQUARE = "0 0 0\n1 0 0\n0 1 0\n1 1 0\n3 0 1 2\n3 1 3 2\n"
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        (_ply(5, 2, SQUARE), r"truncated.*vertex 5, face 2 \(7 data lines\) but the file has 6"),
+        (_ply(3, 2, SQUARE), r"counts disagree.*vertex 3, face 2 \(5 data lines\) but the file has 6"),
+        (_ply(4, 2, SQUARE[:-8]), r"truncated.*vertex 4, face 2 \(6 data lines\) but the file has 5"),
+        (_ply(4, 2, SQUARE.replace("1 1 0", "1 1")), r"line 13 \(vertex 4 of 4\) has 2 values where its element takes 3"),
+        (_ply(4, 2, SQUARE.replace("3 1 3 2", "3 1 3")), r"line 15 \(face 2 of 2\) has 3 values where its element takes 4"),
+        ("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+         "element edge 2\nproperty int vertex1\nproperty int vertex2\nend_header\n0 0 0\n1 0 0\n0 1 0\n0 1\n1 2\n",
+         "holds 2 edges and no faces"),
+    ],
+)
+def test_ply_whose_header_disagrees_with_its_data_is_refused(tmp_path, text, message):
+    # today the first two load as a different mesh (a face line read as a vertex, or the reverse)
+    with pytest.raises(MeshError, match=message):
+        Mesh.load(_write(tmp_path, "bad.ply", text))
+
+
+@pytest.mark.parametrize("cut, message", [(-5, "truncated"), (-40, "truncated"), (+7, "bytes are left")])
+def test_binary_ply_of_the_wrong_length_is_refused(tmp_path, cut, message):
+    good = icosphere(1).save(tmp_path / "ok.ply").read_bytes()
+    data = good[:cut] if cut < 0 else good + b"\x01" * cut
+    path = tmp_path / "bad.ply"
+    path.write_bytes(data)
+    with pytest.raises(MeshError, match=message):
+        Mesh.load(path)
+    mixed = trimesh.Trimesh(np.eye(3).tolist() + [[1, 1, 1]], [[0, 1, 2], [1, 3, 2]], process=False)
+    Mesh.load(Mesh.from_arrays(mixed.vertices, mixed.faces).save(tmp_path / "fine.ply"))
+
+
+def _stray_scene(far: float):
+    """A unit sphere, a small sphere beside it and one point no face uses at (far, 0, 0)."""
+    big, small = trimesh.creation.icosphere(3), trimesh.creation.icosphere(2, radius=0.3)
+    V = np.vstack([big.vertices, small.vertices + [3.0, 0.0, 0.0], [[far, 0.0, 0.0]]])
+    F = np.vstack([big.faces, small.faces + len(big.vertices)])
+    return V, F
+
+
+@pytest.mark.parametrize("far", [1e5, 1e7, 1e12])
+def test_a_stray_far_vertex_changes_nothing(tmp_path, far):
+    # today: 1e5 keeps 1280 of 2560 faces (welded by a tolerance of the stray's box), 1e7 "all faces
+    # are degenerate"
+    V, F = _stray_scene(far)
+    path = tmp_path / "stray.ply"
+    path.write_bytes(trimesh.Trimesh(V, F, process=False).export(file_type="ply", encoding="ascii"))
+    with pytest.warns(UserWarning, match="far outside the surface"):
+        mesh = Mesh.load(path)
+    assert mesh.n_faces == len(F) and mesh.n_vertices == len(V) - 1
+    assert mesh.report.dropped_vertices.tolist() == mesh.report.far_vertices.tolist() == [len(V) - 1]
+    assert "1 vertices no face uses dropped, 1 of them far away" in repr(mesh)
+    unit, _ = mesh.normalized()
+    assert np.isclose(np.ptp(unit.vertices, axis=0).max(), 1.0)  # the surface fills the unit box
+    with pytest.raises(MeshError, match="dropped on load"):
+        mesh.to_geometry_ids([len(V) - 1])
+    with pytest.warns(UserWarning, match="kept as isolated"):
+        kept = Mesh.from_arrays(V, F, repair=False)
+    assert kept.report.isolated_vertices.tolist() == [len(V) - 1]
+    unit, _ = kept.normalized()
+    assert np.isclose(np.ptp(unit.vertices[:-1], axis=0).max(), 1.0)
+
+
+def test_vertex_ids_as_read_skip_the_dropped_ones():
+    V, F = _stray_scene(1.5)  # not far: dropped without a warning
+    V = np.vstack([V[-1:], V[:-1]])  # the stray point first, so every other id shifts by one
+    mesh = Mesh.from_arrays(V, F + 1)
+    assert mesh.report.far_vertices.size == 0 and mesh.report.dropped_vertices.tolist() == [0]
+    np.testing.assert_array_equal(mesh.vertices[mesh.to_geometry_ids([1, 5, len(V) - 1])], V[[1, 5, len(V) - 1]])
+
+
+@pytest.mark.parametrize("scale", [1e-100, 1e-60, 1e60, 1e200])
+def test_extreme_scales_are_named(tmp_path, scale):
+    mesh = icosphere(1)
+    text = "".join(f"v {x * scale!r} {y * scale!r} {z * scale!r}\n" for x, y, z in mesh.vertices.tolist())
+    text += "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in mesh.faces.tolist())
+    with pytest.raises(MeshError, match=r"the surface spans .* units .* rescale"):
+        Mesh.load(_write(tmp_path, "scaled.obj", text))
+    loaded = Mesh.from_arrays(mesh.vertices * 1e-40, mesh.faces)  # odd units inside the range still work
+    assert loaded.n_faces == mesh.n_faces and loaded.report.repairs() == "nothing"
+
+
+def _sliver_strip(height: float) -> tuple[np.ndarray, np.ndarray]:
+    """A strip of 6 near-collinear triangles (height ``height`` over edges of length 1), on its own."""
+    x = np.arange(4, dtype=np.float64)
+    bottom = np.stack([x, np.zeros(4), np.zeros(4)], axis=1)
+    top = np.stack([x + 0.5, np.full(4, height), np.zeros(4)], axis=1)
+    V = np.vstack([bottom, top])
+    F = [[i, i + 1, 4 + i] for i in range(3)] + [[i + 1, 5 + i, 4 + i] for i in range(3)]
+    return V, np.array(F)
+
+
+def test_float32_ply_with_near_collinear_faces_reproduces_the_source(tmp_path):
+    # today: J = I misses the source (0.7% of the diagonal here; the issue's fuzz found 7.6% and 16.6%)
+    # or the factorisation fails, depending on how float32 rounds the slivers
+    sphere = trimesh.creation.icosphere(3)
+    strip_V, strip_F = _sliver_strip(1e-7)
+    V = np.vstack([sphere.vertices, strip_V + [2.0, 0.0, 0.0]])
+    F = np.vstack([sphere.faces, strip_F + len(sphere.vertices)])
+    path = tmp_path / "slivers.ply"
+    path.write_bytes(trimesh.Trimesh(V, F, process=False).export(file_type="ply"))  # float32 positions
+    mesh = Mesh.load(path)
+    np.testing.assert_array_equal(np.sort(mesh.report.sliver_faces), len(sphere.faces) + np.arange(6))
+    assert mesh.n_faces == len(sphere.faces) and "6 sliver faces dropped" in repr(mesh)
+    assert len(mesh.file_faces) == len(F)  # written back whole
+    unit, _ = mesh.normalized()
+    solver = PoissonSolver(unit.vertices, unit.faces)
+    out = solver.solve(solver.identity_jacobians(torch.float64)).numpy()
+    np.testing.assert_allclose(out, unit.vertices, atol=1e-9)
+
+
+def test_a_sliver_inside_a_well_shaped_surface_is_kept():
+    tm = trimesh.creation.icosphere(2)
+    V, F = np.asarray(tm.vertices), np.asarray(tm.faces)
+    a, b, c = F[0]
+    apex = (V[a] + V[b]) / 2 + 1e-8 * (V[c] - (V[a] + V[b]) / 2)  # splits face 0 with a sliver on edge ab
+    V = np.vstack([V, apex])
+    n = len(V) - 1
+    F = np.vstack([F[1:], [[a, n, c], [n, b, c], [a, b, n]]])
+    degenerate, slivers = face_defects(V, F)
+    assert degenerate.size == 0 and slivers.size == 0  # all its corners lie in the sphere's well-shaped faces
+    mesh = Mesh.from_arrays(V, F)
+    assert mesh.n_faces == len(F)
+    solver = PoissonSolver(mesh.vertices, mesh.faces)
+    np.testing.assert_allclose(solver.solve(solver.identity_jacobians(torch.float64)).numpy(), V, atol=1e-9)
+
+
+def test_only_slivers_is_no_surface():
+    with pytest.raises(MeshError, match=r"all 6 faces are degenerate \(0 of zero area\) or slivers \(6"):
+        Mesh.from_arrays(*_sliver_strip(1e-9))
+
+
+def test_icosphere_level_is_capped():
+    with pytest.raises(MeshError, match=r"subdivisions must be 0..7 .* got 10"):
+        icosphere(10)
+    with pytest.raises(MeshError, match="got -1"):
+        icosphere(-1)
+
+
+def test_repr_is_short_and_says_what_repair_did(seamed_cube):
+    V, F, uv, texture = seamed_cube
+    mesh = Mesh.from_arrays(V, F, uv=uv, texture=texture)
+    text = repr(mesh)
+    assert text == ("Mesh(8 vertices, 12 faces, 1 component, 0 boundary edges, UVs: yes, texture: yes (24x16), "
+                    "vertex colours: no, repair: 16 duplicate vertices merged)")
+    big = icosphere(5)
+    assert len(repr(big)) < 200 and "10,242 vertices, 20,480 faces" in repr(big)
+    html = mesh._repr_html_()
+    assert "data:image/png;base64," in html and "16 duplicate vertices merged" in html and "<table>" in html
+
+
+def test_thumbnail_shows_the_mesh():
+    from PIL import Image
+    import io
+
+    image = np.asarray(Image.open(io.BytesIO(icosphere(2).thumbnail(size=64))).convert("L"))
+    assert image.shape == (64, 64)
+    centre, corner = image[24:40, 24:40], image[:8, :8]
+    assert (corner == 255).all() and centre.max() < 250  # a shaded sphere on a white background
