@@ -390,8 +390,9 @@ def _sliver_strip(height: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_float32_ply_with_near_collinear_faces_reproduces_the_source(tmp_path):
-    # today: J = I misses the source (0.7% of the diagonal here; the fuzz found 7.6% and 16.6%)
-    # or the factorisation fails, depending on how float32 rounds the slivers
+    # today: J = I misses the source by 0.14% (SuperLU) and 0.48% (CHOLMOD) of the diagonal here (the
+    # issue's fuzz found 7.6% and 16.6%)
+    # or, for thinner slivers, the factorisation fails
     sphere = trimesh.creation.icosphere(3)
     strip_V, strip_F = _sliver_strip(1e-7)
     V = np.vstack([sphere.vertices, strip_V + [2.0, 0.0, 0.0]])

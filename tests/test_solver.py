@@ -285,3 +285,47 @@ def test_fixed_outside_solve_holds_the_outside_and_joins_it(normalised_icosphere
     assert torch.allclose(solver.solve_fixed_outside(J, everything), solver.solve(J), atol=1e-10)
     with pytest.raises(ValueError, match="bool mask"):
         solver.solve_fixed_outside(J, torch.ones(3, dtype=torch.bool))
+
+
+def _with_sliver_component(V: np.ndarray, F: np.ndarray, height: float):
+    """V, F plus one lone near-collinear triangle (height ``height`` over an edge of length 0.2)."""
+    lone = np.array([[2.0, 0.0, 0.0], [2.2, 0.0, 0.0], [2.1, height, 0.0]])
+    return np.vstack([V, lone]), np.vstack([F, [[len(V), len(V) + 1, len(V) + 2]]])
+
+
+@pytest.mark.parametrize("backend", ["splu", "cholmod"])
+def test_sliver_faces_are_refused_up_front(normalised_icosphere, backend):
+    # today: a raw CholmodNotPositiveDefiniteError / RuntimeError "Factor is exactly singular" at
+    # height 1e-9, and J = I silently off the source by about 1e-2 of the diagonal at 1e-8
+    if backend == "cholmod":
+        pytest.importorskip("sksparse.cholmod")  # the optional [cholmod] extra
+    V, F = _with_sliver_component(normalised_icosphere.vertices, normalised_icosphere.faces, 1e-9)
+    with pytest.raises(ValueError, match=rf"1 sliver face\(s\).*first ids \[{len(F) - 1}\].*repair=True"):
+        PoissonSolver(V, F, backend=backend)
+    repaired = Mesh.from_arrays(V, F)  # drops it; its corners stay as isolated vertices
+    solver = PoissonSolver(repaired.vertices, repaired.faces, backend=backend)
+    out = solver.solve(solver.identity_jacobians(torch.float64)).numpy()
+    np.testing.assert_allclose(out, repaired.vertices, atol=1e-9)
+
+
+def test_a_failed_factorisation_names_the_faces_and_the_fix(normalised_icosphere, monkeypatch):
+    import meshup_nb.solver as solver_module
+
+    def singular(L, backend):
+        raise RuntimeError("Factor is exactly singular")
+
+    monkeypatch.setattr(solver_module, "_factorise", singular)
+    V, F = _with_sliver_component(normalised_icosphere.vertices, normalised_icosphere.faces, 2e-5)
+    with pytest.raises(ValueError, match=rf"factorisation of the Poisson system failed \(RuntimeError: Factor is "
+                                         rf"exactly singular\)\. The worst-shaped faces are \[{len(F) - 1}, .*component\(s\) "
+                                         r"\[0, 1\].*repair=True"):
+        PoissonSolver(V, F, backend="splu")
+
+
+def test_stray_vertex_does_not_change_the_degeneracy_check(normalised_icosphere):
+    # today the check is relative to the box of every vertex: a point 1e7 away makes every face "degenerate"
+    V, F = normalised_icosphere.vertices, normalised_icosphere.faces
+    solver = PoissonSolver(np.vstack([V, [[1e7, 0.0, 0.0]]]), F)
+    assert len(solver.isolated) == 1
+    out = solver.solve(solver.identity_jacobians(torch.float64)).numpy()
+    np.testing.assert_allclose(out[:-1], V, atol=1e-9)
