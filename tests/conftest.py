@@ -61,3 +61,16 @@ def seamed_cube():
             F.extend((np.array(quad) + base).tolist())
     pixels = np.random.default_rng(0).integers(0, 256, (16, 24, 3), dtype=np.uint8)
     return np.array(V), np.array(F), np.array(uv), Image.fromarray(pixels)
+
+
+# Hypothesis profiles for tests/test_fuzz_mesh.py: seeded (derandomize) and no example database, so
+# a run is reproducible; "ci" is the default (about a minute on 2 cores), "long" a campaign
+# (`pytest tests/test_fuzz_mesh.py --hypothesis-profile=long -s` prints the tally).
+from hypothesis import HealthCheck, settings  # noqa: E402
+
+_FUZZ = dict(deadline=None, derandomize=True, database=None, print_blob=True,
+             suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                    HealthCheck.function_scoped_fixture])
+settings.register_profile("ci", max_examples=60, **_FUZZ)
+settings.register_profile("long", max_examples=600, **_FUZZ)
+settings.load_profile("ci")
