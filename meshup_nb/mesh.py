@@ -72,6 +72,10 @@ _FAR = 1.0
 # icosphere(level) has 20 * 4**level faces: level 7 is 327,680 faces (about 1 s to build, 40 MB);
 # level 8 (1.3M faces) is past what the renderer and solver handle interactively.
 _MAX_ICOSPHERE_LEVEL = 7
+# Mesh.thumbnail draws polygons up to this many faces, samples beyond: measured here, PIL draws about
+# 37k polygons a second (5k faces 0.14 s, 82k faces 2.2 s), and at 20k faces most faces are already
+# a pixel or two in a 256-pixel image.
+_THUMBNAIL_POLYGONS = 20_000
 
 
 class MeshError(ValueError):
@@ -400,8 +404,9 @@ class Mesh:
     def thumbnail(self, size: int = 128, vertices=None) -> bytes:
         """PNG bytes of a small flat-shaded view (from the front-right, slightly above).
 
-        A painter's-algorithm sketch with PIL, for notebook reprs: it needs no torch (this module sits
-        below the renderer). vertices : (N,3) positions to show instead of ``self.vertices``."""
+        A sketch for notebook reprs that needs no torch (this module sits below the renderer): PIL
+        polygons drawn far to near up to 20k faces, beyond that the nearest of seven samples per face
+        in each pixel. vertices : (N,3) positions to show instead of ``self.vertices``."""
         from PIL import Image, ImageDraw
 
         V = self.vertices if vertices is None else self._checked_override(vertices)
@@ -417,16 +422,27 @@ class Mesh:
         normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         lengths = np.linalg.norm(normals, axis=1)
         shade = np.abs(normals[:, 2]) / np.where(lengths > 0, lengths, 1.0)  # two-sided head light
-        order = np.argsort(tri[:, :, 2].mean(axis=1))  # far faces first
         supersample = 2
         pixels = size * supersample
         xy = (tri[:, :, :2] * np.array([1.0, -1.0]) * 0.95 + 0.5) * pixels
-        image = Image.new("RGB", (pixels, pixels), (255, 255, 255))
-        draw = ImageDraw.Draw(image)
         grey = (60 + 170 * shade).astype(np.uint8)
-        for f in order:
-            g = int(grey[f])
-            draw.polygon([tuple(p) for p in xy[f]], fill=(g, g, min(255, g + 20)))
+        if len(F) <= _THUMBNAIL_POLYGONS:
+            image = Image.new("RGB", (pixels, pixels), (255, 255, 255))
+            draw = ImageDraw.Draw(image)
+            for f in np.argsort(tri[:, :, 2].mean(axis=1)):  # far faces first
+                g = int(grey[f])
+                draw.polygon([tuple(p) for p in xy[f]], fill=(g, g, min(255, g + 20)))
+        else:  # dense: splat corners, edge midpoints and centre of each face, the nearest sample per pixel
+            weights = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [.5, .5, 0], [0, .5, .5], [.5, 0, .5], [1 / 3] * 3])
+            points = (weights @ np.concatenate([xy, tri[:, :, 2:]], axis=2)).reshape(-1, 3)  # (7F,3)
+            values = np.repeat(grey, len(weights))
+            px = np.clip(points[:, :2].astype(np.int64), 0, pixels - 1)
+            flat = px[:, 1] * pixels + px[:, 0]
+            order = np.lexsort((-points[:, 2], flat))  # by pixel, nearest first
+            first = order[np.r_[True, flat[order][1:] != flat[order][:-1]]]
+            canvas = np.full((pixels * pixels, 3), 255, np.uint8)
+            canvas[flat[first]] = np.stack([values[first], values[first], np.minimum(255, values[first] + 20)], axis=1)
+            image = Image.fromarray(canvas.reshape(pixels, pixels, 3))
         buffer = io.BytesIO()
         image.resize((size, size), Image.LANCZOS).save(buffer, format="PNG")
         return buffer.getvalue()

@@ -449,11 +449,13 @@ def test_repr_is_short_and_says_what_repair_did(seamed_cube):
     assert "data:image/png;base64," in html and "16 duplicate vertices merged" in html and "<table>" in html
 
 
-def test_thumbnail_shows_the_mesh():
-    from PIL import Image
+@pytest.mark.parametrize("level", [2, 5])  # 320 faces drawn as polygons, 20480 sampled
+def test_thumbnail_shows_the_mesh(level):
     import io
 
-    image = np.asarray(Image.open(io.BytesIO(icosphere(2).thumbnail(size=64))).convert("L"))
+    from PIL import Image
+
+    image = np.asarray(Image.open(io.BytesIO(icosphere(level).thumbnail(size=64))).convert("L"))
     assert image.shape == (64, 64)
-    centre, corner = image[24:40, 24:40], image[:8, :8]
-    assert (corner == 255).all() and centre.max() < 250  # a shaded sphere on a white background
+    centre, corner = image[20:44, 20:44], image[:8, :8]
+    assert (corner == 255).all() and centre.max() < 250  # a shaded sphere, no holes, on a white background
