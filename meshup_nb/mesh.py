@@ -232,7 +232,9 @@ class Mesh:
             if cleaned is not None:  # comments or indentation trimesh misreads: hand it the tidied text
                 source, kwargs = io.BytesIO(cleaned), {"file_type": "obj"}
         elif path.suffix.lower() == ".ply":
-            _check_ply(path.read_bytes(), where)
+            as_ascii = _check_ply(path.read_bytes(), where)
+            if as_ascii is not None:
+                source, kwargs = io.BytesIO(as_ascii), {"file_type": "ply"}
         try:
             loaded = trimesh.load(source, process=False, resolver=resolver, **kwargs)
         except Exception as exc:  # trimesh raises many types for a malformed file
@@ -796,15 +798,16 @@ _PLY_TYPES = {
 }
 
 
-def _check_ply(data: bytes, where: str) -> None:
+def _check_ply(data: bytes, where: str) -> bytes | None:
     """Check that the PLY data holds exactly the elements its header declares (ASCII and binary).
 
     Raises MeshError naming the counts for a truncated file, data left over, or a line whose number
     of values does not fit its element; and for a file of edges only. A header this cannot parse is
-    left to trimesh (which then reports it unreadable)."""
+    left to trimesh (which then reports it unreadable). Returns an ASCII copy of a binary file whose
+    faces have different lengths (trimesh's binary reader assumes one), else None."""
     end = data.find(b"end_header")
     if not data.startswith(b"ply") or end < 0:
-        return
+        return None
     body_start = data.find(b"\n", end)
     body_start = len(data) if body_start < 0 else body_start + 1
     fmt, elements = None, []  # elements: [name, count, [(kind, types...)]]
@@ -822,7 +825,7 @@ def _check_ply(data: bytes, where: str) -> None:
             elif words[0] == "property":
                 elements[-1][2].append(("scalar", _PLY_TYPES[words[1]]))
         except (IndexError, KeyError, ValueError):
-            return
+            return None
     declared = "element counts " + ", ".join(f"{name} {count}" for name, count, _ in elements)
     faces = sum(count for name, count, _ in elements if name == "face")
     edges = sum(count for name, count, _ in elements if name == "edge")
@@ -834,7 +837,10 @@ def _check_ply(data: bytes, where: str) -> None:
     if fmt == "ascii":
         _check_ply_ascii(data[body_start:], elements, declared, data[:body_start].count(b"\n"), where)
     elif fmt in ("binary_little_endian", "binary_big_endian"):
-        _check_ply_binary(data[body_start:], elements, declared, "<" if fmt == "binary_little_endian" else ">", where)
+        order = "<" if fmt == "binary_little_endian" else ">"
+        if not _check_ply_binary(data[body_start:], elements, declared, order, where):
+            return _binary_ply_as_ascii(data[:body_start], data[body_start:], elements, order)
+    return None
 
 
 def _check_ply_ascii(body: bytes, elements, declared: str, header_lines: int, where: str) -> None:
@@ -870,28 +876,33 @@ def _check_ply_ascii(body: bytes, elements, declared: str, header_lines: int, wh
         at += count
 
 
-def _check_ply_binary(body: bytes, elements, declared: str, order: str, where: str) -> None:
-    at = 0
+def _check_ply_binary(body: bytes, elements, declared: str, order: str, where: str) -> bool:
+    """Raise MeshError unless the data has the declared size; returns whether every list element
+    (faces) has rows of one length, the only layout trimesh's binary reader reads correctly."""
+    at, uniform = 0, True
     for name, count, props in elements:
         if all(p[0] == "scalar" for p in props):
             at += count * sum(np.dtype(p[1]).itemsize for p in props)
         else:
-            at = _walk_ply_lists(body, at, name, count, props, order, declared, where)
+            at, same = _walk_ply_lists(body, at, count, props, order)
+            uniform &= same
         if at > len(body):
             raise MeshError(
                 f"{where}: truncated: the header declares {declared} but the data ends inside the "
                 f"{name} element ({len(body)} bytes of data); re-export the file"
             )
     extra = body[at:]
-    if extra.strip(b" \t\r\n\x00"):
+    if extra:  # trimesh's reader, too, wants the exact size
         raise MeshError(
             f"{where}: the header's counts disagree with the data: {len(extra)} bytes are left after the "
             f"elements the header declares ({declared}); fix the element counts or re-export the file"
         )
+    return uniform
 
 
-def _walk_ply_lists(body, at, name, count, props, order, declared, where) -> int:
-    """Byte offset after ``count`` rows of an element with list properties."""
+def _walk_ply_lists(body, at, count, props, order) -> tuple[int, bool]:
+    """(byte offset after ``count`` rows of an element with list properties, whether all rows have
+    one length); the offset is past the end when the data runs out."""
     sizes = [(p[0], np.dtype(order + p[1]), None if p[0] == "scalar" else np.dtype(order + p[2])) for p in props]
     if len(sizes) == 1 and count:  # the usual face element: try rows of one length first
         _, count_t, item_t = sizes[0]
@@ -901,16 +912,38 @@ def _walk_ply_lists(body, at, name, count, props, order, declared, where) -> int
             if at + row * count <= len(body):
                 lengths = np.ndarray((count,), count_t, body, at, (row,))
                 if (lengths == first).all():
-                    return at + row * count
+                    return at + row * count, True
     for _ in range(count):
         for kind, t, item in sizes:
             if kind == "scalar":
                 at += t.itemsize
                 continue
             if at + t.itemsize > len(body):
-                return len(body) + 1
+                return len(body) + 1, False
             at += t.itemsize + int(np.frombuffer(body, t, 1, at)[0]) * item.itemsize
-    return at
+    return at, False
+
+
+def _binary_ply_as_ascii(header: bytes, body: bytes, elements, order: str) -> bytes:
+    """The same PLY in ASCII (float32 values written exactly), for trimesh to read mixed-length faces."""
+    lines, at = [], 0
+    for _, count, props in elements:
+        for _ in range(count):
+            row = []
+            for prop in props:
+                t = np.dtype(order + prop[1])
+                value = np.frombuffer(body, t, 1, at)[0]
+                at += t.itemsize
+                if prop[0] == "scalar":
+                    row.append(repr(float(value)) if t.kind == "f" else str(int(value)))
+                    continue
+                item, n = np.dtype(order + prop[2]), int(value)
+                items = np.frombuffer(body, item, n, at)
+                at += n * item.itemsize
+                row += [str(n)] + [repr(float(v)) if item.kind == "f" else str(int(v)) for v in items]
+            lines.append(" ".join(row))
+    header = re.sub(rb"format binary_(little|big)_endian", b"format ascii", header)
+    return header + "\n".join(lines).encode() + b"\n"
 
 
 # ---------------------------------------------------------------------- trimesh glue

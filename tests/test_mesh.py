@@ -1,6 +1,8 @@
 """Mesh: load/save round trips (geometry, UVs + texture, colours), repair, normalisation, errors."""
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 import pytest
 import torch
@@ -327,6 +329,21 @@ def test_binary_ply_of_the_wrong_length_is_refused(tmp_path, cut, message):
         Mesh.load(path)
     mixed = trimesh.Trimesh(np.eye(3).tolist() + [[1, 1, 1]], [[0, 1, 2], [1, 3, 2]], process=False)
     Mesh.load(Mesh.from_arrays(mixed.vertices, mixed.faces).save(tmp_path / "fine.ply"))
+
+
+def test_binary_ply_with_mixed_polygons_loads(tmp_path):
+    # today: "PLY is unexpected length!" (trimesh's binary reader assumes faces of one length)
+    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0.5, 0.5, 1]], np.float32)
+    polys = [[0, 3, 2, 1], [0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]
+    header = ("ply\nformat binary_little_endian 1.0\nelement vertex 5\nproperty float x\nproperty float y\n"
+              "property float z\nelement face 5\nproperty list uchar int vertex_indices\nend_header\n")
+    body = V.tobytes() + b"".join(struct.pack(f"<B{len(p)}i", len(p), *p) for p in polys)
+    path = tmp_path / "pyramid.ply"
+    path.write_bytes(header.encode() + body)
+    mesh = Mesh.load(path)
+    np.testing.assert_array_equal(mesh.vertices, V)
+    oriented = sorted(tuple(np.roll(f, -int(np.argmin(f)))) for f in mesh.faces.tolist())  # corners rotated, not flipped
+    assert oriented == sorted([(0, 3, 2), (0, 2, 1), (0, 1, 4), (1, 2, 4), (2, 3, 4), (0, 4, 3)])
 
 
 def _stray_scene(far: float):
