@@ -705,10 +705,64 @@ def _real(path) -> str:
 _OBJ_COMMENT = re.compile(r"#.*")
 
 
+def _obj_plainly_valid(lines: list[str]) -> bool:
+    """The common case checked in bulk with numpy: no indentation or trailing comments, every v/vt/vn
+    line of one width with numbers, every face of >= 3 corners of one form with positive indices in
+    range. False sends the file to the line-by-line check (which names the line, or passes it)."""
+    if any(line[:1] in (" ", "\t") for line in lines):
+        return False
+    counts = {}
+    for key, (least, most) in (("v", (3, 7)), ("vt", (1, 3)), ("vn", (3, 3))):
+        group = [line for line in lines if line.startswith(key + " ")]
+        counts[key] = len(group)
+        if not group:
+            continue
+        tokens = np.array(" ".join(group).split())
+        width = len(tokens) // len(group)
+        if len(tokens) % len(group) or not least <= width - 1 <= most or "#" in "".join(group):
+            return False
+        table = tokens.reshape(len(group), width)
+        if (table[:, 0] != key).any() or (table[:, 1:] == key).any():
+            return False
+        try:
+            table[:, 1:].astype(np.float64)
+        except ValueError:
+            return False
+    faces = [line for line in lines if line.startswith("f ")]
+    if not faces:
+        return True
+    tokens = np.array(" ".join(faces).split())
+    starts = np.flatnonzero(tokens == "f")
+    if len(starts) != len(faces) or np.diff(np.append(starts, len(tokens))).min() < 4 or "#" in "".join(faces):
+        return False
+    corners = tokens[tokens != "f"]
+    if "/" in corners[0]:
+        parts = [c.split("/") for c in corners.tolist()]
+        width = len(parts[0])
+        if width > 3 or any(len(p) != width for p in parts):
+            return False
+        table = np.array(parts)
+    else:
+        width, table = 1, corners[:, None]
+    for column, key in zip(range(width), ("v", "vt", "vn")):
+        cells = table[:, column]
+        if (cells == "").all() and column > 0:
+            continue
+        try:
+            index = cells.astype(np.int64)
+        except ValueError:
+            return False
+        if index.min() < 1 or index.max() > counts[key]:
+            return False
+    return True
+
+
 def _check_obj(data: bytes, where: str) -> bytes | None:
     """Validate OBJ text line by line; returns a tidied copy when trimesh would misread the layout
     (indented lines, comments after data), else None. Raises MeshError naming the line."""
     lines = data.decode("utf-8", errors="replace").splitlines()
+    if _obj_plainly_valid(lines):
+        return None
     counts = {"v": 0, "vt": 0, "vn": 0}
     for line in lines:
         head = line.lstrip()[:3]
