@@ -920,6 +920,12 @@ def _check_ply_ascii(body: bytes, elements, declared: str, header_lines: int, wh
                             f"{where}: line {number} ({name} {k + 1} of {count}): the list length is {length!r}, "
                             f"not a count; the header's {declared} disagree with the data"
                         )
+                    if name == "face" and int(length) < 3:
+                        raise MeshError(
+                            f"{where}: line {number} (face {k + 1} of {count}) has {length} corner(s), a face needs "
+                            f"at least 3: the header's {declared} disagree with the data, or the file holds faces "
+                            "of 1-2 vertices"
+                        )
                     need += int(length)
                 need += 1
             if need != len(values):
@@ -931,15 +937,21 @@ def _check_ply_ascii(body: bytes, elements, declared: str, header_lines: int, wh
 
 
 def _check_ply_binary(body: bytes, elements, declared: str, order: str, where: str) -> bool:
-    """Raise MeshError unless the data has the declared size; returns whether every list element
-    (faces) has rows of one length, the only layout trimesh's binary reader reads correctly."""
+    """Raise MeshError unless the data has the declared size and every face at least 3 corners;
+    returns whether every list element has rows of one length, the only layout trimesh's binary
+    reader reads correctly."""
     at, uniform = 0, True
     for name, count, props in elements:
         if all(p[0] == "scalar" for p in props):
             at += count * sum(np.dtype(p[1]).itemsize for p in props)
         else:
-            at, same = _walk_ply_lists(body, at, count, props, order)
+            at, same, short = _walk_ply_lists(body, at, count, props, order, 3 if name == "face" else 0)
             uniform &= same
+            if short is not None and at <= len(body):
+                raise MeshError(
+                    f"{where}: face {short[0] + 1} of {count} has {short[1]} corner(s), a face needs at least 3: "
+                    f"the header's {declared} disagree with the data, or the file holds faces of 1-2 vertices"
+                )
         if at > len(body):
             raise MeshError(
                 f"{where}: truncated: the header declares {declared} but the data ends inside the "
@@ -954,28 +966,33 @@ def _check_ply_binary(body: bytes, elements, declared: str, order: str, where: s
     return uniform
 
 
-def _walk_ply_lists(body, at, count, props, order) -> tuple[int, bool]:
+def _walk_ply_lists(body, at, count, props, order, min_items) -> tuple[int, bool, tuple | None]:
     """(byte offset after ``count`` rows of an element with list properties, whether all rows have
-    one length); the offset is past the end when the data runs out."""
+    one length, (row, length) of the first list shorter than ``min_items`` or None); the offset is
+    past the end when the data runs out."""
     sizes = [(p[0], np.dtype(order + p[1]), None if p[0] == "scalar" else np.dtype(order + p[2])) for p in props]
     if len(sizes) == 1 and count:  # the usual face element: try rows of one length first
         _, count_t, item_t = sizes[0]
         if at + count_t.itemsize <= len(body):
             first = int(np.frombuffer(body, count_t, 1, at)[0])
             row = count_t.itemsize + first * item_t.itemsize
-            if at + row * count <= len(body):
+            if first >= min_items and at + row * count <= len(body):
                 lengths = np.ndarray((count,), count_t, body, at, (row,))
                 if (lengths == first).all():
-                    return at + row * count, True
-    for _ in range(count):
+                    return at + row * count, True, None
+    short = None
+    for k in range(count):
         for kind, t, item in sizes:
             if kind == "scalar":
                 at += t.itemsize
                 continue
             if at + t.itemsize > len(body):
-                return len(body) + 1, False
-            at += t.itemsize + int(np.frombuffer(body, t, 1, at)[0]) * item.itemsize
-    return at, False
+                return len(body) + 1, False, short
+            n = int(np.frombuffer(body, t, 1, at)[0])
+            if n < min_items and short is None:
+                short = (k, n)
+            at += t.itemsize + n * item.itemsize
+    return at, False, short
 
 
 def _binary_ply_as_ascii(header: bytes, body: bytes, elements, order: str) -> bytes:

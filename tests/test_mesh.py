@@ -308,6 +308,7 @@ SQUARE = "0 0 0\n1 0 0\n0 1 0\n1 1 0\n3 0 1 2\n3 1 3 2\n"
         (_ply(4, 2, SQUARE[:-8]), r"truncated.*vertex 4, face 2 \(6 data lines\) but the file has 5"),
         (_ply(4, 2, SQUARE.replace("1 1 0", "1 1")), r"line 13 \(vertex 4 of 4\) has 2 values where its element takes 3"),
         (_ply(4, 2, SQUARE.replace("3 1 3 2", "3 1 3")), r"line 15 \(face 2 of 2\) has 3 values where its element takes 4"),
+        (_ply(4, 2, SQUARE.replace("3 1 3 2", "2 1 3")), r"line 15 \(face 2 of 2\) has 2 corner\(s\), a face needs at least 3"),
         ("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
          "element edge 2\nproperty int vertex1\nproperty int vertex2\nend_header\n0 0 0\n1 0 0\n0 1 0\n0 1\n1 2\n",
          "holds 2 edges and no faces"),
@@ -319,7 +320,8 @@ def test_ply_whose_header_disagrees_with_its_data_is_refused(tmp_path, text, mes
         Mesh.load(_write(tmp_path, "bad.ply", text))
 
 
-@pytest.mark.parametrize("cut, message", [(-5, "truncated"), (-40, "truncated"), (+7, "bytes are left")])
+@pytest.mark.parametrize("cut, message", [(-5, "truncated"), (-40, "truncated"), (+7, "bytes are left"),
+                                         (+1, "bytes are left")])
 def test_binary_ply_of_the_wrong_length_is_refused(tmp_path, cut, message):
     good = icosphere(1).save(tmp_path / "ok.ply").read_bytes()
     data = good[:cut] if cut < 0 else good + b"\x01" * cut
@@ -327,8 +329,21 @@ def test_binary_ply_of_the_wrong_length_is_refused(tmp_path, cut, message):
     path.write_bytes(data)
     with pytest.raises(MeshError, match=message):
         Mesh.load(path)
-    mixed = trimesh.Trimesh(np.eye(3).tolist() + [[1, 1, 1]], [[0, 1, 2], [1, 3, 2]], process=False)
-    Mesh.load(Mesh.from_arrays(mixed.vertices, mixed.faces).save(tmp_path / "fine.ply"))
+
+
+def test_binary_ply_declaring_one_vertex_too_many_is_refused(tmp_path):
+    # A tetrahedron whose header declares 5 vertices: the first face's bytes become the fifth vertex
+    # except its last byte (0), which reads as an empty face, and the rest still fits the declared
+    # sizes. Today that loads as a different mesh (found by the fuzz).
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
+    faces = [[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]
+    header = ("ply\nformat binary_little_endian 1.0\nelement vertex 5\nproperty float x\nproperty float y\n"
+              "property float z\nelement face 4\nproperty list uchar int vertex_indices\nend_header\n")
+    path = tmp_path / "tetra.ply"
+    path.write_bytes(header.encode() + V.tobytes() + b"".join(struct.pack("<B3i", 3, *f) for f in faces))
+    with pytest.raises(MeshError, match=r"face 1 of 4 has 0 corner\(s\), a face needs at least 3: the header's "
+                                        r"element counts vertex 5, face 4 disagree"):
+        Mesh.load(path)
 
 
 def test_binary_ply_with_mixed_polygons_loads(tmp_path):
