@@ -121,7 +121,10 @@ class PoissonSolver:
         self.backend = _pick_backend(backend)
         try:
             self._solve_free = _factorise(self._L_free, self.backend)
-        except Exception as exc:  # CHOLMOD: not positive definite; SuperLU: "Factor is exactly singular"
+        except Exception as exc:
+            # CHOLMOD: CholmodNotPositiveDefiniteError; SuperLU: RuntimeError "Factor is exactly singular"
+            if not (isinstance(exc, RuntimeError) or type(exc).__module__.startswith("sksparse")):
+                raise
             _raise_factorisation_failure(self, exc)
 
     # ------------------------------------------------------------------ public
