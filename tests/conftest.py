@@ -71,6 +71,6 @@ from hypothesis import HealthCheck, settings  # noqa: E402
 _FUZZ = dict(deadline=None, derandomize=True, database=None, print_blob=True,
              suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                     HealthCheck.function_scoped_fixture])
-settings.register_profile("ci", max_examples=60, **_FUZZ)
+settings.register_profile("ci", max_examples=100, **_FUZZ)
 settings.register_profile("long", max_examples=600, **_FUZZ)
 settings.load_profile("ci")

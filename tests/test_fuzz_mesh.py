@@ -225,7 +225,11 @@ def test_valid_files_load_exactly_solve_back_and_step(s, tmp_path_factory, denoi
     deformer.step()
     V = deformer.result_vertices()
     assert V.shape == mesh.vertices.shape and np.isfinite(V).all()
-    TALLY["valid: exact mesh, J = I, one step"] += 1
+    repaired = [name for name, done in (("duplicate", mesh.report.merged_vertices), ("degenerate", len(
+        mesh.report.degenerate_faces)), ("sliver", len(mesh.report.sliver_faces)), ("stray", len(
+        mesh.report.dropped_vertices))) if done]
+    TALLY[f"valid {s['format']}: exact, J = I, one step"] += 1
+    TALLY[f"valid, repaired: {'+'.join(repaired) or 'nothing'}"] += 1
 
 
 # ---------------------------------------------------------------------- damaged files
@@ -309,17 +313,11 @@ def _damage_ply(s, how, rng) -> bytes:
     raise AssertionError(how)
 
 
-@st.composite
-def damaged(draw):
-    s = draw(surfaces())
-    how = draw(st.sampled_from(OBJ_DAMAGE if s["format"] == "obj" else PLY_DAMAGE))
-    return s, how, draw(st.integers(0, 2**32 - 1))
-
-
-@given(case=damaged())
-def test_damaged_files_get_a_clear_mesh_error(case, tmp_path_factory):
-    s, how, seed = case
+@given(s=surfaces(), seed=st.integers(0, 2**32 - 1))
+def test_damaged_files_get_a_clear_mesh_error(s, seed, tmp_path_factory):
     rng = np.random.default_rng(seed)
+    kinds = OBJ_DAMAGE if s["format"] == "obj" else PLY_DAMAGE
+    how = kinds[int(rng.integers(0, len(kinds)))]  # evenly over the kinds (hypothesis favours the first)
     if how == "directory":
         path = tmp_path_factory.mktemp("fuzz") / ("case.obj" if s["format"] == "obj" else "case.ply")
         path.mkdir()
