@@ -72,64 +72,34 @@ def prepare_output(out: Path, overwrite: bool, resume: bool) -> None:
 
 
 def _config_from_args(args):
-    """DeformConfig from --iters, --seed and each --set KEY=VALUE (VALUE parsed as JSON when it is
-    JSON, else taken as a string; KEY may be roi.FIELD)."""
-    import dataclasses
-    import json
+    """DeformConfig from --iters, --seed and each --set PATH=VALUE, in order. PATH is any dotted
+    path through the config tree (guidance.max_batch, roi.threshold, camera.elevation, ...); VALUE
+    is parsed as JSON when it is JSON (numbers, [lists], {objects}, null, true), else taken as a
+    string, and checked against the field's type."""
+    from meshup_nb.config import ConfigError, replace_path
+    from meshup_nb.deform import LEGACY_PATHS, DeformConfig
 
-    from meshup_nb.deform import DeformConfig
-    from meshup_nb.roi import ROIConfig
-
-    values: dict = {"iterations": args.iters, "seed": args.seed}
-    roi: dict = {}
-    top_fields = {f.name: f for f in dataclasses.fields(DeformConfig) if f.name != "roi"}
-    roi_fields = {f.name: f for f in dataclasses.fields(ROIConfig)}
-    top_keys, roi_keys = set(top_fields), set(roi_fields)
+    try:
+        config = DeformConfig(iterations=args.iters, seed=args.seed)
+    except ValueError as exc:
+        raise CLIError(str(exc)) from exc
     for item in getattr(args, "set", None) or []:
         key, sep, raw = item.partition("=")
         key = key.strip()
         if not sep or not key:
-            raise CLIError(f"--set {item!r}: expected KEY=VALUE, e.g. --set guidance_scale=20")
+            raise CLIError(f"--set {item!r}: expected PATH=VALUE, e.g. --set guidance.guidance_scale=20")
         try:
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw
-        if isinstance(value, list):
-            value = tuple(value)
-        if key.startswith("roi.") and key[4:] in roi_keys:
-            roi[key[4:]] = _checked_setting(key, value, roi_fields[key[4:]])
-        elif key in top_keys:
-            values[key] = _checked_setting(key, value, top_fields[key])
-        else:
-            raise CLIError(
-                f"--set {key}: not a setting; choose from {', '.join(sorted(top_keys))} or "
-                f"roi.{{{', '.join(sorted(roi_keys))}}}"
-            )
-    try:
-        return DeformConfig(**values, roi=ROIConfig(**roi))
-    except (TypeError, ValueError) as exc:
-        raise CLIError(f"--set: {exc}") from exc
-
-
-def _checked_setting(key: str, value, field):
-    kind = str(field.type).split("|")[0].strip()  # "float | None" -> "float"
-    wanted = {"float": (int, float), "int": (int,), "str": (str,), "bool": (bool,)}.get(kind)
-    if kind.startswith("tuple"):
-        wanted = (tuple,)
-    if value is None and "None" in str(field.type):
-        return value
-    if kind == "CameraConfig":
-        from meshup_nb.render import CameraConfig
-
-        if not isinstance(value, dict):
-            raise CLIError(f"--set {key}: give a JSON object, e.g. {key}='{{\"elevation\": [0, 30]}}'")
         try:
-            return CameraConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
-        except TypeError as exc:
-            raise CLIError(f"--set {key}: {exc}") from exc
-    if wanted is not None and (not isinstance(value, wanted) or (isinstance(value, bool) and kind != "bool")):
-        raise CLIError(f"--set {key}={value!r}: {key} takes a {kind}")
-    return float(value) if kind == "float" else value
+            if key in LEGACY_PATHS or key == "t_range":  # the flat names from before the sections
+                config = DeformConfig.apply_legacy(config, key, value)
+            else:
+                config = replace_path(config, key, value)
+        except ConfigError as exc:
+            raise CLIError(f"--set {exc}") from exc
+    return config
 
 
 def _build_deformer(args, out: Path):
@@ -259,8 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
     deform.add_argument("--model", default="tiny", help="tiny | if | sd | a model id or diffusers folder")
     deform.add_argument("--iters", type=int, default=None, help="iterations (default: the model's)")
     deform.add_argument("--seed", type=int, default=0)
-    deform.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="any DeformConfig setting, e.g. guidance_scale=20, views=16, roi.threshold=0.7")
+    deform.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
+                        help="any DeformConfig setting by its dotted path, e.g. views=16, guidance.guidance_scale=20, "
+                             "guidance.max_batch=4, roi.threshold=0.7, camera.elevation=[0,30]")
     deform.add_argument("--out", required=True, help="output folder")
     deform.add_argument("--resume", action="store_true", help="continue the run checkpointed in --out")
     deform.add_argument("--overwrite", action="store_true", help="replace what --out holds")
@@ -282,7 +253,8 @@ def build_parser() -> argparse.ArgumentParser:
     kf.add_argument("--model", default="tiny")
     kf.add_argument("--iters", type=int, default=None)
     kf.add_argument("--seed", type=int, default=0)
-    kf.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any DeformConfig setting")
+    kf.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
+                    help="any DeformConfig setting by its dotted path (see deform --help)")
     kf.add_argument("--threads", type=int, default=None, help="torch threads per keyframe worker")
     kf.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://host:8786) to spread keyframes")
     kf.add_argument("--mp4", action="store_true", help="also write an MP4 of the blend path")

@@ -20,9 +20,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from meshup_nb.config import ConfigError, check_fields, from_dict, get_path, replace_path, to_dict
 from meshup_nb.concepts import Concept, as_concepts, prepare_concepts
 from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceConfig, load_denoiser
-from meshup_nb.guidance.bsd import CFG_MODES, validate_weights
+from meshup_nb.guidance.bsd import resolve_cfg, validate_weights
 from meshup_nb.mesh import Mesh
 from meshup_nb.render import (
     CameraConfig,
@@ -44,9 +45,36 @@ class CheckpointError(RuntimeError):
     """A checkpoint that cannot be read or does not belong to this run."""
 
 
-@dataclass
+# Keys of the flat DeformConfig before its sections existed, and where each lives now: old
+# checkpoints, config.json files, keyframe manifests and `--set KEY=VALUE` commands keep working.
+LEGACY_PATHS = {
+    "guidance_scale": "guidance.guidance_scale",
+    "cfg": "guidance.cfg",
+    "roi_proximity": "roi.proximity",
+    "roi_warmup": "roi.warmup",
+    "inverse_mask_weight": "roi.inverse_mask_weight",
+    "final_masked_solve": "roi.final_masked_solve",
+    "masked_solve_outside": "roi.masked_solve_outside",
+}
+LEGACY_DROPPED = ("snapshot_every",)  # settings that no longer exist (nothing read them)
+
+
+def _deform_guidance() -> GuidanceConfig:
+    # "auto": modified CFG for one target below weight 1 (self-blending), standard otherwise (this
+    # project's rule, guidance.bsd.resolve_cfg); "modified" for a whole self-blending sweep, weight 1
+    # included, as the paper's ablation (its Fig. "Modifying the classifier-free guidance", 0% to 100%)
+    return GuidanceConfig(cfg="auto")
+
+
+@dataclass(frozen=True)
 class DeformConfig:
-    """Settings of one MeshUp run. ``None`` means "the denoiser's default" (see denoiser_defaults)."""
+    """Settings of one MeshUp run, as one tree of frozen sections (``dataclasses.replace`` or
+    ``config.replace_path(cfg, "guidance.max_batch", 4)`` to change). ``None`` means "the
+    denoiser's default" (see denoiser_defaults).
+
+    Sections: ``guidance`` (SDS/BSD: guidance scale, CFG mode, timesteps and annealing, weighting,
+    layers, max_batch; guidance.bsd.GuidanceConfig), ``roi`` (localisation; roi.ROIConfig),
+    ``camera`` and ``late_camera`` (view distributions; render.CameraConfig)."""
 
     iterations: int | None = None  # IF: 2400 (paper); tiny: measured, see denoiser_defaults
     lr: float = 0.0025  # Adam on J: official code
@@ -55,109 +83,105 @@ class DeformConfig:
     # the mesh goes only where this binds (Adam evens out the step size): raise it to interpolate
     # (bench concepts: MESH_REG_WEIGHT on the bundled model)
     reg_weight: float | None = None
-    guidance_scale: float | None = None  # IF: 100 (paper); tiny: its model card
-    # "auto": modified CFG for one target below weight 1 (self-blending), standard otherwise (this
-    # project's rule); "modified" for a whole self-blending sweep, weight 1 included, as the paper's
-    # ablation (its Fig. "Modifying the classifier-free guidance", 0% to 100%); "standard"
-    cfg: str = "auto"
-    t_range: tuple[float, float] | None = None  # x T; official randint(20, 980)
+    raster_res: int = 128  # measured here; the paper rasterises at 512
+    guidance: GuidanceConfig = field(default_factory=_deform_guidance)  # defaults: see GuidanceConfig
+    roi: ROIConfig = field(default_factory=ROIConfig)  # defaults: see ROIConfig
     camera: CameraConfig | None = None  # None: the denoiser's training distribution / official ranges
     # A view curriculum: from `late_camera_from` x iterations on, views come from `late_camera`.
     # None: the denoiser's default (tiny: views from above after the first third, see
     # denoiser_defaults; IF/SD: no switch). An explicit `camera` alone also means no switch.
     late_camera: CameraConfig | None = None
     late_camera_from: float | None = None
-    raster_res: int = 128  # measured here; the paper rasterises at 512
-    roi: ROIConfig = field(default_factory=ROIConfig)
-    # geodesic falloff (sigma, in units of the normalised mesh's longest side) multiplied into V_R
-    # around the control vertices; 0: off (paper). None: the denoiser's default (see roi.py)
-    roi_proximity: float | None = None
-    roi_warmup: float = 0.25  # fraction of iterations V_R accumulates before masks are applied: here
-    inverse_mask_weight: float = 0.8  # paper supplement (w_lora); 0: off. See _cross_attention_mask
-    final_masked_solve: str = "auto"  # "auto": single localised target (paper) | "always" | "never"
-    # outside the mask: "fixed" holds the vertices at the source exactly (measured drift 0); "identity"
-    # is the paper's J = I re-solve in least squares (outside/inside displacement 0.41 measured)
-    masked_solve_outside: str = "fixed"
     checkpoint_every: int = 50  # steps between checkpoints when a checkpoint path is set
-    snapshot_every: int = 0  # keep vertex snapshots every k steps (0: none) for notebooks
-    seed: int = 0
+    seed: int = 0  # drives cameras, timesteps and noise
 
     def __post_init__(self) -> None:
-        if self.final_masked_solve not in ("auto", "always", "never"):
-            raise ValueError(f"final_masked_solve must be 'auto', 'always' or 'never', got {self.final_masked_solve!r}")
-        if self.masked_solve_outside not in ("fixed", "identity"):
-            raise ValueError(f"masked_solve_outside must be 'fixed' or 'identity', got {self.masked_solve_outside!r}")
+        check_fields(self)
         if self.views < 1:
             raise ValueError(f"views must be >= 1, got {self.views}")
-        if self.cfg not in ("auto", *CFG_MODES):
-            raise ValueError(f"cfg must be 'auto' or one of {CFG_MODES}, got {self.cfg!r}")
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
-        if not 0.0 <= self.inverse_mask_weight <= 1.0:
-            raise ValueError(f"inverse_mask_weight must be in [0, 1] (0: off), got {self.inverse_mask_weight}")
-        if self.roi_proximity is not None and self.roi_proximity < 0:
-            raise ValueError(f"roi_proximity must be >= 0 (0: off), got {self.roi_proximity}")
+        if self.iterations is not None and self.iterations < 0:
+            raise ValueError(f"iterations must be >= 0 or None (the denoiser's default), got {self.iterations}")
+        if self.checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
         if self.late_camera_from is not None and not 0.0 <= self.late_camera_from <= 1.0:
             raise ValueError(f"late_camera_from is a fraction of the iterations in [0, 1] (1: no switch), "
                              f"got {self.late_camera_from}")
-        if not 0.0 <= self.roi_warmup < 1.0:
-            raise ValueError(f"roi_warmup is a fraction of the iterations in [0, 1), got {self.roi_warmup}")
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        return to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict) -> "DeformConfig":
+        """Rebuild from ``to_dict``'s output; the flat dicts written before the sections existed
+        (checkpoints, config.json, keyframe manifests) are read too (LEGACY_PATHS)."""
         data = dict(data)
-        for key in ("camera", "late_camera"):
-            if data.get(key) is not None:
-                data[key] = CameraConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data[key].items()})
-        data["roi"] = ROIConfig(**data.get("roi", {}))
-        if data.get("t_range") is not None:
-            data["t_range"] = tuple(data["t_range"])
-        return cls(**data)
+        legacy = [(key, data.pop(key)) for key in list(data) if key in LEGACY_PATHS or key in ("t_range", *LEGACY_DROPPED)]
+        config = from_dict(cls, data)
+        for key, value in legacy:
+            config = cls.apply_legacy(config, key, value)
+        return config
+
+    @staticmethod
+    def apply_legacy(config: "DeformConfig", key: str, value) -> "DeformConfig":
+        """``config`` with one setting of the old flat config applied at its new place (None: the
+        default, kept)."""
+        if key in LEGACY_DROPPED or value is None:
+            return config
+        if key == "t_range":
+            if not isinstance(value, (list, tuple)) or len(value) != 2:
+                raise ConfigError(f"t_range={value!r}: expected [t_min, t_max] (now guidance.t_min, guidance.t_max)")
+            try:
+                guidance = dataclasses.replace(config.guidance, t_min=value[0], t_max=value[1])
+            except ValueError as exc:
+                raise ConfigError(f"t_range={value!r}: {exc}") from exc
+            return dataclasses.replace(config, guidance=guidance)
+        if key not in LEGACY_PATHS:
+            raise ConfigError(f"{key}: not a setting of the old flat DeformConfig")
+        return replace_path(config, LEGACY_PATHS[key], value)
 
 
 def denoiser_defaults(denoiser: Denoiser) -> dict:
-    """Defaults that depend on the denoiser, with where each comes from."""
+    """{dotted config path: value} for the settings left ``None``, by denoiser, with their sources."""
     if denoiser.name == "tiny":
         camera = denoiser.camera_config()
-        return dict(
+        return {
             # measured here (icosphere -> "a cube", weights at 1.5k steps): lr 0.0025 still improving
             # at 150 steps (rel. Chamfer 0.73); lr 0.005 collapsed to another shape by 150.
             # 450 with the view curriculum below (MODEL_CARD.md: the cube reaches 0.523 at 450, 0.848 at 300)
-            iterations=450,
-            reg_weight=500.0,  # the official ratio; smooth, uncrumpled results at 32 px (measured)
-            guidance_scale=denoiser.default_guidance_scale,  # the model card's SDS guidance
-            t_range=(0.02, 0.98),  # official randint(20, 980)
+            "iterations": 450,
+            "reg_weight": 500.0,  # the official ratio; smooth, uncrumpled results at 32 px (measured)
+            "guidance.guidance_scale": denoiser.default_guidance_scale,  # the model card's SDS guidance
             # the model's training views (elevation 0-60) first, then only views from above (30-60):
             # from a sphere, views from above reach the cube and side views the cone, and this order
             # reaches both (12500-step weights, 1280 faces: cube 0.523, cone 0.586; MODEL_CARD.md)
-            camera=camera,
-            late_camera=dataclasses.replace(camera, elevation=(30.0, 60.0)),
-            late_camera_from=1 / 3,
+            "camera": camera,
+            "late_camera": dataclasses.replace(camera, elevation=(30.0, 60.0)),
+            "late_camera_from": 1 / 3,
             # its self-attention is not local (roi.py), so V_R gets a geodesic prior; 0.15 keeps
             # a flat V_R's mask within ~0.1 of the control vertices (threshold 0.8)
-            roi_proximity=0.15,
-        )
-    return dict(
-        iterations=2400,  # paper
-        reg_weight=500.0,  # official: 50000 * mean((J-I)^2) + 100 * sds
-        guidance_scale=denoiser.default_guidance_scale,  # IF: 100 (paper)
-        t_range=(0.02, 0.98),  # official randint(20, 980)
-        camera=denoiser.camera_config(),  # official ranges
-        late_camera=denoiser.camera_config(),  # official: one range throughout
-        late_camera_from=1.0,
-        roi_proximity=0.0,  # paper: the ROI comes from self-attention alone
-    )
+            "roi.proximity": 0.15,
+        }
+    return {
+        "iterations": 2400,  # paper
+        "reg_weight": 500.0,  # official: 50000 * mean((J-I)^2) + 100 * sds
+        "guidance.guidance_scale": denoiser.default_guidance_scale,  # IF: 100 (paper)
+        "camera": denoiser.camera_config(),  # official ranges
+        "late_camera": denoiser.camera_config(),  # official: one range throughout
+        "late_camera_from": 1.0,
+        "roi.proximity": 0.0,  # paper: the ROI comes from self-attention alone
+    }
 
 
 def _resolve(config: DeformConfig, denoiser: Denoiser) -> DeformConfig:
     defaults = denoiser_defaults(denoiser)
     if config.camera is not None and config.late_camera is None:
         defaults.update(late_camera=config.camera, late_camera_from=1.0)  # the user's views throughout
-    values = {k: (defaults[k] if getattr(config, k) is None else getattr(config, k)) for k in defaults}
-    return dataclasses.replace(config, **values)
+    for path, value in defaults.items():
+        if get_path(config, path) is None:
+            config = replace_path(config, path, value)
+    return config
 
 
 def _atomic_save(obj, path: Path) -> None:
@@ -178,7 +202,7 @@ class Deformer:
         ROI's self-attention rows are then captured from it (paper: sharper maps).
 
     State to inspect between calls: ``step_count``, ``history`` (list of per-step dicts),
-    ``vertices`` ((N,3) numpy, normalised space), ``roi_map(c)``, ``snapshots``.
+    ``vertices`` ((N,3) numpy, normalised space), ``roi_map(c)``.
     """
 
     def __init__(
@@ -227,13 +251,12 @@ class Deformer:
         self.optimizer = torch.optim.Adam([self.J], lr=self.config.lr)
         self.generator = torch.Generator(device="cpu").manual_seed(self.config.seed)
         self.roi = ROIAccumulator(self.mesh.n_vertices, len(self.concepts), self.config.roi, device=self.device)
-        if self.config.roi_proximity > 0:
+        if self.config.roi.proximity > 0:
             for ci in self.localized:
                 self.roi.set_prior(ci, proximity_prior(self.mesh.vertices, self.mesh.faces, self.concepts[ci].control,
-                                                       self.config.roi_proximity))
+                                                       self.config.roi.proximity))
         self.step_count = 0
         self.history: list[dict] = []
-        self.snapshots: list[tuple[int, np.ndarray]] = []
         self.checkpoint_path = Path(checkpoint) if checkpoint is not None else None
         self.interrupted = False
         self._stop = False
@@ -244,10 +267,7 @@ class Deformer:
         c = self.config
         # A single target below full weight is self-blending: the modified CFG gives zero
         # gradient at weight 0 and scales with w (paper supplement).
-        cfg = c.cfg
-        if cfg == "auto":
-            cfg = "modified" if len(self.concepts) == 1 and self.weights[0] < 1.0 else "standard"
-        return GuidanceConfig(guidance_scale=c.guidance_scale, cfg=cfg, t_min=c.t_range[0], t_max=c.t_range[1])
+        return dataclasses.replace(c.guidance, cfg=resolve_cfg(c.guidance.cfg, self.weights))
 
     @property
     def localized(self) -> list[int]:
@@ -255,7 +275,7 @@ class Deformer:
 
     @property
     def uses_final_masked_solve(self) -> bool:
-        mode = self.config.final_masked_solve
+        mode = self.config.roi.final_masked_solve
         if mode == "auto":
             return len(self.concepts) == 1 and bool(self.localized)
         return mode == "always" and bool(self.localized)
@@ -282,7 +302,7 @@ class Deformer:
                 keep = torch.zeros(self.mesh.n_faces, dtype=torch.bool, device=self.device)
                 for c in self.localized:
                     keep |= self.roi.face_mask(c, self.faces)
-                if self.config.masked_solve_outside == "fixed":
+                if self.config.roi.masked_solve_outside == "fixed":
                     return self.solver.solve_fixed_outside(self.J.detach(), keep)
                 return self.solver.solve(self.J.detach(), keep=keep)
             return self.solver.solve(self.J.detach())
@@ -315,7 +335,7 @@ class Deformer:
             capture_pixels = torch.cat(parts, dim=1)
 
         masks = None
-        if self.uses_attention_masks and self.step_count >= int(c.roi_warmup * c.iterations):
+        if self.uses_attention_masks and self.step_count >= int(c.roi.warmup * c.iterations):
             masks = [
                 self._cross_attention_mask(ci, V.detach(), cameras)
                 if ci in slices and int(self.roi.updates[ci]) > 0 else None
@@ -356,15 +376,13 @@ class Deformer:
         record = dict(step=self.step_count, loss=loss.item(), sds=g.loss.item(), reg=reg.item(), t=g.t,
                       grad_norm=g.grad_norm, masked=masks is not None, seconds=time.perf_counter() - t0)
         self.history.append(record)
-        if c.snapshot_every and self.step_count % c.snapshot_every == 0:
-            self.snapshots.append((self.step_count, self._vertices.copy()))
         return record
 
     @property
     def uses_inverse_mask(self) -> bool:
         """Paper supplement: when one weight is extreme, 1 - max(w) < 0.2, the low-weight targets'
         localised cross-attention would get almost no signal and the blend turns unstable."""
-        return self.config.inverse_mask_weight > 0 and 1.0 - max(self.weights) < 0.2
+        return self.config.roi.inverse_mask_weight > 0 and 1.0 - max(self.weights) < 0.2
 
     def _cross_attention_mask(self, concept: int, V: torch.Tensor, cameras) -> torch.Tensor:
         """(B,h,w) R'_m of one concept, plus the stabilising inverse-mask term where it applies.
@@ -375,7 +393,7 @@ class Deformer:
         outside its ROI a low-weight target keeps w_inv of its attention instead of none."""
         mask = self.roi.view_masks(concept, V, self.faces, cameras, self.denoiser.model_resolution)
         if self.uses_inverse_mask and self.weights[concept] < max(self.weights):
-            w_inv = self.config.inverse_mask_weight
+            w_inv = self.config.roi.inverse_mask_weight
             mask = mask + w_inv * (1.0 - mask)
         return mask
 

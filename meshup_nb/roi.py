@@ -14,31 +14,51 @@ object is 0.8-1.2 at every layer and timestep, so V_R alone is flat over the vis
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from scipy.sparse.csgraph import dijkstra
 
+from meshup_nb.config import check_fields
 from meshup_nb.mesh import edge_length_graph
 from meshup_nb.render import Cameras, rasterize_vertex_field, splat_to_vertices
 
 __all__ = ["ROIConfig", "ROIAccumulator", "roi_from_attention_rows", "proximity_prior"]
 
 
-@dataclass
+@dataclass(frozen=True)
 class ROIConfig:
+    """Localised control (paper, "Localized Control"): the 3D ROI map V_R and how it masks."""
+
     threshold: float = 0.8  # paper: th = 0.8
     # "sum" is the paper's V_R = sum_m P^-1(R_m); "mean" divides by how often each vertex was
     # seen, so vertices that face the camera more often are not favoured.
-    reduction: str = "mean"
+    reduction: Literal["sum", "mean"] = "mean"
     roi_resolution: int = 32  # resolution R_m is formed at before splatting (finest attention map)
+    # geodesic falloff (sigma, in units of the normalised mesh's longest side) multiplied into V_R
+    # around the control vertices; 0: off (paper). None: the denoiser's default (deform.denoiser_defaults)
+    proximity: float | None = None
+    warmup: float = 0.25  # fraction of iterations V_R accumulates before masks are applied: here
+    inverse_mask_weight: float = 0.8  # paper supplement (w_lora); 0: off. See Localizer.attention_masks
+    final_masked_solve: Literal["auto", "always", "never"] = "auto"  # "auto": single localised target (paper)
+    # outside the mask: "fixed" holds the vertices at the source exactly (measured drift 0); "identity"
+    # is the paper's J = I re-solve in least squares (outside/inside displacement 0.41 measured)
+    masked_solve_outside: Literal["fixed", "identity"] = "fixed"
 
     def __post_init__(self) -> None:
+        check_fields(self)
         if not 0.0 < self.threshold < 1.0:
             raise ValueError(f"ROI threshold must be in (0, 1), got {self.threshold}")
-        if self.reduction not in ("sum", "mean"):
-            raise ValueError(f"ROI reduction must be 'sum' or 'mean', got {self.reduction!r}")
+        if self.roi_resolution < 1:
+            raise ValueError(f"roi_resolution must be >= 1, got {self.roi_resolution}")
+        if not 0.0 <= self.inverse_mask_weight <= 1.0:
+            raise ValueError(f"inverse_mask_weight must be in [0, 1] (0: off), got {self.inverse_mask_weight}")
+        if self.proximity is not None and self.proximity < 0:
+            raise ValueError(f"proximity must be >= 0 (0: off), got {self.proximity}")
+        if not 0.0 <= self.warmup < 1.0:
+            raise ValueError(f"warmup is a fraction of the iterations in [0, 1), got {self.warmup}")
 
 
 def roi_from_attention_rows(rows: dict[str, torch.Tensor], resolution: int) -> torch.Tensor:

@@ -101,15 +101,46 @@ def test_set_overrides_deform_config_and_names_bad_keys():
     import argparse
 
     args = argparse.Namespace(iters=7, seed=3, set=["guidance_scale=20", "t_range=[0.2, 0.9]", "roi.threshold=0.7",
-                                                     "masked_solve_outside=identity"])
+                                                     "masked_solve_outside=identity"])  # the old flat names
     config = cli._config_from_args(args)
-    assert (config.iterations, config.seed, config.guidance_scale) == (7, 3, 20)
-    assert config.t_range == (0.2, 0.9) and config.roi.threshold == 0.7
-    assert config.masked_solve_outside == "identity"
-    for bad, message in [("guidance=20", "not a setting"), ("views", "KEY=VALUE"), ("views=0", "views must be >= 1"),
-                         ("roi.threshold=2", "threshold")]:
+    assert (config.iterations, config.seed, config.guidance.guidance_scale) == (7, 3, 20)
+    assert (config.guidance.t_min, config.guidance.t_max) == (0.2, 0.9) and config.roi.threshold == 0.7
+    assert config.roi.masked_solve_outside == "identity"
+    for bad, message in [("guidance=20", "guidance=20: expected a GuidanceConfig object"), ("views", "PATH=VALUE"),
+                         ("views=0", "views must be >= 1"), ("roi.threshold=2", "threshold"),
+                         ("nope=1", "'nope' is not a setting of DeformConfig")]:
         with pytest.raises(cli.CLIError, match=message):
             cli._config_from_args(argparse.Namespace(iters=None, seed=0, set=[bad]))
+
+
+def test_set_walks_nested_paths_with_type_checks():
+    import argparse
+
+    def config(*items):
+        return cli._config_from_args(argparse.Namespace(iters=None, seed=0, set=list(items)))
+
+    c = config("guidance.max_batch=4", 'guidance.capture_layers=["down_blocks.*"]', "guidance.blend_text_embedding=false",
+               "guidance.t_max_final=0.5", "guidance.anneal_end=100", "guidance.weighting=uniform",
+               "guidance.capture_branch=1", "camera.elevation=[10, 40]", "roi.reduction=sum", "late_camera_from=0.5")
+    g = c.guidance
+    assert (g.max_batch, g.capture_layers, g.blend_text_embedding) == (4, ("down_blocks.*",), False)
+    assert (g.t_max_final, g.anneal_end, g.weighting, g.capture_branch) == (0.5, 100, "uniform", 1)
+    assert c.camera.elevation == (10.0, 40.0) and c.camera.fov == (30.0, 90.0)  # the rest: class defaults
+    assert c.roi.reduction == "sum" and c.late_camera_from == 0.5
+    assert config('guidance={"t_min": 0.9, "t_max": 0.95}').guidance.cfg == "auto"  # an object keeps the rest
+    for bad, message in [
+        ("guidance.cfg=classic", "guidance.cfg='classic': allowed values are 'auto' | 'standard' | 'modified'"),
+        ("roi.reduction=median", "roi.reduction='median': allowed values are 'sum' | 'mean'"),
+        ("guidance.max_batch=2.5", r"guidance.max_batch=2.5: expected int or None"),
+        ("guidance.max_batch=true", r"guidance.max_batch=True: expected int or None"),
+        ("lr=fast", "lr='fast': expected float, got str"),
+        ("camera.elevation=[1]", r"camera.elevation=\[1\]: expected 2 values"),
+        ("guidance.capture_branch=middle", "expected 'plain' | 'blend' or int"),
+        ("guidance.nope=1", "'nope' is not a setting of GuidanceConfig; choose from anneal_end"),
+        ("views.deeper=1", "views takes int, it has no fields to set"),
+    ]:
+        with pytest.raises(cli.CLIError, match=message):
+            config(bad)
 
 
 def test_set_reaches_the_run(tmp_path, capsys):

@@ -5,9 +5,11 @@ import pytest
 import torch
 from tiny_random import random_tiny_denoiser
 
+from meshup_nb.config import replace_path
 from meshup_nb.deform import CheckpointError, DeformConfig, Deformer
 from meshup_nb.mesh import icosphere
 from meshup_nb.render import ring_cameras
+from meshup_nb.roi import ROIConfig
 
 
 @pytest.fixture(scope="module")
@@ -21,9 +23,11 @@ def sphere():
 
 
 def _config(**kw):
-    base = dict(iterations=6, views=2, raster_res=64, checkpoint_every=2)
-    base.update(kw)
-    return DeformConfig(**base)
+    """A small run's config; keyword names may be dotted paths given with "__" (roi__warmup=0.3)."""
+    config = DeformConfig(iterations=6, views=2, raster_res=64, checkpoint_every=2)
+    for key, value in kw.items():
+        config = replace_path(config, key.replace("__", "."), value)
+    return config
 
 
 def test_starts_exactly_at_the_source(sphere, random_denoiser):
@@ -44,10 +48,10 @@ def test_step_records_losses_and_moves_vertices(sphere, random_denoiser):
 def test_single_target_below_one_uses_modified_cfg(sphere, random_denoiser):
     assert Deformer(sphere, ["a cube"], [0.4], denoiser=random_denoiser, config=_config()).guidance.config.cfg == "modified"
     assert Deformer(sphere, ["a cube"], [1.0], denoiser=random_denoiser, config=_config()).guidance.config.cfg == "standard"
-    sweep = _config(cfg="modified")  # a self-blending sweep keeps one CFG up to weight 1
+    sweep = _config(guidance__cfg="modified")  # a self-blending sweep keeps one CFG up to weight 1
     assert Deformer(sphere, ["a cube"], [1.0], denoiser=random_denoiser, config=sweep).guidance.config.cfg == "modified"
-    with pytest.raises(ValueError, match="cfg must be"):
-        _config(cfg="plain")
+    with pytest.raises(ValueError, match="guidance.cfg='plain': allowed values are 'auto' | 'standard' | 'modified'"):
+        _config(guidance__cfg="plain")
 
 
 def test_weight_zero_self_blending_leaves_the_mesh_alone(sphere, random_denoiser):
@@ -65,10 +69,10 @@ def test_same_seed_same_result(sphere, random_denoiser):
 def test_interrupted_and_resumed_equals_uninterrupted(sphere, random_denoiser, tmp_path):
     control = {0: np.arange(10)}
     full = Deformer(sphere, ["a cube", "a cone"], [0.6, 0.4], control=control, denoiser=random_denoiser,
-                    config=_config(roi_warmup=0.3))
+                    config=_config(roi__warmup=0.3))
     full.run(progress=False)
     half = Deformer(sphere, ["a cube", "a cone"], [0.6, 0.4], control=control, denoiser=random_denoiser,
-                    config=_config(roi_warmup=0.3), checkpoint=tmp_path / "ck.pt")
+                    config=_config(roi__warmup=0.3), checkpoint=tmp_path / "ck.pt")
     half.run(3, progress=False)
     resumed = Deformer.resume(tmp_path / "ck.pt", source=sphere, denoiser=random_denoiser)
     assert resumed.step_count == 3
@@ -153,13 +157,13 @@ def test_export_writes_mesh_with_source_connectivity(sphere, random_denoiser, tm
 def test_bundled_model_default_roi_prior_keeps_the_mask_near_the_control_vertices(sphere, random_denoiser):
     top = np.flatnonzero(sphere.vertices[:, 1] > 0.8)
     d = Deformer(sphere, ["a cube"], [1.0], control={0: top}, denoiser=random_denoiser, config=_config(iterations=3))
-    assert d.config.roi_proximity > 0  # a "tiny" denoiser: non-local self-attention (roi.py)
+    assert d.config.roi.proximity > 0  # a "tiny" denoiser: non-local self-attention (roi.py)
     d.run(progress=False)
     mask = d.roi.vertex_mask(0).numpy()
     assert mask[top].all()
     assert not mask[d.mesh.vertices[:, 1] < 0.0].any()  # the lower half is far from the top cap
     off = Deformer(sphere, ["a cube"], [1.0], control={0: top}, denoiser=random_denoiser,
-                   config=_config(iterations=1, roi_proximity=0.0))
+                   config=_config(iterations=1, roi__proximity=0.0))
     assert torch.all(off.roi.priors == 1.0)
 
 
@@ -169,7 +173,7 @@ def test_inverse_mask_term_only_when_one_weight_is_extreme(sphere, random_denois
     masks = {}
     for weights in ([0.9, 0.1], [0.5, 0.5]):
         d = Deformer(sphere, ["a cube", "a cone"], weights, control={0: top, 1: bottom},
-                     denoiser=random_denoiser, config=_config(iterations=2, roi_warmup=0.0))
+                     denoiser=random_denoiser, config=_config(iterations=2, roi__warmup=0.0))
         d.run(progress=False)
         V = torch.as_tensor(d.vertices)
         cameras = ring_cameras(2, V)
@@ -183,7 +187,7 @@ def test_inverse_mask_term_only_when_one_weight_is_extreme(sphere, random_denois
     balanced, plain, same, _, _ = masks[(0.5, 0.5)]
     assert not balanced and torch.equal(same, plain)
     with pytest.raises(ValueError, match="inverse_mask_weight"):
-        DeformConfig(inverse_mask_weight=1.5)
+        ROIConfig(inverse_mask_weight=1.5)
 
 
 def _elevation_ranges_per_step(monkeypatch, deformer) -> list[tuple]:

@@ -49,9 +49,11 @@ def blend_ratios(den, source, pair, iterations: int | None, refs, box_refs) -> d
 
 
 def run(quick: bool = False) -> dict:
+    from meshup_nb.config import replace_path
     from meshup_nb.deform import DeformConfig, Deformer
     from meshup_nb.guidance import load_denoiser
     from meshup_nb.mesh import icosphere
+    from meshup_nb.roi import ROIConfig
     from meshup_nb.bench.shapes import (distances, surface_points, unit_box_distances, unit_box_references,
                                         word_references)
 
@@ -93,7 +95,7 @@ def run(quick: bool = False) -> dict:
     d.run(progress=False)
     inside = d.roi.vertex_mask(0).numpy()
     local = _outside_over_inside(d, inside)
-    d.config.masked_solve_outside = "identity"  # the paper's least-squares J = I, for comparison
+    d.config = replace_path(d.config, "roi.masked_solve_outside", "identity")  # the paper's J = I, for comparison
     local_identity = _outside_over_inside(d, inside)
 
     # interrupted at the half and resumed == uninterrupted
@@ -101,10 +103,10 @@ def run(quick: bool = False) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         ck = Path(tmp) / "ck.pt"
         full = Deformer(small, ["a cone", "a cube"], [0.6, 0.4], control={0: top}, denoiser=den,
-                        config=DeformConfig(iterations=n, roi_warmup=0.25))
+                        config=DeformConfig(iterations=n, roi=ROIConfig(warmup=0.25)))
         full.run(progress=False)
         half = Deformer(small, ["a cone", "a cube"], [0.6, 0.4], control={0: top}, denoiser=den,
-                        config=DeformConfig(iterations=n, roi_warmup=0.25), checkpoint=ck)
+                        config=DeformConfig(iterations=n, roi=ROIConfig(warmup=0.25)), checkpoint=ck)
         half.run(n // 2, progress=False)
         resumed = Deformer.resume(ck, source=small, denoiser=den)
         resumed.run(progress=False)

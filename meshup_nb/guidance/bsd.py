@@ -22,47 +22,54 @@ import warnings
 from collections.abc import Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Literal, get_args
 
 import torch
 
+from meshup_nb.config import check_fields
 from meshup_nb.guidance.adapters import RowScaledAdapters
 from meshup_nb.guidance.attention import AttentionControl, Segment, controlled_attention
 from meshup_nb.guidance.denoiser import Denoiser
 
 WEIGHT_SUM_TOLERANCE = 1e-6
-CFG_MODES = ("standard", "modified")
-WEIGHTINGS = ("sds", "uniform", "fantasia3d")
-NONFINITE_POLICIES = ("zero", "raise")
+# "auto": the modified CFG for one target below weight 1 (self-blending), standard otherwise
+CfgMode = Literal["auto", "standard", "modified"]
+Weighting = Literal["sds", "uniform", "fantasia3d"]
+NonfinitePolicy = Literal["zero", "raise"]
+CFG_MODES = tuple(m for m in get_args(CfgMode) if m != "auto")  # the two guidance formulas
 
 
-@dataclass
+def resolve_cfg(cfg: CfgMode, weights: Sequence[float]) -> str:
+    """The CFG formula a step uses: ``cfg`` itself, or for "auto" the modified CFG when one target
+    has weight below 1 (self-blending: zero gradient at weight 0, paper supplement), else standard."""
+    if cfg != "auto":
+        return cfg
+    return "modified" if len(weights) == 1 and float(weights[0]) < 1.0 else "standard"
+
+
+@dataclass(frozen=True)
 class GuidanceConfig:
-    """Settings of one SDS / BSD guidance step."""
+    """Settings of one SDS / BSD guidance step (frozen: ``dataclasses.replace`` to change)."""
 
     guidance_scale: float | None = None  # None: the denoiser's default (IF 100: paper; tiny: its card)
-    cfg: str = "standard"  # "modified" for self-blending: paper supplement
+    cfg: CfgMode = "standard"  # "modified" for self-blending: paper supplement; "auto": resolve_cfg
     t_min: float = 0.02  # x T; official code randint(20, 980), threestudio 0.02
     t_max: float = 0.98  # x T; official code and threestudio
     t_max_final: float | None = None  # linear annealing of t_max: threestudio max_step_percent
     anneal_start: int = 0  # step where annealing starts (threestudio)
     anneal_end: int = 0  # step where t_max reaches t_max_final (threestudio)
-    weighting: str = "sds"  # w(t) = 1 - alpha_bar: official code; threestudio's default too
+    weighting: Weighting = "sds"  # w(t) = 1 - alpha_bar: official code; threestudio's default too
     grad_clip: float | None = None  # elementwise clamp of the SDS gradient: threestudio, optional
-    nonfinite: str = "zero"  # official code nan_to_num; here also counted and warned ("raise" to stop)
+    nonfinite: NonfinitePolicy = "zero"  # official code nan_to_num; here also counted and warned ("raise" to stop)
     max_batch: int | None = None  # images per UNet call; None = all branches in one call (official)
     blend_layers: tuple[str, ...] | None = None  # fnmatch patterns; None = every attention layer (paper)
     mask_layers: tuple[str, ...] | None = None  # None = every cross-attention map (paper)
     capture_layers: tuple[str, ...] | None = None  # None = every self-attention layer (paper)
-    capture_branch: str | int = "plain"  # whose self-attention feeds the ROI map: here
+    capture_branch: Literal["plain", "blend"] | int = "plain"  # whose self-attention feeds the ROI map: here
     blend_text_embedding: bool = True  # blend IF's pooled-text time embedding too: here (see attention.py)
 
     def __post_init__(self):
-        if self.cfg not in CFG_MODES:
-            raise ValueError(f"cfg must be one of {CFG_MODES}, got {self.cfg!r}")
-        if self.weighting not in WEIGHTINGS:
-            raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
-        if self.nonfinite not in NONFINITE_POLICIES:
-            raise ValueError(f"nonfinite must be one of {NONFINITE_POLICIES}, got {self.nonfinite!r}")
+        check_fields(self)
         final = self.t_max if self.t_max_final is None else self.t_max_final
         if not 0.0 <= self.t_min <= min(self.t_max, final) <= max(self.t_max, final) <= 1.0:
             raise ValueError(
@@ -75,8 +82,6 @@ class GuidanceConfig:
             raise ValueError(f"max_batch must be >= 1 or None, got {self.max_batch}")
         if self.grad_clip is not None and self.grad_clip <= 0:
             raise ValueError(f"grad_clip must be > 0 or None, got {self.grad_clip}")
-        if not (self.capture_branch in ("plain", "blend") or isinstance(self.capture_branch, int)):
-            raise ValueError(f"capture_branch must be 'plain', 'blend' or a target index, got {self.capture_branch!r}")
 
 
 @dataclass
@@ -194,10 +199,9 @@ class BlendedScoreDistillation:
         masks = self._validate_masks(masks, len(embeddings), images.shape[0])
 
         def predict(x_t, t):
-            return self.predict(x_t, t, embeddings, weights, masks=masks, capture_pixels=capture_pixels,
-                                adapters=adapters)
+            return self._predict(x_t, t, embeddings, weights, masks, capture_pixels, adapters)
 
-        return self._distill(images, predict, generator, step)
+        return self._distill(images, predict, generator, step, resolve_cfg(self.config.cfg, weights))
 
     def sds(
         self,
@@ -223,9 +227,9 @@ class BlendedScoreDistillation:
                 )
             return BranchPredictions(blend=eps[:B], plain=eps[B:])
 
-        return self._distill(images, predict, generator, step)
+        return self._distill(images, predict, generator, step, resolve_cfg(self.config.cfg, [1.0]))
 
-    def _distill(self, images, predict, generator, step) -> GuidanceOutput:
+    def _distill(self, images, predict, generator, step, cfg: str) -> GuidanceOutput:
         if images.ndim != 4 or images.shape[1] != 3:
             raise ValueError(f"images must be (B,3,H,W) in [0,1], got shape {tuple(images.shape)}")
         if not torch.isfinite(images).all():
@@ -240,7 +244,7 @@ class BlendedScoreDistillation:
             pred = predict(x_t, t)
             difference = pred.blend - pred.plain
             s, w = self.guidance_scale, self.weight(t)
-            if c.cfg == "modified":
+            if cfg == "modified":
                 grad = (w * s) * difference  # w(t) ((eps + s d) - eps)
             else:
                 grad = w * (pred.plain + s * difference - noise)
@@ -282,13 +286,17 @@ class BlendedScoreDistillation:
         the blending branch equals the plain branch and is not run either.
         adapters : per target None or an attached LoRA adapter's name (see __call__).
         """
+        weights = validate_weights(weights, len(target_embeddings))
+        masks = self._validate_masks(masks, len(target_embeddings), x_t.shape[0])
+        return self._predict(x_t, t, target_embeddings, weights, masks, capture_pixels, adapters)
+
+    def _predict(self, x_t, t, target_embeddings, weights, masks, capture_pixels, adapters) -> BranchPredictions:
+        """predict() on inputs already checked (weights, masks) at the public boundary."""
         den, c = self.denoiser, self.config
         B = x_t.shape[0]
-        weights = validate_weights(weights, len(target_embeddings))
         adapters = list(adapters) if adapters is not None else [None] * len(target_embeddings)
         if len(adapters) != len(target_embeddings):
             raise ValueError(f"got {len(adapters)} adapters for {len(target_embeddings)} targets; give one (or None) per target")
-        masks = self._validate_masks(masks, len(target_embeddings), B)
         blend_weights = {j: w for j, w in enumerate(weights) if w > 0}
         capture = self._capture_branch(bool(blend_weights), len(target_embeddings))
         run_targets = sorted(set(blend_weights) | ({capture[1]} if capture[0] == "target" else set()))

@@ -13,13 +13,16 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from meshup_nb.config import check_fields
+
 __all__ = ["CameraConfig", "Cameras", "look_at", "perspective", "sample_cameras", "ring_cameras",
            "orbit_cameras"]
 
 
-@dataclass
+@dataclass(frozen=True)
 class CameraConfig:
-    """Ranges (inclusive, uniform) of the random view batches used for score distillation."""
+    """Ranges (inclusive, uniform) of the random view batches used for score distillation (frozen:
+    ``dataclasses.replace`` to change)."""
 
     elevation: tuple[float, float] = (0.0, 60.0)  # degrees; official MeshUp code
     azimuth: tuple[float, float] = (0.0, 360.0)  # degrees; official MeshUp code
@@ -28,6 +31,15 @@ class CameraConfig:
     near: float = 0.05  # x bbox half-extent; measured here: keeps the closest corner (>= 0.77) inside
     far: float = 100.0  # x bbox half-extent; anything beyond the sampled distances
     aspect: float = 1.0  # width / height; the denoisers take square images
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        for name in ("elevation", "azimuth", "distance", "fov"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"camera {name} range {(lo, hi)} has its low end above its high end")
+        if not 0.0 < self.near < self.far:
+            raise ValueError(f"camera clip planes need 0 < near < far, got near={self.near}, far={self.far}")
 
 
 @dataclass

@@ -249,11 +249,11 @@ def test_guidance_scale_defaults_to_the_denoiser():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(cfg="classic"), "cfg must be one of"),
-        (dict(weighting="sjc"), "weighting must be one of"),
+        (dict(cfg="classic"), "cfg='classic': allowed values are 'auto' | 'standard' | 'modified'"),
+        (dict(weighting="sjc"), "weighting='sjc': allowed values are 'sds' | 'uniform' | 'fantasia3d'"),
         (dict(t_min=0.5, t_max=0.2), "t_min <= t_max"),
         (dict(max_batch=0), "max_batch must be"),
-        (dict(nonfinite="ignore"), "nonfinite must be one of"),
+        (dict(nonfinite="ignore"), "nonfinite='ignore': allowed values are 'zero' | 'raise'"),
     ],
 )
 def test_config_validation(kwargs, match):

@@ -1,0 +1,88 @@
+"""The config tree: frozen sections, type checks from the fields, dotted paths, dict round trips."""
+import dataclasses
+import json
+
+import pytest
+
+from meshup_nb.config import ConfigError, from_dict, get_path, replace_path, to_dict
+from meshup_nb.deform import DeformConfig
+from meshup_nb.guidance import GuidanceConfig
+from meshup_nb.render import CameraConfig
+from meshup_nb.roi import ROIConfig
+
+
+def test_every_section_is_frozen():
+    config = DeformConfig()
+    for section in (config, config.guidance, config.roi, CameraConfig()):
+        field = dataclasses.fields(section)[0].name
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(section, field, getattr(section, field))
+    changed = replace_path(config, "guidance.max_batch", 4)
+    assert changed.guidance.max_batch == 4 and config.guidance.max_batch is None  # the original is unchanged
+
+
+def test_every_guidance_field_is_reachable_from_deform_config():
+    config = DeformConfig()
+    values = dict(guidance_scale=20.0, cfg="modified", t_min=0.1, t_max=0.9, t_max_final=0.5, anneal_end=20,
+                  anneal_start=10, weighting="fantasia3d", grad_clip=1.0, nonfinite="raise", max_batch=3,
+                  blend_layers=("up_*",), mask_layers=("mid_*",), capture_layers=("down_*",), capture_branch="blend",
+                  blend_text_embedding=False)
+    assert set(values) == {f.name for f in dataclasses.fields(GuidanceConfig)}
+    for name, value in values.items():
+        config = replace_path(config, f"guidance.{name}", value)
+    assert config.guidance == GuidanceConfig(**values)
+
+
+def test_round_trip_through_json():
+    config = DeformConfig(iterations=7, guidance=GuidanceConfig(max_batch=2, capture_layers=("a*",), capture_branch=1),
+                          roi=ROIConfig(reduction="sum", proximity=0.1), camera=CameraConfig(elevation=(10.0, 20.0)),
+                          late_camera_from=0.5)
+    back = DeformConfig.from_dict(json.loads(json.dumps(config.to_dict())))
+    assert back == config and back.camera.elevation == (10.0, 20.0)  # lists come back as tuples
+    assert DeformConfig.from_dict({"guidance": {"max_batch": 3}}).guidance.cfg == "auto"  # partial: parent's default
+    with pytest.raises(ConfigError, match="roi.nope: not a setting of ROIConfig; choose from"):
+        DeformConfig.from_dict({"roi": {"nope": 1}})
+
+
+def test_old_flat_config_dicts_still_load():
+    old = dict(iterations=5, lr=0.0025, views=2, reg_weight=None, guidance_scale=12.0, cfg="modified",
+               t_range=[0.1, 0.8], camera=None, late_camera=None, late_camera_from=None, raster_res=64,
+               roi=dict(threshold=0.7, reduction="mean", roi_resolution=32), roi_proximity=0.0, roi_warmup=0.3,
+               inverse_mask_weight=0.5, final_masked_solve="never", masked_solve_outside="identity",
+               checkpoint_every=50, snapshot_every=0, seed=1)
+    config = DeformConfig.from_dict(old)
+    g, r = config.guidance, config.roi
+    assert (g.guidance_scale, g.cfg, g.t_min, g.t_max) == (12.0, "modified", 0.1, 0.8)
+    assert (r.threshold, r.proximity, r.warmup, r.inverse_mask_weight) == (0.7, 0.0, 0.3, 0.5)
+    assert (r.final_masked_solve, r.masked_solve_outside, config.seed) == ("never", "identity", 1)
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda: ROIConfig(reduction="median"), "reduction='median': allowed values are 'sum' | 'mean'"),
+    (lambda: ROIConfig(final_masked_solve="sometimes"), "allowed values are 'auto' | 'always' | 'never'"),
+    (lambda: GuidanceConfig(capture_branch="middle"), "capture_branch='middle': expected 'plain' | 'blend' or int"),
+    (lambda: GuidanceConfig(max_batch="4"), "max_batch='4': expected int or None"),
+    (lambda: DeformConfig(views=2.0), "views=2.0: expected int"),
+    (lambda: DeformConfig(guidance="standard"), "guidance='standard': expected a GuidanceConfig object"),
+    (lambda: CameraConfig(fov=(90.0, 30.0)), "fov range"),
+])
+def test_types_and_modes_are_checked_from_the_fields(make, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)").replace("|", r"\|")):
+        make()
+
+
+def test_values_are_normalised_to_the_field_types():
+    camera = CameraConfig(elevation=[0, 30])
+    assert camera.elevation == (0.0, 30.0) and isinstance(camera.elevation[0], float)
+    assert GuidanceConfig(t_min=0, t_max=1).t_max == 1.0
+
+
+def test_paths_name_the_bad_part():
+    config = DeformConfig()
+    assert get_path(config, "roi.threshold") == 0.8
+    with pytest.raises(ConfigError, match="'thresh' is not a setting of ROIConfig"):
+        replace_path(config, "roi.thresh", 0.7)
+    with pytest.raises(ConfigError, match=r"roi.threshold=2: ROI threshold must be in \(0, 1\)"):
+        replace_path(config, "roi.threshold", 2)
+    assert replace_path(config, "camera.near", 0.1).camera == CameraConfig(near=0.1)  # None section: class defaults
+    assert from_dict(ROIConfig, to_dict(ROIConfig(warmup=0.0))) == ROIConfig(warmup=0.0)
