@@ -22,7 +22,7 @@ import torch
 
 from meshup_nb.config import ConfigError, check_fields, from_dict, get_path, replace_path, to_dict
 from meshup_nb.concepts import Concept, as_concepts, prepare_concepts
-from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceConfig, load_denoiser
+from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceConfig, GuidanceOutput, load_denoiser
 from meshup_nb.guidance.bsd import resolve_cfg, validate_weights
 from meshup_nb.mesh import Mesh
 from meshup_nb.render import (
@@ -31,9 +31,8 @@ from meshup_nb.render import (
     render,
     ring_cameras,
     sample_cameras,
-    vertex_pixel_map,
 )
-from meshup_nb.roi import ROIAccumulator, ROIConfig, proximity_prior, roi_from_attention_rows
+from meshup_nb.roi import CaptureTargets, Localizer, ROIAccumulator, ROIConfig
 from meshup_nb.solver import PoissonSolver
 
 __all__ = ["DeformConfig", "Deformer", "CheckpointError", "denoiser_defaults"]
@@ -250,11 +249,8 @@ class Deformer:
         self._identity = self.solver.identity_jacobians(dtype=torch.float32, device=self.device)
         self.optimizer = torch.optim.Adam([self.J], lr=self.config.lr)
         self.generator = torch.Generator(device="cpu").manual_seed(self.config.seed)
-        self.roi = ROIAccumulator(self.mesh.n_vertices, len(self.concepts), self.config.roi, device=self.device)
-        if self.config.roi.proximity > 0:
-            for ci in self.localized:
-                self.roi.set_prior(ci, proximity_prior(self.mesh.vertices, self.mesh.faces, self.concepts[ci].control,
-                                                       self.config.roi.proximity))
+        self.localizer = Localizer(self.mesh.vertices, self.faces, [cn.control for cn in self.concepts], self.weights,
+                                   self.config.roi, resolution=self.denoiser.model_resolution, device=self.device)
         self.step_count = 0
         self.history: list[dict] = []
         self.checkpoint_path = Path(checkpoint) if checkpoint is not None else None
@@ -271,18 +267,25 @@ class Deformer:
 
     @property
     def localized(self) -> list[int]:
-        return [i for i, c in enumerate(self.concepts) if c.localized]
+        """Indices of the concepts with control vertices."""
+        return self.localizer.localized
+
+    @property
+    def roi(self) -> ROIAccumulator:
+        """V_R of every concept (the Localizer's accumulator)."""
+        return self.localizer.roi
 
     @property
     def uses_final_masked_solve(self) -> bool:
-        mode = self.config.roi.final_masked_solve
-        if mode == "auto":
-            return len(self.concepts) == 1 and bool(self.localized)
-        return mode == "always" and bool(self.localized)
+        return self.localizer.uses_final_masked_solve
 
     @property
     def uses_attention_masks(self) -> bool:
-        return len(self.concepts) > 1 and bool(self.localized)
+        return self.localizer.uses_attention_masks
+
+    @property
+    def uses_inverse_mask(self) -> bool:
+        return self.localizer.uses_inverse_mask
 
     # ------------------------------------------------------------------------------ queries
     @property
@@ -298,10 +301,8 @@ class Deformer:
         """(N,3) vertices for the current J; with ``final`` the masked re-solve is applied when the
         run uses it (single localised target: J outside the 3D mask reset to I)."""
         with torch.no_grad():
-            if final and self.uses_final_masked_solve and int(self.roi.updates[self.localized[0]]) > 0:
-                keep = torch.zeros(self.mesh.n_faces, dtype=torch.bool, device=self.device)
-                for c in self.localized:
-                    keep |= self.roi.face_mask(c, self.faces)
+            keep = self.localizer.final_face_mask() if final else None
+            if keep is not None:
                 if self.config.roi.masked_solve_outside == "fixed":
                     return self.solver.solve_fixed_outside(self.J.detach(), keep)
                 return self.solver.solve(self.J.detach(), keep=keep)
@@ -314,61 +315,26 @@ class Deformer:
 
     # ---------------------------------------------------------------------------- optimise
     def step(self) -> dict:
-        """One optimisation step; returns its losses and diagnostics."""
+        """One optimisation step (paper, section 3); returns its losses and diagnostics."""
         t0 = time.perf_counter()
-        c, den = self.config, self.denoiser
-        V = self.solver.solve(self.J)
-        late = self.step_count >= int(c.late_camera_from * c.iterations)
-        cameras = sample_cameras(c.views, V.detach(), c.late_camera if late else c.camera,
-                                 generator=self.generator).to(self.device)
-        out = render(V, self.faces, cameras, RenderConfig(raster_res=max(c.raster_res, den.resolution), out_res=den.resolution))
-
-        capture_pixels, slices = None, {}
-        if self.localized:
-            P = vertex_pixel_map(V.detach(), self.faces, cameras, den.model_resolution, fragments=out.fragments)
-            parts, start = [], 0
-            for ci in self.localized:
-                ids = torch.as_tensor(self.concepts[ci].control, device=self.device)
-                parts.append(P[:, ids])
-                slices[ci] = slice(start, start + len(ids))
-                start += len(ids)
-            capture_pixels = torch.cat(parts, dim=1)
-
-        masks = None
-        if self.uses_attention_masks and self.step_count >= int(c.roi.warmup * c.iterations):
-            masks = [
-                self._cross_attention_mask(ci, V.detach(), cameras)
-                if ci in slices and int(self.roi.updates[ci]) > 0 else None
-                for ci in range(len(self.concepts))
-            ]
-
-        adapters = [cn.extras["lora"].name if "lora" in cn.extras else None for cn in self.concepts]
-        if len(self.concepts) == 1 and self.weights[0] == 1.0 and capture_pixels is None:
-            # w = 1: the blending branch equals the target branch, so plain SDS gives the same
-            # gradient with one UNet branch fewer
-            g = self.guidance.sds(out.images, self.concepts[0].prompt, adapter=adapters[0], generator=self.generator,
-                                  step=self.step_count)
-        else:
-            g = self.guidance(
-                out.images, [cn.prompt for cn in self.concepts], self.weights, masks=masks,
-                capture_pixels=None if self.source_lora is not None else capture_pixels,
-                adapters=adapters, generator=self.generator, step=self.step_count,
-            )
+        c = self.config
+        V = self.solver.solve(self.J)  # Poisson: the vertices of the current Jacobians
+        cameras = self._sample_views(V)
+        out = render(V, self.faces, cameras, self._render_config)
+        Vd = V.detach()
+        capture = self.localizer.capture_targets(Vd, cameras, out.fragments)  # control vertices -> pixels (P)
+        masks = self.localizer.attention_masks(self.step_count, c.iterations, Vd, cameras)  # R'_m per concept
+        g = self._distill(out.images, capture, masks)  # BSD (SDS for one full-weight target)
         rows = g.attention_rows
-        if capture_pixels is not None and self.source_lora is not None:
-            from meshup_nb.lora import source_attention_rows
-
-            rows = source_attention_rows(den, self.source_lora, out.images, g.t, capture_pixels,
-                                         generator=self.generator, capture_layers=self.guidance.config.capture_layers)
+        if capture is not None and self.source_lora is not None:
+            rows = self._source_rows(out.images, g.t, capture)
         reg = ((self.J - self._identity) ** 2).mean()
-        loss = g.loss + c.reg_weight * reg
+        loss = g.loss + c.reg_weight * reg  # SDS + alpha * mean((J - I)^2) (official form)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
-
-        if capture_pixels is not None and rows:
-            for ci, sl in slices.items():
-                self._accumulate_roi(ci, rows, sl, capture_pixels[:, sl], V.detach(), cameras)
+        if capture is not None and rows:
+            self.localizer.accumulate(rows, capture, Vd, cameras)  # V_R += P^-1(R_m)
 
         self.step_count += 1
         with torch.no_grad():
@@ -378,37 +344,37 @@ class Deformer:
         self.history.append(record)
         return record
 
+    def _sample_views(self, V: torch.Tensor):
+        """This step's random cameras: ``late_camera`` from ``late_camera_from`` x iterations on."""
+        c = self.config
+        late = self.step_count >= int(c.late_camera_from * c.iterations)
+        return sample_cameras(c.views, V.detach(), c.late_camera if late else c.camera,
+                              generator=self.generator).to(self.device)
+
     @property
-    def uses_inverse_mask(self) -> bool:
-        """Paper supplement: when one weight is extreme, 1 - max(w) < 0.2, the low-weight targets'
-        localised cross-attention would get almost no signal and the blend turns unstable."""
-        return self.config.roi.inverse_mask_weight > 0 and 1.0 - max(self.weights) < 0.2
+    def _render_config(self) -> RenderConfig:
+        res = self.denoiser.resolution
+        return RenderConfig(raster_res=max(self.config.raster_res, res), out_res=res)
 
-    def _cross_attention_mask(self, concept: int, V: torch.Tensor, cameras) -> torch.Tensor:
-        """(B,h,w) R'_m of one concept, plus the stabilising inverse-mask term where it applies.
+    def _distill(self, images: torch.Tensor, capture: CaptureTargets | None, masks) -> GuidanceOutput:
+        adapters = [cn.extras["lora"].name if "lora" in cn.extras else None for cn in self.concepts]
+        if len(self.concepts) == 1 and self.weights[0] == 1.0 and capture is None:
+            # w = 1: the blending branch equals the target branch, so plain SDS gives the same
+            # gradient with one UNet branch fewer
+            return self.guidance.sds(images, self.concepts[0].prompt, adapter=adapters[0], generator=self.generator,
+                                     step=self.step_count)
+        return self.guidance(
+            images, [cn.prompt for cn in self.concepts], self.weights, masks=masks,
+            capture_pixels=None if capture is None or self.source_lora is not None else capture.pixels,
+            adapters=adapters, generator=self.generator, step=self.step_count,
+        )
 
-        The paper adds w_inv x (~R'_m)-masked cross-attention of its source-fine-tuned UNet to the
-        low-weight target's cross-attention. Here every branch runs through one UNet (the source
-        LoRA serves the ROI capture pass only), so the term uses that target's own probabilities:
-        outside its ROI a low-weight target keeps w_inv of its attention instead of none."""
-        mask = self.roi.view_masks(concept, V, self.faces, cameras, self.denoiser.model_resolution)
-        if self.uses_inverse_mask and self.weights[concept] < max(self.weights):
-            w_inv = self.config.roi.inverse_mask_weight
-            mask = mask + w_inv * (1.0 - mask)
-        return mask
+    def _source_rows(self, images: torch.Tensor, t: int, capture: CaptureTargets) -> dict:
+        """Self-attention rows of the capture pixels from the source LoRA's UNet (paper: sharper)."""
+        from meshup_nb.lora import source_attention_rows
 
-    def _accumulate_roi(self, concept: int, rows: dict, sl: slice, pixels: torch.Tensor, V, cameras) -> None:
-        visible = pixels >= 0  # (B,K)
-        views = visible.any(dim=1)
-        if not bool(views.any()):
-            return  # no control vertex seen in any view this step
-        weights = visible.float() / visible.float().sum(1, keepdim=True).clamp(min=1)
-        per_layer = {
-            name: (r[:, sl].flatten(2) * weights[:, :, None] * weights.shape[1])[views]
-            for name, r in rows.items()
-        }
-        maps = roi_from_attention_rows(per_layer, self.config.roi.roi_resolution)
-        self.roi.add(concept, maps, V, self.faces, cameras[views.nonzero()[:, 0]])
+        return source_attention_rows(self.denoiser, self.source_lora, images, t, capture.pixels,
+                                     generator=self.generator, capture_layers=self.guidance.config.capture_layers)
 
     def stop(self) -> None:
         """Ask a running ``run`` to stop after the current step (widgets' Stop button)."""

@@ -13,6 +13,7 @@ object is 0.8-1.2 at every layer and timestep, so V_R alone is flat over the vis
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -23,9 +24,9 @@ from scipy.sparse.csgraph import dijkstra
 
 from meshup_nb.config import check_fields
 from meshup_nb.mesh import edge_length_graph
-from meshup_nb.render import Cameras, rasterize_vertex_field, splat_to_vertices
+from meshup_nb.render import Cameras, Fragments, rasterize_vertex_field, splat_to_vertices, vertex_pixel_map
 
-__all__ = ["ROIConfig", "ROIAccumulator", "roi_from_attention_rows", "proximity_prior"]
+__all__ = ["ROIConfig", "ROIAccumulator", "CaptureTargets", "Localizer", "roi_from_attention_rows", "proximity_prior"]
 
 
 @dataclass(frozen=True)
@@ -165,6 +166,151 @@ class ROIAccumulator:
     def _check_concept(self, concept: int) -> None:
         if not 0 <= concept < self.n_concepts:
             raise IndexError(f"concept index {concept} out of range for {self.n_concepts} concepts")
+
+
+@dataclass
+class CaptureTargets:
+    """The pixels whose self-attention rows one step captures, for every localised concept.
+
+    pixels : (B,K) long flat indices into the UNet input grid (resolution^2), -1 where the control
+    vertex is hidden; slices : {concept: its columns of ``pixels``} (its control vertices, in order)."""
+
+    pixels: torch.Tensor
+    slices: dict[int, slice]
+
+
+class Localizer:
+    """Localised control of one run (paper, "Localized Control"), from control vertices to masks.
+
+    Per step: ``capture_targets`` maps the localised concepts' control vertices to pixels (P);
+    guidance captures those pixels' self-attention rows; ``accumulate`` weights them by
+    visibility, averages them into one 2D ROI R_m per view and splats it into V_R (P^-1). Once the
+    warm-up is over, ``attention_masks`` rasterises each concept's 3D mask into the views (R'_m,
+    with the inverse-mask term for a low-weight target); with one localised target,
+    ``final_face_mask`` selects the faces the final masked solve keeps.
+
+    vertices (N,3), faces (F,3) : the normalised source mesh; controls : per concept None or its
+    control vertex ids; weights : the run's blend weights (validated); config : a resolved
+    ROIConfig (``proximity`` not None); resolution : the UNet input grid (Denoiser.model_resolution).
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: torch.Tensor, controls: Sequence[np.ndarray | None],
+                 weights: Sequence[float], config: ROIConfig, *, resolution: int, device=None):
+        if config.proximity is None:
+            raise ValueError("ROIConfig.proximity is None (the denoiser's default): resolve the config first "
+                             "(deform.denoiser_defaults), or give a value (0: off)")
+        if len(weights) != len(controls):
+            raise ValueError(f"got {len(weights)} weights for {len(controls)} concepts")
+        self.config = config
+        self.faces = faces
+        self.weights = [float(w) for w in weights]
+        self.resolution = int(resolution)
+        self.controls = [None if c is None else torch.as_tensor(np.asarray(c), dtype=torch.long, device=device)
+                         for c in controls]
+        self.localized = [i for i, c in enumerate(self.controls) if c is not None]
+        self.roi = ROIAccumulator(len(vertices), len(controls), config, device=device)
+        if config.proximity > 0:
+            for ci in self.localized:
+                self.roi.set_prior(ci, proximity_prior(vertices, faces.cpu().numpy(), controls[ci], config.proximity))
+
+    @property
+    def n_concepts(self) -> int:
+        return len(self.controls)
+
+    @property
+    def uses_attention_masks(self) -> bool:
+        """Several targets, some localised: each localised target's cross-attention is masked."""
+        return self.n_concepts > 1 and bool(self.localized)
+
+    @property
+    def uses_final_masked_solve(self) -> bool:
+        """One localised target (paper; ``final_masked_solve="auto"``): J outside the mask is reset."""
+        mode = self.config.final_masked_solve
+        if mode == "auto":
+            return self.n_concepts == 1 and bool(self.localized)
+        return mode == "always" and bool(self.localized)
+
+    @property
+    def uses_inverse_mask(self) -> bool:
+        """Paper supplement: when one weight is extreme, 1 - max(w) < 0.2, the low-weight targets'
+        localised cross-attention would get almost no signal and the blend turns unstable."""
+        return self.config.inverse_mask_weight > 0 and 1.0 - max(self.weights) < 0.2
+
+    def masks_active(self, step: int, iterations: int) -> bool:
+        """Whether ``step`` is past the warm-up in which V_R accumulates without masking."""
+        return self.uses_attention_masks and step >= int(self.config.warmup * iterations)
+
+    def capture_targets(self, V: torch.Tensor, cameras: Cameras, fragments: Fragments | None = None) -> CaptureTargets | None:
+        """P of every localised concept's control vertices, or None when no concept is localised.
+
+        V : (N,3) the step's vertices; fragments : the step's render of them (reused for visibility
+        instead of rasterising again)."""
+        if not self.localized:
+            return None
+        P = vertex_pixel_map(V.detach(), self.faces, cameras, self.resolution, fragments=fragments)
+        parts, slices, start = [], {}, 0
+        for ci in self.localized:
+            ids = self.controls[ci]
+            parts.append(P[:, ids])
+            slices[ci] = slice(start, start + len(ids))
+            start += len(ids)
+        return CaptureTargets(torch.cat(parts, dim=1), slices)
+
+    def attention_masks(self, step: int, iterations: int, V: torch.Tensor, cameras: Cameras) -> list[torch.Tensor | None] | None:
+        """Per concept its cross-attention mask (B,res,res) or None (not localised, or V_R still
+        empty); None for the whole list when no mask applies at this step (one target, warm-up)."""
+        if not self.masks_active(step, iterations):
+            return None
+        return [self.cross_attention_mask(ci, V, cameras) if ci in self.localized and int(self.roi.updates[ci]) > 0
+                else None for ci in range(self.n_concepts)]
+
+    def cross_attention_mask(self, concept: int, V: torch.Tensor, cameras: Cameras) -> torch.Tensor:
+        """(B,h,w) R'_m of one concept, plus the stabilising inverse-mask term where it applies.
+
+        The paper adds w_inv x (~R'_m)-masked cross-attention of its source-fine-tuned UNet to the
+        low-weight target's cross-attention. Here every branch runs through one UNet (the source
+        LoRA serves the ROI capture pass only), so the term uses that target's own probabilities:
+        outside its ROI a low-weight target keeps w_inv of its attention instead of none."""
+        mask = self.roi.view_masks(concept, V, self.faces, cameras, self.resolution)
+        if self.uses_inverse_mask and self.weights[concept] < max(self.weights):
+            w_inv = self.config.inverse_mask_weight
+            mask = mask + w_inv * (1.0 - mask)
+        return mask
+
+    def accumulate(self, rows: dict[str, torch.Tensor], capture: CaptureTargets, V: torch.Tensor, cameras: Cameras) -> None:
+        """V_R += P^-1(R_m) for every localised concept seen this step.
+
+        rows : {layer: (B,K,h,w)} the captured self-attention rows of ``capture.pixels``. A control
+        vertex hidden in a view contributes nothing there; the visible ones of a view are reweighted
+        to keep the view's total, and views where none is visible are skipped."""
+        for ci, sl in capture.slices.items():
+            visible = capture.pixels[:, sl] >= 0  # (B,K)
+            views = visible.any(dim=1)
+            if not bool(views.any()):
+                continue  # no control vertex of this concept seen in any view this step
+            weights = visible.float() / visible.float().sum(1, keepdim=True).clamp(min=1)
+            per_layer = {
+                name: (r[:, sl].flatten(2) * weights[:, :, None] * weights.shape[1])[views]
+                for name, r in rows.items()
+            }
+            maps = roi_from_attention_rows(per_layer, self.config.roi_resolution)
+            self.roi.add(ci, maps, V.detach(), self.faces, cameras[views.nonzero()[:, 0]])
+
+    def final_face_mask(self) -> torch.Tensor | None:
+        """(F,) bool faces the final masked solve keeps (the union of the localised concepts' 3D
+        masks), or None when the run has no final masked solve or V_R is still empty."""
+        if not self.uses_final_masked_solve or int(self.roi.updates[self.localized[0]]) == 0:
+            return None
+        keep = torch.zeros(len(self.faces), dtype=torch.bool, device=self.faces.device)
+        for ci in self.localized:
+            keep |= self.roi.face_mask(ci, self.faces)
+        return keep
+
+    def state_dict(self) -> dict:
+        return self.roi.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.roi.load_state_dict(state)
 
 
 def proximity_prior(vertices: np.ndarray, faces: np.ndarray, control, radius: float) -> np.ndarray:

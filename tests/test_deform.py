@@ -178,8 +178,8 @@ def test_inverse_mask_term_only_when_one_weight_is_extreme(sphere, random_denois
         V = torch.as_tensor(d.vertices)
         cameras = ring_cameras(2, V)
         plain = d.roi.view_masks(1, V, d.faces, cameras, random_denoiser.model_resolution)
-        masks[tuple(weights)] = (d.uses_inverse_mask, plain, d._cross_attention_mask(1, V, cameras),
-                                 d.roi.view_masks(0, V, d.faces, cameras, 32), d._cross_attention_mask(0, V, cameras))
+        masks[tuple(weights)] = (d.uses_inverse_mask, plain, d.localizer.cross_attention_mask(1, V, cameras),
+                                 d.roi.view_masks(0, V, d.faces, cameras, 32), d.localizer.cross_attention_mask(0, V, cameras))
     extreme, plain, low, plain_hi, high = masks[(0.9, 0.1)]
     assert extreme
     assert torch.allclose(low, plain + 0.8 * (1 - plain)) and float(low.min()) >= 0.8 - 1e-6

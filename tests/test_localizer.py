@@ -5,10 +5,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from tiny_random import random_tiny_denoiser
 
 from meshup_nb.deform import DeformConfig, Deformer
 from meshup_nb.mesh import icosphere
+from meshup_nb.render import ring_cameras
 
 REFERENCE = Path(__file__).parent / "data" / "localized_reference.npz"
 
@@ -50,3 +52,83 @@ def test_localised_runs_reproduce_the_recorded_reference(sphere, random_denoiser
     _assert_close(d.roi.sums.numpy(), ref["single_sums"])
     _assert_close(d.vertices, ref["single_vertices"])
     _assert_close(d.result_vertices(source_units=False), ref["single_result"])
+
+
+def _localizer(controls, weights, **roi):
+    from meshup_nb.roi import Localizer, ROIConfig
+
+    mesh = icosphere(2)
+    faces = torch.as_tensor(mesh.faces, dtype=torch.long)
+    config = ROIConfig(**{"proximity": 0.0, **roi})
+    return mesh, faces, Localizer(mesh.vertices, faces, controls, weights, config, resolution=16)
+
+
+def test_capture_targets_slice_the_pixel_map_per_concept():
+    from meshup_nb.render import vertex_pixel_map
+
+    mesh, faces, loc = _localizer([np.array([3, 5]), None, np.array([7, 8, 9])], [0.4, 0.3, 0.3])
+    V = torch.as_tensor(mesh.vertices, dtype=torch.float32)
+    cams = ring_cameras(3, V)
+    capture = loc.capture_targets(V, cams)
+    assert capture.slices == {0: slice(0, 2), 2: slice(2, 5)}
+    P = vertex_pixel_map(V, faces, cams, 16)
+    assert torch.equal(capture.pixels, P[:, [3, 5, 7, 8, 9]])
+    assert _localizer([None, None], [0.5, 0.5])[2].capture_targets(V, cams) is None
+
+
+def test_accumulate_skips_hidden_control_vertices_and_keeps_each_view_total():
+    from meshup_nb.roi import ROIAccumulator, ROIConfig, roi_from_attention_rows
+
+    mesh, faces, loc = _localizer([np.array([0, 1, 2, 3])], [1.0])
+    V = torch.as_tensor(mesh.vertices, dtype=torch.float32)
+    cams = ring_cameras(4, V)
+    capture = loc.capture_targets(V, cams)
+    capture.pixels[1] = -1  # view 1 sees no control vertex: it must not count
+    capture.pixels[2, :1] = -1  # view 2 now sees one of its two
+    rows = {"layer": torch.rand(4, 4, 8, 8, generator=torch.Generator().manual_seed(0)).flatten(2).softmax(-1).view(4, 4, 8, 8)}
+    loc.accumulate(rows, capture, V, cams)
+    # by hand: visible rows only, each view's weights summing to the number of rows
+    expected = ROIAccumulator(len(V), 1, ROIConfig(proximity=0.0))
+    visible = capture.pixels >= 0
+    w = visible.float() / visible.float().sum(1, keepdim=True).clamp(min=1) * 4
+    views = [b for b in range(4) if bool(visible[b].any())]
+    assert 1 not in views and 2 in views
+    maps = roi_from_attention_rows({"layer": (rows["layer"].flatten(2) * w[:, :, None])[views]}, 32)
+    expected.add(0, maps, V, faces, cams[torch.tensor(views)])
+    assert torch.equal(loc.roi.sums, expected.sums) and torch.equal(loc.roi.counts, expected.counts)
+    assert int(loc.roi.updates[0]) == 1
+
+
+def test_masks_follow_the_warm_up_and_the_inverse_mask_term():
+    mesh, faces, loc = _localizer([np.array([0, 1]), np.array([40, 41]), None], [0.9, 0.05, 0.05], warmup=0.5)
+    V = torch.as_tensor(mesh.vertices, dtype=torch.float32)
+    cams = ring_cameras(2, V)
+    assert loc.uses_attention_masks and loc.uses_inverse_mask and not loc.uses_final_masked_solve
+    assert loc.attention_masks(4, 10, V, cams) is None  # the warm-up: V_R accumulates, nothing is masked
+    assert loc.attention_masks(5, 10, V, cams) == [None, None, None]  # V_R still empty
+    loc.roi.add(0, torch.rand(2, 8, 8), V, faces, cams)
+    loc.roi.add(1, torch.rand(2, 8, 8), V, faces, cams)
+    masks = loc.attention_masks(5, 10, V, cams)
+    plain = [loc.roi.view_masks(c, V, faces, cams, 16) for c in (0, 1)]
+    assert torch.equal(masks[0], plain[0])  # the dominant target keeps its plain mask
+    assert torch.allclose(masks[1], plain[1] + 0.8 * (1 - plain[1])) and masks[2] is None
+    assert loc.final_face_mask() is None  # several targets: no final masked solve ("auto")
+
+
+def test_final_face_mask_is_the_union_of_the_concepts_masks():
+    mesh, faces, loc = _localizer([np.array([0, 1])], [1.0])
+    V = torch.as_tensor(mesh.vertices, dtype=torch.float32)
+    cams = ring_cameras(3, V)
+    assert loc.uses_final_masked_solve and loc.final_face_mask() is None  # nothing accumulated yet
+    loc.roi.add(0, torch.rand(3, 8, 8, generator=torch.Generator().manual_seed(1)), V, faces, cams)
+    assert torch.equal(loc.final_face_mask(), loc.roi.face_mask(0, faces))
+    _, _, never = _localizer([np.array([0, 1])], [1.0], final_masked_solve="never")
+    assert not never.uses_final_masked_solve
+
+
+def test_an_unresolved_proximity_is_refused():
+    from meshup_nb.roi import Localizer, ROIConfig
+
+    mesh = icosphere(1)
+    with pytest.raises(ValueError, match="proximity is None"):
+        Localizer(mesh.vertices, torch.as_tensor(mesh.faces), [None], [1.0], ROIConfig(), resolution=16)
