@@ -323,7 +323,7 @@ class Deformer:
         out = render(V, self.faces, cameras, self._render_config)
         Vd = V.detach()
         capture = self.localizer.capture_targets(Vd, cameras, out.fragments)  # control vertices -> pixels (P)
-        masks = self.localizer.attention_masks(self.step_count, c.iterations, Vd, cameras)  # R'_m per concept
+        masks = self.localizer.attention_masks(self.step_count, c.iterations, Vd, cameras, out.fragments)  # R'_m
         g = self._distill(out.images, capture, masks)  # BSD (SDS for one full-weight target)
         rows = g.attention_rows
         if capture is not None and self.source_lora is not None:
@@ -334,7 +334,7 @@ class Deformer:
         loss.backward()
         self.optimizer.step()
         if capture is not None and rows:
-            self.localizer.accumulate(rows, capture, Vd, cameras)  # V_R += P^-1(R_m)
+            self.localizer.accumulate(rows, capture, Vd, cameras, out.fragments)  # V_R += P^-1(R_m)
 
         self.step_count += 1
         with torch.no_grad():

@@ -24,7 +24,8 @@ from scipy.sparse.csgraph import dijkstra
 
 from meshup_nb.config import check_fields
 from meshup_nb.mesh import edge_length_graph
-from meshup_nb.render import Cameras, Fragments, rasterize_vertex_field, splat_to_vertices, vertex_pixel_map
+from meshup_nb.render import (Cameras, Fragments, fine_enough_for_visibility, rasterize_vertex_field, splat_to_vertices,
+                              vertex_pixel_map)
 
 __all__ = ["ROIConfig", "ROIAccumulator", "CaptureTargets", "Localizer", "roi_from_attention_rows", "proximity_prior"]
 
@@ -104,10 +105,12 @@ class ROIAccumulator:
     def n_concepts(self) -> int:
         return self.sums.shape[0]
 
-    def add(self, concept: int, roi_maps: torch.Tensor, V: torch.Tensor, faces: torch.Tensor, cameras: Cameras) -> None:
-        """Splat per-view 2D ROI maps (B,h,w) of one concept onto the vertices and accumulate."""
+    def add(self, concept: int, roi_maps: torch.Tensor, V: torch.Tensor, faces: torch.Tensor, cameras: Cameras,
+            fragments: Fragments | None = None) -> None:
+        """Splat per-view 2D ROI maps (B,h,w) of one concept onto the vertices and accumulate.
+        fragments : these views' render, reused for visibility (see render.splat_to_vertices)."""
         self._check_concept(concept)
-        sums, counts = splat_to_vertices(roi_maps.detach(), V.detach(), faces, cameras)
+        sums, counts = splat_to_vertices(roi_maps.detach(), V.detach(), faces, cameras, fragments)
         self.sums[concept] += sums.to(self.sums)
         self.counts[concept] += counts.to(self.counts)
         self.updates[concept] += 1
@@ -145,10 +148,14 @@ class ROIAccumulator:
             raise RuntimeError(f"the ROI map of concept {concept} has no updates yet; run some steps first")
         return self.normalized(concept)[faces].mean(dim=1) >= self.config.threshold
 
-    def view_masks(self, concept: int, V: torch.Tensor, faces: torch.Tensor, cameras: Cameras, resolution: int) -> torch.Tensor:
-        """(B,res,res) the 3D mask rasterised into each view (R'_m), consistent across views."""
+    def view_masks(self, concept: int, V: torch.Tensor, faces: torch.Tensor, cameras: Cameras, resolution: int,
+                   fragments: Fragments | None = None) -> torch.Tensor:
+        """(B,res,res) the 3D mask rasterised into each view (R'_m), consistent across views.
+        fragments : these views' render (reused where its size is a multiple of ``resolution``)."""
         field = self.vertex_mask(concept).to(V.dtype)
-        return rasterize_vertex_field(field, V.detach(), faces, cameras, resolution).clamp_(0.0, 1.0)
+        with torch.no_grad():
+            return rasterize_vertex_field(field, V.detach(), faces, cameras, resolution,
+                                          fragments=fragments).clamp_(0.0, 1.0)
 
     def state_dict(self) -> dict:
         return {"sums": self.sums.clone(), "counts": self.counts.clone(), "updates": self.updates.clone(),
@@ -256,33 +263,40 @@ class Localizer:
             start += len(ids)
         return CaptureTargets(torch.cat(parts, dim=1), slices)
 
-    def attention_masks(self, step: int, iterations: int, V: torch.Tensor, cameras: Cameras) -> list[torch.Tensor | None] | None:
+    def attention_masks(self, step: int, iterations: int, V: torch.Tensor, cameras: Cameras,
+                        fragments: Fragments | None = None) -> list[torch.Tensor | None] | None:
         """Per concept its cross-attention mask (B,res,res) or None (not localised, or V_R still
-        empty); None for the whole list when no mask applies at this step (one target, warm-up)."""
+        empty); None for the whole list when no mask applies at this step (one target, warm-up).
+        fragments : the step's render, reused for every concept's mask (see view_masks)."""
         if not self.masks_active(step, iterations):
             return None
-        return [self.cross_attention_mask(ci, V, cameras) if ci in self.localized and int(self.roi.updates[ci]) > 0
-                else None for ci in range(self.n_concepts)]
+        return [self.cross_attention_mask(ci, V, cameras, fragments)
+                if ci in self.localized and int(self.roi.updates[ci]) > 0 else None for ci in range(self.n_concepts)]
 
-    def cross_attention_mask(self, concept: int, V: torch.Tensor, cameras: Cameras) -> torch.Tensor:
+    def cross_attention_mask(self, concept: int, V: torch.Tensor, cameras: Cameras,
+                             fragments: Fragments | None = None) -> torch.Tensor:
         """(B,h,w) R'_m of one concept, plus the stabilising inverse-mask term where it applies.
 
         The paper adds w_inv x (~R'_m)-masked cross-attention of its source-fine-tuned UNet to the
         low-weight target's cross-attention. Here every branch runs through one UNet (the source
         LoRA serves the ROI capture pass only), so the term uses that target's own probabilities:
         outside its ROI a low-weight target keeps w_inv of its attention instead of none."""
-        mask = self.roi.view_masks(concept, V, self.faces, cameras, self.resolution)
+        mask = self.roi.view_masks(concept, V, self.faces, cameras, self.resolution, fragments)
         if self.uses_inverse_mask and self.weights[concept] < max(self.weights):
             w_inv = self.config.inverse_mask_weight
             mask = mask + w_inv * (1.0 - mask)
         return mask
 
-    def accumulate(self, rows: dict[str, torch.Tensor], capture: CaptureTargets, V: torch.Tensor, cameras: Cameras) -> None:
+    def accumulate(self, rows: dict[str, torch.Tensor], capture: CaptureTargets, V: torch.Tensor, cameras: Cameras,
+                   fragments: Fragments | None = None) -> None:
         """V_R += P^-1(R_m) for every localised concept seen this step.
 
         rows : {layer: (B,K,h,w)} the captured self-attention rows of ``capture.pixels``. A control
         vertex hidden in a view contributes nothing there; the visible ones of a view are reweighted
-        to keep the view's total, and views where none is visible are skipped."""
+        to keep the view's total, and views where none is visible are skipped. fragments : the
+        step's render, reused for the splat's visibility where it is as fine as the splat's own."""
+        if fragments is not None and not fine_enough_for_visibility(fragments, self.config.roi_resolution):
+            fragments = None
         for ci, sl in capture.slices.items():
             visible = capture.pixels[:, sl] >= 0  # (B,K)
             views = visible.any(dim=1)
@@ -294,7 +308,9 @@ class Localizer:
                 for name, r in rows.items()
             }
             maps = roi_from_attention_rows(per_layer, self.config.roi_resolution)
-            self.roi.add(ci, maps, V.detach(), self.faces, cameras[views.nonzero()[:, 0]])
+            seen = views.nonzero()[:, 0]
+            self.roi.add(ci, maps, V.detach(), self.faces, cameras[seen],
+                         None if fragments is None else fragments.select(seen))
 
     def final_face_mask(self) -> torch.Tensor | None:
         """(F,) bool faces the final masked solve keeps (the union of the localised concepts' 3D

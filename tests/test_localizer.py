@@ -11,6 +11,7 @@ from tiny_random import random_tiny_denoiser
 from meshup_nb.deform import DeformConfig, Deformer
 from meshup_nb.mesh import icosphere
 from meshup_nb.render import ring_cameras
+from meshup_nb.roi import ROIConfig
 
 REFERENCE = Path(__file__).parent / "data" / "localized_reference.npz"
 
@@ -132,3 +133,44 @@ def test_an_unresolved_proximity_is_refused():
     mesh = icosphere(1)
     with pytest.raises(ValueError, match="proximity is None"):
         Localizer(mesh.vertices, torch.as_tensor(mesh.faces), [None], [1.0], ROIConfig(), resolution=16)
+
+
+def test_a_localised_step_rasterises_once(sphere, random_denoiser, monkeypatch):
+    """P and every concept's mask reuse the step's render: no second rasterisation."""
+    import meshup_nb.render.pixelmap as pixelmap
+    from meshup_nb.render import rasterize, rasterize_vertex_field
+
+    top = np.flatnonzero(sphere.vertices[:, 1] > 0.5)
+    bottom = np.flatnonzero(sphere.vertices[:, 1] < -0.5)
+    d = Deformer(sphere, ["a cube", "a cone"], [0.5, 0.5], control={0: top, 1: bottom}, denoiser=random_denoiser,
+                 config=DeformConfig(iterations=4, views=2, raster_res=128, roi=ROIConfig(warmup=0.0)))
+    d.step()  # fills V_R, so the next step masks both concepts
+
+    def no_second_raster(*args, **kwargs):
+        raise AssertionError("rasterised again although the step's fragments were given")
+
+    monkeypatch.setattr(pixelmap, "rasterize", no_second_raster)
+    assert d.step()["masked"]
+    monkeypatch.undo()
+    # the reused 128 px fragments give the masks a 4x supersampling at 32 px, exactly as rasterising would
+    V = torch.as_tensor(d.vertices)
+    cams = ring_cameras(2, V)
+    field = d.roi.vertex_mask(0).float()
+    reused = rasterize_vertex_field(field, V, d.faces, cams, 32, fragments=rasterize(V, d.faces, cams, 128))
+    assert torch.equal(reused, rasterize_vertex_field(field, V, d.faces, cams, 32, supersample=4))
+    coarse = rasterize(V, d.faces, cams, 48)  # not a multiple of 32: rasterised anew at the default supersampling
+    assert torch.equal(rasterize_vertex_field(field, V, d.faces, cams, 32, fragments=coarse),
+                       rasterize_vertex_field(field, V, d.faces, cams, 32))
+
+
+def test_fragments_select_equals_rasterising_those_views():
+    from meshup_nb.render import rasterize
+
+    mesh = icosphere(2)
+    V = torch.as_tensor(mesh.vertices, dtype=torch.float32)
+    F = torch.as_tensor(mesh.faces)
+    cams = ring_cameras(4, V)
+    views = torch.tensor([3, 1])
+    sub, fresh = rasterize(V, F, cams, 32).select(views), rasterize(V, F, cams[views], 32)
+    for name in ("face_id", "pix", "pix_face", "pix_bary", "pix_depth", "clip"):
+        assert torch.equal(getattr(sub, name), getattr(fresh, name)), name

@@ -1,12 +1,13 @@
 """Differentiable multi-view renderer (pure torch, optional nvdiffrast), cameras, vertex<->pixel maps."""
 from .cameras import CameraConfig, Cameras, look_at, orbit_cameras, perspective, ring_cameras, sample_cameras
 from .raster import Fragments, face_adjacency, project, rasterize
-from .pixelmap import rasterize_vertex_field, splat_to_vertices, vertex_pixel_map
+from .pixelmap import (fine_enough_for_visibility, rasterize_vertex_field, reusable_for, splat_to_vertices,
+                       vertex_pixel_map)
 from .shading import RenderConfig, RenderOutput, antialias, face_normals, render, vertex_normals
 
 __all__ = [
     "CameraConfig", "Cameras", "look_at", "orbit_cameras", "perspective", "ring_cameras", "sample_cameras",
     "Fragments", "face_adjacency", "project", "rasterize",
-    "rasterize_vertex_field", "splat_to_vertices", "vertex_pixel_map",
+    "fine_enough_for_visibility", "rasterize_vertex_field", "reusable_for", "splat_to_vertices", "vertex_pixel_map",
     "RenderConfig", "RenderOutput", "antialias", "face_normals", "render", "vertex_normals",
 ]

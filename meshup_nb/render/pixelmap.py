@@ -23,7 +23,8 @@ import torch.nn.functional as Fn
 from .cameras import Cameras
 from .raster import Fragments, _check, _screen, project, rasterize
 
-__all__ = ["vertex_pixel_map", "splat_to_vertices", "rasterize_vertex_field"]
+__all__ = ["vertex_pixel_map", "splat_to_vertices", "rasterize_vertex_field", "reusable_for",
+           "fine_enough_for_visibility"]
 
 _DEFAULT_VIS_RES = 128  # measured here: resolves occluders a few pixels wide at 128^2 cost (~0.1 s/16 views)
 
@@ -128,13 +129,16 @@ def splat_to_vertices(values: torch.Tensor, V: torch.Tensor, F: torch.Tensor, ca
 
 
 def rasterize_vertex_field(field: torch.Tensor, V: torch.Tensor, F: torch.Tensor, cameras: Cameras,
-                           resolution, *, supersample: int | None = None) -> torch.Tensor:
+                           resolution, *, supersample: int | None = None,
+                           fragments: Fragments | None = None) -> torch.Tensor:
     """Render a per-vertex scalar field into every view (barycentric interpolation, background 0).
 
     field : (N,) float tensor;  resolution : int or (h, w);  supersample : rasterise at
     ``supersample`` x the resolution and area-average down (default: enough for >= 64 samples
     across), so coarse masks weight each pixel by how much of it the surface covers.
-    Returns (B,h,w), differentiable w.r.t. ``field`` (and V).
+    fragments : Fragments of these vertices and cameras at least as fine as that and an integer
+    multiple of the resolution (a step's render): reused instead of rasterising, the supersample
+    factor being their ratio. Returns (B,h,w), differentiable w.r.t. ``field`` (and V).
     """
     F, (h, w) = _check(V, F, cameras, resolution)
     if not torch.is_tensor(field) or field.shape != (V.shape[-2],):
@@ -143,10 +147,28 @@ def rasterize_vertex_field(field: torch.Tensor, V: torch.Tensor, F: torch.Tensor
     ss = supersample if supersample is not None else max(1, math.ceil(64 / max(h, w)))
     if ss < 1:
         raise ValueError(f"supersample must be >= 1, got {supersample}")
-    frags = rasterize(V, F, cameras, (h * ss, w * ss))
+    if fragments is not None and supersample is None and reusable_for(fragments, (h, w), ss):
+        frags, ss = fragments, fragments.face_id.shape[1] // h
+    else:
+        frags = rasterize(V, F, cameras, (h * ss, w * ss))
     B = len(cameras)
     vals = frags.interpolate(field.to(V.dtype)[:, None])[:, 0]
     img = vals.new_zeros(B * h * ss * w * ss).index_put((frags.pix,), vals).reshape(B, 1, h * ss, w * ss)
     if ss > 1:
         img = Fn.avg_pool2d(img, ss)
     return img[:, 0]
+
+
+def reusable_for(fragments: Fragments, resolution, min_supersample: int = 1) -> bool:
+    """Whether ``fragments`` can stand in for a rasterisation at ``resolution`` supersampled at
+    least ``min_supersample`` times: their size is the same integer multiple of both sides."""
+    h, w = _res(resolution)
+    H, W = fragments.face_id.shape[1:]
+    return H % h == 0 and W % w == 0 and H // h == W // w and H // h >= min_supersample
+
+
+def fine_enough_for_visibility(fragments: Fragments, resolution, visibility_res: int | None = None) -> bool:
+    """Whether ``fragments`` decide visibility at least as finely as ``vertex_pixel_map`` would by
+    rasterising itself at ``resolution`` (max(h, w, visibility_res or 128))."""
+    h, w = _res(resolution)
+    return min(fragments.face_id.shape[1:]) >= max(h, w, visibility_res or _DEFAULT_VIS_RES)

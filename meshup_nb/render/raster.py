@@ -59,6 +59,20 @@ class Fragments:
         """(B,H,W) bool coverage."""
         return self.face_id >= 0
 
+    def select(self, views: torch.Tensor) -> "Fragments":
+        """The fragments of a subset of the views, in the given order. views : (B',) long indices."""
+        views = torch.as_tensor(views, dtype=torch.long, device=self.face_id.device)
+        B, H, W = self.face_id.shape
+        new_index = torch.full((B,), -1, dtype=torch.long, device=views.device)
+        new_index[views] = torch.arange(len(views), device=views.device)
+        b = torch.div(self.pix, H * W, rounding_mode="floor")
+        keep = new_index[b] >= 0
+        order = torch.argsort(new_index[b[keep]], stable=True)  # view-major, like the rasteriser's
+        pix = (new_index[b[keep]] * (H * W) + self.pix[keep] % (H * W))[order]
+        return Fragments(face_id=self.face_id[views], pix=pix, pix_face=self.pix_face[keep][order],
+                         pix_bary=self.pix_bary[keep][order], pix_depth=self.pix_depth[keep][order],
+                         clip=self.clip[views], faces=self.faces)
+
     def _scatter(self, values: torch.Tensor, name: str) -> torch.Tensor:
         if name not in self._dense:
             B, H, W = self.face_id.shape
