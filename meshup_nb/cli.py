@@ -77,7 +77,7 @@ def _config_from_args(args):
     is parsed as JSON when it is JSON (numbers, [lists], {objects}, null, true), else taken as a
     string, and checked against the field's type."""
     from meshup_nb.config import ConfigError, replace_path
-    from meshup_nb.deform import LEGACY_PATHS, DeformConfig
+    from meshup_nb.deform_config import LEGACY_PATHS, DeformConfig
 
     try:
         config = DeformConfig(iterations=args.iters, seed=args.seed)

@@ -9,185 +9,28 @@ reset J outside the mask to I and re-solve at the end.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from meshup_nb.config import ConfigError, check_fields, from_dict, get_path, replace_path, to_dict
+from meshup_nb import checkpoint as checkpoint_io
+from meshup_nb import export as export_io
+from meshup_nb.checkpoint import CheckpointError
 from meshup_nb.concepts import Concept, as_concepts, prepare_concepts
+from meshup_nb.deform_config import DeformConfig, denoiser_defaults, resolve_config
 from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceConfig, GuidanceOutput, load_denoiser
 from meshup_nb.guidance.bsd import resolve_cfg, validate_weights
 from meshup_nb.mesh import Mesh
-from meshup_nb.render import (
-    CameraConfig,
-    RenderConfig,
-    render,
-    ring_cameras,
-    sample_cameras,
-)
-from meshup_nb.roi import CaptureTargets, Localizer, ROIAccumulator, ROIConfig
+from meshup_nb.render import RenderConfig, render, sample_cameras
+from meshup_nb.roi import CaptureTargets, Localizer, ROIAccumulator
 from meshup_nb.solver import PoissonSolver
 
 __all__ = ["DeformConfig", "Deformer", "CheckpointError", "denoiser_defaults"]
-
-CHECKPOINT_VERSION = 1
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint that cannot be read or does not belong to this run."""
-
-
-# Keys of the flat DeformConfig before its sections existed, and where each lives now: old
-# checkpoints, config.json files, keyframe manifests and `--set KEY=VALUE` commands keep working.
-LEGACY_PATHS = {
-    "guidance_scale": "guidance.guidance_scale",
-    "cfg": "guidance.cfg",
-    "roi_proximity": "roi.proximity",
-    "roi_warmup": "roi.warmup",
-    "inverse_mask_weight": "roi.inverse_mask_weight",
-    "final_masked_solve": "roi.final_masked_solve",
-    "masked_solve_outside": "roi.masked_solve_outside",
-}
-LEGACY_DROPPED = ("snapshot_every",)  # settings that no longer exist (nothing read them)
-
-
-def _deform_guidance() -> GuidanceConfig:
-    # "auto": modified CFG for one target below weight 1 (self-blending), standard otherwise (this
-    # project's rule, guidance.bsd.resolve_cfg); "modified" for a whole self-blending sweep, weight 1
-    # included, as the paper's ablation (its Fig. "Modifying the classifier-free guidance", 0% to 100%)
-    return GuidanceConfig(cfg="auto")
-
-
-@dataclass(frozen=True)
-class DeformConfig:
-    """Settings of one MeshUp run, as one tree of frozen sections (``dataclasses.replace`` or
-    ``config.replace_path(cfg, "guidance.max_batch", 4)`` to change). ``None`` means "the
-    denoiser's default" (see denoiser_defaults).
-
-    Sections: ``guidance`` (SDS/BSD: guidance scale, CFG mode, timesteps and annealing, weighting,
-    layers, max_batch; guidance.bsd.GuidanceConfig), ``roi`` (localisation; roi.ROIConfig),
-    ``camera`` and ``late_camera`` (view distributions; render.CameraConfig)."""
-
-    iterations: int | None = None  # IF: 2400 (paper); tiny: measured, see denoiser_defaults
-    lr: float = 0.0025  # Adam on J: official code
-    views: int = 8  # renders per step: official code (paper: 16)
-    # x mean((J-I)^2); IF: 500 = official 50000 / 100 (its SDS weight). Self-blending weights set how far
-    # the mesh goes only where this binds (Adam evens out the step size): raise it to interpolate
-    # (bench concepts: MESH_REG_WEIGHT on the bundled model)
-    reg_weight: float | None = None
-    raster_res: int = 128  # measured here; the paper rasterises at 512
-    guidance: GuidanceConfig = field(default_factory=_deform_guidance)  # defaults: see GuidanceConfig
-    roi: ROIConfig = field(default_factory=ROIConfig)  # defaults: see ROIConfig
-    camera: CameraConfig | None = None  # None: the denoiser's training distribution / official ranges
-    # A view curriculum: from `late_camera_from` x iterations on, views come from `late_camera`.
-    # None: the denoiser's default (tiny: views from above after the first third, see
-    # denoiser_defaults; IF/SD: no switch). An explicit `camera` alone also means no switch.
-    late_camera: CameraConfig | None = None
-    late_camera_from: float | None = None
-    checkpoint_every: int = 50  # steps between checkpoints when a checkpoint path is set
-    seed: int = 0  # drives cameras, timesteps and noise
-
-    def __post_init__(self) -> None:
-        check_fields(self)
-        if self.views < 1:
-            raise ValueError(f"views must be >= 1, got {self.views}")
-        if self.lr <= 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
-        if self.iterations is not None and self.iterations < 0:
-            raise ValueError(f"iterations must be >= 0 or None (the denoiser's default), got {self.iterations}")
-        if self.checkpoint_every < 1:
-            raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
-        if self.late_camera_from is not None and not 0.0 <= self.late_camera_from <= 1.0:
-            raise ValueError(f"late_camera_from is a fraction of the iterations in [0, 1] (1: no switch), "
-                             f"got {self.late_camera_from}")
-
-    def to_dict(self) -> dict:
-        return to_dict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "DeformConfig":
-        """Rebuild from ``to_dict``'s output; the flat dicts written before the sections existed
-        (checkpoints, config.json, keyframe manifests) are read too (LEGACY_PATHS)."""
-        data = dict(data)
-        legacy = [(key, data.pop(key)) for key in list(data) if key in LEGACY_PATHS or key in ("t_range", *LEGACY_DROPPED)]
-        config = from_dict(cls, data)
-        for key, value in legacy:
-            config = cls.apply_legacy(config, key, value)
-        return config
-
-    @staticmethod
-    def apply_legacy(config: "DeformConfig", key: str, value) -> "DeformConfig":
-        """``config`` with one setting of the old flat config applied at its new place (None: the
-        default, kept)."""
-        if key in LEGACY_DROPPED or value is None:
-            return config
-        if key == "t_range":
-            if not isinstance(value, (list, tuple)) or len(value) != 2:
-                raise ConfigError(f"t_range={value!r}: expected [t_min, t_max] (now guidance.t_min, guidance.t_max)")
-            try:
-                guidance = dataclasses.replace(config.guidance, t_min=value[0], t_max=value[1])
-            except ValueError as exc:
-                raise ConfigError(f"t_range={value!r}: {exc}") from exc
-            return dataclasses.replace(config, guidance=guidance)
-        if key not in LEGACY_PATHS:
-            raise ConfigError(f"{key}: not a setting of the old flat DeformConfig")
-        return replace_path(config, LEGACY_PATHS[key], value)
-
-
-def denoiser_defaults(denoiser: Denoiser) -> dict:
-    """{dotted config path: value} for the settings left ``None``, by denoiser, with their sources."""
-    if denoiser.name == "tiny":
-        camera = denoiser.camera_config()
-        return {
-            # measured here (icosphere -> "a cube", weights at 1.5k steps): lr 0.0025 still improving
-            # at 150 steps (rel. Chamfer 0.73); lr 0.005 collapsed to another shape by 150.
-            # 450 with the view curriculum below (MODEL_CARD.md: the cube reaches 0.523 at 450, 0.848 at 300)
-            "iterations": 450,
-            "reg_weight": 500.0,  # the official ratio; smooth, uncrumpled results at 32 px (measured)
-            "guidance.guidance_scale": denoiser.default_guidance_scale,  # the model card's SDS guidance
-            # the model's training views (elevation 0-60) first, then only views from above (30-60):
-            # from a sphere, views from above reach the cube and side views the cone, and this order
-            # reaches both (12500-step weights, 1280 faces: cube 0.523, cone 0.586; MODEL_CARD.md)
-            "camera": camera,
-            "late_camera": dataclasses.replace(camera, elevation=(30.0, 60.0)),
-            "late_camera_from": 1 / 3,
-            # its self-attention is not local (roi.py), so V_R gets a geodesic prior; 0.15 keeps
-            # a flat V_R's mask within ~0.1 of the control vertices (threshold 0.8)
-            "roi.proximity": 0.15,
-        }
-    return {
-        "iterations": 2400,  # paper
-        "reg_weight": 500.0,  # official: 50000 * mean((J-I)^2) + 100 * sds
-        "guidance.guidance_scale": denoiser.default_guidance_scale,  # IF: 100 (paper)
-        "camera": denoiser.camera_config(),  # official ranges
-        "late_camera": denoiser.camera_config(),  # official: one range throughout
-        "late_camera_from": 1.0,
-        "roi.proximity": 0.0,  # paper: the ROI comes from self-attention alone
-    }
-
-
-def _resolve(config: DeformConfig, denoiser: Denoiser) -> DeformConfig:
-    defaults = denoiser_defaults(denoiser)
-    if config.camera is not None and config.late_camera is None:
-        defaults.update(late_camera=config.camera, late_camera_from=1.0)  # the user's views throughout
-    for path, value in defaults.items():
-        if get_path(config, path) is None:
-            config = replace_path(config, path, value)
-    return config
-
-
-def _atomic_save(obj, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 class Deformer:
@@ -231,7 +74,7 @@ class Deformer:
         self.weights = validate_weights(weights, len(self.concepts))
         self.device = torch.device(device)
         self.denoiser = denoiser if isinstance(denoiser, Denoiser) else load_denoiser(denoiser, device=self.device)
-        self.config = _resolve(config or DeformConfig(), self.denoiser)
+        self.config = resolve_config(config or DeformConfig(), self.denoiser)
         # learned tokens into the text encoder, mesh concepts' LoRA adapters onto the UNet (disabled)
         self.concepts = prepare_concepts(self.denoiser, self.concepts)
         self.source_lora = None
@@ -422,62 +265,22 @@ class Deformer:
             self.save_checkpoint(self.checkpoint_path)
         return self
 
-    # --------------------------------------------------------------------------- checkpoints
+    # ------------------------------------------------------------------- checkpoints (checkpoint.py)
     def state_dict(self) -> dict:
-        return dict(
-            version=CHECKPOINT_VERSION,
-            J=self.J.detach().cpu().clone(),
-            optimizer=self.optimizer.state_dict(),
-            roi=self.roi.state_dict(),
-            generator=self.generator.get_state(),
-            step=self.step_count,
-            history=list(self.history),
-            config=self.config.to_dict(),
-            concepts=[dict(prompt=c.prompt, control=None if c.control is None else c.control.tolist(),
-                           kind=c.kind, name=c.name) for c in self.concepts],
-            weights=list(self.weights),
-            denoiser=self.denoiser.name,
-            mesh=dict(vertices=self.source.vertices, faces=self.source.faces, path=self.source.source),
-        )
+        """Everything a resume needs (J, Adam, V_R, RNG, step, history, config, concepts, mesh)."""
+        return checkpoint_io.state_dict(self)
 
     def save_checkpoint(self, path: str | os.PathLike) -> Path:
         """Write the full state (J, Adam, ROI, RNG, step, config) atomically: write, then rename."""
-        path = Path(path)
-        _atomic_save(self.state_dict(), path)
-        return path
+        return checkpoint_io.save(self, path)
 
     def load_state_dict(self, state: dict) -> None:
-        if state["J"].shape != self.J.shape:
-            raise CheckpointError(f"checkpoint Jacobians have shape {tuple(state['J'].shape)}, this mesh needs "
-                                  f"{tuple(self.J.shape)}: the checkpoint belongs to another mesh")
-        with torch.no_grad():
-            self.J.copy_(state["J"].to(self.J))
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.roi.load_state_dict(state["roi"])
-        self.generator.set_state(state["generator"])
-        self.step_count = int(state["step"])
-        self.history = list(state["history"])
-        with torch.no_grad():
-            self._vertices = self.solver.solve(self.J.detach()).cpu().numpy()
+        checkpoint_io.load_state(self, state)
 
     @staticmethod
     def read_checkpoint(path: str | os.PathLike) -> dict:
-        path = Path(path)
-        if not path.is_file():
-            raise CheckpointError(f"no checkpoint at {path}")
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=False)
-        except Exception as exc:  # torch raises several types for a damaged zip/pickle
-            raise CheckpointError(
-                f"checkpoint {path} is corrupt or truncated ({type(exc).__name__}: {exc}); delete it to "
-                f"start over, or resume from an earlier copy"
-            ) from exc
-        missing = {"version", "J", "optimizer", "roi", "generator", "step", "config", "concepts", "weights", "mesh"} - set(state)
-        if not isinstance(state, dict) or missing:
-            raise CheckpointError(f"{path} is not a meshup_nb checkpoint (missing {sorted(missing)})")
-        if state["version"] != CHECKPOINT_VERSION:
-            raise CheckpointError(f"{path} has checkpoint version {state['version']}, this meshup_nb reads {CHECKPOINT_VERSION}")
-        return state
+        """The checked contents of a checkpoint file (CheckpointError when it is not one)."""
+        return checkpoint_io.read(path)
 
     @classmethod
     def resume(
@@ -494,103 +297,29 @@ class Deformer:
 
         source : the source mesh (default: the file it was loaded from, else the stored geometry).
         source_lora : the source LoRA the run used, if any (adapters are not stored in checkpoints).
+        concepts : the Concept objects of learned concepts (their tokens and adapters are not stored).
         """
-        state = cls.read_checkpoint(path)
-        m = state["mesh"]
-        if source is None:
-            if m["path"] and Path(m["path"]).is_file():
-                source = Mesh.load(m["path"])
-            else:
-                source = Mesh.from_arrays(m["vertices"], m["faces"], repair=False)
-        mesh = source if isinstance(source, Mesh) else Mesh.load(source)
-        if mesh.vertices.shape != m["vertices"].shape or not np.array_equal(mesh.faces, m["faces"]):
-            raise CheckpointError(
-                f"checkpoint {path} was written for a mesh with {len(m['vertices'])} vertices / {len(m['faces'])} "
-                f"faces, not this one ({mesh.n_vertices} / {mesh.n_faces})"
-            )
-        if concepts is None:
-            learned = [c["name"] for c in state["concepts"] if c["kind"] != "text"]
-            if learned:
-                raise CheckpointError(
-                    f"checkpoint {path} uses learned concepts {learned}, whose tokens and adapters are not "
-                    f"stored in it; pass concepts=[...] (the Concept objects from image_concept / mesh_concept "
-                    f"/ load_concept) to resume"
-                )
-            concepts = [Concept(prompt=c["prompt"], control=None if c["control"] is None else np.asarray(c["control"]),
-                                kind=c["kind"], name=c["name"]) for c in state["concepts"]]
-        elif [c.prompt for c in concepts] != [c["prompt"] for c in state["concepts"]]:
-            raise CheckpointError(
-                f"concepts {[c.prompt for c in concepts]} differ from the checkpoint's "
-                f"{[c['prompt'] for c in state['concepts']]}"
-            )
-        deformer = cls(mesh, concepts, state["weights"], denoiser=denoiser or state["denoiser"],
-                       config=DeformConfig.from_dict(state["config"]), checkpoint=path, device=device,
-                       source_lora=source_lora)
-        deformer.load_state_dict(state)
-        return deformer
+        return checkpoint_io.resume(cls, path, source=source, denoiser=denoiser, device=device,
+                                 source_lora=source_lora, concepts=concepts)
 
-    # -------------------------------------------------------------------------------- output
+    # ----------------------------------------------------------------------------- output (export.py)
     def preview(self, n_views: int = 8, resolution: int = 128, vertices: np.ndarray | None = None) -> np.ndarray:
-        """(n_views*res... ) a horizontal strip (res, n_views*res, 3) uint8 of ring renders."""
-        V = torch.as_tensor(self._vertices if vertices is None else vertices, dtype=torch.float32)
-        cams = ring_cameras(n_views, V, elevation=20.0, distance=3.2, fov=45.0)
-        with torch.no_grad():
-            imgs = render(V, self.faces.cpu(), cams, RenderConfig(raster_res=resolution, out_res=resolution)).images
-        strip = imgs.clamp(0, 1).permute(2, 0, 3, 1).reshape(resolution, n_views * resolution, 3)
-        return (strip.numpy() * 255 + 0.5).astype(np.uint8)
+        """(res, n_views*res, 3) uint8: a horizontal strip of ring renders of the current (or given) vertices."""
+        return export_io.preview_strip(self._vertices if vertices is None else vertices, self.mesh.faces,
+                                    n_views=n_views, resolution=resolution)
 
     def export(self, out_dir: str | os.PathLike, *, name: str = "deformed") -> dict:
         """Write the result: mesh in the source's units with its UVs/texture, a correspondence-coloured
         PLY, preview renders, metrics.json and config.json. Returns {what: path}."""
-        from PIL import Image
-
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        V_final = self.result_vertices(source_units=True)
-        ext = Path(self.source.source).suffix.lower() if self.source.source else ".obj"
-        ext = ext if ext in (".obj", ".ply", ".glb", ".gltf", ".off", ".stl") else ".obj"
-        paths = {"mesh": self.source.save(out / f"{name}{ext}", vertices=V_final)}
-        # correspondence colours: each vertex coloured by where it started (dense correspondence is free)
-        colors = np.concatenate([(self.mesh.vertices - self.mesh.vertices.min(0)) / np.ptp(self.mesh.vertices, 0).clip(1e-9), np.ones((self.mesh.n_vertices, 1))], 1)
-        corr = Mesh.from_arrays(V_final, self.mesh.faces, vertex_colors=(colors * 255).astype(np.uint8), repair=False)
-        paths["correspondence"] = corr.save(out / f"{name}_correspondence.ply")
-        before = self.preview(vertices=self.mesh.vertices)
-        after = self.preview(vertices=self.result_vertices(source_units=False))
-        Image.fromarray(np.concatenate([before, after], axis=0)).save(out / f"{name}_before_after.png")
-        paths["preview"] = out / f"{name}_before_after.png"
-        metrics = self.metrics()
-        (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-        (out / "config.json").write_text(json.dumps(self.describe(), indent=2, default=str) + "\n")
-        paths["metrics"], paths["config"] = out / "metrics.json", out / "config.json"
-        return paths
+        return export_io.export(self, out_dir, name=name)
 
     def metrics(self) -> dict:
-        hist = self.history
-        last = hist[-50:]
-        disp = np.linalg.norm(self.result_vertices(source_units=False) - self.mesh.vertices, axis=1)
-        return dict(
-            steps=self.step_count,
-            seconds=round(sum(h["seconds"] for h in hist), 2),
-            seconds_per_step=round(float(np.mean([h["seconds"] for h in last])), 4) if last else None,
-            final_loss=float(np.mean([h["loss"] for h in last])) if last else None,
-            mean_displacement=float(disp.mean()),
-            max_displacement=float(disp.max()),
-            roi_vertices={self.concepts[c].name: int(self.roi.vertex_mask(c).sum())
-                          for c in self.localized if int(self.roi.updates[c]) > 0},
-        )
+        """Steps, timings, final loss, displacements and ROI sizes of the run so far."""
+        return export_io.metrics(self)
 
     def describe(self) -> dict:
-        return dict(
-            source=self.source.source,
-            vertices=self.mesh.n_vertices,
-            faces=self.mesh.n_faces,
-            concepts=[dict(prompt=c.prompt, kind=c.kind, control_vertices=0 if c.control is None else int(len(c.control)))
-                      for c in self.concepts],
-            weights=self.weights,
-            denoiser=self.denoiser.name,
-            cfg=self.guidance.config.cfg,
-            config=self.config.to_dict(),
-        )
+        """What config.json records: source, sizes, concepts, weights, denoiser, CFG and config."""
+        return export_io.describe(self)
 
     def __repr__(self) -> str:
         names = ", ".join(f"{c.name}:{w:.2f}" for c, w in zip(self.concepts, self.weights))

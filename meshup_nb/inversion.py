@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from meshup_nb.fileio import atomic_path
 from meshup_nb.guidance import Denoiser
 
 __all__ = [
@@ -343,10 +344,10 @@ class LearnedEmbedding:
         from safetensors.torch import save_file
 
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         meta = dict(format=FILE_FORMAT, version=FILE_VERSION, token=self.token, model=json.dumps(self.model),
                     fingerprint=self.fingerprint, name=self.name, template=self.template)
-        save_file({"embedding": self.vector.detach().float().cpu().contiguous()}, str(path), metadata=meta)
+        with atomic_path(path) as tmp:
+            save_file({"embedding": self.vector.detach().float().cpu().contiguous()}, str(tmp), metadata=meta)
         return path
 
     @classmethod

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from meshup_nb.concepts import Concept, as_concepts
+from meshup_nb.fileio import atomic_path, atomic_write_text
 from meshup_nb.mesh import Mesh
 
 __all__ = ["simplex_grid", "BlendSpace", "KeyframeSet", "export_glb_morph", "render_morph_animation"]
@@ -160,12 +161,6 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def run_keyframe(job: dict) -> dict:
     """Run one keyframe (in any process or on any Dask worker) and write it atomically.
 
@@ -192,9 +187,8 @@ def run_keyframe(job: dict) -> dict:
         raise KeyboardInterrupt(f"keyframe {job['index']} interrupted")
     V = deformer.result_vertices(source_units=True).astype(np.float32)
     out = folder / f"keyframe_{job['index']:03d}.npy"
-    tmp = folder / f".keyframe_{job['index']:03d}.tmp.npy"
-    np.save(tmp, V)
-    os.replace(tmp, out)
+    with atomic_path(out) as tmp:
+        np.save(tmp, V)
     ckpt.unlink(missing_ok=True)
     return dict(index=job["index"], file=out.name, sha256=_sha256(out), seconds=round(time.perf_counter() - t0, 2),
                 metrics=deformer.metrics())
@@ -289,7 +283,7 @@ class KeyframeSet:
 
         self.folder.mkdir(parents=True, exist_ok=True)
         manifest = self.manifest()
-        _atomic_write_text(self.manifest_path, json.dumps(manifest, indent=2))
+        atomic_write_text(self.manifest_path, json.dumps(manifest, indent=2))
         jobs = self.jobs(threads)
         if not jobs:
             return self
@@ -308,7 +302,7 @@ class KeyframeSet:
                 entry = manifest["keyframes"][result["index"]]
                 entry.update(status="done", file=result["file"], sha256=result["sha256"],
                              seconds=result["seconds"], metrics=result["metrics"])
-                _atomic_write_text(self.manifest_path, json.dumps(manifest, indent=2))
+                atomic_write_text(self.manifest_path, json.dumps(manifest, indent=2))
         finally:
             if own:
                 executor.shutdown()
@@ -458,20 +452,18 @@ def render_morph_animation(
     import torch
     from PIL import Image, ImageDraw
 
-    from meshup_nb.render import RenderConfig, render, ring_cameras
+    from meshup_nb.export import render_preview
+    from meshup_nb.render import ring_cameras
 
     labels = list(labels) if labels is not None else [f"c{j}" for j in range(space.n_concepts)]
-    faces = torch.as_tensor(source.faces, dtype=torch.long)
     frames = []
     lo, hi = space.vertices.reshape(-1, 3).min(0), space.vertices.reshape(-1, 3).max(0)
     center, scale = (lo + hi) / 2, 1.0 / max(float((hi - lo).max()), 1e-9)
     cam_V = torch.as_tensor((space.vertices.reshape(-1, 3) - center) * scale, dtype=torch.float32)
     camera = ring_cameras(1, cam_V, elevation=20.0, distance=3.0, fov=45.0)
     for w in path_weights:
-        V = torch.as_tensor((space.interpolate(w, clamp=True) - center) * scale, dtype=torch.float32)
-        with torch.no_grad():
-            img = render(V, faces, camera, RenderConfig(raster_res=resolution, out_res=resolution)).images[0]
-        frame = Image.fromarray((img.clamp(0, 1).permute(1, 2, 0).numpy() * 255).astype(np.uint8))
+        V = (space.interpolate(w, clamp=True) - center) * scale
+        frame = Image.fromarray(render_preview(V, source.faces, camera, resolution)[0])
         ImageDraw.Draw(frame).text((6, 4), "  ".join(f"{n} {x:.2f}" for n, x in zip(labels, w)), fill=(20, 20, 20))
         frames.append(np.asarray(frame))
     out = Path(out)

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from meshup_nb.fileio import atomic_path
 from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceConfig
 from meshup_nb.inversion import (
     LearnedEmbedding,
@@ -149,13 +150,13 @@ class LoRAAdapter:
         from safetensors.torch import save_file
 
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         tensors = {f"lora.{k}": v.detach().float().cpu().contiguous() for k, v in self.weights.items()}
         tensors["token_embedding"] = self.token_embedding.detach().float().cpu().contiguous()
         meta = dict(format=FILE_FORMAT, version=FILE_VERSION, name=self.name, token=self.token, rank=str(self.rank),
                     alpha=repr(float(self.alpha)), target_modules=json.dumps(list(self.target_modules)),
                     model=json.dumps(self.model), fingerprint=self.fingerprint, template=self.template, kind=self.kind)
-        save_file(tensors, str(path), metadata=meta)
+        with atomic_path(path) as tmp:
+            save_file(tensors, str(tmp), metadata=meta)
         return path
 
     @classmethod

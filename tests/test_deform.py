@@ -219,3 +219,36 @@ def test_an_explicit_camera_is_used_throughout(sphere, random_denoiser, monkeypa
     assert _elevation_ranges_per_step(monkeypatch, d) == [(10.0, 20.0)] * 6
     with pytest.raises(ValueError, match="late_camera_from"):
         _config(late_camera_from=1.5)
+
+
+def test_checkpoint_with_the_old_flat_config_resumes(sphere, random_denoiser, tmp_path):
+    d = Deformer(sphere, ["a cube"], [0.5], denoiser=random_denoiser, config=_config(), checkpoint=tmp_path / "ck.pt")
+    d.run(2, progress=False)
+    state = torch.load(tmp_path / "ck.pt", weights_only=False)
+    new = state["config"]
+    g, r = new.pop("guidance"), new.pop("roi")
+    state["config"] = dict(new, guidance_scale=g["guidance_scale"], cfg="auto", t_range=[g["t_min"], g["t_max"]],
+                           roi=dict(threshold=r["threshold"], reduction=r["reduction"], roi_resolution=r["roi_resolution"]),
+                           roi_proximity=r["proximity"], roi_warmup=r["warmup"], inverse_mask_weight=r["inverse_mask_weight"],
+                           final_masked_solve=r["final_masked_solve"], masked_solve_outside=r["masked_solve_outside"],
+                           snapshot_every=0)  # as written before the config had sections
+    torch.save(state, tmp_path / "old.pt")
+    resumed = Deformer.resume(tmp_path / "old.pt", source=sphere, denoiser=random_denoiser)
+    assert resumed.config == d.config and resumed.step_count == 2
+    state["config"]["roi"]["nope"] = 1
+    torch.save(state, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="roi.nope: not a setting of ROIConfig"):
+        Deformer.resume(tmp_path / "bad.pt", source=sphere, denoiser=random_denoiser)
+
+
+def test_atomic_writes_leave_the_old_file_on_error(tmp_path):
+    from meshup_nb.fileio import atomic_path, atomic_write_text
+
+    target = atomic_write_text(tmp_path / "sub" / "a.json", "old")
+    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+        tmp.write_text("half")
+        raise RuntimeError("the writer failed")
+    assert target.read_text() == "old" and sorted(p.name for p in target.parent.iterdir()) == ["a.json"]
+    with atomic_path(tmp_path / "v.npy") as tmp:
+        np.save(tmp, np.arange(3))  # np.save keeps a name ending in .npy as it is
+    np.testing.assert_array_equal(np.load(tmp_path / "v.npy"), np.arange(3))

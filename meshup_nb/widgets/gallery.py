@@ -32,18 +32,12 @@ def _thumbnails(vertices: np.ndarray, faces: np.ndarray, size: int) -> list[byte
     """PNG thumbnails of (K,N,3) keyframes from one shared camera, so sizes compare."""
     import torch
 
-    from meshup_nb.render import RenderConfig, render, ring_cameras
+    from meshup_nb.export import render_preview
+    from meshup_nb.render import ring_cameras
 
-    F = torch.as_tensor(np.asarray(faces), dtype=torch.long)
     everything = torch.as_tensor(np.asarray(vertices, dtype=np.float32).reshape(-1, 3))
     camera = ring_cameras(1, everything, elevation=20.0, distance=3.0, fov=45.0)
-    pngs = []
-    for V in vertices:
-        with torch.no_grad():
-            img = render(torch.as_tensor(np.asarray(V, dtype=np.float32)), F, camera,
-                         RenderConfig(raster_res=size, out_res=size)).images[0]
-        pngs.append(png_bytes((img.clamp(0, 1).permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)))
-    return pngs
+    return [png_bytes(render_preview(V, faces, camera, size)[0]) for V in vertices]
 
 
 class KeyframeGallery:

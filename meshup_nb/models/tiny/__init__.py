@@ -13,6 +13,7 @@ from pathlib import Path
 
 import torch
 
+from meshup_nb.fileio import atomic_write_text
 from meshup_nb.models.tiny.text import SUFFIX, TinyTextEncoder, WordTokenizer, default_vocabulary
 
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -62,7 +63,7 @@ class TinyModelConfig:
     def save(self, path: Path = CONFIG_PATH) -> None:
         from dataclasses import asdict
 
-        Path(path).write_text(json.dumps(asdict(self), indent=2) + "\n")
+        atomic_write_text(path, json.dumps(asdict(self), indent=2) + "\n")
 
 
 def build_unet(config: TinyModelConfig):

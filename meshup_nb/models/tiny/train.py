@@ -18,6 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from meshup_nb.fileio import atomic_path, atomic_write_text
 from meshup_nb.models.tiny import (
     CONFIG_PATH,
     PACKAGE_DIR,
@@ -91,10 +92,8 @@ def generate_dataset(
             images.append((imgs.clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy())
             spec_ids.append(np.full(views_per_mesh, s, dtype=np.int64))
     data = {"images": np.concatenate(images), "spec": np.concatenate(spec_ids)}
-    workdir.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez(tmp, **data)
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        np.savez(tmp, **data)
     return data
 
 
@@ -157,23 +156,16 @@ def _lr_at(step: int, base: float, warmup: int, total: int) -> float:
     return base * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
-def _atomic_torch_save(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 def export_weights(ema_unet, ema_text, config: TinyModelConfig, meta: dict, path: Path = WEIGHTS_PATH) -> None:
     """Write the EMA weights as fp16 safetensors into the package, atomically."""
     from safetensors.torch import save_file
 
     state = {f"unet.{k}": v.detach().half().contiguous() for k, v in ema_unet.state_dict().items()}
     state.update({f"text_encoder.{k}": v.detach().half().contiguous() for k, v in ema_text.state_dict().items()})
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(state, str(tmp), metadata={k: str(v) for k, v in meta.items()})
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        save_file(state, str(tmp), metadata={k: str(v) for k, v in meta.items()})
     config.save(CONFIG_PATH)
-    TRAINING_LOG.write_text(json.dumps(meta, indent=2) + "\n")
+    atomic_write_text(TRAINING_LOG, json.dumps(meta, indent=2) + "\n")
 
 
 def train(args: argparse.Namespace) -> None:
@@ -233,12 +225,10 @@ def train(args: argparse.Namespace) -> None:
         print(f"no checkpoint at {ckpt_path}; starting from scratch")
 
     def checkpoint() -> None:
-        _atomic_torch_save(
-            dict(unet=unet.state_dict(), text=text.state_dict(), ema_unet=ema_unet.state_dict(),
-                 ema_text=ema_text.state_dict(), opt=opt.state_dict(), numpy_rng=rng.bit_generator.state,
-                 torch_rng=torch.get_rng_state(), step=step, elapsed=elapsed, losses=losses),
-            ckpt_path,
-        )
+        with atomic_path(ckpt_path) as tmp:
+            torch.save(dict(unet=unet.state_dict(), text=text.state_dict(), ema_unet=ema_unet.state_dict(),
+                            ema_text=ema_text.state_dict(), opt=opt.state_dict(), numpy_rng=rng.bit_generator.state,
+                            torch_rng=torch.get_rng_state(), step=step, elapsed=elapsed, losses=losses), tmp)
 
     def export() -> None:
         recent = losses[-200:]

@@ -1,0 +1,153 @@
+"""DeformConfig: the settings of one MeshUp run as one tree of frozen sections, and the
+denoiser-dependent defaults that fill its ``None`` fields."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from meshup_nb.config import ConfigError, check_fields, from_dict, get_path, replace_path, to_dict
+from meshup_nb.guidance import Denoiser, GuidanceConfig
+from meshup_nb.render import CameraConfig
+from meshup_nb.roi import ROIConfig
+
+__all__ = ["DeformConfig", "LEGACY_PATHS", "denoiser_defaults", "resolve_config"]
+
+
+# Keys of the flat DeformConfig before its sections existed, and where each lives now: old
+# checkpoints, config.json files, keyframe manifests and `--set KEY=VALUE` commands keep working.
+LEGACY_PATHS = {
+    "guidance_scale": "guidance.guidance_scale",
+    "cfg": "guidance.cfg",
+    "roi_proximity": "roi.proximity",
+    "roi_warmup": "roi.warmup",
+    "inverse_mask_weight": "roi.inverse_mask_weight",
+    "final_masked_solve": "roi.final_masked_solve",
+    "masked_solve_outside": "roi.masked_solve_outside",
+}
+LEGACY_DROPPED = ("snapshot_every",)  # settings that no longer exist (nothing read them)
+
+
+def _deform_guidance() -> GuidanceConfig:
+    # "auto": modified CFG for one target below weight 1 (self-blending), standard otherwise (this
+    # project's rule, guidance.bsd.resolve_cfg); "modified" for a whole self-blending sweep, weight 1
+    # included, as the paper's ablation (its Fig. "Modifying the classifier-free guidance", 0% to 100%)
+    return GuidanceConfig(cfg="auto")
+
+
+@dataclass(frozen=True)
+class DeformConfig:
+    """Settings of one MeshUp run, as one tree of frozen sections (``dataclasses.replace`` or
+    ``config.replace_path(cfg, "guidance.max_batch", 4)`` to change). ``None`` means "the
+    denoiser's default" (see denoiser_defaults).
+
+    Sections: ``guidance`` (SDS/BSD: guidance scale, CFG mode, timesteps and annealing, weighting,
+    layers, max_batch; guidance.bsd.GuidanceConfig), ``roi`` (localisation; roi.ROIConfig),
+    ``camera`` and ``late_camera`` (view distributions; render.CameraConfig)."""
+
+    iterations: int | None = None  # IF: 2400 (paper); tiny: measured, see denoiser_defaults
+    lr: float = 0.0025  # Adam on J: official code
+    views: int = 8  # renders per step: official code (paper: 16)
+    # x mean((J-I)^2); IF: 500 = official 50000 / 100 (its SDS weight). Self-blending weights set how far
+    # the mesh goes only where this binds (Adam evens out the step size): raise it to interpolate
+    # (bench concepts: MESH_REG_WEIGHT on the bundled model)
+    reg_weight: float | None = None
+    raster_res: int = 128  # measured here; the paper rasterises at 512
+    guidance: GuidanceConfig = field(default_factory=_deform_guidance)  # defaults: see GuidanceConfig
+    roi: ROIConfig = field(default_factory=ROIConfig)  # defaults: see ROIConfig
+    camera: CameraConfig | None = None  # None: the denoiser's training distribution / official ranges
+    # A view curriculum: from `late_camera_from` x iterations on, views come from `late_camera`.
+    # None: the denoiser's default (tiny: views from above after the first third, see
+    # denoiser_defaults; IF/SD: no switch). An explicit `camera` alone also means no switch.
+    late_camera: CameraConfig | None = None
+    late_camera_from: float | None = None
+    checkpoint_every: int = 50  # steps between checkpoints when a checkpoint path is set
+    seed: int = 0  # drives cameras, timesteps and noise
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        if self.views < 1:
+            raise ValueError(f"views must be >= 1, got {self.views}")
+        if self.lr <= 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.iterations is not None and self.iterations < 0:
+            raise ValueError(f"iterations must be >= 0 or None (the denoiser's default), got {self.iterations}")
+        if self.checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+        if self.late_camera_from is not None and not 0.0 <= self.late_camera_from <= 1.0:
+            raise ValueError(f"late_camera_from is a fraction of the iterations in [0, 1] (1: no switch), "
+                             f"got {self.late_camera_from}")
+
+    def to_dict(self) -> dict:
+        return to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "DeformConfig":
+        """Rebuild from ``to_dict``'s output; the flat dicts written before the sections existed
+        (checkpoints, config.json, keyframe manifests) are read too (LEGACY_PATHS)."""
+        data = dict(data)
+        legacy = [(key, data.pop(key)) for key in list(data) if key in LEGACY_PATHS or key in ("t_range", *LEGACY_DROPPED)]
+        config = from_dict(cls, data)
+        for key, value in legacy:
+            config = cls.apply_legacy(config, key, value)
+        return config
+
+    @staticmethod
+    def apply_legacy(config: "DeformConfig", key: str, value) -> "DeformConfig":
+        """``config`` with one setting of the old flat config applied at its new place (None: the
+        default, kept)."""
+        if key in LEGACY_DROPPED or value is None:
+            return config
+        if key == "t_range":
+            if not isinstance(value, (list, tuple)) or len(value) != 2:
+                raise ConfigError(f"t_range={value!r}: expected [t_min, t_max] (now guidance.t_min, guidance.t_max)")
+            try:
+                guidance = dataclasses.replace(config.guidance, t_min=value[0], t_max=value[1])
+            except ValueError as exc:
+                raise ConfigError(f"t_range={value!r}: {exc}") from exc
+            return dataclasses.replace(config, guidance=guidance)
+        if key not in LEGACY_PATHS:
+            raise ConfigError(f"{key}: not a setting of the old flat DeformConfig")
+        return replace_path(config, LEGACY_PATHS[key], value)
+
+
+def denoiser_defaults(denoiser: Denoiser) -> dict:
+    """{dotted config path: value} for the settings left ``None``, by denoiser, with their sources."""
+    if denoiser.name == "tiny":
+        camera = denoiser.camera_config()
+        return {
+            # measured here (icosphere -> "a cube", weights at 1.5k steps): lr 0.0025 still improving
+            # at 150 steps (rel. Chamfer 0.73); lr 0.005 collapsed to another shape by 150.
+            # 450 with the view curriculum below (MODEL_CARD.md: the cube reaches 0.523 at 450, 0.848 at 300)
+            "iterations": 450,
+            "reg_weight": 500.0,  # the official ratio; smooth, uncrumpled results at 32 px (measured)
+            "guidance.guidance_scale": denoiser.default_guidance_scale,  # the model card's SDS guidance
+            # the model's training views (elevation 0-60) first, then only views from above (30-60):
+            # from a sphere, views from above reach the cube and side views the cone, and this order
+            # reaches both (12500-step weights, 1280 faces: cube 0.523, cone 0.586; MODEL_CARD.md)
+            "camera": camera,
+            "late_camera": dataclasses.replace(camera, elevation=(30.0, 60.0)),
+            "late_camera_from": 1 / 3,
+            # its self-attention is not local (roi.py), so V_R gets a geodesic prior; 0.15 keeps
+            # a flat V_R's mask within ~0.1 of the control vertices (threshold 0.8)
+            "roi.proximity": 0.15,
+        }
+    return {
+        "iterations": 2400,  # paper
+        "reg_weight": 500.0,  # official: 50000 * mean((J-I)^2) + 100 * sds
+        "guidance.guidance_scale": denoiser.default_guidance_scale,  # IF: 100 (paper)
+        "camera": denoiser.camera_config(),  # official ranges
+        "late_camera": denoiser.camera_config(),  # official: one range throughout
+        "late_camera_from": 1.0,
+        "roi.proximity": 0.0,  # paper: the ROI comes from self-attention alone
+    }
+
+
+def resolve_config(config: DeformConfig, denoiser: Denoiser) -> DeformConfig:
+    """``config`` with every ``None`` default filled in for ``denoiser`` (denoiser_defaults)."""
+    defaults = denoiser_defaults(denoiser)
+    if config.camera is not None and config.late_camera is None:
+        defaults.update(late_camera=config.camera, late_camera_from=1.0)  # the user's views throughout
+    for path, value in defaults.items():
+        if get_path(config, path) is None:
+            config = replace_path(config, path, value)
+    return config

@@ -1,0 +1,100 @@
+"""A Deformer's outputs: preview renders, the exported result folder, its metrics and description.
+
+``export(deformer, out)`` writes the deformed mesh in the source's units with its connectivity,
+UVs and texture, a correspondence-coloured PLY, before/after renders, ``metrics.json`` and
+``config.json`` (the config tree, ``DeformConfig.to_dict``). JSON files are written atomically.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from meshup_nb.fileio import atomic_write_text
+from meshup_nb.mesh import Mesh
+from meshup_nb.render import Cameras, RenderConfig, render, ring_cameras
+
+__all__ = ["render_preview", "preview_strip", "export", "metrics", "describe", "MESH_SUFFIXES"]
+
+MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".off", ".stl")  # what Mesh.save writes with UVs kept
+
+
+def render_preview(vertices, faces, cameras: Cameras, resolution: int) -> np.ndarray:
+    """(B,res,res,3) uint8 grey renders of one mesh from every camera (no gradients).
+
+    vertices : (N,3) array or tensor;  faces : (F,3)."""
+    V = torch.as_tensor(np.asarray(vertices, dtype=np.float32))
+    F = torch.as_tensor(np.asarray(faces), dtype=torch.long)
+    with torch.no_grad():
+        imgs = render(V, F, cameras, RenderConfig(raster_res=resolution, out_res=resolution)).images
+    return (imgs.clamp(0, 1).permute(0, 2, 3, 1).numpy() * 255 + 0.5).astype(np.uint8)
+
+
+def preview_strip(vertices, faces, *, n_views: int = 8, resolution: int = 128) -> np.ndarray:
+    """(res, n_views*res, 3) uint8: a horizontal strip of ring renders around the mesh."""
+    V = torch.as_tensor(np.asarray(vertices, dtype=np.float32))
+    cams = ring_cameras(n_views, V, elevation=20.0, distance=3.2, fov=45.0)
+    views = render_preview(V, faces, cams, resolution)  # (B,res,res,3)
+    return views.transpose(1, 0, 2, 3).reshape(resolution, n_views * resolution, 3)
+
+
+def export(deformer, out_dir: str | os.PathLike, *, name: str = "deformed") -> dict:
+    """Write a Deformer's result into ``out_dir``; returns {what: path} (see the module docstring)."""
+    from PIL import Image
+
+    d = deformer
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    V_final = d.result_vertices(source_units=True)
+    ext = Path(d.source.source).suffix.lower() if d.source.source else ".obj"
+    ext = ext if ext in MESH_SUFFIXES else ".obj"
+    paths = {"mesh": d.source.save(out / f"{name}{ext}", vertices=V_final)}
+    # correspondence colours: each vertex coloured by where it started (dense correspondence is free)
+    src = d.mesh.vertices
+    colors = np.concatenate([(src - src.min(0)) / np.ptp(src, 0).clip(1e-9), np.ones((d.mesh.n_vertices, 1))], 1)
+    corr = Mesh.from_arrays(V_final, d.mesh.faces, vertex_colors=(colors * 255).astype(np.uint8), repair=False)
+    paths["correspondence"] = corr.save(out / f"{name}_correspondence.ply")
+    before = d.preview(vertices=src)
+    after = d.preview(vertices=d.result_vertices(source_units=False))
+    Image.fromarray(np.concatenate([before, after], axis=0)).save(out / f"{name}_before_after.png")
+    paths["preview"] = out / f"{name}_before_after.png"
+    paths["metrics"] = atomic_write_text(out / "metrics.json", json.dumps(metrics(d), indent=2) + "\n")
+    paths["config"] = atomic_write_text(out / "config.json", json.dumps(describe(d), indent=2, default=str) + "\n")
+    return paths
+
+
+def metrics(deformer) -> dict:
+    """Steps, seconds, the mean loss of the last 50 steps, displacements and ROI sizes."""
+    d = deformer
+    hist = d.history
+    last = hist[-50:]
+    disp = np.linalg.norm(d.result_vertices(source_units=False) - d.mesh.vertices, axis=1)
+    return dict(
+        steps=d.step_count,
+        seconds=round(sum(h["seconds"] for h in hist), 2),
+        seconds_per_step=round(float(np.mean([h["seconds"] for h in last])), 4) if last else None,
+        final_loss=float(np.mean([h["loss"] for h in last])) if last else None,
+        mean_displacement=float(disp.mean()),
+        max_displacement=float(disp.max()),
+        roi_vertices={d.concepts[c].name: int(d.roi.vertex_mask(c).sum())
+                      for c in d.localized if int(d.roi.updates[c]) > 0},
+    )
+
+
+def describe(deformer) -> dict:
+    """config.json: the source, its size, the concepts, weights, denoiser, CFG used and config tree."""
+    d = deformer
+    return dict(
+        source=d.source.source,
+        vertices=d.mesh.n_vertices,
+        faces=d.mesh.n_faces,
+        concepts=[dict(prompt=c.prompt, kind=c.kind, control_vertices=0 if c.control is None else int(len(c.control)))
+                  for c in d.concepts],
+        weights=d.weights,
+        denoiser=d.denoiser.name,
+        cfg=d.guidance.config.cfg,
+        config=d.config.to_dict(),
+    )

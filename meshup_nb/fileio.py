@@ -1,0 +1,46 @@
+"""Atomic file writes: a reader (a resumed run, a Dask worker, a notebook) sees the old file or the
+new one, never half of one. Write to a temporary file beside the target, then rename it over the
+target in one step (``os.replace``, atomic on POSIX and Windows within one file system).
+
+    with atomic_path(out / "weights.safetensors") as tmp:
+        save_file(tensors, str(tmp))
+
+This module imports nothing from the package, so every layer may use it.
+"""
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+__all__ = ["atomic_path", "atomic_write_text", "atomic_write_bytes"]
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` (same suffix, so writers that append one, like
+    ``np.save``, keep the name); when the block ends without error it replaces ``path``, otherwise
+    it is removed and ``path`` is untouched. Creates the parent folder."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically; returns the path."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically; returns the path."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
