@@ -20,7 +20,7 @@ _EXPORTS = {
     "sample_cameras": "meshup_nb.render",
     "ring_cameras": "meshup_nb.render",
     "Denoiser": "meshup_nb.guidance",
-    "load_denoiser": "meshup_nb.guidance",
+    "load_denoiser": "meshup_nb.registry",
     "GuidanceConfig": "meshup_nb.guidance",
     "BlendedScoreDistillation": "meshup_nb.guidance",
     "ROIAccumulator": "meshup_nb.roi",

@@ -23,9 +23,10 @@ from meshup_nb import export as export_io
 from meshup_nb.checkpoint import CheckpointError
 from meshup_nb.concepts import Concept, as_concepts, prepare_concepts
 from meshup_nb.deform_config import DeformConfig, denoiser_defaults, resolve_config
-from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceConfig, GuidanceOutput, load_denoiser
+from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceConfig, GuidanceOutput
 from meshup_nb.guidance.bsd import resolve_cfg, validate_weights
 from meshup_nb.mesh import Mesh
+from meshup_nb.registry import load_denoiser
 from meshup_nb.render import RenderConfig, render, sample_cameras
 from meshup_nb.roi import CaptureTargets, Localizer, ROIAccumulator
 from meshup_nb.solver import PoissonSolver

@@ -51,7 +51,7 @@ def blend_ratios(den, source, pair, iterations: int | None, refs, box_refs) -> d
 def run(quick: bool = False) -> dict:
     from meshup_nb.config import replace_path
     from meshup_nb.deform import DeformConfig, Deformer
-    from meshup_nb.guidance import load_denoiser
+    from meshup_nb.registry import load_denoiser
     from meshup_nb.mesh import icosphere
     from meshup_nb.roi import ROIConfig
     from meshup_nb.bench.shapes import (distances, surface_points, unit_box_distances, unit_box_references,

@@ -25,7 +25,7 @@ def _mesh_sds_own_closest(denoiser, iterations: int) -> dict:
 
 
 def run(quick: bool = False) -> dict:
-    from meshup_nb.guidance import load_denoiser
+    from meshup_nb.registry import load_denoiser
     from meshup_nb.models.tiny.evaluate import (
         classify, ddim_sample, sds_free_images, train_classifier, word_renders)
     from meshup_nb.models.tiny.shapes import OBJECT_WORDS

@@ -20,7 +20,7 @@ from meshup_nb.guidance.denoiser import (
     T5TextEncoder,
     TextEncoder,
     WeightsNotFoundError,
-    load_denoiser,
+    load_pretrained,
 )
 
 __all__ = [
@@ -40,5 +40,16 @@ __all__ = [
     "average_attention_rows",
     "controlled_attention",
     "load_denoiser",
+    "load_pretrained",
     "validate_weights",
 ]
+
+
+def __getattr__(name: str):
+    # load_denoiser's home is meshup_nb.registry, above guidance and the models it loads; the old
+    # import path `from meshup_nb.guidance import load_denoiser` resolves to it on first use
+    if name == "load_denoiser":
+        from meshup_nb.registry import load_denoiser
+
+        return load_denoiser
+    raise AttributeError(f"module 'meshup_nb.guidance' has no attribute {name!r}")

@@ -16,6 +16,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from meshup_nb.prompts import PROMPT_SUFFIX
+from meshup_nb.render import CameraConfig
+
 # name -> Hugging Face model id
 MODEL_IDS = {
     "if-xl": "DeepFloyd/IF-I-XL-v1.0",
@@ -25,7 +28,6 @@ MODEL_IDS = {
     # 512 px epsilon-prediction model, as threestudio uses; the 768 px v-model works as a directory
     "sd-2.1": "stabilityai/stable-diffusion-2-1-base",
 }
-PROMPT_SUFFIX = ", a 3d rendering"  # official MeshUp code appends it to every target prompt
 HUB_GUIDANCE_SCALE = 100.0  # paper (supplement, SDS section) and official config for IF
 IF_MAX_LENGTH = 77  # diffusers IFPipeline.encode_prompt
 
@@ -171,8 +173,6 @@ class Denoiser:
     def camera_config(self):
         """The view distribution renders for this model come from: its training cameras where known
         (the bundled model), the official MeshUp ranges otherwise."""
-        from meshup_nb.render import CameraConfig
-
         return self.camera if self.camera is not None else CameraConfig()
 
     @property
@@ -316,73 +316,25 @@ def _weights_error(source: str, exc: BaseException) -> WeightsNotFoundError:
     )
 
 
-def load_denoiser(
-    name_or_path: str | os.PathLike,
+def load_pretrained(
+    source: str | os.PathLike,
     *,
     device: str | torch.device = "cpu",
     dtype: torch.dtype = torch.float32,
     offload: bool = False,
-    attention_slicing: bool = False,
     local_files_only: bool = True,
     variant: str | None = None,
     cache_dir: str | os.PathLike | None = None,
-    suffix: str | None = None,
-    guidance_scale: float | None = None,
 ) -> Denoiser:
-    """Load a :class:`Denoiser`.
-
-    name_or_path : "tiny" (bundled offline model), "if-xl" | "if-l" | "if-m" (DeepFloyd IF stage
-        I), "sd-1.5" | "sd-2.1", a Hugging Face model id, or a local directory in the diffusers
-        layout (unet/, text_encoder/, tokenizer/, scheduler/, and vae/ for latent models).
-    variant : weight file variant, e.g. "fp16" for the IF repositories' half-precision files.
-    offload : keep modules on the CPU and move each to ``device`` while it runs (accelerate).
-    attention_slicing : compute attention in slices of half the heads (less memory, slower).
-    suffix, guidance_scale : override the model's defaults (", a 3d rendering" and 100 for
-        hub models; the bundled model's own values for "tiny").
-    Raises :class:`WeightsNotFoundError` naming the model id when weights are missing.
-    """
-    device = torch.device(device)
-    name = os.fspath(name_or_path)
-    if name == "tiny":
-        from meshup_nb.models.tiny import load_components
-
-        parts = load_components(device=device, dtype=dtype)
-        den = Denoiser(
-            parts["unet"],
-            parts["text_encoder"],
-            parts["alphas_cumprod"],
-            resolution=parts["resolution"],
-            suffix=parts["suffix"] if suffix is None else suffix,
-            default_guidance_scale=parts["guidance_scale"] if guidance_scale is None else guidance_scale,
-            device=device,
-            name="tiny",
-            camera=parts.get("camera"),
-        )
-    else:
-        source = MODEL_IDS.get(name, name)
-        if not os.path.isdir(source) and (os.path.isabs(source) or source.startswith(".") or source.count("/") != 1):
-            raise FileNotFoundError(
-                f"{name!r} is neither a model name ({', '.join(['tiny', *MODEL_IDS])}), a Hugging "
-                f"Face id like 'org/model', nor an existing directory"
-            )
-        den = _load_diffusers(source, device, dtype, offload, local_files_only, variant, cache_dir)
-        if suffix is not None:
-            den.suffix = suffix
-        if guidance_scale is not None:
-            den.default_guidance_scale = float(guidance_scale)
-        den.name = name
-    if attention_slicing:
-        den.unet.set_attention_slice("auto")
-        den.attention_slice = "auto"
-    return den
-
-
-def _load_diffusers(source, device, dtype, offload, local_files_only, variant, cache_dir) -> Denoiser:
+    """A :class:`Denoiser` from a diffusers model (IF: T5 text encoder; SD: CLIP and a VAE), a
+    local folder in the diffusers layout or a Hugging Face id; ``registry.load_denoiser`` takes
+    names too. Raises :class:`WeightsNotFoundError` naming the model when weights are missing."""
     from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel
     from huggingface_hub import hf_hub_download
     from huggingface_hub.errors import HFValidationError
     from transformers import AutoConfig, AutoTokenizer, CLIPTextModel, T5EncoderModel
 
+    source, device = os.fspath(source), torch.device(device)
     hub = dict(local_files_only=local_files_only, cache_dir=cache_dir)
     try:
         if os.path.isdir(source):

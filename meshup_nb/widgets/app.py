@@ -110,7 +110,8 @@ class MeshUpApp:
         return tuple(self.sliders.weights), tuple((c, tuple(ids.tolist())) for c, ids in self.picker.control().items())
 
     def _denoiser_object(self):
-        from meshup_nb.guidance import Denoiser, load_denoiser
+        from meshup_nb.guidance import Denoiser
+        from meshup_nb.registry import load_denoiser
 
         if not isinstance(self._denoiser, Denoiser):
             self._denoiser = load_denoiser(self._denoiser, device=self.device)

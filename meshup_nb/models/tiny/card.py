@@ -152,7 +152,7 @@ def main(argv=None) -> None:
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--print-slice", action="store_true", help="print the output slice tests/models store")
     args = p.parse_args(argv)
-    from meshup_nb.guidance import load_denoiser
+    from meshup_nb.registry import load_denoiser
 
     if args.print_slice:
         from meshup_nb.models.tiny.evaluate import forward_slice

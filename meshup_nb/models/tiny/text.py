@@ -8,9 +8,10 @@ import torch
 from torch import nn
 
 from meshup_nb.models.tiny.shapes import MODIFIER_WORDS, OBJECT_WORDS
+from meshup_nb.prompts import PROMPT_SUFFIX
 
 PAD = "<pad>"
-SUFFIX = ", a 3d rendering"  # the official MeshUp code appends this to every target prompt
+SUFFIX = PROMPT_SUFFIX  # the official MeshUp code appends this to every target prompt
 N_RESERVED = 16  # unused slots for textual inversion / DreamBooth tokens: <concept0> ... <concept15>
 _FILLER = ("a", "an", "3d", "rendering", ",")
 _WORD_RE = re.compile(r"<[a-z0-9_\-]+>|[a-z0-9]+|,")

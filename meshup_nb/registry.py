@@ -1,0 +1,102 @@
+"""Denoisers by name: the registry of loaders (name -> function returning a :class:`Denoiser`).
+
+It sits above the Denoiser interface (guidance.denoiser) and the models that fill it (the bundled
+model in models/tiny, the diffusers hub models through ``guidance.denoiser.load_pretrained``), so
+neither imports the other. ``register_loader`` adds a name; ``load_denoiser`` resolves names,
+Hugging Face ids and local diffusers folders.
+"""
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+
+import torch
+
+from meshup_nb.guidance.denoiser import MODEL_IDS, Denoiser, load_pretrained
+from meshup_nb.models import tiny
+
+__all__ = ["LOADERS", "register_loader", "load_denoiser", "model_names"]
+
+# loader(device=, dtype=, offload=, local_files_only=, variant=, cache_dir=) -> Denoiser
+Loader = Callable[..., Denoiser]
+
+
+def _load_tiny(*, device, dtype, **_) -> Denoiser:
+    """The bundled offline model (models/tiny): weights shipped in the package, no hub options."""
+    parts = tiny.load_components(device=device, dtype=dtype)
+    return Denoiser(parts["unet"], parts["text_encoder"], parts["alphas_cumprod"], resolution=parts["resolution"],
+                    suffix=parts["suffix"], default_guidance_scale=parts["guidance_scale"], device=device,
+                    name="tiny", camera=parts.get("camera"))
+
+
+def _hub_loader(model_id: str) -> Loader:
+    def load(*, device, dtype, offload, local_files_only, variant, cache_dir) -> Denoiser:
+        return load_pretrained(model_id, device=device, dtype=dtype, offload=offload,
+                               local_files_only=local_files_only, variant=variant, cache_dir=cache_dir)
+
+    load.__doc__ = f"{model_id} from a local diffusers folder or the Hugging Face cache."
+    return load
+
+
+LOADERS: dict[str, Loader] = {"tiny": _load_tiny, **{name: _hub_loader(mid) for name, mid in MODEL_IDS.items()}}
+
+
+def register_loader(name: str, loader: Loader) -> None:
+    """Make ``load_denoiser(name)`` call ``loader`` (keyword arguments as in LOADERS)."""
+    if not name or os.sep in name:
+        raise ValueError(f"a model name must be non-empty and hold no {os.sep!r}, got {name!r}")
+    LOADERS[name] = loader
+
+
+def model_names() -> list[str]:
+    return list(LOADERS)
+
+
+def load_denoiser(
+    name_or_path: str | os.PathLike,
+    *,
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype = torch.float32,
+    offload: bool = False,
+    attention_slicing: bool = False,
+    local_files_only: bool = True,
+    variant: str | None = None,
+    cache_dir: str | os.PathLike | None = None,
+    suffix: str | None = None,
+    guidance_scale: float | None = None,
+) -> Denoiser:
+    """Load a :class:`Denoiser`.
+
+    name_or_path : a registered name ("tiny": the bundled offline model; "if-xl" | "if-l" | "if-m":
+        DeepFloyd IF stage I; "sd-1.5" | "sd-2.1"), a Hugging Face model id, or a local directory
+        in the diffusers layout (unet/, text_encoder/, tokenizer/, scheduler/, and vae/ for latent
+        models).
+    variant : weight file variant, e.g. "fp16" for the IF repositories' half-precision files.
+    offload : keep modules on the CPU and move each to ``device`` while it runs (accelerate).
+    attention_slicing : compute attention in slices of half the heads (less memory, slower).
+    suffix, guidance_scale : override the model's defaults (", a 3d rendering" and 100 for
+        hub models; the bundled model's own values for "tiny").
+    Raises :class:`WeightsNotFoundError` naming the model id when weights are missing.
+    """
+    device = torch.device(device)
+    name = os.fspath(name_or_path)
+    hub = dict(device=device, dtype=dtype, offload=offload, local_files_only=local_files_only, variant=variant,
+               cache_dir=cache_dir)
+    if name in LOADERS:
+        den = LOADERS[name](**hub)
+    else:
+        if not os.path.isdir(name) and (os.path.isabs(name) or name.startswith(".") or name.count("/") != 1):
+            raise FileNotFoundError(
+                f"{name!r} is neither a model name ({', '.join(LOADERS)}), a Hugging "
+                f"Face id like 'org/model', nor an existing directory"
+            )
+        den = _hub_loader(name)(**hub)
+    den.name = name
+    if suffix is not None:
+        den.suffix = suffix
+    if guidance_scale is not None:
+        den.default_guidance_scale = float(guidance_scale)
+    if attention_slicing:
+        den.unet.set_attention_slice("auto")
+        den.attention_slice = "auto"
+    return den
