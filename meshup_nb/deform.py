@@ -23,8 +23,14 @@ from meshup_nb import export as export_io
 from meshup_nb.checkpoint import CheckpointError
 from meshup_nb.concepts import Concept, as_concepts, prepare_concepts
 from meshup_nb.deform_config import DeformConfig, denoiser_defaults, resolve_config
-from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceConfig, GuidanceOutput
+from meshup_nb.guidance import (
+    BlendedScoreDistillation,
+    Denoiser,
+    GuidanceConfig,
+    GuidanceOutput,
+)
 from meshup_nb.guidance.bsd import resolve_cfg, validate_weights
+from meshup_nb.lora import attach_adapter, source_attention_rows
 from meshup_nb.mesh import Mesh
 from meshup_nb.registry import load_denoiser
 from meshup_nb.render import RenderConfig, render, sample_cameras
@@ -80,8 +86,6 @@ class Deformer:
         self.concepts = prepare_concepts(self.denoiser, self.concepts)
         self.source_lora = None
         if source_lora is not None:
-            from meshup_nb.lora import attach_adapter
-
             self.source_lora = attach_adapter(self.denoiser, source_lora)
         for concept in self.concepts:
             self.denoiser.encode([concept.prompt])  # unknown words fail here, not at step 1
@@ -215,8 +219,6 @@ class Deformer:
 
     def _source_rows(self, images: torch.Tensor, t: int, capture: CaptureTargets) -> dict:
         """Self-attention rows of the capture pixels from the source LoRA's UNet (paper: sharper)."""
-        from meshup_nb.lora import source_attention_rows
-
         return source_attention_rows(self.denoiser, self.source_lora, images, t, capture.pixels,
                                      generator=self.generator, capture_layers=self.guidance.config.capture_layers)
 

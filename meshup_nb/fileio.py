@@ -14,7 +14,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write_text", "atomic_write_bytes"]
+__all__ = ["atomic_path", "atomic_write_text", "atomic_write_bytes", "read_safetensors"]
 
 
 @contextmanager
@@ -44,3 +44,25 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
     return Path(path)
+
+
+def read_safetensors(path: str | os.PathLike, file_format: str, version: str, what: str) -> tuple[dict, dict[str, str]]:
+    """(tensors, metadata) of a meshup_nb safetensors file whose metadata names ``file_format`` and
+    ``version``; FileNotFoundError / ValueError name the file and what is wrong (``what``: "embedding")."""
+    from safetensors import SafetensorError, safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no {what} file at {path}")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise ValueError(f"{path} is not a readable safetensors file ({exc}); was it truncated?") from exc
+    if meta.get("format") != file_format:
+        raise ValueError(f"{path} is not a meshup_nb {what} file (format {meta.get('format')!r}, "
+                         f"expected {file_format!r})")
+    if meta.get("version") != version:
+        raise ValueError(f"{path} has {what} file version {meta.get('version')!r}; this meshup_nb reads {version}")
+    return tensors, meta

@@ -16,7 +16,6 @@ the embedding table grows by a row when it has no spare one.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from collections.abc import Callable, Sequence
@@ -29,8 +28,18 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from meshup_nb.fileio import atomic_path
+from meshup_nb.fileio import atomic_path, read_safetensors
 from meshup_nb.guidance import Denoiser
+from meshup_nb.tokens import (
+    ModelMismatchError,
+    check_identity,
+    claim_token,
+    init_vector,
+    model_fingerprint,
+    release_token,
+    token_id,
+    token_registry,
+)
 
 __all__ = [
     "InversionConfig",
@@ -49,11 +58,6 @@ __all__ = [
 FILE_FORMAT = "meshup_nb.embedding"
 FILE_VERSION = "1"
 MIN_IMAGE_SIDE = 8  # here: below this an image carries no shape to learn
-_REGISTRY = "_meshup_tokens"  # attribute on the text encoder: {token: owner} of claimed tokens
-
-
-class ModelMismatchError(ValueError):
-    """A learned embedding or adapter belongs to another base model than the one given."""
 
 
 @dataclass
@@ -188,135 +192,6 @@ def prepare_images(images, resolution: int, background: float = 1.0) -> torch.Te
     return torch.stack(out)
 
 
-# ---- identity of the base model ----------------------------------------------------------------
-def model_fingerprint(denoiser: Denoiser) -> str:
-    """Short hex digest identifying the base model: the first text-encoder weights after the token
-    table (never touched by learning tokens) and the UNet's input convolution, rounded to float16 so
-    fp16 and fp32 loads of one model agree."""
-    h = hashlib.sha256()
-    enc = denoiser.text_encoder
-    table = enc.embedding.weight
-    h.update(type(enc).__name__.encode())
-    h.update(str(table.shape[1]).encode())
-    root = enc if isinstance(enc, nn.Module) else enc.model
-    text = next((p for p in root.parameters() if p is not table), table[:0])
-    unet = dict(denoiser.unet.named_parameters())
-    conv = unet.get("conv_in.weight", next(iter(unet.values())))
-    for p in (text, conv):
-        h.update(p.detach().flatten()[:512].to("cpu", torch.float16).numpy().tobytes())
-    return h.hexdigest()[:16]
-
-
-def _check_identity(denoiser: Denoiser, model: str | None, fingerprint: str, what: str) -> None:
-    mine = model_fingerprint(denoiser)
-    if fingerprint != mine:
-        raise ModelMismatchError(
-            f"{what} was learned on model {model!r} (fingerprint {fingerprint}), but this denoiser is "
-            f"{denoiser.name!r} (fingerprint {mine}). Learned tokens and adapters only mean something to "
-            f"the model they were learned on: load that model, or learn the concept again on this one."
-        )
-
-
-# ---- token slots -------------------------------------------------------------------------------
-def _registry(denoiser: Denoiser) -> dict[str, str]:
-    enc = denoiser.text_encoder
-    if not hasattr(enc, _REGISTRY):
-        setattr(enc, _REGISTRY, {})
-    return getattr(enc, _REGISTRY)
-
-
-def _reserved(tokenizer) -> list[str] | None:
-    return list(tokenizer.reserved_tokens) if hasattr(tokenizer, "reserved_tokens") else None
-
-
-def _token_id(denoiser: Denoiser, token: str) -> int:
-    tok = denoiser.text_encoder.tokenizer
-    if hasattr(tok, "index"):  # the bundled WordTokenizer
-        return tok.index[token]
-    return int(tok.convert_tokens_to_ids(token))
-
-
-def claim_token(denoiser: Denoiser, owner: str = "", token: str | None = None, init: str | None = None) -> str:
-    """Reserve a token slot for a new concept and return the token ("<concept0>").
-
-    Bundled model: the first free reserved ``<conceptK>`` (or ``token`` if it is a free reserved
-    one). Hugging Face tokenizers: ``token`` (default the first ``<conceptK>`` not yet in the
-    vocabulary) is added, the embedding table grows if it has no spare row, and the row starts at
-    ``init``'s embedding (a word; None: the mean of the table).
-    """
-    registry = _registry(denoiser)
-    if token is not None and token != token.lower():
-        raise ValueError(f"tokens must be lower case (the text encoders lower-case prompts), got {token!r}")
-    if token is not None and token in registry:
-        raise ValueError(f"token {token!r} is already claimed by {registry[token]!r}; release_token() it first")
-    tok = denoiser.text_encoder.tokenizer
-    reserved = _reserved(tok)
-    if reserved is not None:
-        if token is None:
-            free = [t for t in reserved if t not in registry]
-            if not free:
-                raise RuntimeError(
-                    f"all {len(reserved)} reserved concept tokens of this model are claimed "
-                    f"({', '.join(f'{t}: {o}' for t, o in registry.items())}); release_token() one or load a "
-                    f"fresh denoiser"
-                )
-            token = free[0]
-        elif token not in reserved:
-            raise ValueError(f"the bundled model can only learn its reserved tokens {reserved[0]} ... {reserved[-1]}, "
-                             f"got {token!r}")
-    else:
-        if not hasattr(tok, "add_tokens"):
-            raise TypeError(f"cannot add a token to a tokenizer of type {type(tok).__name__}: it has neither reserved "
-                            f"concept tokens nor add_tokens()")
-        if token is None:
-            vocab = tok.get_vocab()
-            k = 0
-            while f"<concept{k}>" in vocab or f"<concept{k}>" in registry:
-                k += 1
-            token = f"<concept{k}>"
-        _add_hf_token(denoiser, token, init)
-    registry[token] = owner or token
-    return token
-
-
-def _add_hf_token(denoiser: Denoiser, token: str, init: str | None) -> None:
-    enc = denoiser.text_encoder
-    tok = enc.tokenizer
-    with torch.no_grad():
-        start = _init_vector(denoiser, init)
-    if token in tok.get_vocab() and token not in tok.get_added_vocab():
-        raise ValueError(f"{token!r} is a word of the tokenizer's own vocabulary; learning it would change every "
-                         f"prompt that uses it. Pick a new token such as '<my-concept>'")
-    if token not in tok.get_vocab():
-        tok.add_tokens([token])
-    token_id = _token_id(denoiser, token)
-    if token_id >= enc.embedding.num_embeddings:
-        enc.model.resize_token_embeddings(token_id + 1, mean_resizing=False)
-    with torch.no_grad():
-        enc.embedding.weight[token_id] = start.to(enc.embedding.weight)
-    denoiser.clear_cache()
-
-
-def _init_vector(denoiser: Denoiser, init: str | None) -> torch.Tensor:
-    weight = denoiser.text_encoder.embedding.weight
-    if init is None:
-        return weight.detach().float().mean(0)
-    tok = denoiser.text_encoder.tokenizer
-    ids = tok.encode(init) if hasattr(tok, "index") else tok(init, add_special_tokens=False).input_ids
-    ids = [i for i in ids if i != 0]
-    if len(ids) != 1:
-        raise ValueError(f"init must be a single known word of the tokenizer, got {init!r} ({len(ids)} tokens)")
-    return weight[ids[0]].detach().float().clone()
-
-
-def release_token(denoiser: Denoiser, token: str) -> None:
-    """Free a claimed token slot (its embedding row keeps its value until it is claimed again)."""
-    registry = _registry(denoiser)
-    if token not in registry:
-        raise KeyError(f"token {token!r} is not claimed; claimed: {sorted(registry)}")
-    del registry[token]
-
-
 # ---- the learned embedding ---------------------------------------------------------------------
 @dataclass
 class LearnedEmbedding:
@@ -353,37 +228,17 @@ class LearnedEmbedding:
     @classmethod
     def load(cls, path: str | os.PathLike) -> "LearnedEmbedding":
         """Read a file written by :meth:`save` (not installed anywhere yet: see install_embedding)."""
-        tensors, meta = _read_safetensors(path, FILE_FORMAT, "textual-inversion embedding")
+        tensors, meta = read_safetensors(path, FILE_FORMAT, FILE_VERSION, "textual-inversion embedding")
         if set(tensors) != {"embedding"} or tensors["embedding"].ndim != 1:
             raise ValueError(f"{path} does not hold one (D,) 'embedding' tensor; it is not a meshup_nb embedding file")
         return cls(token=meta["token"], vector=tensors["embedding"].float(), model=json.loads(meta["model"]),
                    fingerprint=meta["fingerprint"], name=meta.get("name", ""), template=meta.get("template", "a {}"))
 
 
-def _read_safetensors(path, file_format: str, what: str) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    from safetensors import SafetensorError, safe_open
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no {what} file at {path}")
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise ValueError(f"{path} is not a readable safetensors file ({exc}); was it truncated?") from exc
-    if meta.get("format") != file_format:
-        raise ValueError(f"{path} is not a meshup_nb {what} file (format {meta.get('format')!r}, "
-                         f"expected {file_format!r})")
-    if meta.get("version") != FILE_VERSION:
-        raise ValueError(f"{path} has {what} file version {meta.get('version')!r}; this meshup_nb reads {FILE_VERSION}")
-    return tensors, meta
-
-
 def _write_row(denoiser: Denoiser, token: str, vector: torch.Tensor) -> None:
     weight = denoiser.text_encoder.embedding.weight
     with torch.no_grad():
-        weight[_token_id(denoiser, token)] = vector.to(weight)  # in place: bumps the version the cache watches
+        weight[token_id(denoiser, token)] = vector.to(weight)  # in place: bumps the version the cache watches
     denoiser.clear_cache()
 
 
@@ -393,11 +248,11 @@ def install_embedding(denoiser: Denoiser, embedding: LearnedEmbedding) -> Learne
     Raises :class:`ModelMismatchError` if it was learned on another base model. Its own token is
     reused when free (or already holding this very vector); otherwise a free slot is claimed.
     """
-    _check_identity(denoiser, embedding.model, embedding.fingerprint, f"embedding {embedding.name or embedding.token!r}")
+    check_identity(denoiser, embedding.model, embedding.fingerprint, f"embedding {embedding.name or embedding.token!r}")
     dim = denoiser.text_encoder.embedding.embedding_dim
     if embedding.vector.shape != (dim,):
         raise ModelMismatchError(f"embedding has shape {tuple(embedding.vector.shape)}, this text encoder needs ({dim},)")
-    registry = _registry(denoiser)
+    registry = token_registry(denoiser)
     owner = embedding.name or embedding.token
     token = embedding.token
     if token in registry:
@@ -414,7 +269,7 @@ def install_embedding(denoiser: Denoiser, embedding: LearnedEmbedding) -> Learne
 
 
 def _holds(denoiser: Denoiser, token: str, vector: torch.Tensor) -> bool:
-    row = denoiser.text_encoder.embedding.weight[_token_id(denoiser, token)].detach().cpu()
+    row = denoiser.text_encoder.embedding.weight[token_id(denoiser, token)].detach().cpu()
     return bool(torch.equal(row, vector.detach().to(row.dtype).cpu()))
 
 
@@ -484,8 +339,8 @@ class TextualInversion:
         self.images = prepare_images(images, denoiser.resolution)
         self.name = name
         self.token = claim_token(denoiser, name, token=token, init=self.config.init)
-        self.token_id = _token_id(denoiser, self.token)
-        start = _init_vector(denoiser, self.config.init)
+        self.token_id = token_id(denoiser, self.token)
+        start = init_vector(denoiser, self.config.init)
         self.vector = nn.Parameter(start.to(denoiser.text_encoder.embedding.weight.device, torch.float32))
         self.optimizer = torch.optim.Adam([self.vector], lr=self.config.lr)
         self.generator = torch.Generator().manual_seed(self.config.seed)
@@ -509,8 +364,7 @@ class TextualInversion:
         c, den, g = self.config, self.denoiser, self.generator
         idx = torch.randint(0, len(self.images), (c.batch_size,), generator=g)
         x = _augment(self.images[idx], c, g)
-        T = den.num_train_timesteps
-        lo, hi = min(T - 1, int(round(c.t_range[0] * T))), min(T - 1, int(round(c.t_range[1] * T)))
+        lo, hi = den.timestep_bounds(*c.t_range)
         t = torch.randint(lo, hi + 1, (c.batch_size,), generator=g)
         side = den.model_resolution
         channels = den.unet.config.in_channels

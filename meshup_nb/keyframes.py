@@ -20,8 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from meshup_nb.concepts import Concept, as_concepts
+from meshup_nb.deform import DeformConfig, Deformer
+from meshup_nb.export import render_preview
 from meshup_nb.fileio import atomic_path, atomic_write_text
+from meshup_nb.guidance.bsd import validate_weights
 from meshup_nb.mesh import Mesh
+from meshup_nb.render import ring_cameras
 
 __all__ = ["simplex_grid", "BlendSpace", "KeyframeSet", "export_glb_morph", "render_morph_animation"]
 
@@ -169,8 +173,6 @@ def run_keyframe(job: dict) -> dict:
     """
     import torch
 
-    from meshup_nb.deform import DeformConfig, Deformer
-
     if job.get("threads"):
         torch.set_num_threads(int(job["threads"]))
     folder = Path(job["folder"])
@@ -211,9 +213,6 @@ class KeyframeSet:
     device: str = "cpu"  # where each keyframe runs ("cuda" on GPU workers)
 
     def __post_init__(self) -> None:
-        from meshup_nb.deform import DeformConfig
-        from meshup_nb.guidance.bsd import validate_weights
-
         if not isinstance(self.source, Mesh):
             self.source = Mesh.load(self.source)
         self.concepts = as_concepts(self.concepts)
@@ -289,8 +288,8 @@ class KeyframeSet:
             return self
         own = executor is None
         if own:
-            from concurrent.futures import ProcessPoolExecutor
             import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
 
             executor = ProcessPoolExecutor(max_workers=max(1, (os.cpu_count() or 2) // 2), mp_context=mp.get_context("spawn"))
         elif hasattr(executor, "get_executor"):  # dask.distributed.Client
@@ -322,8 +321,6 @@ class KeyframeSet:
     @classmethod
     def open(cls, folder: str | os.PathLike, source: Mesh | str | None = None) -> "KeyframeSet":
         """Reopen a keyframe folder from its manifest."""
-        from meshup_nb.deform import DeformConfig
-
         folder = Path(folder)
         data = json.loads((folder / MANIFEST).read_text())
         source = source if source is not None else data["source"]
@@ -451,9 +448,6 @@ def render_morph_animation(
     import imageio.v2 as imageio
     import torch
     from PIL import Image, ImageDraw
-
-    from meshup_nb.export import render_preview
-    from meshup_nb.render import ring_cameras
 
     labels = list(labels) if labels is not None else [f"c{j}" for j in range(space.n_concepts)]
     frames = []

@@ -30,22 +30,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from meshup_nb.fileio import atomic_path
+from meshup_nb.fileio import atomic_path, read_safetensors
 from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceConfig
-from meshup_nb.inversion import (
-    LearnedEmbedding,
-    _check_identity,
-    _read_safetensors,
-    _registry,
-    _token_id,
-    claim_token,
-    install_embedding,
-    model_fingerprint,
-    prepare_images,
-    release_token,
-)
+from meshup_nb.inversion import LearnedEmbedding, install_embedding, prepare_images
 from meshup_nb.mesh import Mesh
 from meshup_nb.render import CameraConfig, RenderConfig, render, sample_cameras
+from meshup_nb.tokens import check_identity, claim_token, model_fingerprint, release_token, token_id, token_registry
 
 __all__ = [
     "LoRAAdapter",
@@ -162,7 +152,7 @@ class LoRAAdapter:
     @classmethod
     def load(cls, path: str | os.PathLike) -> "LoRAAdapter":
         """Read a file written by :meth:`save` (attach it with :func:`attach_adapter`)."""
-        tensors, meta = _read_safetensors(path, FILE_FORMAT, "LoRA adapter")
+        tensors, meta = read_safetensors(path, FILE_FORMAT, FILE_VERSION, "LoRA adapter")
         if "token_embedding" not in tensors or not any(k.startswith("lora.") for k in tensors):
             raise ValueError(f"{path} lacks the LoRA weights or the token embedding; it is not a meshup_nb adapter file")
         weights = {k[len("lora."):]: v.float() for k, v in tensors.items() if k.startswith("lora.")}
@@ -218,13 +208,13 @@ def attach_adapter(denoiser: Denoiser, adapter: LoRAAdapter) -> LoRAAdapter:
     Returns the adapter with the token it got (its own when free). Idempotent. Raises
     :class:`~meshup_nb.inversion.ModelMismatchError` if it was fitted on another base model.
     """
-    _check_identity(denoiser, adapter.model, adapter.fingerprint, f"LoRA adapter {adapter.name!r}")
+    check_identity(denoiser, adapter.model, adapter.fingerprint, f"LoRA adapter {adapter.name!r}")
     emb = install_embedding(denoiser, LearnedEmbedding(token=adapter.token, vector=adapter.token_embedding,
                                                        model=adapter.model, fingerprint=adapter.fingerprint,
                                                        name=adapter.name, template=adapter.template))
     if emb.token != adapter.token:  # its slot is taken here: it runs under another token
         adapter = replace(adapter, token=emb.token, name=_adapter_name(adapter.kind, emb.token))
-        _registry(denoiser)[emb.token] = adapter.name
+        token_registry(denoiser)[emb.token] = adapter.name
     unet = denoiser.unet
     configs = _peft_configs(unet)
     if adapter.name in configs:
@@ -276,7 +266,7 @@ def remove_adapters(denoiser: Denoiser, adapters: Sequence[LoRAAdapter | str] | 
     unknown = [n for n in names if n not in attached]
     if unknown:
         raise ValueError(f"adapters {unknown} are not attached (attached: {sorted(attached)})")
-    registry = _registry(denoiser)
+    registry = token_registry(denoiser)
     for n in names:
         unet.delete_adapters(n)
         for token in [t for t, owner in registry.items() if owner == n]:
@@ -349,8 +339,7 @@ def _denoising_loss(den: Denoiser, images: torch.Tensor, emb: torch.Tensor, conf
                     g: torch.Generator) -> torch.Tensor:
     with torch.no_grad():
         x0 = den.prepare(images)
-    T = den.num_train_timesteps
-    lo, hi = min(T - 1, int(round(config.t_range[0] * T))), min(T - 1, int(round(config.t_range[1] * T)))
+    lo, hi = den.timestep_bounds(*config.t_range)
     t = torch.randint(lo, hi + 1, (len(images),), generator=g)
     noise = torch.randn(x0.shape, generator=g).to(x0)
     x_t = den.add_noise(x0, noise, t)
@@ -384,7 +373,7 @@ def _fit(denoiser: Denoiser, instance: Callable[[int, torch.Generator], torch.Te
 
     token = claim_token(den, kind, token=token)
     name = _adapter_name(kind, token)
-    _registry(den)[token] = name  # the adapter owns its token: remove_adapters frees it
+    token_registry(den)[token] = name  # the adapter owns its token: remove_adapters frees it
     if name in _peft_configs(unet):
         unet.delete_adapters(name)
     alpha = float(c.rank if c.alpha is None else c.alpha)
@@ -424,7 +413,7 @@ def _fit(denoiser: Denoiser, instance: Callable[[int, torch.Generator], torch.Te
         _freeze(unet)
     row = den.text_encoder.embedding.weight
     return LoRAAdapter(name=name, token=token, weights=_adapter_state(unet, name),
-                       token_embedding=row[_token_id(den, token)].detach().float().cpu().clone(), rank=c.rank,
+                       token_embedding=row[token_id(den, token)].detach().float().cpu().clone(), rank=c.rank,
                        alpha=alpha, target_modules=targets, model=den.name, fingerprint=model_fingerprint(den),
                        template=c.template, kind=kind, losses=losses)
 

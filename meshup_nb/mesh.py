@@ -46,7 +46,7 @@ _WELD_TOL = 1e-9
 # Twice the area below which a face counts as degenerate, relative to diagonal**2: nine orders of
 # magnitude below the faces of an 80k-face sphere, so only collapsed faces and needles (whose
 # gradient operator entries blow up) fall under it.
-_DEGENERATE_TOL = 1e-14
+DEGENERATE_TOL = 1e-14
 
 
 class MeshError(ValueError):
@@ -408,11 +408,11 @@ def _double_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
 def _degenerate_faces(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     diag2 = float(np.sum((V.max(axis=0) - V.min(axis=0)) ** 2))
     repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
-    flat = _double_areas(V, F) <= _DEGENERATE_TOL * diag2
+    flat = _double_areas(V, F) <= DEGENERATE_TOL * diag2
     return np.flatnonzero(repeated | flat).astype(np.int64)
 
 
-def _vertex_components(F: np.ndarray, n_vertices: int) -> tuple[np.ndarray, int]:
+def vertex_components(F: np.ndarray, n_vertices: int) -> tuple[np.ndarray, int]:
     """((N,) component label of each vertex, 0..C-1, -1 where no face uses it; C).
 
     Faces sharing a vertex are connected. Shared with meshup_nb.solver, which pins one vertex per
@@ -441,7 +441,7 @@ def edge_length_graph(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
 
 
 def _face_components(F: np.ndarray, n_vertices: int) -> np.ndarray:
-    return _vertex_components(F, n_vertices)[0][F[:, 0]]
+    return vertex_components(F, n_vertices)[0][F[:, 0]]
 
 
 def _diagnose(V, F, n_file_vertices, n_file_faces, degenerate, repaired) -> RepairReport:
@@ -458,7 +458,7 @@ def _diagnose(V, F, n_file_vertices, n_file_faces, degenerate, repaired) -> Repa
         degenerate_faces=degenerate,
         non_manifold_edges=unique_edges[counts > 2],
         n_boundary_edges=int((counts == 1).sum()),
-        n_components=_vertex_components(F, len(V))[1],
+        n_components=vertex_components(F, len(V))[1],
         isolated_vertices=np.flatnonzero(~used).astype(np.int64),
     )
 

@@ -34,7 +34,7 @@ from torch.autograd.function import once_differentiable
 
 # the repair threshold, so that a mesh repaired by meshup_nb.mesh always passes the check here;
 # the same component labelling as Mesh.components()
-from meshup_nb.mesh import _DEGENERATE_TOL, _vertex_components
+from meshup_nb.mesh import DEGENERATE_TOL, vertex_components
 
 __all__ = ["PoissonSolver"]
 
@@ -79,7 +79,7 @@ class PoissonSolver:
         L = (GtM @ G).tocsr()
 
         self._L, self._GtM = L, GtM  # kept for solve_fixed_outside
-        self.vertex_components, self.n_components = _vertex_components(F, self.n_vertices)  # (N,), -1: no face
+        self.vertex_components, self.n_components = vertex_components(F, self.n_vertices)  # (N,), -1: no face
         self.isolated = np.flatnonzero(self.vertex_components < 0)
 
         in_component = self.vertex_components >= 0
@@ -339,7 +339,7 @@ def _check_mesh(V: np.ndarray, F: np.ndarray) -> None:
         )
     diag2 = float(np.sum((V.max(axis=0) - V.min(axis=0)) ** 2))
     double_areas = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
-    bad = np.flatnonzero(double_areas <= _DEGENERATE_TOL * diag2)
+    bad = np.flatnonzero(double_areas <= DEGENERATE_TOL * diag2)
     if len(bad):
         raise ValueError(
             f"PoissonSolver: {len(bad)} degenerate (zero-area) face(s), first ids {bad[:5].tolist()}; "

@@ -146,14 +146,13 @@ class BlendedScoreDistillation:
     # ---- timesteps and weighting --------------------------------------------------------------
     def timestep_range(self, step: int | None = None) -> tuple[int, int]:
         """(lo, hi) inclusive integer timesteps at an optimisation step (annealed t_max)."""
-        c, T = self.config, self.denoiser.num_train_timesteps
+        c = self.config
         t_max = c.t_max
         if c.t_max_final is not None and step is not None:
             span = max(1, c.anneal_end - c.anneal_start)
             frac = min(1.0, max(0.0, (step - c.anneal_start) / span))
             t_max = c.t_max + frac * (c.t_max_final - c.t_max)
-        lo = min(T - 1, int(round(c.t_min * T)))
-        return lo, max(lo, min(T - 1, int(round(t_max * T))))
+        return self.denoiser.timestep_bounds(c.t_min, t_max)
 
     def sample_timestep(self, generator: torch.Generator | None = None, step: int | None = None) -> int:
         lo, hi = self.timestep_range(step)

@@ -183,6 +183,13 @@ class Denoiser:
     def num_train_timesteps(self) -> int:
         return int(self.alphas_cumprod.shape[0])
 
+    def timestep_bounds(self, t_min: float, t_max: float) -> tuple[int, int]:
+        """(lo, hi) inclusive integer timesteps of the fractions t_min <= t_max of T (rounded,
+        within [0, T-1]; hi >= lo): the one rule SDS, textual inversion and LoRA share."""
+        T = self.num_train_timesteps
+        lo = min(T - 1, int(round(t_min * T)))
+        return lo, max(lo, min(T - 1, int(round(t_max * T))))
+
     @property
     def latent(self) -> bool:
         return self.vae is not None

@@ -1,9 +1,29 @@
 """Differentiable multi-view renderer (pure torch, optional nvdiffrast), cameras, vertex<->pixel maps."""
-from .cameras import CameraConfig, Cameras, look_at, orbit_cameras, perspective, ring_cameras, sample_cameras
+from .cameras import (
+                       CameraConfig,
+                       Cameras,
+                       look_at,
+                       orbit_cameras,
+                       perspective,
+                       ring_cameras,
+                       sample_cameras,
+)
+from .pixelmap import (
+                       fine_enough_for_visibility,
+                       rasterize_vertex_field,
+                       reusable_for,
+                       splat_to_vertices,
+                       vertex_pixel_map,
+)
 from .raster import Fragments, face_adjacency, project, rasterize
-from .pixelmap import (fine_enough_for_visibility, rasterize_vertex_field, reusable_for, splat_to_vertices,
-                       vertex_pixel_map)
-from .shading import RenderConfig, RenderOutput, antialias, face_normals, render, vertex_normals
+from .shading import (
+                       RenderConfig,
+                       RenderOutput,
+                       antialias,
+                       face_normals,
+                       render,
+                       vertex_normals,
+)
 
 __all__ = [
     "CameraConfig", "Cameras", "look_at", "orbit_cameras", "perspective", "ring_cameras", "sample_cameras",

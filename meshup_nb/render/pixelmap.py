@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as Fn
 
 from .cameras import Cameras
-from .raster import Fragments, _check, _screen, project, rasterize
+from .raster import Fragments, check_inputs, project, rasterize, screen_coords
 
 __all__ = ["vertex_pixel_map", "splat_to_vertices", "rasterize_vertex_field", "reusable_for",
            "fine_enough_for_visibility"]
@@ -45,7 +45,7 @@ def vertex_pixel_map(V: torch.Tensor, F: torch.Tensor, cameras: Cameras, resolut
     (8, 16, 32 for attention maps);  fragments : Fragments of these vertices and cameras at any
     resolution (reused for visibility instead of rasterising again).  Returns (B,N) long.
     """
-    F, (h, w) = _check(V, F, cameras, resolution)
+    F, (h, w) = check_inputs(V, F, cameras, resolution)
     if depth_tol < 0:
         raise ValueError(f"depth_tol must be >= 0, got {depth_tol}")
     with torch.no_grad():
@@ -68,7 +68,7 @@ def _visibility(V, F, cameras, frags: Fragments, depth_tol):
     B, Hf, Wf = frags.face_id.shape
     N = V.shape[-2]
     clip = project(V, cameras)
-    x, y, z, wv = _screen(clip, Hf, Wf)  # (B,N)
+    x, y, z, wv = screen_coords(clip, Hf, Wf)  # (B,N)
     col = torch.floor(x).to(torch.int64)
     row = torch.floor(y).to(torch.int64)
     ok = (wv > 0) & (z >= -1) & (z <= 1) & (col >= 0) & (col < Wf) & (row >= 0) & (row < Hf)
@@ -140,7 +140,7 @@ def rasterize_vertex_field(field: torch.Tensor, V: torch.Tensor, F: torch.Tensor
     multiple of the resolution (a step's render): reused instead of rasterising, the supersample
     factor being their ratio. Returns (B,h,w), differentiable w.r.t. ``field`` (and V).
     """
-    F, (h, w) = _check(V, F, cameras, resolution)
+    F, (h, w) = check_inputs(V, F, cameras, resolution)
     if not torch.is_tensor(field) or field.shape != (V.shape[-2],):
         raise ValueError(f"field must be a (N,) tensor with N={V.shape[-2]}, got "
                          f"{tuple(field.shape) if torch.is_tensor(field) else type(field).__name__}")

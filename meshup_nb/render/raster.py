@@ -22,7 +22,8 @@ import torch
 
 from .cameras import Cameras
 
-__all__ = ["Fragments", "rasterize", "project", "face_adjacency"]
+__all__ = ["Fragments", "rasterize", "rasterize_clip", "project", "face_adjacency", "check_inputs", "screen_coords",
+           "corner_table"]
 
 _NO_KEY = torch.iinfo(torch.int64).max
 _DEPTH_LEVELS = 2**31 - 2  # quantisation of NDC depth in the z-buffer key (31 bits, key stays positive)
@@ -114,7 +115,8 @@ def project(V: torch.Tensor, cameras: Cameras) -> torch.Tensor:
     return torch.einsum("bij,bnj->bni", R, V) + t[:, None, :]
 
 
-def _check(V, F, cameras, resolution):
+def check_inputs(V, F, cameras, resolution):
+    """Check the common inputs of the raster ops; returns F as (F,3) int64 on V's device and (H, W)."""
     if not torch.is_tensor(V) or not torch.is_floating_point(V):
         raise TypeError(f"V must be a float tensor (N,3) or (B,N,3), got {type(V).__name__}"
                         f"{'' if not torch.is_tensor(V) else ' of dtype ' + str(V.dtype)}")
@@ -146,10 +148,16 @@ def rasterize(V: torch.Tensor, F: torch.Tensor, cameras: Cameras, resolution, *,
     when it is importable and V is on CUDA);  cull_backfaces : drop faces wound clockwise on screen
     (only safe for closed, consistently oriented meshes).
     """
-    F, (H, W) = _check(V, F, cameras, resolution)
-    clip = project(V, cameras)
-    backend = _pick_backend(backend, V.device)
-    if backend == "nvdiffrast":
+    F, (H, W) = check_inputs(V, F, cameras, resolution)
+    return rasterize_clip(project(V, cameras), F, (H, W), backend=backend, cull_backfaces=cull_backfaces)
+
+
+def rasterize_clip(clip: torch.Tensor, F: torch.Tensor, resolution: tuple[int, int], *, backend: str = "auto",
+                   cull_backfaces: bool = False) -> Fragments:
+    """``rasterize`` from clip-space vertices (B,N,4) (``project``), for callers that keep the clip
+    coordinates (shading's antialiasing). F : (F,3) int64 on clip's device (``check_inputs``)."""
+    H, W = resolution
+    if _pick_backend(backend, clip.device) == "nvdiffrast":
         return _raster_nvdiffrast(clip, F, H, W, cull_backfaces)
     return _raster_torch(clip, F, H, W, cull_backfaces)
 
@@ -174,8 +182,8 @@ def _pick_backend(backend: str, device: torch.device) -> str:
     return "nvdiffrast"
 
 
-def _screen(clip: torch.Tensor, H: int, W: int):
-    """Clip (…,4) -> pixel-unit x (right), y (down), NDC z, w."""
+def screen_coords(clip: torch.Tensor, H: int, W: int):
+    """Clip (…,4) -> pixel-unit x (right), y (down), NDC z, w at an (H, W) raster."""
     w = clip[..., 3]
     inv_w = 1.0 / torch.where(w.abs() < 1e-12, torch.full_like(w, 1e-12), w)
     x = (clip[..., 0] * inv_w + 1.0) * (0.5 * W)
@@ -189,7 +197,7 @@ def _screen(clip: torch.Tensor, H: int, W: int):
 _CAPACITIES = (1, 2, 4, 9, 16)
 
 
-def _corner_table(values: list[torch.Tensor], F: torch.Tensor) -> list[list[torch.Tensor]]:
+def corner_table(values: list[torch.Tensor], F: torch.Tensor) -> list[list[torch.Tensor]]:
     """Per-vertex (B,N) tensors -> for each, the three corners as flat (B*F,) vectors.
     index_select on 2-D tensors is several times faster on the CPU than advanced indexing."""
     return [[v.index_select(1, F[:, k]).reshape(-1) for k in range(3)] for v in values]
@@ -201,8 +209,8 @@ def _visibility(clip: torch.Tensor, F: torch.Tensor, H: int, W: int, cull_backfa
     B = clip.shape[0]
     nF = F.shape[0]
     dev = clip.device
-    x, y, z, w = _screen(clip, H, W)  # (B,N)
-    X, Y, Z, Wc = _corner_table([x, y, z, w], F)  # each 3 corners of (B*F,)
+    x, y, z, w = screen_coords(clip, H, W)  # (B,N)
+    X, Y, Z, Wc = corner_table([x, y, z, w], F)  # each 3 corners of (B*F,)
     e1x, e1y, e2x, e2y = X[1] - X[0], Y[1] - Y[0], X[2] - X[0], Y[2] - Y[0]
     area = e1x * e2y - e2x * e1y  # screen (y down): < 0 for faces counter-clockwise in NDC (front)
     zmin = torch.minimum(torch.minimum(Z[0], Z[1]), Z[2])
@@ -313,7 +321,7 @@ def _barycentrics(clip: torch.Tensor, F: torch.Tensor, pix: torch.Tensor, pix_fa
     tri = F[pix_face]  # (K,3)
     # screen coordinates per vertex first, then per corner: the backward is then an index_add into
     # (B*N,) instead of zero-filled (K,3,4) buffers for every component sliced out of clip
-    xv, yv, _, wv = _screen(clip, H, W)  # (B,N)
+    xv, yv, _, wv = screen_coords(clip, H, W)  # (B,N)
     xv, yv, wv = xv.reshape(-1), yv.reshape(-1), wv.reshape(-1)
     base = b * clip.shape[1]
     corners = [base + tri[:, k] for k in range(3)]  # each (K,): plain vectors, no (K,3) slicing
@@ -354,7 +362,7 @@ def _raster_nvdiffrast(clip, F, H, W, cull_backfaces) -> Fragments:
                                resolution=[H, W])
         tid = rast[..., 3].flip(1).to(torch.int64) - 1  # nvdiffrast's row 0 is the bottom
         if cull_backfaces:
-            x, y, _, _ = _screen(clip.detach(), H, W)
+            x, y, _, _ = screen_coords(clip.detach(), H, W)
             fx, fy = x[:, F], y[:, F]
             area = ((fx[..., 1] - fx[..., 0]) * (fy[..., 2] - fy[..., 0])
                     - (fx[..., 2] - fx[..., 0]) * (fy[..., 1] - fy[..., 0]))

@@ -14,8 +14,15 @@ import torch
 import torch.nn.functional as Fn
 
 from .cameras import Cameras
-from .raster import (Fragments, _check, _corner_table, _pick_backend, _raster_nvdiffrast, _raster_torch, _screen,
-                     face_adjacency, project)
+from .raster import (
+    Fragments,
+    check_inputs,
+    corner_table,
+    face_adjacency,
+    project,
+    rasterize_clip,
+    screen_coords,
+)
 
 __all__ = ["RenderConfig", "RenderOutput", "render", "face_normals", "vertex_normals", "antialias"]
 
@@ -81,17 +88,14 @@ def render(V: torch.Tensor, F: torch.Tensor, cameras: Cameras, config: RenderCon
     """
     config = config or RenderConfig()
     _check_config(config)
-    F, (H, W) = _check(V, F, cameras, config.raster_res)
+    F, (H, W) = check_inputs(V, F, cameras, config.raster_res)
     if colors is not None and face_colors is not None:
         raise ValueError("pass colors (per vertex) or face_colors (per face), not both")
     for name, c, n in (("colors", colors, V.shape[-2]), ("face_colors", face_colors, F.shape[0])):
         if c is not None and (c.shape[-1] != 3 or c.shape[-2] != n or c.ndim not in (2, 3)):
             raise ValueError(f"{name} must be ({n},3) or (B,{n},3), got {tuple(c.shape)}")
     clip = project(V, cameras)
-    if _pick_backend(config.backend, V.device) == "nvdiffrast":
-        frags = _raster_nvdiffrast(clip, F, H, W, config.cull_backfaces)
-    else:
-        frags = _raster_torch(clip, F, H, W, config.cull_backfaces)
+    frags = rasterize_clip(clip, F, (H, W), backend=config.backend, cull_backfaces=config.cull_backfaces)
     B = len(cameras)
     dt = V.dtype
     bg = torch.as_tensor(config.background, dtype=dt, device=V.device).expand(3)
@@ -219,9 +223,9 @@ def antialias(img: torch.Tensor, frags: Fragments, clip: torch.Tensor, F: torch.
     with torch.no_grad():
         topo = _topology(F)
         adj = topo.adj
-        x, y, _, _ = _screen(clip.detach(), H, W)  # (B,N)
+        x, y, _, _ = screen_coords(clip.detach(), H, W)  # (B,N)
         nF = F.shape[0]
-        X, Y = _corner_table([x, y], F)  # 3 corners of (B*F,) each
+        X, Y = corner_table([x, y], F)  # 3 corners of (B*F,) each
         facing = (((X[1] - X[0]) * (Y[2] - Y[0]) - (X[2] - X[0]) * (Y[1] - Y[0])) < 0).reshape(B, nF)
         corners = torch.stack(X + Y)  # (6, B*F): [x0 x1 x2 y0 y1 y2], the table the walk reads
         near = _near_silhouettes(x, y, facing, topo, H, W).reshape(-1)
@@ -261,7 +265,7 @@ def antialias(img: torch.Tensor, frags: Fragments, clip: torch.Tensor, F: torch.
         # differentiable crossing of the silhouette edge found, from the clip-space vertices
         bh = bb[hit_pair]
         ends = F[hit_face[:, None], torch.stack([hit_edge, (hit_edge + 1) % 3], 1)]  # (P,2)
-        ex, ey, _, _ = _screen(clip[bh[:, None], ends], H, W)  # (P,2)
+        ex, ey, _, _ = screen_coords(clip[bh[:, None], ends], H, W)  # (P,2)
         eu, ev = (ex, ey) if axis == 0 else (ey, ex)
         with torch.no_grad():
             # the pass most perpendicular to the edge handles it

@@ -4,8 +4,17 @@ import numpy as np
 import pytest
 import torch
 
-from meshup_nb.render import (CameraConfig, RenderConfig, look_at, orbit_cameras, perspective, project,
-                              render, ring_cameras, sample_cameras)
+from meshup_nb.render import (
+    CameraConfig,
+    RenderConfig,
+    look_at,
+    orbit_cameras,
+    perspective,
+    project,
+    render,
+    ring_cameras,
+    sample_cameras,
+)
 
 
 def test_look_at_puts_eye_at_origin_and_target_on_minus_z():

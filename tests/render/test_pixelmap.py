@@ -3,9 +3,17 @@ import pytest
 import torch
 import torch.nn.functional as Fn
 
-from meshup_nb.render import (orbit_cameras, project, rasterize, rasterize_vertex_field, ring_cameras,
-                              splat_to_vertices, vertex_normals, vertex_pixel_map)
-from meshup_nb.render.raster import _screen
+from meshup_nb.render import (
+    orbit_cameras,
+    project,
+    rasterize,
+    rasterize_vertex_field,
+    ring_cameras,
+    splat_to_vertices,
+    vertex_normals,
+    vertex_pixel_map,
+)
+from meshup_nb.render.raster import screen_coords
 
 D = torch.float64
 
@@ -49,7 +57,7 @@ def test_P_is_the_projected_pixel_at_any_resolution(bumpy_sphere):
     vis = None
     for res in (8, 16, 32, 128):
         P = vertex_pixel_map(V, F, cams, res, fragments=fine)
-        x, y, _, _ = _screen(project(V, cams), res, res)
+        x, y, _, _ = screen_coords(project(V, cams), res, res)
         expect = torch.floor(y).long() * res + torch.floor(x).long()
         assert torch.equal(P[P >= 0], expect[P >= 0])
         if vis is None:

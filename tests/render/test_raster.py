@@ -4,8 +4,14 @@ import torch
 from matplotlib.path import Path
 from scipy.spatial import ConvexHull
 
-from meshup_nb.render import face_adjacency, orbit_cameras, project, rasterize, ring_cameras
-from meshup_nb.render.raster import _screen
+from meshup_nb.render import (
+    face_adjacency,
+    orbit_cameras,
+    project,
+    rasterize,
+    ring_cameras,
+)
+from meshup_nb.render.raster import screen_coords
 
 
 def _pixel_centres(R):
@@ -20,7 +26,7 @@ def test_cube_large_triangles_cover_exactly_the_projected_hull(cube):
     R = 128
     cams = orbit_cameras([30.0, -20.0, 80.0], [20.0, 135.0, 250.0], 2.2, 50.0, dtype=torch.float64)
     frags = rasterize(V, F, cams, R)
-    x, y, _, _ = _screen(project(V, cams), R, R)
+    x, y, _, _ = screen_coords(project(V, cams), R, R)
     centres = _pixel_centres(R)
     for b in range(len(cams)):
         pts = np.stack([x[b].numpy(), y[b].numpy()], 1)
@@ -42,7 +48,7 @@ def test_barycentrics_and_depth_are_consistent(bumpy_sphere):
     # the interpolated world point projects back onto the pixel centre, at the reported depth
     p = fr.interpolate(V)
     clip = torch.einsum("kij,kj->ki", cams.full[b], torch.cat([p, torch.ones_like(p[:, :1])], 1))
-    x, y, _, w = _screen(clip, R, R)
+    x, y, _, w = screen_coords(clip, R, R)
     assert torch.allclose(x, (rem % R).double() + 0.5, atol=1e-9)
     assert torch.allclose(y, (rem // R).double() + 0.5, atol=1e-9)
     assert torch.allclose(w, fr.pix_depth, atol=1e-9)

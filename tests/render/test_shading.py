@@ -3,8 +3,15 @@ import torch
 import trimesh
 from scipy.spatial import ConvexHull
 
-from meshup_nb.render import (RenderConfig, orbit_cameras, project, render, ring_cameras, sample_cameras,
-                              vertex_normals)
+from meshup_nb.render import (
+    RenderConfig,
+    orbit_cameras,
+    project,
+    render,
+    ring_cameras,
+    sample_cameras,
+    vertex_normals,
+)
 
 D = torch.float64
 

@@ -14,7 +14,13 @@ from pathlib import Path
 import torch
 
 from meshup_nb.fileio import atomic_write_text
-from meshup_nb.models.tiny.text import SUFFIX, TinyTextEncoder, WordTokenizer, default_vocabulary
+from meshup_nb.models.tiny.text import (
+    SUFFIX,
+    TinyTextEncoder,
+    WordTokenizer,
+    default_vocabulary,
+)
+from meshup_nb.render import CameraConfig
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 WEIGHTS_PATH = PACKAGE_DIR / "tiny.safetensors"
@@ -56,7 +62,6 @@ class TinyModelConfig:
 
     def camera_config(self):
         """The render CameraConfig of the training distribution (the Deformer samples the same)."""
-        from meshup_nb.render import CameraConfig
 
         return CameraConfig(elevation=self.elevation, azimuth=self.azimuth, distance=self.distance, fov=self.fov)
 

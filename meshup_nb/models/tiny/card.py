@@ -14,7 +14,10 @@ import torch
 from PIL import Image
 
 from meshup_nb.models.tiny import PACKAGE_DIR, TinyModelConfig
-from meshup_nb.models.tiny.shapes import MODIFIER_WORDS, OBJECT_WORDS
+from meshup_nb.models.tiny.evaluate import ddim_sample, forward_slice, sds_free_images
+from meshup_nb.models.tiny.shapes import MODIFIER_WORDS, OBJECT_WORDS, shape_mesh
+from meshup_nb.registry import load_denoiser
+from meshup_nb.render import RenderConfig, render, sample_cameras
 
 
 def _grid(images: torch.Tensor, rows: int, scale: int = 3) -> Image.Image:
@@ -26,10 +29,6 @@ def _grid(images: torch.Tensor, rows: int, scale: int = 3) -> Image.Image:
 
 
 def make_figures(denoiser, sample_guidance: float, sds_guidance: float, per_word: int = 6) -> None:
-    from meshup_nb.models.tiny.evaluate import ddim_sample, sds_free_images
-    from meshup_nb.models.tiny.shapes import shape_mesh
-    from meshup_nb.render import RenderConfig, render, sample_cameras
-
     prompts = [f"a {w}" for w in OBJECT_WORDS for _ in range(per_word)]
     _grid(ddim_sample(denoiser, prompts, sample_guidance, seed=1), len(OBJECT_WORDS)).save(PACKAGE_DIR / "samples.png")
     mods = [f"a {m} {w}" for w in ("cube", "cone", "star") for m in MODIFIER_WORDS]
@@ -152,11 +151,7 @@ def main(argv=None) -> None:
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--print-slice", action="store_true", help="print the output slice tests/models store")
     args = p.parse_args(argv)
-    from meshup_nb.registry import load_denoiser
-
     if args.print_slice:
-        from meshup_nb.models.tiny.evaluate import forward_slice
-
         print(forward_slice(load_denoiser("tiny")))
         return
     if not args.metrics:

@@ -4,12 +4,18 @@ Used by ``meshup-nb bench tiny-model`` and to make the model card's figures.
 """
 from __future__ import annotations
 
+import tempfile
+from pathlib import Path
+
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from meshup_nb.guidance import BlendedScoreDistillation, GuidanceConfig
+from meshup_nb.models.tiny import TinyModelConfig
 from meshup_nb.models.tiny.shapes import OBJECT_WORDS, all_specs
+from meshup_nb.models.tiny.train import generate_dataset
 
 __all__ = ["forward_slice", "ShapeClassifier", "train_classifier", "classify", "ddim_sample", "sds_free_images", "word_renders"]
 
@@ -48,12 +54,6 @@ def _augment(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
 
 def word_renders(n_meshes_per_spec: int, views: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Fresh renders of every caption's shape, labelled by object word: ((M,3,32,32), (M,))."""
-    from meshup_nb.models.tiny import TinyModelConfig
-    from meshup_nb.models.tiny.train import generate_dataset
-
-    import tempfile
-    from pathlib import Path
-
     with tempfile.TemporaryDirectory() as tmp:
         data = generate_dataset(TinyModelConfig(), n_meshes_per_spec, views, seed, Path(tmp))
     specs = all_specs()
@@ -118,8 +118,6 @@ def sds_free_images(denoiser, start: torch.Tensor, prompts: list[str], guidance:
                     lr: float = 0.02, seed: int = 0, progress: bool = False) -> torch.Tensor:
     """Optimise free images (B,3,R,R), one prompt each, with SDS from ``start`` (ANCHORS' recipe)."""
     from tqdm.auto import tqdm
-
-    from meshup_nb.guidance import BlendedScoreDistillation, GuidanceConfig
 
     bsd = BlendedScoreDistillation(denoiser, GuidanceConfig(guidance_scale=guidance))
     logits = torch.logit(start.clamp(0.02, 0.98)).clone().requires_grad_(True)

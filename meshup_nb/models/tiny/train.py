@@ -27,9 +27,11 @@ from meshup_nb.models.tiny import (
     alphas_cumprod,
     build_text_encoder,
     build_unet,
+    read_weights,
 )
 from meshup_nb.models.tiny.shapes import OBJECT_WORDS, all_specs, shape_mesh
 from meshup_nb.models.tiny.text import SUFFIX
+from meshup_nb.render import CameraConfig, RenderConfig, render, sample_cameras
 
 DEFAULT_WORKDIR = Path(os.environ.get("MESHUP_TINY_WORKDIR", Path.home() / ".cache" / "meshup_nb" / "tiny_train"))
 TRAINING_LOG = PACKAGE_DIR / "training.json"
@@ -45,7 +47,6 @@ def render_shape_views(
     raster_res: int = 128,
 ) -> torch.Tensor:
     """(n_views,3,res,res) float renders of one mesh from the model's camera distribution."""
-    from meshup_nb.render import CameraConfig, RenderConfig, render, sample_cameras
 
     V = torch.as_tensor(vertices, dtype=torch.float32)
     Fc = torch.as_tensor(faces, dtype=torch.long)
@@ -211,8 +212,6 @@ def train(args: argparse.Namespace) -> None:
     elif args.resume and WEIGHTS_PATH.is_file() and TRAINING_LOG.is_file():
         # A fresh machine has no checkpoint: warm-start from the shipped EMA weights (the optimiser
         # state is lost, so the first steps after warm-up re-estimate Adam's moments).
-        from meshup_nb.models.tiny import read_weights
-
         shipped = read_weights(WEIGHTS_PATH)
         for prefix, modules in (("unet.", (unet, ema_unet)), ("text_encoder.", (text, ema_text))):
             part = {k[len(prefix):]: v.float() for k, v in shipped.items() if k.startswith(prefix)}
