@@ -60,8 +60,8 @@ class DeformConfig:
     # denoiser_defaults; IF/SD: no switch). An explicit `camera` alone also means no switch.
     late_camera: CameraConfig | None = None
     late_camera_from: float | None = None
-    checkpoint_every: int = 50  # steps between checkpoints when a checkpoint path is set
-    seed: int = 0  # drives cameras, timesteps and noise
+    checkpoint_every: int = 50  # steps between checkpoints (with a checkpoint path): here, a Ctrl-C loses <= 50
+    seed: int = 0  # drives cameras, timesteps and noise: here, any fixed value
 
     def __post_init__(self) -> None:
         check_fields(self)

@@ -252,3 +252,14 @@ def test_atomic_writes_leave_the_old_file_on_error(tmp_path):
     with atomic_path(tmp_path / "v.npy") as tmp:
         np.save(tmp, np.arange(3))  # np.save keeps a name ending in .npy as it is
     np.testing.assert_array_equal(np.load(tmp_path / "v.npy"), np.arange(3))
+
+
+def test_weights_are_validated_once_per_step(sphere, random_denoiser, monkeypatch):
+    import meshup_nb.guidance.bsd as bsd
+
+    d = Deformer(sphere, ["a cube", "a cone"], [0.5, 0.5], control={0: np.arange(5)}, denoiser=random_denoiser,
+                 config=_config())
+    calls, real = [], bsd.validate_weights
+    monkeypatch.setattr(bsd, "validate_weights", lambda *a: calls.append(a) or real(*a))
+    d.step()
+    assert len(calls) == 1  # at BSD's public boundary; predict's inner path trusts it
