@@ -25,6 +25,7 @@ _EXPORTS = {
     "BlendedScoreDistillation": "meshup_nb.guidance",
     "ROIAccumulator": "meshup_nb.roi",
     "ROIConfig": "meshup_nb.roi",
+    "Localizer": "meshup_nb.roi",
     "Concept": "meshup_nb.concepts",
     "Deformer": "meshup_nb.deform",
     "DeformConfig": "meshup_nb.deform",

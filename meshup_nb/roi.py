@@ -1,4 +1,5 @@
-"""The 3D region-of-interest map of localised control (paper, "Localized Control").
+"""The 3D region-of-interest map of localised control (paper, "Localized Control"): ``Localizer``
+owns a run's localisation from control vertices to masks; ``ROIAccumulator`` holds V_R.
 
 Per concept with control vertices: the self-attention rows of the control vertices' pixels,
 averaged over layers, give a 2D ROI R_m per view; P^-1 splats R_m onto the vertices and the
@@ -40,7 +41,7 @@ class ROIConfig:
     reduction: Literal["sum", "mean"] = "mean"
     roi_resolution: int = 32  # resolution R_m is formed at before splatting (finest attention map)
     # geodesic falloff (sigma, in units of the normalised mesh's longest side) multiplied into V_R
-    # around the control vertices; 0: off (paper). None: the denoiser's default (deform.denoiser_defaults)
+    # around the control vertices; 0: off (paper). None: the denoiser's default (deform_config.denoiser_defaults)
     proximity: float | None = None
     warmup: float = 0.25  # fraction of iterations V_R accumulates before masks are applied: here
     inverse_mask_weight: float = 0.8  # paper supplement (w_lora); 0: off. See Localizer.attention_masks
@@ -192,9 +193,10 @@ class Localizer:
     Per step: ``capture_targets`` maps the localised concepts' control vertices to pixels (P);
     guidance captures those pixels' self-attention rows; ``accumulate`` weights them by
     visibility, averages them into one 2D ROI R_m per view and splats it into V_R (P^-1). Once the
-    warm-up is over, ``attention_masks`` rasterises each concept's 3D mask into the views (R'_m,
-    with the inverse-mask term for a low-weight target); with one localised target,
-    ``final_face_mask`` selects the faces the final masked solve keeps.
+    warm-up is over, ``attention_masks`` renders each concept's 3D mask into the views (R'_m, with
+    the inverse-mask term for a low-weight target); with one localised target, ``final_face_mask``
+    selects the faces the final masked solve keeps. Given the step's fragments, P, the masks and
+    (where fine enough) the splat reuse them instead of rasterising again.
 
     vertices (N,3), faces (F,3) : the normalised source mesh; controls : per concept None or its
     control vertex ids; weights : the run's blend weights (validated); config : a resolved
@@ -205,7 +207,7 @@ class Localizer:
                  weights: Sequence[float], config: ROIConfig, *, resolution: int, device=None):
         if config.proximity is None:
             raise ValueError("ROIConfig.proximity is None (the denoiser's default): resolve the config first "
-                             "(deform.denoiser_defaults), or give a value (0: off)")
+                             "(deform_config.denoiser_defaults), or give a value (0: off)")
         if len(weights) != len(controls):
             raise ValueError(f"got {len(weights)} weights for {len(controls)} concepts")
         self.config = config
