@@ -43,6 +43,7 @@ __all__ = [
     "edge_length_graph",
     "face_defects",
     "icosphere",
+    "vertex_components",
 ]
 
 # file extensions Mesh.load / Mesh.save understand (all through trimesh)
@@ -54,7 +55,7 @@ _WELD_TOL = 1e-9
 # Twice the area below which a face counts as degenerate, relative to diagonal**2: nine orders of
 # magnitude below the faces of an 80k-face sphere, so only collapsed faces and needles (whose
 # gradient operator entries blow up) fall under it.
-_DEGENERATE_TOL = 1e-14
+DEGENERATE_TOL = 1e-14
 # Slivers: faces with twice their area below this times their longest edge squared (height / longest
 # edge; an equilateral triangle has 0.87). Such a face is kept where all three corners lie in one
 # piece of well-shaped faces (it only adds a positive term there); elsewhere it alone holds a vertex
@@ -619,12 +620,12 @@ def _face_defects(V: np.ndarray, F: np.ndarray, lo: np.ndarray, diag: float) -> 
     double_areas = np.linalg.norm(np.cross(b - a, c - a), axis=1)
     longest2 = np.max(np.stack([((b - a) ** 2).sum(1), ((c - b) ** 2).sum(1), ((a - c) ** 2).sum(1)]), axis=0)
     repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
-    degenerate = repeated | (double_areas <= _DEGENERATE_TOL)
+    degenerate = repeated | (double_areas <= DEGENERATE_TOL)
     thin = ~degenerate & (double_areas < _SLIVER_TOL * longest2)
     if not thin.any():
         return np.flatnonzero(degenerate).astype(np.int64), np.zeros(0, np.int64)
     # a thin face is harmless where its three corners already lie in one piece of well-shaped faces
-    labels = _vertex_components(F[~degenerate & ~thin], len(V))[0]
+    labels = vertex_components(F[~degenerate & ~thin], len(V))[0]
     la, lb, lc = labels[F[:, 0]], labels[F[:, 1]], labels[F[:, 2]]
     embedded = (la >= 0) & (la == lb) & (lb == lc)
     return np.flatnonzero(degenerate).astype(np.int64), np.flatnonzero(thin & ~embedded).astype(np.int64)
@@ -644,7 +645,7 @@ def face_defects(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
     return _face_defects(V, F, lo, diag)
 
 
-def _vertex_components(F: np.ndarray, n_vertices: int) -> tuple[np.ndarray, int]:
+def vertex_components(F: np.ndarray, n_vertices: int) -> tuple[np.ndarray, int]:
     """((N,) component label of each vertex, 0..C-1, -1 where no face uses it; C).
 
     Faces sharing a vertex are connected. Shared with meshup_nb.solver, which pins one vertex per
@@ -673,7 +674,7 @@ def edge_length_graph(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
 
 
 def _face_components(F: np.ndarray, n_vertices: int) -> np.ndarray:
-    return _vertex_components(F, n_vertices)[0][F[:, 0]]
+    return vertex_components(F, n_vertices)[0][F[:, 0]]
 
 
 def _diagnose(V, F, n_file_vertices, n_file_faces, degenerate, repaired) -> RepairReport:
@@ -690,7 +691,7 @@ def _diagnose(V, F, n_file_vertices, n_file_faces, degenerate, repaired) -> Repa
         degenerate_faces=degenerate,
         non_manifold_edges=unique_edges[counts > 2],
         n_boundary_edges=int((counts == 1).sum()),
-        n_components=_vertex_components(F, len(V))[1],
+        n_components=vertex_components(F, len(V))[1],
         isolated_vertices=np.flatnonzero(~used).astype(np.int64),
     )
 

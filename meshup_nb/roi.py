@@ -1,4 +1,5 @@
-"""The 3D region-of-interest map of localised control (paper, "Localized Control").
+"""The 3D region-of-interest map of localised control (paper, "Localized Control"): ``Localizer``
+owns a run's localisation from control vertices to masks; ``ROIAccumulator`` holds V_R.
 
 Per concept with control vertices: the self-attention rows of the control vertices' pixels,
 averaged over layers, give a 2D ROI R_m per view; P^-1 splats R_m onto the vertices and the
@@ -13,32 +14,54 @@ object is 0.8-1.2 at every layer and timestep, so V_R alone is flat over the vis
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from scipy.sparse.csgraph import dijkstra
 
+from meshup_nb.config import check_fields
 from meshup_nb.mesh import edge_length_graph
-from meshup_nb.render import Cameras, rasterize_vertex_field, splat_to_vertices
+from meshup_nb.render import (Cameras, Fragments, fine_enough_for_visibility, rasterize_vertex_field, splat_to_vertices,
+                              vertex_pixel_map)
 
-__all__ = ["ROIConfig", "ROIAccumulator", "roi_from_attention_rows", "proximity_prior"]
+__all__ = ["ROIConfig", "ROIAccumulator", "CaptureTargets", "Localizer", "roi_from_attention_rows", "proximity_prior"]
 
 
-@dataclass
+@dataclass(frozen=True)
 class ROIConfig:
+    """Localised control (paper, "Localized Control"): the 3D ROI map V_R and how it masks."""
+
     threshold: float = 0.8  # paper: th = 0.8
     # "sum" is the paper's V_R = sum_m P^-1(R_m); "mean" divides by how often each vertex was
     # seen, so vertices that face the camera more often are not favoured.
-    reduction: str = "mean"
+    reduction: Literal["sum", "mean"] = "mean"
     roi_resolution: int = 32  # resolution R_m is formed at before splatting (finest attention map)
+    # geodesic falloff (sigma, in units of the normalised mesh's longest side) multiplied into V_R
+    # around the control vertices; 0: off (paper). None: the denoiser's default (deform_config.denoiser_defaults)
+    proximity: float | None = None
+    warmup: float = 0.25  # fraction of iterations V_R accumulates before masks are applied: here
+    inverse_mask_weight: float = 0.8  # paper supplement (w_lora); 0: off. See Localizer.attention_masks
+    final_masked_solve: Literal["auto", "always", "never"] = "auto"  # "auto": single localised target (paper)
+    # outside the mask: "fixed" holds the vertices at the source exactly (measured drift 0); "identity"
+    # is the paper's J = I re-solve in least squares (outside/inside displacement 0.41 measured)
+    masked_solve_outside: Literal["fixed", "identity"] = "fixed"
 
     def __post_init__(self) -> None:
+        check_fields(self)
         if not 0.0 < self.threshold < 1.0:
             raise ValueError(f"ROI threshold must be in (0, 1), got {self.threshold}")
-        if self.reduction not in ("sum", "mean"):
-            raise ValueError(f"ROI reduction must be 'sum' or 'mean', got {self.reduction!r}")
+        if self.roi_resolution < 1:
+            raise ValueError(f"roi_resolution must be >= 1, got {self.roi_resolution}")
+        if not 0.0 <= self.inverse_mask_weight <= 1.0:
+            raise ValueError(f"inverse_mask_weight must be in [0, 1] (0: off), got {self.inverse_mask_weight}")
+        if self.proximity is not None and self.proximity < 0:
+            raise ValueError(f"proximity must be >= 0 (0: off), got {self.proximity}")
+        if not 0.0 <= self.warmup < 1.0:
+            raise ValueError(f"warmup is a fraction of the iterations in [0, 1), got {self.warmup}")
 
 
 def roi_from_attention_rows(rows: dict[str, torch.Tensor], resolution: int) -> torch.Tensor:
@@ -83,10 +106,12 @@ class ROIAccumulator:
     def n_concepts(self) -> int:
         return self.sums.shape[0]
 
-    def add(self, concept: int, roi_maps: torch.Tensor, V: torch.Tensor, faces: torch.Tensor, cameras: Cameras) -> None:
-        """Splat per-view 2D ROI maps (B,h,w) of one concept onto the vertices and accumulate."""
+    def add(self, concept: int, roi_maps: torch.Tensor, V: torch.Tensor, faces: torch.Tensor, cameras: Cameras,
+            fragments: Fragments | None = None) -> None:
+        """Splat per-view 2D ROI maps (B,h,w) of one concept onto the vertices and accumulate.
+        fragments : these views' render, reused for visibility (see render.splat_to_vertices)."""
         self._check_concept(concept)
-        sums, counts = splat_to_vertices(roi_maps.detach(), V.detach(), faces, cameras)
+        sums, counts = splat_to_vertices(roi_maps.detach(), V.detach(), faces, cameras, fragments)
         self.sums[concept] += sums.to(self.sums)
         self.counts[concept] += counts.to(self.counts)
         self.updates[concept] += 1
@@ -124,10 +149,14 @@ class ROIAccumulator:
             raise RuntimeError(f"the ROI map of concept {concept} has no updates yet; run some steps first")
         return self.normalized(concept)[faces].mean(dim=1) >= self.config.threshold
 
-    def view_masks(self, concept: int, V: torch.Tensor, faces: torch.Tensor, cameras: Cameras, resolution: int) -> torch.Tensor:
-        """(B,res,res) the 3D mask rasterised into each view (R'_m), consistent across views."""
+    def view_masks(self, concept: int, V: torch.Tensor, faces: torch.Tensor, cameras: Cameras, resolution: int,
+                   fragments: Fragments | None = None) -> torch.Tensor:
+        """(B,res,res) the 3D mask rasterised into each view (R'_m), consistent across views.
+        fragments : these views' render (reused where its size is a multiple of ``resolution``)."""
         field = self.vertex_mask(concept).to(V.dtype)
-        return rasterize_vertex_field(field, V.detach(), faces, cameras, resolution).clamp_(0.0, 1.0)
+        with torch.no_grad():
+            return rasterize_vertex_field(field, V.detach(), faces, cameras, resolution,
+                                          fragments=fragments).clamp_(0.0, 1.0)
 
     def state_dict(self) -> dict:
         return {"sums": self.sums.clone(), "counts": self.counts.clone(), "updates": self.updates.clone(),
@@ -145,6 +174,161 @@ class ROIAccumulator:
     def _check_concept(self, concept: int) -> None:
         if not 0 <= concept < self.n_concepts:
             raise IndexError(f"concept index {concept} out of range for {self.n_concepts} concepts")
+
+
+@dataclass
+class CaptureTargets:
+    """The pixels whose self-attention rows one step captures, for every localised concept.
+
+    pixels : (B,K) long flat indices into the UNet input grid (resolution^2), -1 where the control
+    vertex is hidden; slices : {concept: its columns of ``pixels``} (its control vertices, in order)."""
+
+    pixels: torch.Tensor
+    slices: dict[int, slice]
+
+
+class Localizer:
+    """Localised control of one run (paper, "Localized Control"), from control vertices to masks.
+
+    Per step: ``capture_targets`` maps the localised concepts' control vertices to pixels (P);
+    guidance captures those pixels' self-attention rows; ``accumulate`` weights them by
+    visibility, averages them into one 2D ROI R_m per view and splats it into V_R (P^-1). Once the
+    warm-up is over, ``attention_masks`` renders each concept's 3D mask into the views (R'_m, with
+    the inverse-mask term for a low-weight target); with one localised target, ``final_face_mask``
+    selects the faces the final masked solve keeps. Given the step's fragments, P, the masks and
+    (where fine enough) the splat reuse them instead of rasterising again.
+
+    vertices (N,3), faces (F,3) : the normalised source mesh; controls : per concept None or its
+    control vertex ids; weights : the run's blend weights (validated); config : a resolved
+    ROIConfig (``proximity`` not None); resolution : the UNet input grid (Denoiser.model_resolution).
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: torch.Tensor, controls: Sequence[np.ndarray | None],
+                 weights: Sequence[float], config: ROIConfig, *, resolution: int, device=None):
+        if config.proximity is None:
+            raise ValueError("ROIConfig.proximity is None (the denoiser's default): resolve the config first "
+                             "(deform_config.denoiser_defaults), or give a value (0: off)")
+        if len(weights) != len(controls):
+            raise ValueError(f"got {len(weights)} weights for {len(controls)} concepts")
+        self.config = config
+        self.faces = faces
+        self.weights = [float(w) for w in weights]
+        self.resolution = int(resolution)
+        self.controls = [None if c is None else torch.as_tensor(np.asarray(c), dtype=torch.long, device=device)
+                         for c in controls]
+        self.localized = [i for i, c in enumerate(self.controls) if c is not None]
+        self.roi = ROIAccumulator(len(vertices), len(controls), config, device=device)
+        if config.proximity > 0:
+            for ci in self.localized:
+                self.roi.set_prior(ci, proximity_prior(vertices, faces.cpu().numpy(), controls[ci], config.proximity))
+
+    @property
+    def n_concepts(self) -> int:
+        return len(self.controls)
+
+    @property
+    def uses_attention_masks(self) -> bool:
+        """Several targets, some localised: each localised target's cross-attention is masked."""
+        return self.n_concepts > 1 and bool(self.localized)
+
+    @property
+    def uses_final_masked_solve(self) -> bool:
+        """One localised target (paper; ``final_masked_solve="auto"``): J outside the mask is reset."""
+        mode = self.config.final_masked_solve
+        if mode == "auto":
+            return self.n_concepts == 1 and bool(self.localized)
+        return mode == "always" and bool(self.localized)
+
+    @property
+    def uses_inverse_mask(self) -> bool:
+        """Paper supplement: when one weight is extreme, 1 - max(w) < 0.2, the low-weight targets'
+        localised cross-attention would get almost no signal and the blend turns unstable."""
+        return self.config.inverse_mask_weight > 0 and 1.0 - max(self.weights) < 0.2
+
+    def masks_active(self, step: int, iterations: int) -> bool:
+        """Whether ``step`` is past the warm-up in which V_R accumulates without masking."""
+        return self.uses_attention_masks and step >= int(self.config.warmup * iterations)
+
+    def capture_targets(self, V: torch.Tensor, cameras: Cameras, fragments: Fragments | None = None) -> CaptureTargets | None:
+        """P of every localised concept's control vertices, or None when no concept is localised.
+
+        V : (N,3) the step's vertices; fragments : the step's render of them (reused for visibility
+        instead of rasterising again)."""
+        if not self.localized:
+            return None
+        P = vertex_pixel_map(V.detach(), self.faces, cameras, self.resolution, fragments=fragments)
+        parts, slices, start = [], {}, 0
+        for ci in self.localized:
+            ids = self.controls[ci]
+            parts.append(P[:, ids])
+            slices[ci] = slice(start, start + len(ids))
+            start += len(ids)
+        return CaptureTargets(torch.cat(parts, dim=1), slices)
+
+    def attention_masks(self, step: int, iterations: int, V: torch.Tensor, cameras: Cameras,
+                        fragments: Fragments | None = None) -> list[torch.Tensor | None] | None:
+        """Per concept its cross-attention mask (B,res,res) or None (not localised, or V_R still
+        empty); None for the whole list when no mask applies at this step (one target, warm-up).
+        fragments : the step's render, reused for every concept's mask (see view_masks)."""
+        if not self.masks_active(step, iterations):
+            return None
+        return [self.cross_attention_mask(ci, V, cameras, fragments)
+                if ci in self.localized and int(self.roi.updates[ci]) > 0 else None for ci in range(self.n_concepts)]
+
+    def cross_attention_mask(self, concept: int, V: torch.Tensor, cameras: Cameras,
+                             fragments: Fragments | None = None) -> torch.Tensor:
+        """(B,h,w) R'_m of one concept, plus the stabilising inverse-mask term where it applies.
+
+        The paper adds w_inv x (~R'_m)-masked cross-attention of its source-fine-tuned UNet to the
+        low-weight target's cross-attention. Here every branch runs through one UNet (the source
+        LoRA serves the ROI capture pass only), so the term uses that target's own probabilities:
+        outside its ROI a low-weight target keeps w_inv of its attention instead of none."""
+        mask = self.roi.view_masks(concept, V, self.faces, cameras, self.resolution, fragments)
+        if self.uses_inverse_mask and self.weights[concept] < max(self.weights):
+            w_inv = self.config.inverse_mask_weight
+            mask = mask + w_inv * (1.0 - mask)
+        return mask
+
+    def accumulate(self, rows: dict[str, torch.Tensor], capture: CaptureTargets, V: torch.Tensor, cameras: Cameras,
+                   fragments: Fragments | None = None) -> None:
+        """V_R += P^-1(R_m) for every localised concept seen this step.
+
+        rows : {layer: (B,K,h,w)} the captured self-attention rows of ``capture.pixels``. A control
+        vertex hidden in a view contributes nothing there; the visible ones of a view are reweighted
+        to keep the view's total, and views where none is visible are skipped. fragments : the
+        step's render, reused for the splat's visibility where it is as fine as the splat's own."""
+        if fragments is not None and not fine_enough_for_visibility(fragments, self.config.roi_resolution):
+            fragments = None
+        for ci, sl in capture.slices.items():
+            visible = capture.pixels[:, sl] >= 0  # (B,K)
+            views = visible.any(dim=1)
+            if not bool(views.any()):
+                continue  # no control vertex of this concept seen in any view this step
+            weights = visible.float() / visible.float().sum(1, keepdim=True).clamp(min=1)
+            per_layer = {
+                name: (r[:, sl].flatten(2) * weights[:, :, None] * weights.shape[1])[views]
+                for name, r in rows.items()
+            }
+            maps = roi_from_attention_rows(per_layer, self.config.roi_resolution)
+            seen = views.nonzero()[:, 0]
+            self.roi.add(ci, maps, V.detach(), self.faces, cameras[seen],
+                         None if fragments is None else fragments.select(seen))
+
+    def final_face_mask(self) -> torch.Tensor | None:
+        """(F,) bool faces the final masked solve keeps (the union of the localised concepts' 3D
+        masks), or None when the run has no final masked solve or V_R is still empty."""
+        if not self.uses_final_masked_solve or int(self.roi.updates[self.localized[0]]) == 0:
+            return None
+        keep = torch.zeros(len(self.faces), dtype=torch.bool, device=self.faces.device)
+        for ci in self.localized:
+            keep |= self.roi.face_mask(ci, self.faces)
+        return keep
+
+    def state_dict(self) -> dict:
+        return self.roi.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.roi.load_state_dict(state)
 
 
 def proximity_prior(vertices: np.ndarray, faces: np.ndarray, control, radius: float) -> np.ndarray:

@@ -34,7 +34,7 @@ from torch.autograd.function import once_differentiable
 
 # the repair's own test of faces, so that a mesh repaired by meshup_nb.mesh always passes the check
 # here; the same component labelling as Mesh.components()
-from meshup_nb.mesh import MeshError, _vertex_components, face_defects
+from meshup_nb.mesh import MeshError, vertex_components, face_defects
 
 __all__ = ["PoissonSolver"]
 
@@ -79,7 +79,7 @@ class PoissonSolver:
         L = (GtM @ G).tocsr()
 
         self._L, self._GtM = L, GtM  # kept for solve_fixed_outside
-        self.vertex_components, self.n_components = _vertex_components(F, self.n_vertices)  # (N,), -1: no face
+        self.vertex_components, self.n_components = vertex_components(F, self.n_vertices)  # (N,), -1: no face
         self.isolated = np.flatnonzero(self.vertex_components < 0)
 
         in_component = self.vertex_components >= 0

@@ -21,9 +21,10 @@ import torch
 import torch.nn.functional as Fn
 
 from .cameras import Cameras
-from .raster import Fragments, _check, _screen, project, rasterize
+from .raster import Fragments, check_inputs, project, rasterize, screen_coords
 
-__all__ = ["vertex_pixel_map", "splat_to_vertices", "rasterize_vertex_field"]
+__all__ = ["vertex_pixel_map", "splat_to_vertices", "rasterize_vertex_field", "reusable_for",
+           "fine_enough_for_visibility"]
 
 _DEFAULT_VIS_RES = 128  # measured here: resolves occluders a few pixels wide at 128^2 cost (~0.1 s/16 views)
 
@@ -44,7 +45,7 @@ def vertex_pixel_map(V: torch.Tensor, F: torch.Tensor, cameras: Cameras, resolut
     (8, 16, 32 for attention maps);  fragments : Fragments of these vertices and cameras at any
     resolution (reused for visibility instead of rasterising again).  Returns (B,N) long.
     """
-    F, (h, w) = _check(V, F, cameras, resolution)
+    F, (h, w) = check_inputs(V, F, cameras, resolution)
     if depth_tol < 0:
         raise ValueError(f"depth_tol must be >= 0, got {depth_tol}")
     with torch.no_grad():
@@ -67,7 +68,7 @@ def _visibility(V, F, cameras, frags: Fragments, depth_tol):
     B, Hf, Wf = frags.face_id.shape
     N = V.shape[-2]
     clip = project(V, cameras)
-    x, y, z, wv = _screen(clip, Hf, Wf)  # (B,N)
+    x, y, z, wv = screen_coords(clip, Hf, Wf)  # (B,N)
     col = torch.floor(x).to(torch.int64)
     row = torch.floor(y).to(torch.int64)
     ok = (wv > 0) & (z >= -1) & (z <= 1) & (col >= 0) & (col < Wf) & (row >= 0) & (row < Hf)
@@ -128,25 +129,46 @@ def splat_to_vertices(values: torch.Tensor, V: torch.Tensor, F: torch.Tensor, ca
 
 
 def rasterize_vertex_field(field: torch.Tensor, V: torch.Tensor, F: torch.Tensor, cameras: Cameras,
-                           resolution, *, supersample: int | None = None) -> torch.Tensor:
+                           resolution, *, supersample: int | None = None,
+                           fragments: Fragments | None = None) -> torch.Tensor:
     """Render a per-vertex scalar field into every view (barycentric interpolation, background 0).
 
     field : (N,) float tensor;  resolution : int or (h, w);  supersample : rasterise at
     ``supersample`` x the resolution and area-average down (default: enough for >= 64 samples
     across), so coarse masks weight each pixel by how much of it the surface covers.
-    Returns (B,h,w), differentiable w.r.t. ``field`` (and V).
+    fragments : Fragments of these vertices and cameras at least as fine as that and an integer
+    multiple of the resolution (a step's render): reused instead of rasterising, the supersample
+    factor being their ratio. Returns (B,h,w), differentiable w.r.t. ``field`` (and V).
     """
-    F, (h, w) = _check(V, F, cameras, resolution)
+    F, (h, w) = check_inputs(V, F, cameras, resolution)
     if not torch.is_tensor(field) or field.shape != (V.shape[-2],):
         raise ValueError(f"field must be a (N,) tensor with N={V.shape[-2]}, got "
                          f"{tuple(field.shape) if torch.is_tensor(field) else type(field).__name__}")
     ss = supersample if supersample is not None else max(1, math.ceil(64 / max(h, w)))
     if ss < 1:
         raise ValueError(f"supersample must be >= 1, got {supersample}")
-    frags = rasterize(V, F, cameras, (h * ss, w * ss))
+    if fragments is not None and supersample is None and reusable_for(fragments, (h, w), ss):
+        frags, ss = fragments, fragments.face_id.shape[1] // h
+    else:
+        frags = rasterize(V, F, cameras, (h * ss, w * ss))
     B = len(cameras)
     vals = frags.interpolate(field.to(V.dtype)[:, None])[:, 0]
     img = vals.new_zeros(B * h * ss * w * ss).index_put((frags.pix,), vals).reshape(B, 1, h * ss, w * ss)
     if ss > 1:
         img = Fn.avg_pool2d(img, ss)
     return img[:, 0]
+
+
+def reusable_for(fragments: Fragments, resolution, min_supersample: int = 1) -> bool:
+    """Whether ``fragments`` can stand in for a rasterisation at ``resolution`` supersampled at
+    least ``min_supersample`` times: their size is the same integer multiple of both sides."""
+    h, w = _res(resolution)
+    H, W = fragments.face_id.shape[1:]
+    return H % h == 0 and W % w == 0 and H // h == W // w and H // h >= min_supersample
+
+
+def fine_enough_for_visibility(fragments: Fragments, resolution, visibility_res: int | None = None) -> bool:
+    """Whether ``fragments`` decide visibility at least as finely as ``vertex_pixel_map`` would by
+    rasterising itself at ``resolution`` (max(h, w, visibility_res or 128))."""
+    h, w = _res(resolution)
+    return min(fragments.face_id.shape[1:]) >= max(h, w, visibility_res or _DEFAULT_VIS_RES)

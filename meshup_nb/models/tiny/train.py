@@ -18,6 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from meshup_nb.fileio import atomic_path, atomic_write_text
 from meshup_nb.models.tiny import (
     CONFIG_PATH,
     PACKAGE_DIR,
@@ -26,9 +27,11 @@ from meshup_nb.models.tiny import (
     alphas_cumprod,
     build_text_encoder,
     build_unet,
+    read_weights,
 )
 from meshup_nb.models.tiny.shapes import OBJECT_WORDS, all_specs, shape_mesh
 from meshup_nb.models.tiny.text import SUFFIX
+from meshup_nb.render import CameraConfig, RenderConfig, render, sample_cameras
 
 DEFAULT_WORKDIR = Path(os.environ.get("MESHUP_TINY_WORKDIR", Path.home() / ".cache" / "meshup_nb" / "tiny_train"))
 TRAINING_LOG = PACKAGE_DIR / "training.json"
@@ -44,7 +47,6 @@ def render_shape_views(
     raster_res: int = 128,
 ) -> torch.Tensor:
     """(n_views,3,res,res) float renders of one mesh from the model's camera distribution."""
-    from meshup_nb.render import CameraConfig, RenderConfig, render, sample_cameras
 
     V = torch.as_tensor(vertices, dtype=torch.float32)
     Fc = torch.as_tensor(faces, dtype=torch.long)
@@ -91,10 +93,8 @@ def generate_dataset(
             images.append((imgs.clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy())
             spec_ids.append(np.full(views_per_mesh, s, dtype=np.int64))
     data = {"images": np.concatenate(images), "spec": np.concatenate(spec_ids)}
-    workdir.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez(tmp, **data)
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        np.savez(tmp, **data)
     return data
 
 
@@ -157,23 +157,16 @@ def _lr_at(step: int, base: float, warmup: int, total: int) -> float:
     return base * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
-def _atomic_torch_save(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 def export_weights(ema_unet, ema_text, config: TinyModelConfig, meta: dict, path: Path = WEIGHTS_PATH) -> None:
     """Write the EMA weights as fp16 safetensors into the package, atomically."""
     from safetensors.torch import save_file
 
     state = {f"unet.{k}": v.detach().half().contiguous() for k, v in ema_unet.state_dict().items()}
     state.update({f"text_encoder.{k}": v.detach().half().contiguous() for k, v in ema_text.state_dict().items()})
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(state, str(tmp), metadata={k: str(v) for k, v in meta.items()})
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        save_file(state, str(tmp), metadata={k: str(v) for k, v in meta.items()})
     config.save(CONFIG_PATH)
-    TRAINING_LOG.write_text(json.dumps(meta, indent=2) + "\n")
+    atomic_write_text(TRAINING_LOG, json.dumps(meta, indent=2) + "\n")
 
 
 def train(args: argparse.Namespace) -> None:
@@ -219,8 +212,6 @@ def train(args: argparse.Namespace) -> None:
     elif args.resume and WEIGHTS_PATH.is_file() and TRAINING_LOG.is_file():
         # A fresh machine has no checkpoint: warm-start from the shipped EMA weights (the optimiser
         # state is lost, so the first steps after warm-up re-estimate Adam's moments).
-        from meshup_nb.models.tiny import read_weights
-
         shipped = read_weights(WEIGHTS_PATH)
         for prefix, modules in (("unet.", (unet, ema_unet)), ("text_encoder.", (text, ema_text))):
             part = {k[len(prefix):]: v.float() for k, v in shipped.items() if k.startswith(prefix)}
@@ -233,12 +224,10 @@ def train(args: argparse.Namespace) -> None:
         print(f"no checkpoint at {ckpt_path}; starting from scratch")
 
     def checkpoint() -> None:
-        _atomic_torch_save(
-            dict(unet=unet.state_dict(), text=text.state_dict(), ema_unet=ema_unet.state_dict(),
-                 ema_text=ema_text.state_dict(), opt=opt.state_dict(), numpy_rng=rng.bit_generator.state,
-                 torch_rng=torch.get_rng_state(), step=step, elapsed=elapsed, losses=losses),
-            ckpt_path,
-        )
+        with atomic_path(ckpt_path) as tmp:
+            torch.save(dict(unet=unet.state_dict(), text=text.state_dict(), ema_unet=ema_unet.state_dict(),
+                            ema_text=ema_text.state_dict(), opt=opt.state_dict(), numpy_rng=rng.bit_generator.state,
+                            torch_rng=torch.get_rng_state(), step=step, elapsed=elapsed, losses=losses), tmp)
 
     def export() -> None:
         recent = losses[-200:]
