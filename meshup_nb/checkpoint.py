@@ -22,7 +22,8 @@ from meshup_nb.mesh import Mesh
 
 __all__ = ["CHECKPOINT_VERSION", "CheckpointError", "state_dict", "save", "load_state", "read", "resume"]
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: the config is the nested tree; 1: the flat config (still read)
+READABLE_VERSIONS = (1, 2)
 REQUIRED_KEYS = ("version", "J", "optimizer", "roi", "generator", "step", "config", "concepts", "weights", "mesh")
 
 
@@ -88,8 +89,9 @@ def read(path: str | os.PathLike) -> dict:
     missing = set(REQUIRED_KEYS) - set(state) if isinstance(state, dict) else set(REQUIRED_KEYS)
     if missing:
         raise CheckpointError(f"{path} is not a meshup_nb checkpoint (missing {sorted(missing)})")
-    if state["version"] != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{path} has checkpoint version {state['version']}, this meshup_nb reads {CHECKPOINT_VERSION}")
+    if state["version"] not in READABLE_VERSIONS:
+        raise CheckpointError(f"{path} has checkpoint version {state['version']}, this meshup_nb reads versions "
+                              f"{', '.join(map(str, READABLE_VERSIONS))}")
     return state
 
 

@@ -232,6 +232,7 @@ def test_checkpoint_with_the_old_flat_config_resumes(sphere, random_denoiser, tm
                            roi_proximity=r["proximity"], roi_warmup=r["warmup"], inverse_mask_weight=r["inverse_mask_weight"],
                            final_masked_solve=r["final_masked_solve"], masked_solve_outside=r["masked_solve_outside"],
                            snapshot_every=0)  # as written before the config had sections
+    state["version"] = 1
     torch.save(state, tmp_path / "old.pt")
     resumed = Deformer.resume(tmp_path / "old.pt", source=sphere, denoiser=random_denoiser)
     assert resumed.config == d.config and resumed.step_count == 2
@@ -239,6 +240,10 @@ def test_checkpoint_with_the_old_flat_config_resumes(sphere, random_denoiser, tm
     torch.save(state, tmp_path / "bad.pt")
     with pytest.raises(CheckpointError, match="roi.nope: not a setting of ROIConfig"):
         Deformer.resume(tmp_path / "bad.pt", source=sphere, denoiser=random_denoiser)
+    state["version"] = 99
+    torch.save(state, tmp_path / "future.pt")
+    with pytest.raises(CheckpointError, match="has checkpoint version 99, this meshup_nb reads versions 1, 2"):
+        Deformer.resume(tmp_path / "future.pt", source=sphere, denoiser=random_denoiser)
 
 
 def test_atomic_writes_leave_the_old_file_on_error(tmp_path):
