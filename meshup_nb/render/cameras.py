@@ -92,11 +92,6 @@ class Cameras:
         return Cameras(self.view.to(device=device, dtype=dtype), self.proj.to(device=device, dtype=dtype),
                        self.eye.to(device=device, dtype=dtype), self.fov_deg.to(device=device, dtype=dtype))
 
-    @staticmethod
-    def cat(cameras: list["Cameras"]) -> "Cameras":
-        return Cameras(torch.cat([c.view for c in cameras]), torch.cat([c.proj for c in cameras]),
-                       torch.cat([c.eye for c in cameras]), torch.cat([c.fov_deg for c in cameras]))
-
 
 def look_at(eye, target, up=(0.0, 1.0, 0.0), *, dtype=None, device=None) -> torch.Tensor:
     """World -> camera matrices looking from ``eye`` at ``target``.
