@@ -25,7 +25,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 
 from meshup_nb.mesh import edge_length_graph
 
-__all__ = ["GEODESIC_METHODS", "SurfaceDistance"]
+__all__ = ["GEODESIC_METHODS", "GeodesicMethod", "SurfaceDistance"]
 
 GeodesicMethod = Literal["heat", "exact", "edges"]
 GEODESIC_METHODS: tuple[str, ...] = ("heat", "exact", "edges")

@@ -21,10 +21,9 @@ from typing import Literal
 import numpy as np
 import torch
 import torch.nn.functional as F
-from scipy.sparse.csgraph import dijkstra
 
 from meshup_nb.config import check_fields
-from meshup_nb.mesh import edge_length_graph
+from meshup_nb.geodesic import GeodesicMethod, SurfaceDistance
 from meshup_nb.render import (Cameras, Fragments, fine_enough_for_visibility, rasterize_vertex_field, splat_to_vertices,
                               vertex_pixel_map)
 
@@ -43,6 +42,9 @@ class ROIConfig:
     # geodesic falloff (sigma, in units of the normalised mesh's longest side) multiplied into V_R
     # around the control vertices; 0: off (paper). None: the denoiser's default (deform_config.denoiser_defaults)
     proximity: float | None = None
+    # how that distance is measured (meshup_nb.geodesic): "heat" follows the surface, "edges" (edge
+    # Dijkstra, the measurements behind proximity=0.15 were made with it) overestimates by 5-10%
+    proximity_geodesic: Literal["heat", "exact", "edges"] = "heat"
     warmup: float = 0.25  # fraction of iterations V_R accumulates before masks are applied: here
     inverse_mask_weight: float = 0.8  # paper supplement (w_lora); 0: off. See Localizer.attention_masks
     final_masked_solve: Literal["auto", "always", "never"] = "auto"  # "auto": single localised target (paper)
@@ -220,7 +222,8 @@ class Localizer:
         self.roi = ROIAccumulator(len(vertices), len(controls), config, device=device)
         if config.proximity > 0:
             for ci in self.localized:
-                self.roi.set_prior(ci, proximity_prior(vertices, faces.cpu().numpy(), controls[ci], config.proximity))
+                self.roi.set_prior(ci, proximity_prior(vertices, faces.cpu().numpy(), controls[ci], config.proximity,
+                                                       method=config.proximity_geodesic))
 
     @property
     def n_concepts(self) -> int:
@@ -331,9 +334,10 @@ class Localizer:
         self.roi.load_state_dict(state)
 
 
-def proximity_prior(vertices: np.ndarray, faces: np.ndarray, control, radius: float) -> np.ndarray:
-    """(N,) exp(-d^2 / (2 radius^2)) with d the geodesic distance (along mesh edges) to the nearest
-    control vertex: 1 on the control vertices, 0 on components without one.
+def proximity_prior(vertices: np.ndarray, faces: np.ndarray, control, radius: float,
+                    method: GeodesicMethod = "heat") -> np.ndarray:
+    """(N,) exp(-d^2 / (2 radius^2)) with d the surface distance (``meshup_nb.geodesic``, by
+    ``method``) to the nearest control vertex: 1 on the control vertices, 0 on components without one.
 
     vertices (N,3), faces (F,3), control : vertex ids, radius > 0 in the vertices' units."""
     if radius <= 0:
@@ -341,5 +345,5 @@ def proximity_prior(vertices: np.ndarray, faces: np.ndarray, control, radius: fl
     control = np.asarray(control, dtype=np.int64)
     if control.size == 0:
         raise ValueError("ROI proximity prior needs at least one control vertex")
-    d = dijkstra(edge_length_graph(vertices, faces), directed=False, indices=np.unique(control), min_only=True)
+    d = SurfaceDistance(vertices, faces, method)(control)
     return np.exp(-0.5 * (d / radius) ** 2)  # inf -> 0

@@ -44,9 +44,11 @@ def test_localised_runs_reproduce_the_recorded_reference(sphere, random_denoiser
     _assert_close(d.roi.sums.numpy(), ref["multi_sums"])
     _assert_close(d.vertices, ref["multi_vertices"])
     _assert_close(d.result_vertices(source_units=False), ref["multi_result"])
-    # one localised target: the final masked solve (and the bundled model's proximity prior)
+    # one localised target: the final masked solve (and the bundled model's proximity prior, measured
+    # along edges as when the reference was recorded)
     d = Deformer(sphere, ["a cube"], [1.0], control={0: top}, denoiser=random_denoiser,
-                 config=DeformConfig(iterations=3, views=2, raster_res=64))
+                 config=DeformConfig(iterations=3, views=2, raster_res=64,
+                                     roi=ROIConfig(proximity_geodesic="edges")))
     d.run(progress=False)
     for key in ("counts", "updates", "priors"):
         np.testing.assert_array_equal(getattr(d.roi, key).numpy(), ref[f"single_{key}"])

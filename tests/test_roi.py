@@ -1,4 +1,5 @@
 """ROI accumulator: normalisation, threshold, and concentration on a synthetic attention field."""
+import numpy as np
 import pytest
 import torch
 
@@ -134,3 +135,18 @@ def test_prior_multiplies_the_map_and_survives_a_round_trip(sphere):
     assert torch.equal(a.raw(0), b.raw(0))
     with pytest.raises(ValueError, match="one value per vertex"):
         a.set_prior(0, torch.ones(3))
+
+
+def test_the_proximity_prior_follows_the_surface_distance():
+    from meshup_nb.geodesic import SurfaceDistance
+    from meshup_nb.mesh import icosphere
+    from meshup_nb.roi import proximity_prior
+
+    m = icosphere(3)
+    top = [int(np.argmax(m.vertices[:, 1]))]
+    for method in ("heat", "edges"):
+        d = SurfaceDistance(m.vertices, m.faces, method)(top)
+        np.testing.assert_allclose(proximity_prior(m.vertices, m.faces, top, 0.3, method=method),
+                                   np.exp(-0.5 * (d / 0.3) ** 2))
+    # edge paths overestimate the distance, so their prior falls off faster
+    assert proximity_prior(m.vertices, m.faces, top, 0.3).sum() > proximity_prior(m.vertices, m.faces, top, 0.3, method="edges").sum()
