@@ -63,6 +63,10 @@ def run(quick: bool = False) -> dict:
     sds_acc = float((classify(clf, images) == labels).float().mean())
 
     mesh = _mesh_sds_own_closest(den, 5 if quick else 300)
+    # issue 18: how local self-attention is on renders of the sphere the deformations start from
+    from meshup_nb.models.tiny2.evaluate import attention_locality
+
+    locality = attention_locality(den, timesteps=(500,) if quick else (200, 500, 800), n_views=2 if quick else 8)
     return dict(
         classifier_acc=round(classifier_acc, 4),
         sample_consistency=round(sampling[best_g], 4),
@@ -73,5 +77,9 @@ def run(quick: bool = False) -> dict:
         mesh_sds_own_closest=mesh["count"],
         mesh_sds_words=list(MESH_WORDS),
         mesh_sds_chamfer=mesh["distances"],
+        attention_locality=locality["attention_locality"],
+        attention_locality_layer=locality["attention_locality_layer"],
+        attention_locality_by_layer=locality["attention_locality_by_layer"],
+        attention_locality_by_timestep=locality["attention_locality_by_timestep"],
         seconds=round(time.perf_counter() - t0, 1),
     )

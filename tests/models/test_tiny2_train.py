@@ -1,0 +1,98 @@
+"""The second model's training (narrowed architecture, a handful of steps), its exact resume, and
+the latent Denoiser over its trained parts."""
+import numpy as np
+import pytest
+import torch
+
+from meshup_nb.guidance import BlendedScoreDistillation, GuidanceConfig
+from meshup_nb.models.tiny2 import Tiny2Config, load_checkpoint_denoiser
+from meshup_nb.models.tiny2.evaluate import ddim_sample
+from meshup_nb.models.tiny2.train import main
+
+
+def small_config() -> Tiny2Config:
+    return Tiny2Config(resolution=32, vae_block_out_channels=(8, 16, 16), vae_norm_num_groups=8,
+                       unet_block_out_channels=(16, 32, 32), cross_attention_dim=32)
+
+
+COMMON = ["--meshes", "6", "--views-per-mesh", "2", "--vae-batch", "4", "--batch", "4", "--ckpt-every", "1",
+          "--warmup", "2", "--vae-warmup", "2", "--threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory):
+    """3 autoencoder steps then 3 UNet steps in one go."""
+    out = tmp_path_factory.mktemp("straight")
+    return main(["--out", str(out), "--vae-steps", "3", "--steps", "3"] + COMMON, config=small_config())
+
+
+def _same(a, b) -> bool:
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_training_moves_every_part_and_writes_a_latent_scale(straight):
+    fresh = small_config()
+    assert straight.stage == "unet" and straight.vae_step == 3 and straight.step == 3
+    assert len(straight.losses["vae"]) == 3 and len(straight.losses["unet"]) == 3
+    assert np.isfinite(straight.losses["unet"]).all()
+    assert straight.config.scaling_factor != fresh.scaling_factor
+    assert straight.vae.config.scaling_factor == straight.config.scaling_factor
+    # the cached latents are the scaled posterior means, of unit spread
+    assert straight.latents.std().item() == pytest.approx(1.0, rel=1e-4)
+    torch.manual_seed(0)
+    from meshup_nb.models.tiny2 import build_unet
+    assert not _same(build_unet(fresh), straight.unet)
+
+
+def test_resume_continues_exactly_across_both_stages(straight, tmp_path):
+    # stopped inside the autoencoder stage, then inside the UNet stage; resumed with --resume alone
+    main(["--out", str(tmp_path), "--vae-steps", "2", "--steps", "0"] + COMMON, config=small_config())
+    main(["--out", str(tmp_path), "--resume", "--vae-steps", "3", "--steps", "1"])
+    resumed = main(["--out", str(tmp_path), "--resume", "--steps", "3"])
+    for name in ("vae", "unet", "text", "ema_unet", "ema_text"):
+        assert _same(getattr(straight, name), getattr(resumed, name)), name
+    assert resumed.losses == straight.losses
+    assert torch.equal(resumed.latents, straight.latents)
+
+
+def test_resume_refuses_another_data_set(straight, tmp_path, capsys):
+    main(["--out", str(tmp_path), "--vae-steps", "1", "--steps", "0"] + COMMON, config=small_config())
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path), "--resume", "--meshes", "7"])
+    assert "--meshes 7" in capsys.readouterr().err
+
+
+def test_a_checkpoint_before_the_unet_stage_has_no_denoiser(tmp_path):
+    main(["--out", str(tmp_path), "--vae-steps", "1", "--steps", "0"] + COMMON, config=small_config())
+    with pytest.raises(ValueError, match="still training"):
+        load_checkpoint_denoiser(tmp_path / "checkpoint.pt")
+
+
+def test_the_latent_denoiser_sees_renders_as_the_unet_was_trained_on_them(straight):
+    den = load_checkpoint_denoiser(straight.ckpt_path)
+    assert den.latent and den.resolution == 32 and den.model_resolution == 8 and den.step == 3
+    renders = straight.images[:5].float() / 255.0
+    x0 = den.prepare(renders)
+    # the Denoiser's latent of a training render is the latent the UNet was trained on
+    torch.testing.assert_close(x0, straight.latents[:5], atol=2e-3, rtol=0)
+    emb = den.encode(["a cube with a spike on top"] * 5)
+    eps = den.predict_noise(den.add_noise(x0, torch.randn_like(x0), 500), 500, emb)
+    assert eps.shape == (5, 4, 8, 8)
+
+
+def test_sds_through_the_trained_autoencoder_reaches_the_pixels(straight):
+    den = load_checkpoint_denoiser(straight.ckpt_path)
+    bsd = BlendedScoreDistillation(den, GuidanceConfig(guidance_scale=5.0))
+    images = (straight.images[:2].float() / 255.0).requires_grad_(True)
+    out = bsd.sds(images, den.encode(["a cone", "a cone"]), generator=torch.Generator().manual_seed(0), step=0)
+    out.loss.backward()
+    assert images.grad is not None and images.grad.abs().sum() > 0
+    assert torch.isfinite(images.grad).all()
+
+
+def test_ddim_samples_are_decoded_to_images(straight):
+    den = load_checkpoint_denoiser(straight.ckpt_path)
+    samples = ddim_sample(den, ["a cube", "a sphere with horns"], guidance=2.0, steps=3)
+    assert samples.shape == (2, 3, 32, 32)
+    assert samples.min() >= 0 and samples.max() <= 1
