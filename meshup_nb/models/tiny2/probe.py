@@ -16,8 +16,9 @@ from pathlib import Path
 import torch
 
 
-def autoencoder_error(denoiser, n: int = 64, seed: int = 303) -> float:
-    """Mean absolute reconstruction error in [0,1] units of fresh 64 px shape-world renders."""
+def autoencoder_error(denoiser, n: int = 64, seed: int = 303) -> tuple[float, torch.Tensor]:
+    """Mean absolute reconstruction error in [0,1] units of `n` fresh shape-world renders, and the
+    renders beside their reconstructions (2n,3,R,R), pairs interleaved."""
     import tempfile
 
     from meshup_nb.models.tiny2 import Tiny2Config
@@ -31,7 +32,8 @@ def autoencoder_error(denoiser, n: int = 64, seed: int = 303) -> float:
         z = denoiser.prepare(x)
         vae = denoiser.vae
         recon = (vae.decode(z / vae.config.scaling_factor).sample + 1) / 2
-    return float((recon.clamp(0, 1) - x).abs().mean())
+    recon = recon.clamp(0, 1)
+    return float((recon - x).abs().mean()), torch.stack([x, recon], 1).flatten(0, 1)
 
 
 def measure(denoiser, clf, *, sds_per_word: int, sds_steps: int, sample_guidance: float | None,
@@ -54,7 +56,8 @@ def measure(denoiser, clf, *, sds_per_word: int, sds_steps: int, sample_guidance
 
         images["samples"] = ddim_sample(denoiser, [f"a {w}" for w in OBJECT_WORDS], sample_guidance, seed=1)
     if denoiser.latent:
-        out["autoencoder_l1"] = round(autoencoder_error(denoiser), 4)
+        err, images["autoencoder"] = autoencoder_error(denoiser)
+        out["autoencoder_l1"] = round(err, 4)
     return out, images
 
 
@@ -99,6 +102,7 @@ def main(argv: list[str] | None = None) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         _save(new_images["sds"], out / "tiny2_sds.png", cols=len(new_images["sds"]) // 8 * 4 or 1)
         _save(new_images["samples"], out / "tiny2_samples.png", cols=len(new_images["samples"]))
+        _save(new_images["autoencoder"][:32], out / "tiny2_autoencoder.png", cols=8)
         if not args.no_today:
             _save(today_images["sds"], out / "tiny_sds.png", cols=len(today_images["sds"]) // 8 * 4 or 1)
     print(json.dumps(result, indent=2) if args.json else result)
