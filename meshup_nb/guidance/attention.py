@@ -28,8 +28,12 @@ Capture. SD-style ``attn1`` rows already sum to one.  For added-KV the image->im
 is renormalised to sum to one (its text share removed), so both styles give distributions over
 the layer's pixels.
 
-Layers that only blend use the fused ``scaled_dot_product_attention`` (as the stock processors
-do); layers that mask or capture compute the probabilities explicitly.
+Cost. Every layer runs the fused ``scaled_dot_product_attention`` in the stock (B, heads, L, d)
+layout, as diffusers' ``AttnProcessor2_0`` does, and no probabilities are materialised: a
+separate cross-attention mask is constant along a probability row, so it multiplies the read-out;
+a joint mask is a log-mask bias on the text logits of the masked rows only; a capture scores only
+the captured query pixels of the captured branch's rows.  Rows, layers and calls without a mask
+or a capture pay nothing for them.
 
 Processors are installed with ``unet.set_attn_processor`` inside :func:`controlled_attention`, which
 always puts the original processor objects back, even when the body raises.
@@ -233,21 +237,14 @@ class AttentionControl:
         raise RuntimeError(f"target {j} images {start}:{stop} are not in this UNet call (layer {name})")
 
     # ---- masks --------------------------------------------------------------------------------
-    def mask_rows(self, hw: tuple[int, int], n_rows: int, device, dtype=torch.float32) -> torch.Tensor | None:
-        """(N, h*w) multiplier for the rows of this call, ones for unmasked branches."""
-        parts, any_mask = [], False
+    def mask_segments(self, hw: tuple[int, int], device) -> list[tuple[int, int, torch.Tensor]]:
+        """[(first row, stop row, mask (stop - first, h*w))] of the masked target rows in this
+        call, in row order; unmasked rows are not listed (they cost nothing)."""
+        out = []
         for s in self._segments:
             if s.role == "target" and s.target in self.masks:
-                parts.append(self._layer_mask(s.target, hw)[s.start : s.stop])
-                any_mask = True
-            else:
-                parts.append(torch.ones(s.size, hw[0] * hw[1]))
-        if not any_mask:
-            return None
-        rows = torch.cat([p.to(device, dtype) for p in parts])
-        if rows.shape[0] != n_rows:
-            raise RuntimeError(f"segments cover {rows.shape[0]} rows, the call has {n_rows}")
-        return rows
+                out.append((s.row, s.row + s.size, self._layer_mask(s.target, hw)[s.start : s.stop].to(device)))
+        return sorted(out, key=lambda item: item[0])
 
     def _layer_mask(self, j: int, hw: tuple[int, int]) -> torch.Tensor:
         key = (j, *hw)
@@ -257,7 +254,7 @@ class AttentionControl:
                 m = F.adaptive_avg_pool2d(m, hw)
             else:
                 m = F.interpolate(m, size=hw, mode="nearest")
-            self._mask_cache[key] = m.reshape(m.shape[0], -1).cpu()
+            self._mask_cache[key] = m.reshape(m.shape[0], -1)
         return self._mask_cache[key]
 
     # ---- capture ------------------------------------------------------------------------------
@@ -283,9 +280,14 @@ class AttentionControl:
 
 
 class ControlledAttnProcessor:
-    """Processor with diffusers' ``AttnProcessor`` (SD-style) or ``AttnAddedKVProcessor`` (IF)
-    semantics that also blends / masks / captures as its :class:`AttentionControl` says.
+    """Processor with diffusers' ``AttnProcessor2_0`` (SD-style) or ``AttnAddedKVProcessor2_0``
+    (IF) semantics that also blends / masks / captures as its :class:`AttentionControl` says.
 
+    Attention runs in the stock (B, heads, L, d) layout through the fused
+    ``scaled_dot_product_attention``, as the stock processors do: torch 2.13's CPU kernel is 3-8x
+    slower per row on the (B*heads, L, d) layout of ``head_to_batch_dim`` (measured here at the
+    bundled model's sizes).  Masks and captures touch only the rows (and, for captures, the
+    query pixels) they concern, so a layer or a call without them costs what the stock one does.
     Outside ``control.call(...)`` it computes plain attention.
     """
 
@@ -298,7 +300,7 @@ class ControlledAttnProcessor:
             return self._added_kv(attn, hidden_states, encoder_hidden_states, attention_mask)
         return self._standard(attn, hidden_states, encoder_hidden_states, attention_mask, temb)
 
-    # AttnProcessor semantics (diffusers 0.43)
+    # AttnProcessor2_0 semantics (diffusers 0.43)
     def _standard(self, attn, hidden_states, encoder_hidden_states, attention_mask, temb):
         residual = hidden_states
         if attn.spatial_norm is not None:
@@ -310,7 +312,9 @@ class ControlledAttnProcessor:
         batch_size, sequence_length, _ = (
             hidden_states.shape if encoder_hidden_states is None else encoder_hidden_states.shape
         )
-        attention_mask = attn.prepare_attention_mask(attention_mask, sequence_length, batch_size)
+        if attention_mask is not None:
+            attention_mask = attn.prepare_attention_mask(attention_mask, sequence_length, batch_size)
+            attention_mask = attention_mask.view(batch_size, attn.heads, -1, attention_mask.shape[-1])
         if attn.group_norm is not None:
             hidden_states = attn.group_norm(hidden_states.transpose(1, 2)).transpose(1, 2)
         query = attn.to_q(hidden_states)
@@ -319,12 +323,16 @@ class ControlledAttnProcessor:
             encoder_hidden_states = hidden_states
         elif attn.norm_cross:
             encoder_hidden_states = attn.norm_encoder_hidden_states(encoder_hidden_states)
-        key = attn.head_to_batch_dim(attn.to_k(encoder_hidden_states))
-        value = attn.head_to_batch_dim(attn.to_v(encoder_hidden_states))
-        query = attn.head_to_batch_dim(query)
-        n_text = key.shape[1] if text_keys else 0
+        key, value = attn.to_k(encoder_hidden_states), attn.to_v(encoder_hidden_states)
+        head_dim = key.shape[-1] // attn.heads
+        query, key, value = (x.view(batch_size, -1, attn.heads, head_dim).transpose(1, 2) for x in (query, key, value))
+        if attn.norm_q is not None:
+            query = attn.norm_q(query)
+        if attn.norm_k is not None:
+            key = attn.norm_k(key)
+        n_text = key.shape[2] if text_keys else 0
         phi = self._attend(attn, query, key, value, attention_mask, n_text=n_text, joint=False)
-        phi = attn.batch_to_head_dim(phi)
+        phi = phi.transpose(1, 2).reshape(batch_size, -1, attn.heads * head_dim).to(query.dtype)
         hidden_states = self._project(attn, phi)
         if input_ndim == 4:
             hidden_states = hidden_states.transpose(-1, -2).reshape(batch_size, channel, height, width)
@@ -332,30 +340,30 @@ class ControlledAttnProcessor:
             hidden_states = hidden_states + residual
         return hidden_states / attn.rescale_output_factor
 
-    # AttnAddedKVProcessor semantics (diffusers 0.43): keys/values = [text; image]
+    # AttnAddedKVProcessor2_0 semantics (diffusers 0.43): keys/values = [text; image]
     def _added_kv(self, attn, hidden_states, encoder_hidden_states, attention_mask):
         residual = hidden_states
         hidden_states = hidden_states.view(hidden_states.shape[0], hidden_states.shape[1], -1).transpose(1, 2)
         batch_size, sequence_length, _ = hidden_states.shape
-        attention_mask = attn.prepare_attention_mask(attention_mask, sequence_length, batch_size)
+        attention_mask = attn.prepare_attention_mask(attention_mask, sequence_length, batch_size, out_dim=4)
         if encoder_hidden_states is None:
             encoder_hidden_states = hidden_states
         elif attn.norm_cross:
             encoder_hidden_states = attn.norm_encoder_hidden_states(encoder_hidden_states)
         hidden_states = attn.group_norm(hidden_states.transpose(1, 2)).transpose(1, 2)
-        query = attn.head_to_batch_dim(attn.to_q(hidden_states))
-        text_key = attn.head_to_batch_dim(attn.add_k_proj(encoder_hidden_states))
-        text_value = attn.head_to_batch_dim(attn.add_v_proj(encoder_hidden_states))
-        n_text = text_key.shape[1]
+        query = attn.head_to_batch_dim(attn.to_q(hidden_states), out_dim=4)
+        text_key = attn.head_to_batch_dim(attn.add_k_proj(encoder_hidden_states), out_dim=4)
+        text_value = attn.head_to_batch_dim(attn.add_v_proj(encoder_hidden_states), out_dim=4)
+        n_text = text_key.shape[2]
         if not attn.only_cross_attention:
-            key = torch.cat([text_key, attn.head_to_batch_dim(attn.to_k(hidden_states))], dim=1)
-            value = torch.cat([text_value, attn.head_to_batch_dim(attn.to_v(hidden_states))], dim=1)
+            key = torch.cat([text_key, attn.head_to_batch_dim(attn.to_k(hidden_states), out_dim=4)], dim=2)
+            value = torch.cat([text_value, attn.head_to_batch_dim(attn.to_v(hidden_states), out_dim=4)], dim=2)
         else:
             key, value = text_key, text_value
         phi = self._attend(
             attn, query, key, value, attention_mask, n_text=n_text, joint=not attn.only_cross_attention
         )
-        phi = attn.batch_to_head_dim(phi)
+        phi = phi.transpose(1, 2).reshape(batch_size, -1, residual.shape[1])
         hidden_states = self._project(attn, phi)
         hidden_states = hidden_states.transpose(-1, -2).reshape(residual.shape)
         return hidden_states + residual
@@ -368,65 +376,88 @@ class ControlledAttnProcessor:
         return attn.to_out[1](out)
 
     def _attend(self, attn, query, key, value, bias, *, n_text: int, joint: bool) -> torch.Tensor:
-        """M V with masks applied and rows captured; (N*heads, Lq, d)."""
-        control, heads = self.control, attn.heads
-        n_rows = query.shape[0] // heads
-        mult = log_mult = None
-        captures = []
+        """M V (N,heads,Lq,d) from query (N,heads,Lq,d), key/value (N,heads,Lk,d), with the masks
+        of this call applied and its captured rows recorded."""
+        control = self.control
+        masked, captures = [], []
         if control.active and (self.do_mask or self.do_capture):
-            hw = control.layer_grid(self.name, query.shape[1])
+            hw = control.layer_grid(self.name, query.shape[2])
             if self.do_mask and n_text > 0:
-                mult = control.mask_rows(hw, n_rows, query.device)
-                if mult is not None:
-                    mult = mult.repeat_interleave(heads, dim=0)
-                    # log(0) = -inf: a zero mask removes the text keys from the joint softmax
-                    log_mult = torch.log(mult) if joint else None
+                masked = control.mask_segments(hw, query.device)
             if self.do_capture:
                 captures = control.capture_targets(self.name, hw)
-        step = query.shape[0]
-        if control.attention_slice == "auto":  # diffusers' "auto": half the heads per slice
-            step = max(1, heads // 2)
-        # without masks or captures the probabilities are not needed: fused kernel, like the
-        # stock AttnProcessor2_0 (much less memory for IF's 1024 + 77 keys)
-        fused = mult is None and not captures
-        out = []
-        for lo in range(0, query.shape[0], step):
-            hi = min(query.shape[0], lo + step)
-            if fused:
-                out.append(
-                    F.scaled_dot_product_attention(
-                        query[lo:hi], key[lo:hi], value[lo:hi],
-                        attn_mask=None if bias is None else bias[lo:hi], scale=attn.scale,
-                    )
-                )
-                continue
-            probs = _attention_probs(
-                attn,
-                query[lo:hi],
-                key[lo:hi],
-                None if bias is None else bias[lo:hi],
-                None if log_mult is None else log_mult[lo:hi],
-                n_text,
-            )
-            if mult is not None and not joint:
-                probs = probs * mult[lo:hi, :, None].to(probs.dtype)
-            out.append(torch.bmm(probs, value[lo:hi]))
-            for row, image, pix in captures:
-                first, last = max(lo, row * heads), min(hi, (row + 1) * heads)
-                if first >= last:
-                    continue
-                rows = probs[first - lo : last - lo][:, pix.clamp(min=0).to(probs.device)].float()
-                if joint:
-                    rows = rows[..., n_text:]
-                    rows = rows / rows.sum(-1, keepdim=True)
-                rows = rows.sum(0) / heads
-                rows[(pix < 0).to(rows.device)] = 0.0
-                control.add_capture(self.name, image, rows)
-        return torch.cat(out)
+        slice_heads = max(1, attn.heads // 2) if control.attention_slice == "auto" else None
+        # the kernel's own default 1/sqrt(d) where attn.scale is that (stock: bit for bit)
+        scale = None if attn.scale == query.shape[-1] ** -0.5 else attn.scale
+        if masked and joint:
+            phi = self._joint_masked(query, key, value, bias, masked, n_text, scale, slice_heads)
+        else:
+            phi = _sdpa(query, key, value, bias, scale, slice_heads)
+            if masked:
+                # a separate softmax over text keys only: probabilities times a per-pixel mask,
+                # not renormalised, is the read-out times the mask (mask constant along a row)
+                pieces, last = [], 0
+                for row, stop, m in masked:
+                    pieces += [phi[last:row], phi[row:stop] * m[:, None, :, None].to(phi.dtype)]
+                    last = stop
+                phi = torch.cat(pieces + [phi[last:]])
+        for row, image, pix in captures:
+            self._capture(attn, query[row], key[row], None if bias is None else bias[row], image, pix, n_text, joint)
+        return phi
+
+    @staticmethod
+    def _joint_masked(query, key, value, bias, masked, n_text, scale, slice_heads):
+        """Added-KV attention where masked rows get log(mask) added to their text logits: the
+        text part of the joint softmax times the mask, renormalised (module docstring)."""
+        pieces, last = [], 0
+
+        def plain(lo, hi):
+            if hi > lo:
+                b = None if bias is None else bias[lo:hi]
+                pieces.append(_sdpa(query[lo:hi], key[lo:hi], value[lo:hi], b, scale, slice_heads))
+
+        for row, stop, m in masked:
+            plain(last, row)
+            # log(0) = -inf: a zero mask removes the text keys from the joint softmax
+            log_m = torch.log(m).to(query.dtype)[:, None, :, None].expand(-1, 1, -1, n_text)
+            text_bias = torch.cat([log_m, log_m.new_zeros(*log_m.shape[:3], key.shape[2] - n_text)], dim=-1)
+            b = text_bias if bias is None else text_bias + bias[row:stop]
+            pieces.append(_sdpa(query[row:stop], key[row:stop], value[row:stop], b, scale, slice_heads))
+            last = stop
+        plain(last, query.shape[0])
+        return torch.cat(pieces)
+
+    def _capture(self, attn, query, key, bias, image, pix, n_text, joint):
+        """Self-attention rows (P, Lk) of one image's pixels pix (P,), averaged over heads; only
+        those P queries are scored.  query (heads,Lq,d), key (heads,Lk,d)."""
+        index = pix.clamp(min=0).to(query.device)
+        q = query[:, index]
+        b = None if bias is None else bias.expand(query.shape[0], -1, -1)[:, index]
+        probs = _attention_probs(attn, q, key, b)
+        if joint:
+            # the image->image block renormalised: independent of the text logits, so of masks too
+            probs = probs[..., n_text:]
+            probs = probs / probs.sum(-1, keepdim=True)
+        rows = probs.float().sum(0) / attn.heads
+        rows[(pix < 0).to(rows.device)] = 0.0
+        self.control.add_capture(self.name, image, rows)
 
 
-def _attention_probs(attn, query, key, bias, log_mult, n_text):
-    """``Attention.get_attention_scores`` plus an optional log-mask on the first n_text keys."""
+def _sdpa(query, key, value, bias, scale, slice_heads):
+    """Fused attention (N,heads,Lq,d); slice_heads: heads per call (attention slicing) or None."""
+    if slice_heads is None or slice_heads >= query.shape[1]:
+        return F.scaled_dot_product_attention(query, key, value, attn_mask=bias, scale=scale)
+    out = []
+    for lo in range(0, query.shape[1], slice_heads):
+        hi = lo + slice_heads
+        b = None if bias is None else (bias if bias.shape[1] == 1 else bias[:, lo:hi])
+        out.append(F.scaled_dot_product_attention(query[:, lo:hi], key[:, lo:hi], value[:, lo:hi], attn_mask=b, scale=scale))
+    return torch.cat(out, dim=1)
+
+
+def _attention_probs(attn, query, key, bias):
+    """``Attention.get_attention_scores``: query (n,Lq,d), key (n,Lk,d), bias None or (n,Lq,Lk)
+    -> probabilities (n,Lq,Lk)."""
     dtype = query.dtype
     if attn.upcast_attention:
         query, key = query.float(), key.float()
@@ -434,12 +465,9 @@ def _attention_probs(attn, query, key, bias, log_mult, n_text):
         base = torch.empty(query.shape[0], query.shape[1], key.shape[1], dtype=query.dtype, device=query.device)
         scores = torch.baddbmm(base, query, key.transpose(-1, -2), beta=0, alpha=attn.scale)
     else:
-        scores = torch.baddbmm(bias, query, key.transpose(-1, -2), beta=1, alpha=attn.scale)
+        scores = torch.baddbmm(bias.to(query.dtype), query, key.transpose(-1, -2), beta=1, alpha=attn.scale)
     if attn.upcast_softmax:
         scores = scores.float()
-    if log_mult is not None:
-        text = scores[..., :n_text] + log_mult[..., None].to(scores.dtype)
-        scores = torch.cat([text, scores[..., n_text:]], dim=-1)
     return scores.softmax(dim=-1).to(dtype)
 
 

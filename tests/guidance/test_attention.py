@@ -3,7 +3,9 @@
 Every check reads the UNet from outside through ordinary torch hooks: the inputs of each attention
 module, phi = M V fed to its output projection ``to_out[0]`` (what masks act on), and the projected
 activation fed on to ``to_out[1]`` (what blending acts on).  References come from diffusers'
-``AttnProcessor`` / ``AttnAddedKVProcessor`` run on the recorded inputs.
+``AttnProcessor2_0`` / ``AttnAddedKVProcessor2_0`` run on the recorded inputs: the controlled
+processor runs the same fused kernel, and the explicit-softmax ``AttnProcessor`` differs from it by
+up to 2e-5 at activations of 3 (seen on IF's null-prompt rows), more than these checks allow.
 """
 from __future__ import annotations
 
@@ -11,17 +13,19 @@ from contextlib import contextmanager
 
 import pytest
 import torch
-from diffusers.models.attention_processor import AttnAddedKVProcessor, AttnProcessor
+from diffusers.models.attention_processor import AttnAddedKVProcessor2_0, AttnProcessor2_0
 from guidance_components import if_denoiser, noisy, sd_denoiser
 
 from meshup_nb.guidance import (
     AttentionControl,
     BlendedScoreDistillation,
+    ControlledAttnProcessor,
     GuidanceConfig,
     attention_layers,
     average_attention_rows,
     controlled_attention,
 )
+from meshup_nb.guidance.attention import Segment
 
 T = 500
 
@@ -71,7 +75,7 @@ def reference_phi(record, attn, hidden_states, encoder_hidden_states):
     handle = attn.to_out[0].register_forward_pre_hook(lambda m, a: out.setdefault("phi", a[0]))
     record["on"] = False
     try:
-        proc = AttnAddedKVProcessor() if attn.added_kv_proj_dim is not None else AttnProcessor()
+        proc = AttnAddedKVProcessor2_0() if attn.added_kv_proj_dim is not None else AttnProcessor2_0()
         proc(attn, hidden_states, encoder_hidden_states=encoder_hidden_states)
     finally:
         record["on"] = True
@@ -272,3 +276,124 @@ def test_layer_selection_limits_blending(images):
             close(blend, rec["projected"][name][rows(0, B)], atol=1e-5)  # w = 1: the target's activation
         else:
             close(blend, ref, atol=1e-5)  # not selected: the blending branch's own activation
+
+
+# ---- cost: the fast path is the stock processor; masks and captures match explicit references ----
+def stock_processors(unet):
+    modules = dict(unet.named_modules())
+    return {
+        key: AttnAddedKVProcessor2_0()
+        if getattr(modules[key.removesuffix(".processor")], "added_kv_proj_dim", None) is not None
+        else AttnProcessor2_0()
+        for key in unet.attn_processors
+    }
+
+
+@pytest.mark.parametrize("make", [if_denoiser, sd_denoiser], ids=["if", "sd"])
+def test_blend_only_layers_compute_the_stock_processor_bit_for_bit(make, images):
+    den = make()
+    unet = den.unet
+    B = images.shape[0]
+    x_t = noisy(den, images)
+    null = den.encode([""]).expand(B, -1, -1)
+    emb = torch.cat([den.encode(["a dog"]).expand(B, -1, -1), den.encode(["a turtle"]).expand(B, -1, -1), null, null])
+    x = torch.cat([x_t] * 4)
+    unet.set_attn_processor(stock_processors(unet))
+    with torch.no_grad():
+        stock = unet(x, T, encoder_hidden_states=emb).sample
+        control = AttentionControl(n_images=B, weights={0: 0.3, 1: 0.5})
+        segments = [Segment(r, j, 0, B, i * B) for i, (r, j) in enumerate([("target", 0), ("target", 1), ("blend", -1), ("plain", -1)])]
+        with controlled_attention(unet, control):
+            assert all(type(p).__name__ == "ControlledAttnProcessor" for p in unet.attn_processors.values())
+            outside_call = unet(x, T, encoder_hidden_states=emb).sample
+            with control.call(segments, x_t.shape[-2:], persist=False):
+                blended = unet(x, T, encoder_hidden_states=emb).sample
+    assert torch.equal(outside_call, stock)
+    for b in (0, 1, 3):  # targets and plain: not blended, so exactly the stock rows
+        assert torch.equal(blended[rows(b, B)], stock[rows(b, B)])
+    assert (blended[rows(2, B)] - stock[rows(2, B)]).abs().max() > 1e-4
+
+
+def explicit_attention(attn, hs, enc, joint):
+    """diffusers' explicit AttnProcessor / AttnAddedKVProcessor maths, split into pieces:
+    (query, keys, values) in the (N*heads, L, d) layout and the probabilities."""
+    if enc is not None and attn.norm_cross:
+        enc = attn.norm_encoder_hidden_states(enc)
+    if joint:
+        hs = hs.view(*hs.shape[:2], -1).transpose(1, 2)
+        hs = attn.group_norm(hs.transpose(1, 2)).transpose(1, 2)
+        k = torch.cat([attn.add_k_proj(enc), attn.to_k(hs)], 1)
+        v = torch.cat([attn.add_v_proj(enc), attn.to_v(hs)], 1)
+    else:
+        source = hs if enc is None else enc
+        k, v = attn.to_k(source), attn.to_v(source)
+    q, k, v = (attn.head_to_batch_dim(t) for t in (attn.to_q(hs), k, v))
+    return q, k, v, attn.get_attention_scores(q, k)
+
+
+@pytest.mark.parametrize("make, layer, sample", [
+    (sd_denoiser, "down_blocks.0.attentions.0.transformer_blocks.0.attn2", 32),
+    (sd_denoiser, "down_blocks.0.attentions.0.transformer_blocks.0.attn1", 32),
+    (if_denoiser, "down_blocks.1.attentions.0", 16),
+], ids=["sd-cross", "sd-self", "if-joint"])
+@pytest.mark.parametrize("slicing", [None, "auto"], ids=["full", "sliced"])
+def test_masked_and_captured_rows_match_explicit_attention(make, layer, sample, slicing):
+    """Four branches of B=2 images, [target 0 (masked, captured) | target 1 | blend | plain], at
+    one layer: masked rows follow the explicit masked softmax, all other rows are untouched, and
+    the captured rows are the explicit probabilities averaged over heads."""
+    den = make()
+    attn = dict(den.unet.named_modules())[layer]
+    kind = attention_layers(den.unet)[layer]
+    joint, B, N = kind == "joint", 2, 8
+    g = torch.Generator().manual_seed(7)
+    side = sample // 2
+    if joint:
+        hs = torch.randn(N, attn.to_q.in_features, side, side, generator=g)
+        enc = torch.randn(N, 5, attn.add_k_proj.in_features, generator=g)
+    else:
+        hs = torch.randn(N, side * side, attn.to_q.in_features, generator=g)
+        enc = torch.randn(N, 5, attn.to_k.in_features, generator=g) if kind == "cross" else None
+    mask = torch.rand(B, sample, sample, generator=g)
+    mask[:, : sample // 2] = 0.0  # zeros (text removed) and fractions
+    pixels = torch.tensor([[0, 37, sample * sample - 1], [5, -1, sample * sample // 2 + 3]])
+    control = AttentionControl(n_images=B, masks={0: mask}, capture_pixels=pixels, capture_branch=("target", 0),
+                               attention_slice=slicing)
+    processor = ControlledAttnProcessor(control, layer, kind, joint)
+    segments = [Segment(r, j, 0, B, i * B) for i, (r, j) in enumerate([("target", 0), ("target", 1), ("blend", -1), ("plain", -1)])]
+    phi = {}
+    handle = attn.to_out[0].register_forward_pre_hook(lambda m, a: phi.__setitem__("got", a[0]))
+    try:
+        with torch.no_grad(), control.call(segments, (sample, sample), persist=False):
+            processor(attn, hs, encoder_hidden_states=enc)
+        control.finish()
+        with torch.no_grad():
+            q, k, v, probs = explicit_attention(attn, hs, enc, joint)
+    finally:
+        handle.remove()
+    heads = attn.heads
+    m = torch.nn.functional.adaptive_avg_pool2d(mask[:, None], (side, side)).reshape(B, -1)
+    m = torch.cat([m, torch.ones(N - B, side * side)]).repeat_interleave(heads, 0)[:, :, None]
+    masked = probs.clone()
+    if joint:  # text part times the mask, renormalised
+        masked[..., :5] *= m
+        masked = masked / masked.sum(-1, keepdim=True)
+    elif kind == "cross":  # times the mask, not renormalised
+        masked = masked * m
+    expected = attn.batch_to_head_dim(torch.bmm(masked, v))
+    close(phi["got"], expected, atol=1e-5)
+    if kind == "cross":
+        assert torch.all(phi["got"][:B].reshape(B, side, side, -1)[:, : side // 2] == 0)
+    if kind == "self" or joint:
+        got = control.captured[layer]
+        assert got.shape == (B, 3, side, side)
+        image_probs = probs[..., 5:] / probs[..., 5:].sum(-1, keepdim=True) if joint else probs
+        per_image = image_probs[: B * heads].reshape(B, heads, side * side, side * side).mean(1)
+        for b in range(B):
+            for p, pix in enumerate(pixels[b].tolist()):
+                if pix < 0:
+                    assert torch.all(got[b, p] == 0)
+                    continue
+                layer_pix = (pix // sample // 2) * side + (pix % sample) // 2
+                close(got[b, p].flatten(), per_image[b, layer_pix], atol=1e-6)
+    else:
+        assert layer not in control.captured
