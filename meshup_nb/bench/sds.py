@@ -4,6 +4,11 @@ A random UNet shaped like the bundled model (block_out_channels (32,64,128), one
 cross-attention dim 64, 32x32 pixels) and a random token-table text encoder are built here, so the
 figures depend on nothing but the code.  For N targets a step runs N + 2 branches (targets, blend,
 plain) on batch 8: in one UNet call of 8 (N + 2) images, or in N + 2 calls of 8 (max_batch=8).
+
+``processor_overhead``: the controlled attention processor, blending 3 targets with no mask and no
+capture, against diffusers' stock ``AttnProcessor2_0`` on the same recorded inputs of every
+attention layer of one 40-row UNet call (``ratio`` = controlled / stock, per row as both see the
+same rows), and the same for the whole UNet call (``unet_ratio``).
 """
 from __future__ import annotations
 
@@ -13,7 +18,16 @@ import time
 import torch
 from torch import nn
 
-from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceConfig
+from meshup_nb.guidance import (
+    AttentionControl,
+    BlendedScoreDistillation,
+    ControlledAttnProcessor,
+    Denoiser,
+    GuidanceConfig,
+    attention_layers,
+    controlled_attention,
+)
+from meshup_nb.guidance.attention import Segment
 
 BATCH = 8
 RESOLUTION = 32
@@ -81,6 +95,65 @@ def _time_pair(fns, repeats: int) -> list[float]:
     return [statistics.median(bucket) for bucket in times]
 
 
+def _processor_overhead(den: Denoiser, repeats: int, n_targets: int = 3) -> dict:
+    from diffusers.models.attention_processor import AttnProcessor2_0
+
+    unet, rows = den.unet, (n_targets + 2) * BATCH
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(rows, 3, RESOLUTION, RESOLUTION, generator=g)
+    emb = torch.randn(rows, TOKENS, TEXT_DIM, generator=g)
+    branches = [("target", j) for j in range(n_targets)] + [("blend", -1), ("plain", -1)]
+    segments = [Segment(role, j, 0, BATCH, i * BATCH) for i, (role, j) in enumerate(branches)]
+    control = AttentionControl(n_images=BATCH, weights={j: 0.9 / (n_targets + 1) for j in range(n_targets)})
+    modules, kinds = dict(unet.named_modules()), attention_layers(unet)
+    inputs, hooks = {}, []
+    for name in kinds:
+        def record(module, args, kwargs, name=name):
+            inputs[name] = (args[0] if args else kwargs["hidden_states"], kwargs.get("encoder_hidden_states"))
+
+        hooks.append(modules[name].register_forward_pre_hook(record, with_kwargs=True))
+    if not all(isinstance(p, AttnProcessor2_0) for p in unet.attn_processors.values()):
+        raise RuntimeError("the benchmark UNet should run diffusers' stock AttnProcessor2_0 everywhere")
+    try:
+        with torch.no_grad():
+            unet(x, 500, encoder_hidden_states=emb)
+    finally:
+        for h in hooks:
+            h.remove()
+    stock, controlled = AttnProcessor2_0(), {n: ControlledAttnProcessor(control, n, k, False) for n, k in kinds.items()}
+
+    def layers_stock():
+        for name, (hs, enc) in inputs.items():
+            stock(modules[name], hs, encoder_hidden_states=enc)
+
+    def layers_controlled():
+        with control.call(segments, (RESOLUTION, RESOLUTION), persist=False):
+            for name, (hs, enc) in inputs.items():
+                controlled[name](modules[name], hs, encoder_hidden_states=enc)
+        control.finish()
+
+    def unet_stock():
+        unet(x, 500, encoder_hidden_states=emb)
+
+    def unet_controlled():
+        with controlled_attention(unet, control), control.call(segments, (RESOLUTION, RESOLUTION), persist=False):
+            unet(x, 500, encoder_hidden_states=emb)
+        control.finish()
+
+    with torch.no_grad():
+        layers_stock(), layers_controlled()  # warm-up
+        t_stock, t_controlled = _time_pair([layers_stock, layers_controlled], 3 * repeats)
+        u_stock, u_controlled = _time_pair([unet_stock, unet_controlled], repeats)
+    return {
+        "rows": rows,
+        "layers": len(inputs),
+        "stock_s_per_row": float(f"{t_stock / rows:.4g}"),
+        "controlled_s_per_row": float(f"{t_controlled / rows:.4g}"),
+        "ratio": round(t_controlled / t_stock, 3),
+        "unet_ratio": round(u_controlled / u_stock, 3),
+    }
+
+
 def run(quick: bool = False) -> dict:
     repeats = 3 if quick else 7
     den = _denoiser()
@@ -109,4 +182,5 @@ def run(quick: bool = False) -> dict:
         "repeats": repeats,
         "threads": torch.get_num_threads(),
         "max_rel_grad_diff_batched_vs_split": float(f"{worst:.3g}"),
+        "processor_overhead": _processor_overhead(den, repeats),
     }
