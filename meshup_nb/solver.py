@@ -25,6 +25,8 @@ source positions. The backward pass reuses the factor (L is symmetric).
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -383,8 +385,25 @@ def _factorise(L: sp.csc_matrix, backend: str):
         # simplicial: the optimisation loop is solve-bound, and for these surface Laplacians
         # CHOLMOD's supernodal solve is the slower one. Measured at 20k / 80k faces (icosphere, one
         # thread), 3-RHS solve: simplicial 0.85 / 4.9 ms, supernodal 2.4 / 18 ms, SuperLU 1.8 / 15 ms.
-        return cholesky(L, mode="simplicial")
+        return cholesky(L, mode="simplicial", ordering_method=_cholmod_ordering())
     return _splu_spd(L).solve
+
+
+@functools.cache
+def _cholmod_ordering() -> str:
+    """METIS nested dissection where CHOLMOD was built with it, else CHOLMOD's default (AMD).
+
+    Surface Laplacians are planar-like graphs, where nested dissection fills less than minimum
+    degree. Factor entries, AMD -> METIS (CHOLMOD 5 in scikit-sparse 0.4.16, simplicial): icosphere
+    20k faces 487k -> 368k, torus 40k faces 1.23M -> 0.80M, icosphere 80k faces 2.75M -> 1.78M; the
+    3-RHS solve on the torus 9.6 -> 3.5 ms (one thread, shared machine)."""
+    from sksparse.cholmod import CholmodError, analyze
+
+    try:
+        analyze(sp.identity(2, format="csc"), mode="simplicial", ordering_method="metis")
+    except CholmodError:
+        return "default"
+    return "metis"
 
 
 def _splu_spd(L: sp.csc_matrix):
