@@ -207,13 +207,18 @@ def _visibility(clip: torch.Tensor, F: torch.Tensor, H: int, W: int, cull_backfa
     ny = (torch.floor(ymax - 0.5).clamp_(max=H - 1) - i0 + 1).clamp_(min=0)
     count = torch.where(ok, nx * ny, torch.zeros_like(nx))
     face_id = torch.full((B * H * W,), _NO_KEY, dtype=torch.int64, device=dev)
-    # group 0: no pixel centre; group g: count in (cap[g-1], cap[g]]; the last: larger faces
-    caps = torch.tensor((0,) + _CAPACITIES, dtype=count.dtype, device=dev)
-    group = torch.bucketize(count, caps)
+    # group 0: no pixel centre; group g: count in (cap[g-1], cap[g]]; the last: larger faces.
+    # A lookup table and one stable sort (ids stay ascending within a group): bucketize and one
+    # mask + nonzero per group were 4x and 3x slower here (327k view-faces, one thread)
+    top = _CAPACITIES[-1] + 1
+    lut = torch.bucketize(torch.arange(top + 1, device=dev), torch.tensor((0,) + _CAPACITIES, device=dev))
+    group = lut.to(torch.uint8).index_select(0, count.to(torch.int64).clamp_(max=top))
+    order = torch.argsort(group, stable=True)
+    ends = torch.cumsum(torch.bincount(group, minlength=len(_CAPACITIES) + 2), 0).tolist()
     rows = torch.stack([X[0], e1x, e2x, Y[0], e1y, e2y, Z[0], Z[1] - Z[0], Z[2] - Z[0], j0, i0, nx, count])
     pix_hits, key_hits = [], []
     for g, cap in enumerate(_CAPACITIES + (None,), start=1):
-        sel = torch.nonzero(group == g).squeeze(1)  # flat (view, face) ids of this group
+        sel = order[ends[g - 1] : ends[g]]  # flat (view, face) ids of this group
         if sel.numel():
             p, k = _test_group(_planes(rows.index_select(1, sel)), sel, cap, nF, H, W)
             pix_hits.append(p)
