@@ -367,7 +367,7 @@ def test_masked_and_captured_rows_match_explicit_attention(make, layer, sample, 
             processor(attn, hs, encoder_hidden_states=enc)
         control.finish()
         with torch.no_grad():
-            q, k, v, probs = explicit_attention(attn, hs, enc, joint)
+            _, _, v, probs = explicit_attention(attn, hs, enc, joint)
     finally:
         handle.remove()
     heads = attn.heads
