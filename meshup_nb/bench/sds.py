@@ -9,6 +9,12 @@ plain) on batch 8: in one UNet call of 8 (N + 2) images, or in N + 2 calls of 8 
 capture, against diffusers' stock ``AttnProcessor2_0`` on the same recorded inputs of every
 attention layer of one 40-row UNet call (``ratio`` = controlled / stock, per row as both see the
 same rows), and the same for the whole UNet call (``unet_ratio``).
+
+Why one call of 40 rows is not faster than five of 8 here (torch profiler, one thread, shared
+machine): per row, the element-wise ops run 2-3.7x slower in the big call (gelu 3.68x, mul 2.77x,
+group_norm 2.39x, silu 2.07x, copies 1.61x) and the convolutions 1.22x; the activations of 8 rows
+stay in cache, those of 40 do not.  ``torch.inference_mode`` instead of ``no_grad`` changed a call
+by 1.005x (40 rows) / 0.998x (8 rows); ``channels_last`` by 0.930x / 1.069x.  Neither is kept.
 """
 from __future__ import annotations
 
