@@ -432,7 +432,7 @@ class ControlledAttnProcessor:
         those P queries are scored.  query (heads,Lq,d), key (heads,Lk,d)."""
         index = pix.clamp(min=0).to(query.device)
         q = query[:, index]
-        b = None if bias is None else bias.expand(query.shape[0], -1, -1)[:, index]
+        b = None if bias is None else bias.expand(query.shape[0], query.shape[1], key.shape[1])[:, index]
         probs = _attention_probs(attn, q, key, b)
         if joint:
             # the image->image block renormalised: independent of the text logits, so of masks too
