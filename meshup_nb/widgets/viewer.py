@@ -197,7 +197,7 @@ class PyVistaViewer:
         backend = default_backend() if backend is None else backend
         if backend not in BACKENDS:
             raise ValueError(f"unknown viewer backend {backend!r}; use one of {', '.join(BACKENDS)}")
-        # EGL needs no display; set before VTK creates its first window (ANCHORS: silences the X warning)
+        # EGL needs no display; set before VTK creates its first window (it also silences VTK's X-display warning)
         os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
         import pyvista as pv
 
@@ -509,7 +509,7 @@ class PyVistaViewer:
         self._plotter.reset_camera()
 
     def screenshot(self) -> np.ndarray:
-        self._plotter.render()  # without it, screenshot() returns the previous frame (ANCHORS)
+        self._plotter.render()  # without it, pyvista's screenshot() returns the previous frame
         return np.asarray(self._plotter.screenshot(return_img=True))[..., :3].copy()
 
     def png(self) -> bytes:

@@ -29,9 +29,9 @@ CONFIG_PATH = PACKAGE_DIR / "config.json"
 
 @dataclass
 class TinyModelConfig:
-    resolution: int = 32  # 32x32 trains in CPU hours; ANCHORS feasibility run
-    block_out_channels: tuple[int, ...] = (32, 64, 128)  # ~4.1 M parameters (ANCHORS)
-    cross_attention_dim: int = 64  # ANCHORS feasibility run
+    resolution: int = 32  # 32x32 trains in CPU hours (a 2787-step feasibility run here: 40 min)
+    block_out_channels: tuple[int, ...] = (32, 64, 128)  # ~4.1 M parameters, 1 layer per block
+    cross_attention_dim: int = 64  # word-embedding width of the feasibility run here
     attention_head_dim: int = 8
     norm_num_groups: int = 8
     text_layers: int = 2
@@ -39,8 +39,8 @@ class TinyModelConfig:
     max_length: int = 12  # longest caption: "a tall twisted cube, a 3d rendering" is 8 words
     vocabulary: list[str] = field(default_factory=default_vocabulary)
     num_train_timesteps: int = 1000
-    beta_schedule: str = "squaredcos_cap_v2"  # cosine schedule (ANCHORS feasibility run)
-    guidance_scale: float = 10.0  # SDS guidance: ANCHORS 7.5-20; 0.81 SDS image consistency here (MODEL_CARD.md)
+    beta_schedule: str = "squaredcos_cap_v2"  # cosine schedule, as in the feasibility run here
+    guidance_scale: float = 10.0  # SDS guidance: free-image SDS reached the target at 7.5 and 20, saturated at 50-100 (measured here); 0.81 SDS image consistency (MODEL_CARD.md)
     sample_guidance_scale: float = 1.25  # DDIM sampling guidance: best of bench tiny-model's sweep at 12.5k steps (MODEL_CARD.md)
     suffix: str = SUFFIX
     # The camera distribution the training renders were drawn from; the Deformer uses the same.

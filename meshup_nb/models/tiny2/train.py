@@ -21,7 +21,8 @@ import torch.nn.functional as F
 
 from meshup_nb.models.tiny import alphas_cumprod
 from meshup_nb.models.tiny.text import SUFFIX
-from meshup_nb.models.tiny.train import _atomic_torch_save, render_shape_views
+from meshup_nb.fileio import atomic_path
+from meshup_nb.models.tiny.train import render_shape_views
 from meshup_nb.models.tiny2 import PACKAGE_DIR, Tiny2Config, build_text_encoder, build_unet, build_vae
 from meshup_nb.models.tiny2.shapes import ATTACHMENT_PLACES, ATTACHMENT_WORDS, Shape2Spec, all_specs, shape_mesh
 
@@ -190,14 +191,16 @@ class Trainer:
             self.latents = torch.load(self.out / "latents.pt", weights_only=True)
 
     def checkpoint(self) -> None:
-        _atomic_torch_save(dict(
+        state = dict(
             config=self.config.to_dict(), stage=self.stage, vae_step=self.vae_step, step=self.step,
             vae=self.vae.state_dict(), vae_opt=self.vae_opt.state_dict(), unet=self.unet.state_dict(),
             text=self.text.state_dict(), ema_unet=self.ema_unet.state_dict(), ema_text=self.ema_text.state_dict(),
             opt=self.opt.state_dict(), numpy_rng=self.rng.bit_generator.state, torch_rng=torch.get_rng_state(),
             noise_rng=self.noise_gen.get_state(), elapsed=self.elapsed, losses=self.losses,
             args={k: v for k, v in vars(self.args).items()},
-        ), self.ckpt_path)
+        )
+        with atomic_path(self.ckpt_path) as tmp:
+            torch.save(state, tmp)
         recent = self.losses["unet"][-200:] or self.losses["vae"][-200:]
         log = dict(stage=self.stage, vae_step=self.vae_step, step=self.step,
                    seconds={k: round(v, 1) for k, v in self.elapsed.items()},
