@@ -13,6 +13,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "meshup_nb"
 LAYERS = [
     ("meshup_nb.config", "meshup_nb.fileio", "meshup_nb.prompts"),
     ("meshup_nb.mesh",),
+    ("meshup_nb.geodesic",),
     ("meshup_nb.solver",),
     ("meshup_nb.render",),
     ("meshup_nb.models.tiny",),
@@ -25,13 +26,19 @@ LAYERS = [
     ("meshup_nb.keyframes",),
     ("meshup_nb.widgets",),
     ("meshup_nb.cli", "meshup_nb.bench", "meshup_nb.models.tiny.train", "meshup_nb.models.tiny.card",
-     "meshup_nb.models.tiny.evaluate"),
+     "meshup_nb.models.tiny.evaluate", "meshup_nb.models.tiny2"),
 ]
 TOOLING = ("meshup_nb.models.tiny.train", "meshup_nb.models.tiny.card", "meshup_nb.models.tiny.evaluate")
 # meshup_nb.guidance.load_denoiser: the old import path, resolved on first use (guidance/__init__.py)
 UPWARD_ALLOWED = {("meshup_nb.guidance", "meshup_nb.registry")}
 # the solver benchmark times the solver's private factorisation and backend choice
 PRIVATE_ALLOWED = {("meshup_nb.bench.solver", "meshup_nb.solver")}
+# the second-generation model, still in training (not on the runtime path), reuses the first one's
+# tooling internals until it replaces it
+PRIVATE_ALLOWED |= {("meshup_nb.models.tiny2", "meshup_nb.models.tiny.text"),
+                    ("meshup_nb.models.tiny2.shapes", "meshup_nb.models.tiny.shapes"),
+                    ("meshup_nb.models.tiny2.evaluate", "meshup_nb.models.tiny.evaluate"),
+                    ("meshup_nb.models.tiny2.probe", "meshup_nb.models.tiny.card")}
 
 
 def _rank(module: str) -> int:
