@@ -292,7 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
     kf.set_defaults(func=_cmd_keyframes)
 
     bench = sub.add_parser("bench", help="run a benchmark and print its figures")
-    bench.add_argument("name", help="solver | render | sds | tiny-model | deform | concepts | keyframes | ui")
+    bench.add_argument("name", help="solver | render | sds | tiny-model | deform | concepts | keyframes | ui | fullsize | gpu")
     bench.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     bench.add_argument("--quick", action="store_true", help="smaller sizes, for smoke tests")
     bench.set_defaults(func=_cmd_bench)

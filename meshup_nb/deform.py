@@ -389,7 +389,10 @@ class Deformer:
             name: (r[:, sl].flatten(2) * weights[:, :, None] * weights.shape[1])[views]
             for name, r in rows.items()
         }
-        maps = roi_from_attention_rows(per_layer, self.config.roi.roi_resolution)
+        # R_m at the finest captured grid at least: SD-1.5's self-attention runs at 64x64 latent
+        # pixels, and forming R_m at a coarser size would average its finest layers away
+        finest = max(int(round(r.shape[-1] ** 0.5)) for r in per_layer.values())
+        maps = roi_from_attention_rows(per_layer, max(self.config.roi.roi_resolution, finest))
         self.roi.add(concept, maps, V, self.faces, cameras[views.nonzero()[:, 0]])
 
     def stop(self) -> None:

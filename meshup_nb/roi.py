@@ -32,7 +32,7 @@ class ROIConfig:
     # "sum" is the paper's V_R = sum_m P^-1(R_m); "mean" divides by how often each vertex was
     # seen, so vertices that face the camera more often are not favoured.
     reduction: str = "mean"
-    roi_resolution: int = 32  # resolution R_m is formed at before splatting (finest attention map)
+    roi_resolution: int = 32  # least size R_m is formed at before splatting; finer captured grids raise it (here)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.threshold < 1.0:

@@ -17,6 +17,8 @@ BENCHMARKS = {
     "concepts": "concepts",
     "keyframes": "keyframes",
     "ui": "ui",
+    "fullsize": "fullsize",
+    "gpu": "gpu",
 }
 
 

@@ -393,11 +393,14 @@ class ControlledAttnProcessor:
         for lo in range(0, query.shape[0], step):
             hi = min(query.shape[0], lo + step)
             if fused:
+                # 4-D (1, rows*heads, L, d): the flash / memory-efficient kernels take only 4-D
+                # inputs; on 3-D ones torch falls back to the math kernel, which materialises every
+                # (L, L) score matrix (SD-1.5 at 64x64 latents: 4096^2 per head and image)
                 out.append(
                     F.scaled_dot_product_attention(
-                        query[lo:hi], key[lo:hi], value[lo:hi],
-                        attn_mask=None if bias is None else bias[lo:hi], scale=attn.scale,
-                    )
+                        query[None, lo:hi], key[None, lo:hi], value[None, lo:hi],
+                        attn_mask=None if bias is None else bias[None, lo:hi], scale=attn.scale,
+                    )[0]
                 )
                 continue
             probs = _attention_probs(
