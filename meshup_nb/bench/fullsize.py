@@ -371,6 +371,75 @@ def check_lora(den) -> dict:
     return {**out, "loss": adapter.losses[0], "targets": list(adapter.target_modules), "lora_b_abs_sum": moved}
 
 
+# ---- activation memory (docs/GPU.md) --------------------------------------------------------------
+def measure_activations(model: str, images: int, localised: bool, quick: bool = False) -> dict:
+    """Peak RSS growth (MB) of one BSD guidance pass (2 targets + blend + plain, no_grad) over
+    ``images`` views, fp32 on the CPU, in this process: the UNet's activation memory at 4*images rows.
+    localised : masks on target 0 and 32 captured pixels, so every layer computes its probabilities."""
+    from meshup_nb.guidance import BlendedScoreDistillation
+
+    den = build_denoiser(model, quick=quick)
+    side = den.model_resolution
+    g = torch.Generator().manual_seed(0)
+    x_t = torch.randn(images, den.unet.config.in_channels, side, side, generator=g)
+    targets = [den.encode(["a dog"]), den.encode(["a cat"])]
+    kwargs = {}
+    if localised:
+        kwargs = dict(masks=[(torch.rand(images, side, side, generator=g) > 0.5).float(), None],
+                      capture_pixels=torch.randint(0, side * side, (images, 32), generator=g))
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with torch.no_grad():
+        BlendedScoreDistillation(den).predict(x_t, 500, targets, [0.5, 0.3], **kwargs)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return {"rows": 4 * images, "activation_mb": round((peak - base) / 1024)}
+
+
+def _child(args: list[str]) -> dict:
+    if args[0] == "activations":
+        return measure_activations(args[1], int(args[2]), args[3] == "1", args[4] == "1")
+    return run_check(args[0], args[1], args[2] == "1")
+
+
+def _in_subprocess(*args: str) -> dict:
+    proc = subprocess.run([sys.executable, "-c", "from meshup_nb.bench.fullsize import _child_main; _child_main()",
+                           *args], capture_output=True, text=True)
+    if proc.returncode != 0:
+        tail = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"
+        return {"ok": False, "error": tail}
+    return {"ok": True, **json.loads(proc.stdout.strip().splitlines()[-1])}
+
+
+def memory_estimate(quick: bool = False) -> dict:
+    """IF-I-XL activation memory at the paper's 16 views, scaled from IF-I-M measured on the CPU.
+
+    IF-I-M and IF-I-XL have the same blocks, grids, head width (64) and text length; every
+    activation (feature maps ~ channels, attention probabilities ~ heads = channels / 64) grows
+    with the channel width, so IF-I-XL's per-row activation is IF-I-M's times 704 / 192 (its
+    block_out_channels[0] ratio); fp16 halves it. The per-row figure is the slope between two
+    measured batch sizes (subprocesses: peak RSS is per process)."""
+    model, sizes = "if-m", (1, 3)
+    width = unet_config("if-xl")["block_out_channels"][0] / unet_config(model, quick)["block_out_channels"][0]
+    out = {"measured_on": model + (" (narrowed: quick, not a figure)" if quick else ""), "width_ratio": round(width, 4)}
+    for localised in (False, True):
+        runs = [_in_subprocess("activations", model, str(n), "1" if localised else "0", "1" if quick else "0")
+                for n in sizes]
+        if not all(r["ok"] for r in runs):
+            out["localised" if localised else "blend"] = {"error": [r.get("error") for r in runs]}
+            continue
+        (r0, a0), (r1, a1) = [(r["rows"], r["activation_mb"]) for r in runs]
+        per_row_mb = (a1 - a0) / (r1 - r0)
+        xl_row_mb = per_row_mb * width / 2  # fp16
+        out["localised" if localised else "blend"] = {
+            "measured": [{"rows": r["rows"], "activation_mb": r["activation_mb"]} for r in runs],
+            "if_m_fp32_mb_per_row": round(per_row_mb, 1),
+            "if_xl_fp16_mb_per_row": round(xl_row_mb, 1),
+            # 16 views x (2 targets + blend + plain) rows in one call; max_batch 16: 16 rows a call
+            "if_xl_fp16_gb_16_views": round(64 * xl_row_mb / 1024, 2),
+            "if_xl_fp16_gb_max_batch_16": round(16 * xl_row_mb / 1024, 2),
+        }
+    return out
+
+
 CHECK_FUNCTIONS = {"bsd": check_bsd, "localised": check_localised, "inversion": check_inversion, "lora": check_lora}
 
 
@@ -386,22 +455,16 @@ def run_check(model: str, check: str, quick: bool = False) -> dict:
 
 
 def _child_main() -> None:
-    model, check, quick = sys.argv[1], sys.argv[2], sys.argv[3] == "1"
-    print(json.dumps(run_check(model, check, quick)))
+    print(json.dumps(_child(sys.argv[1:])))
 
 
 def run(quick: bool = False) -> dict:
-    """Every check of every model, each in its own subprocess (for its own peak RSS)."""
+    """Every check of every model, each in its own subprocess (for its own peak RSS), then the
+    IF-I-XL memory estimate."""
     out: dict = {"quick": quick, "params": {m: parameter_count(m) for m in MODELS}}
     for model in ("sd-1.5", "if-m"):
         for check in CHECKS:
-            proc = subprocess.run(
-                [sys.executable, "-c", "from meshup_nb.bench.fullsize import _child_main; _child_main()",
-                 model, check, "1" if quick else "0"], capture_output=True, text=True)
-            if proc.returncode != 0:
-                tail = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"
-                out[f"{model}.{check}"] = {"ok": False, "error": tail}
-                continue
-            out[f"{model}.{check}"] = {"ok": True, **json.loads(proc.stdout.strip().splitlines()[-1])}
+            out[f"{model}.{check}"] = _in_subprocess(model, check, "1" if quick else "0")
     out["all_ok"] = all(v["ok"] for k, v in out.items() if isinstance(v, dict) and "ok" in v)
+    out["memory"] = memory_estimate(quick)
     return out

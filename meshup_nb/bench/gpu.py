@@ -23,6 +23,7 @@ import torch
 VIEWS = 16  # paper: 16 views per iteration
 STEPS = 3  # timed steps per setting, after one warm-up step
 MAX_BATCH = 16  # images per UNet call in the max_batch settings: one branch of 16 views
+DEVICE = "cuda"
 
 
 def _sync() -> None:
@@ -49,13 +50,13 @@ def _setting(den, concepts, weights, *, localised: bool, max_batch: int | None, 
 
     config = DeformConfig(views=VIEWS, iterations=10**6, roi_warmup=0.0)
     control = {0: list(range(0, 642, 8))} if localised else None  # icosphere(3): 642 vertices
-    d = Deformer(_source(3), concepts, weights, control=control, denoiser=den, config=config, device="cuda")
+    d = Deformer(_source(3), concepts, weights, control=control, denoiser=den, config=config, device=DEVICE)
     d.guidance.config.max_batch = max_batch  # GuidanceConfig.max_batch; DeformConfig has no field for it
     if localised:  # seed V_R so that every timed step masks the cross-attention, as after the warm-up
-        V = torch.as_tensor(d.vertices, device="cuda")
+        V = torch.as_tensor(d.vertices, device=DEVICE)
         side = den.model_resolution
-        d.roi.add(0, torch.rand(1, side, side, device="cuda"), V, d.faces,
-                  sample_cameras(1, V.cpu(), generator=torch.Generator().manual_seed(2)).to("cuda"))
+        d.roi.add(0, torch.rand(1, side, side, device=DEVICE), V, d.faces,
+                  sample_cameras(1, V.cpu(), generator=torch.Generator().manual_seed(2)).to(DEVICE))
     try:
         return _timed(d.step, steps)
     except torch.cuda.OutOfMemoryError:
@@ -69,7 +70,7 @@ def _guidance(model: str, steps: int) -> dict:
     from meshup_nb.bench.fullsize import build_denoiser, parameter_count
 
     torch.cuda.reset_peak_memory_stats()
-    den = build_denoiser(model, dtype=torch.float16, device="cuda")
+    den = build_denoiser(model, dtype=torch.float16, device=DEVICE)
     out = {"params": parameter_count(model), "weights_gb": round(torch.cuda.memory_allocated() / 2**30, 2)}
     settings = {"1_target": (["a dog"], [1.0], False), "2_targets": (["a dog", "a cat"], [0.5, 0.5], False),
                 "2_localised": (["a dog", "a cat"], [0.5, 0.5], True)}
@@ -90,9 +91,9 @@ def _renderers(steps: int) -> dict:
     from meshup_nb.render import RenderConfig, render, sample_cameras
 
     mesh = _source(5)  # 20480 faces: the paper's meshes have 10k-30k
-    V = torch.as_tensor(mesh.vertices, dtype=torch.float32, device="cuda").requires_grad_(True)
-    F = torch.as_tensor(mesh.faces, device="cuda")
-    cams = sample_cameras(VIEWS, V.detach().cpu(), generator=torch.Generator().manual_seed(0)).to("cuda")
+    V = torch.as_tensor(mesh.vertices, dtype=torch.float32, device=DEVICE).requires_grad_(True)
+    F = torch.as_tensor(mesh.faces, device=DEVICE)
+    cams = sample_cameras(VIEWS, V.detach().cpu(), generator=torch.Generator().manual_seed(0)).to(DEVICE)
     out, images = {"faces": int(F.shape[0]), "views": VIEWS}, {}
     for backend in ("torch", "nvdiffrast"):
         config = RenderConfig(raster_res=512, out_res=64, backend=backend)  # paper: 512 px raster, 64 px out
@@ -119,7 +120,7 @@ def _poisson(steps: int) -> dict:
 
     mesh = _source(5)
     solver = PoissonSolver(mesh.vertices, mesh.faces)
-    J = solver.identity_jacobians(device="cuda").requires_grad_(True)
+    J = solver.identity_jacobians(device=DEVICE).requires_grad_(True)
 
     def solve():
         solver.solve(J).sum().backward()
@@ -130,7 +131,7 @@ def _poisson(steps: int) -> dict:
            "solve_fwd_bwd": _timed(solve, steps)}
     Jc = J.detach().cpu().requires_grad_(True)
     out["solve_fwd_bwd_cpu_tensors"] = {"s_per_step": _cpu_time(lambda: solver.solve(Jc).sum().backward(), steps)}
-    out["copy_s"] = _timed(lambda: (J.detach().cpu(), V.detach().cpu().to("cuda")), steps)["s_per_step"]
+    out["copy_s"] = _timed(lambda: (J.detach().cpu(), V.detach().cpu().to(DEVICE)), steps)["s_per_step"]
     return out
 
 
