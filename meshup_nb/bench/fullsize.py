@@ -137,11 +137,12 @@ def build_denoiser(model: str, *, quick: bool = False, dtype: torch.dtype = torc
         raise ValueError(f"unknown model {model!r}; choose one of {sorted(MODELS)}")
     spec = MODELS[model]
     torch.manual_seed(seed)
-    unet = UNet2DConditionModel.from_config(unet_config(model, quick)).to(device, dtype).eval().requires_grad_(False)
-    vae = None
-    if spec.vae is not None:
-        vae_config = {**load_config(spec.vae), **(dict(spec.quick_vae) if quick else {})}
-        vae = AutoencoderKL.from_config(vae_config).to(device, dtype).eval().requires_grad_(False)
+    with torch.device(device):  # initialise where the model runs (IF-I-XL: 17 GB in fp32 on a CPU)
+        unet = UNet2DConditionModel.from_config(unet_config(model, quick)).to(dtype).eval().requires_grad_(False)
+        vae = None
+        if spec.vae is not None:
+            vae_config = {**load_config(spec.vae), **(dict(spec.quick_vae) if quick else {})}
+            vae = AutoencoderKL.from_config(vae_config).to(dtype).eval().requires_grad_(False)
     scheduler = DDPMScheduler.from_config(load_config(spec.scheduler))
     text = random_text_encoder(spec.text, spec.text_width)
     text.model.to(device, dtype)
@@ -352,10 +353,8 @@ def check_lora(den) -> dict:
 
     before = den.unet.attn_processors
     n_params = sum(p.numel() for p in den.unet.parameters())
-    grads = []
     with ProcessorProbe(den.unet) as probe:
-        adapter = fit_source_lora(den, _source(), config=LoRAConfig.source(iterations=1, views=1),
-                                  callbacks=[lambda it, loss: grads.append(loss)], progress=False)
+        adapter = fit_source_lora(den, _source(), config=LoRAConfig.source(iterations=1, views=1), progress=False)
     out = probe.check({1}, den.model_resolution)
     _require(len(adapter.losses) == 1 and math.isfinite(adapter.losses[0]), f"LoRA losses {adapter.losses}")
     lora_b = [v for k, v in adapter.weights.items() if "lora_B" in k]
@@ -372,13 +371,17 @@ def check_lora(den) -> dict:
 
 
 # ---- activation memory (docs/GPU.md) --------------------------------------------------------------
-def measure_activations(model: str, images: int, localised: bool, quick: bool = False) -> dict:
+def measure_activations(model: str, images: int, localised: bool, quick: bool = False, sliced: bool = False) -> dict:
     """Peak RSS growth (MB) of one BSD guidance pass (2 targets + blend + plain, no_grad) over
     ``images`` views, fp32 on the CPU, in this process: the UNet's activation memory at 4*images rows.
-    localised : masks on target 0 and 32 captured pixels, so every layer computes its probabilities."""
+    localised : masks on target 0 and 32 captured pixels, so every layer computes its probabilities.
+    sliced : attention slicing as ``load_denoiser(attention_slicing=True)`` sets it."""
     from meshup_nb.guidance import BlendedScoreDistillation
 
     den = build_denoiser(model, quick=quick)
+    if sliced:
+        den.unet.set_attention_slice("auto")
+        den.attention_slice = "auto"
     side = den.model_resolution
     g = torch.Generator().manual_seed(0)
     x_t = torch.randn(images, den.unet.config.in_channels, side, side, generator=g)
@@ -396,7 +399,7 @@ def measure_activations(model: str, images: int, localised: bool, quick: bool = 
 
 def _child(args: list[str]) -> dict:
     if args[0] == "activations":
-        return measure_activations(args[1], int(args[2]), args[3] == "1", args[4] == "1")
+        return measure_activations(args[1], int(args[2]), args[3] == "1", args[4] == "1", args[5] == "1")
     return run_check(args[0], args[1], args[2] == "1")
 
 
@@ -420,16 +423,17 @@ def memory_estimate(quick: bool = False) -> dict:
     model, sizes = "if-m", (1, 3)
     width = unet_config("if-xl")["block_out_channels"][0] / unet_config(model, quick)["block_out_channels"][0]
     out = {"measured_on": model + (" (narrowed: quick, not a figure)" if quick else ""), "width_ratio": round(width, 4)}
-    for localised in (False, True):
-        runs = [_in_subprocess("activations", model, str(n), "1" if localised else "0", "1" if quick else "0")
+    for name, localised, sliced in (("blend", False, False), ("localised", True, False),
+                                    ("localised_sliced", True, True)):
+        runs = [_in_subprocess("activations", model, str(n), *("1" if f else "0" for f in (localised, quick, sliced)))
                 for n in sizes]
         if not all(r["ok"] for r in runs):
-            out["localised" if localised else "blend"] = {"error": [r.get("error") for r in runs]}
+            out[name] = {"error": [r.get("error") for r in runs]}
             continue
         (r0, a0), (r1, a1) = [(r["rows"], r["activation_mb"]) for r in runs]
         per_row_mb = (a1 - a0) / (r1 - r0)
         xl_row_mb = per_row_mb * width / 2  # fp16
-        out["localised" if localised else "blend"] = {
+        out[name] = {
             "measured": [{"rows": r["rows"], "activation_mb": r["activation_mb"]} for r in runs],
             "if_m_fp32_mb_per_row": round(per_row_mb, 1),
             "if_xl_fp16_mb_per_row": round(xl_row_mb, 1),
