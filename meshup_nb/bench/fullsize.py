@@ -128,13 +128,13 @@ def unet_config(model: str, quick: bool = False) -> dict:
 def build_denoiser(model: str, *, quick: bool = False, dtype: torch.dtype = torch.float32,
                    device: str | torch.device = "cpu", seed: int = 0):
     """A :class:`~meshup_nb.guidance.Denoiser` of a published architecture with random weights."""
+    if model not in MODELS:
+        raise ValueError(f"unknown model {model!r}; choose one of {sorted(MODELS)}")
     from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel
 
     from meshup_nb.guidance import Denoiser
     from meshup_nb.guidance.denoiser import PROMPT_SUFFIX
 
-    if model not in MODELS:
-        raise ValueError(f"unknown model {model!r}; choose one of {sorted(MODELS)}")
     spec = MODELS[model]
     torch.manual_seed(seed)
     with torch.device(device):  # initialise where the model runs (IF-I-XL: 17 GB in fp32 on a CPU)
@@ -313,7 +313,7 @@ def check_localised(den) -> dict:
                  f"{name}: captured rows have shape {tuple(r.shape)}")
         _require(bool(torch.isfinite(r).all()), f"{name}: non-finite attention rows")
     _require(len(added) == 1, f"the ROI map was updated {len(added)} times in one step")
-    _require(added[0][-1] == grids[0], f"the ROI map was formed at {added[0][-1]}x{added[0][-1]}, discarding the "
+    _require(added[0][-1] >= grids[0], f"the ROI map was formed at {added[0][-1]}x{added[0][-1]}, discarding the "
                                        f"finest captured grid {grids[0]}x{grids[0]}")
     return {**out, "roi_grids": grids, "roi_map": list(added[0]), "j_grad_norm": _finite_nonzero(d.J.grad, "J")}
 

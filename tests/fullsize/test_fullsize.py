@@ -109,20 +109,27 @@ def test_blend_only_layers_use_4d_fused_attention(monkeypatch):
 
 # ---- narrowed copies of the real configs: same blocks, layers and grids -------------------------------
 @pytest.mark.slow
+def test_bench_child_runs_sd_localised_on_the_narrowed_real_config():
+    """The bench's own path (a subprocess per check, JSON back) on the real SD-1.5 topology: attn1
+    at 64, 32, 16 and 8 latent pixels, narrow channels."""
+    out = fullsize._in_subprocess("sd-1.5", "localised", "1")
+    assert out["ok"], out.get("error")
+    assert out["roi_grids"] == [64, 32, 16, 8] and out["roi_map"][-1] == 64 and out["peak_rss_mb"] > 0
+    assert out["grids"]["cross"] == out["grids"]["self"] == [64, 32, 16, 8]
+
+
+def test_bench_child_reports_a_failing_check():
+    out = fullsize._in_subprocess("sd-9", "bsd", "1")
+    assert not out["ok"] and "unknown model" in out["error"]
+
+
+@pytest.mark.fullsize
 @pytest.mark.parametrize("model", ["sd-1.5", "if-m"])
 @pytest.mark.parametrize("check", fullsize.CHECKS)
 def test_checks_pass_on_narrowed_real_configs(model, check):
     out = fullsize.run_check(model, check, quick=True)
-    assert out["peak_rss_mb"] > 0
     if check == "localised":
         assert out["roi_grids"] == ([64, 32, 16, 8] if model == "sd-1.5" else [32, 16, 8])
-
-
-def test_sd_localised_on_the_narrowed_real_config():
-    """The real SD-1.5 topology (attn1 at 64, 32, 16 and 8 latent pixels), narrow channels."""
-    out = fullsize.run_check("sd-1.5", "localised", quick=True)
-    assert out["roi_grids"] == [64, 32, 16, 8] and out["roi_map"][-1] == 64
-    assert out["grids"]["cross"] == out["grids"]["self"] == [64, 32, 16, 8]
 
 
 # ---- full size (meshup-nb bench fullsize runs these with timings) -------------------------------------

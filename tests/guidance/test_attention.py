@@ -98,8 +98,9 @@ def rows(branch: int, B: int) -> slice:
 
 
 def close(a, b, atol=2e-6):
-    # fused (SDPA) vs explicit softmax differ by float rounding only
-    torch.testing.assert_close(a, b, rtol=1e-5, atol=atol)
+    # fused (SDPA) vs explicit softmax differ by float rounding only; the fused path's 4-D inputs
+    # get the flash kernel, whose blockwise softmax rounds to ~3e-5 relative (math kernel: 1e-5)
+    torch.testing.assert_close(a, b, rtol=1e-4, atol=atol)
 
 
 @pytest.mark.parametrize("make", [if_denoiser, sd_denoiser], ids=["if", "sd"])
