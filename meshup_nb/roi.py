@@ -38,7 +38,7 @@ class ROIConfig:
     # "sum" is the paper's V_R = sum_m P^-1(R_m); "mean" divides by how often each vertex was
     # seen, so vertices that face the camera more often are not favoured.
     reduction: Literal["sum", "mean"] = "mean"
-    roi_resolution: int = 32  # resolution R_m is formed at before splatting (finest attention map)
+    roi_resolution: int = 32  # least size R_m is formed at before splatting; finer captured grids raise it
     # geodesic falloff (sigma, in units of the normalised mesh's longest side) multiplied into V_R
     # around the control vertices; 0: off (paper). None: the denoiser's default (deform_config.denoiser_defaults)
     proximity: float | None = None
@@ -312,7 +312,10 @@ class Localizer:
                 name: (r[:, sl].flatten(2) * weights[:, :, None] * weights.shape[1])[views]
                 for name, r in rows.items()
             }
-            maps = roi_from_attention_rows(per_layer, self.config.roi_resolution)
+            # R_m at the finest captured grid at least: SD-1.5's self-attention runs at 64x64 latent
+            # pixels, and forming R_m coarser would average its finest layers away
+            finest = max(int(round(r.shape[-1] ** 0.5)) for r in per_layer.values())
+            maps = roi_from_attention_rows(per_layer, max(self.config.roi_resolution, finest))
             seen = views.nonzero()[:, 0]
             self.roi.add(ci, maps, V.detach(), self.faces, cameras[seen],
                          None if fragments is None else fragments.select(seen))
