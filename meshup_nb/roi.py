@@ -300,7 +300,10 @@ class Localizer:
         vertex hidden in a view contributes nothing there; the visible ones of a view are reweighted
         to keep the view's total, and views where none is visible are skipped. fragments : the
         step's render, reused for the splat's visibility where it is as fine as the splat's own."""
-        if fragments is not None and not fine_enough_for_visibility(fragments, self.config.roi_resolution):
+        # R_m at the finest captured grid at least: SD-1.5's self-attention runs at 64x64 latent
+        # pixels, and forming R_m coarser would average its finest layers away
+        resolution = max([self.config.roi_resolution] + [int(round(r[0, 0].numel() ** 0.5)) for r in rows.values()])
+        if fragments is not None and not fine_enough_for_visibility(fragments, resolution):
             fragments = None
         for ci, sl in capture.slices.items():
             visible = capture.pixels[:, sl] >= 0  # (B,K)
@@ -312,10 +315,7 @@ class Localizer:
                 name: (r[:, sl].flatten(2) * weights[:, :, None] * weights.shape[1])[views]
                 for name, r in rows.items()
             }
-            # R_m at the finest captured grid at least: SD-1.5's self-attention runs at 64x64 latent
-            # pixels, and forming R_m coarser would average its finest layers away
-            finest = max(int(round(r.shape[-1] ** 0.5)) for r in per_layer.values())
-            maps = roi_from_attention_rows(per_layer, max(self.config.roi_resolution, finest))
+            maps = roi_from_attention_rows(per_layer, resolution)
             seen = views.nonzero()[:, 0]
             self.roi.add(ci, maps, V.detach(), self.faces, cameras[seen],
                          None if fragments is None else fragments.select(seen))

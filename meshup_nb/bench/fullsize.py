@@ -287,7 +287,9 @@ def check_localised(den) -> dict:
     from meshup_nb.guidance import attention_layers
     from meshup_nb.render import sample_cameras
 
-    d = _deformer(den, control={0: list(range(0, 162, 4))}, roi_warmup=0.0)
+    from meshup_nb.roi import ROIConfig
+
+    d = _deformer(den, control={0: list(range(0, 162, 4))}, roi=ROIConfig(warmup=0.0))
     # seed V_R with one map so that this very step already masks the cross-attention
     V = torch.as_tensor(d.vertices)
     side = den.model_resolution

@@ -48,10 +48,13 @@ def _setting(den, concepts, weights, *, localised: bool, max_batch: int | None, 
     from meshup_nb.deform import DeformConfig, Deformer
     from meshup_nb.render import sample_cameras
 
-    config = DeformConfig(views=VIEWS, iterations=10**6, roi_warmup=0.0)
+    from meshup_nb.guidance import GuidanceConfig
+    from meshup_nb.roi import ROIConfig
+
+    config = DeformConfig(views=VIEWS, iterations=10**6, roi=ROIConfig(warmup=0.0),
+                          guidance=GuidanceConfig(max_batch=max_batch))
     control = {0: list(range(0, 642, 8))} if localised else None  # icosphere(3): 642 vertices
     d = Deformer(_source(3), concepts, weights, control=control, denoiser=den, config=config, device=DEVICE)
-    d.guidance.config.max_batch = max_batch  # GuidanceConfig.max_batch; DeformConfig has no field for it
     if localised:  # seed V_R so that every timed step masks the cross-attention, as after the warm-up
         V = torch.as_tensor(d.vertices, device=DEVICE)
         side = den.model_resolution
