@@ -43,6 +43,7 @@ __all__ = [
     "attach_adapter",
     "fit_mesh_lora",
     "fit_source_lora",
+    "ddim_scheduler",
     "remove_adapters",
     "sample_images",
     "source_attention_rows",
@@ -303,31 +304,49 @@ def _renderer(denoiser: Denoiser, V: torch.Tensor, F_: torch.Tensor, config: LoR
     return draw
 
 
+def ddim_scheduler(denoiser: Denoiser, steps: int):
+    """diffusers' ``DDIMScheduler`` on the denoiser's training schedule, set to ``steps`` steps.
+
+    Deterministic (eta 0 in ``step``), "leading" timesteps (diffusers' default), x0 clipped to
+    [-1, 1] for pixel models only (latents are unbounded), and the last step lands on abar = 1.
+    ``Denoiser.predict_noise`` always returns epsilon, whatever the model predicts.
+    """
+    from diffusers import DDIMScheduler
+
+    abar = denoiser.alphas_cumprod.double().cpu()
+    betas = 1 - abar / torch.cat([torch.ones(1, dtype=abar.dtype), abar[:-1]])
+    scheduler = DDIMScheduler(num_train_timesteps=denoiser.num_train_timesteps,
+                              trained_betas=betas.clamp(0, 0.999).float().numpy(), clip_sample=not denoiser.latent,
+                              set_alpha_to_one=True, prediction_type="epsilon")
+    scheduler.set_timesteps(steps)
+    return scheduler
+
+
 @torch.no_grad()
-def sample_images(denoiser: Denoiser, prompt: str, n: int, *, steps: int = 50, guidance_scale: float = 3.0,
-                  generator: torch.Generator | None = None, batch: int = 16) -> torch.Tensor:
-    """(n,3,R,R) images in [0,1] sampled from the base model (deterministic DDIM, eta 0, CFG) - the
-    class images of prior preservation. guidance_scale : 3 measured on the bundled model (its card)."""
+def sample_images(denoiser: Denoiser, prompt: str | Sequence[str], n: int | None = None, *, steps: int = 50,
+                  guidance_scale: float = 3.0, generator: torch.Generator | None = None,
+                  batch: int = 16) -> torch.Tensor:
+    """(n,3,R,R) images in [0,1] sampled from the base model with :func:`ddim_scheduler` and
+    classifier-free guidance - the class images of prior preservation, and the bundled model's
+    evaluation samples. prompt : one caption for all n images, or a list of n captions (n may
+    then be omitted). guidance_scale : 3 measured on the bundled model (its card)."""
     den = denoiser
-    T = den.num_train_timesteps
-    ts = torch.linspace(T - 1, 0, steps).round().long()
-    abar = den.alphas_cumprod.float().cpu()
-    cond, null = den.encode([prompt]), den.encode([""])
+    prompts = [prompt] * (1 if n is None else n) if isinstance(prompt, str) else list(prompt)
+    n = len(prompts) if n is None else n
+    if len(prompts) != n:
+        raise ValueError(f"got {len(prompts)} prompts for n={n} images; give one prompt, or one per image")
+    null = den.encode([""])
     side, channels = den.model_resolution, den.unet.config.in_channels
+    scheduler = ddim_scheduler(den, steps)
     out = []
     for lo in range(0, n, batch):
         b = min(batch, n - lo)
         x = torch.randn(b, channels, side, side, generator=generator).to(den.device)
+        cond = den.encode(prompts[lo:lo + b])
         emb = torch.cat([cond.expand(b, -1, -1), null.expand(b, -1, -1)])
-        for i, t in enumerate(ts):
+        for t in scheduler.timesteps:
             e_c, e_u = den.predict_noise(torch.cat([x, x]), int(t), emb).chunk(2)
-            eps = e_u + guidance_scale * (e_c - e_u)
-            a_t = abar[t]
-            a_prev = abar[ts[i + 1]] if i + 1 < len(ts) else torch.tensor(1.0)
-            x0 = (x - (1 - a_t).sqrt() * eps) / a_t.sqrt()
-            if not den.latent:
-                x0 = x0.clamp(-1, 1)
-            x = a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps
+            x = scheduler.step(e_u + guidance_scale * (e_c - e_u), t, x).prev_sample
         if den.latent:
             x = den.vae.decode(x.to(den.vae.dtype) / den.vae.config.scaling_factor).sample.float()
         out.append(((x + 1) / 2).clamp(0, 1).cpu())

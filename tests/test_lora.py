@@ -14,6 +14,7 @@ from meshup_nb.lora import (
     LoRAAdapter,
     LoRAConfig,
     attach_adapter,
+    ddim_scheduler,
     fit_mesh_lora,
     fit_source_lora,
     remove_adapters,
@@ -123,6 +124,36 @@ def test_sample_images_for_the_prior():
     assert x.shape == (3, 3, 32, 32) and x.min() >= 0 and x.max() <= 1
     y = sample_images(den, "a sphere", 3, steps=3, generator=torch.Generator().manual_seed(0), batch=2)
     assert torch.equal(x, y)
+    z = sample_images(den, ["a sphere", "a cube", "a sphere"], steps=3, generator=torch.Generator().manual_seed(0),
+                      batch=2)
+    assert torch.equal(z[0], x[0]) and not torch.equal(z[1], x[1])  # one caption per image
+    with pytest.raises(ValueError, match="one per image"):
+        sample_images(den, ["a sphere", "a cube"], 3, steps=3)
+
+
+@pytest.mark.parametrize("steps", [1, 4, 50])
+def test_ddim_with_the_exact_noise_lands_on_the_clean_image(monkeypatch, steps):
+    """DDIM (eta 0) is exact for a model that knows x0: eps = (x_t - sqrt(abar_t) x0) / sqrt(1 - abar_t)
+    gives x0 back at every step, whatever the step count, as long as the last step reaches abar = 1."""
+    den = _tiny()
+    x0 = torch.rand(2, 3, 32, 32, generator=torch.Generator().manual_seed(1)) * 1.6 - 0.8
+    abar = den.alphas_cumprod.double()
+
+    def oracle(x, t, emb):
+        a = abar[int(t)]
+        return ((x.double() - a.sqrt() * x0.repeat(2, 1, 1, 1).double()) / (1 - a).sqrt()).float()
+
+    monkeypatch.setattr(den, "predict_noise", oracle)
+    out = sample_images(den, "a sphere", 2, steps=steps, guidance_scale=7.0, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(out, (x0 + 1) / 2, atol=1e-5)
+
+
+def test_ddim_follows_diffusers_scheduler_settings():
+    den = _tiny()
+    s = ddim_scheduler(den, 10)
+    assert s.timesteps.tolist() == list(range(900, -1, -100))  # "leading" spacing, diffusers' default
+    assert torch.allclose(s.alphas_cumprod, den.alphas_cumprod.cpu(), atol=1e-6)
+    assert s.config.clip_sample and s.final_alpha_cumprod == 1.0
 
 
 def test_added_kv_unet_gets_adapters_too(target):

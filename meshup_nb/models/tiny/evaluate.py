@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from meshup_nb.guidance import BlendedScoreDistillation, GuidanceConfig
+from meshup_nb.lora import sample_images
 from meshup_nb.models.tiny import TinyModelConfig
 from meshup_nb.models.tiny.shapes import OBJECT_WORDS, all_specs
 from meshup_nb.models.tiny.train import generate_dataset
@@ -86,32 +87,10 @@ def classify(model: ShapeClassifier, images: torch.Tensor, batch: int = 256) -> 
     return torch.cat([model(images[i:i + batch].clamp(0, 1)).argmax(1) for i in range(0, len(images), batch)])
 
 
-@torch.no_grad()
 def ddim_sample(denoiser, prompts: list[str], guidance: float, steps: int = 50, seed: int = 0) -> torch.Tensor:
-    """(B,3,R,R) DDIM samples in [0,1] with classifier-free guidance."""
-    from diffusers import DDIMScheduler
-
-    T = denoiser.num_train_timesteps
-    scheduler = DDIMScheduler(num_train_timesteps=T, trained_betas=_betas(denoiser.alphas_cumprod).numpy(),
-                              clip_sample=True, set_alpha_to_one=True, prediction_type="epsilon")
-    scheduler.set_timesteps(steps)
-    g = torch.Generator().manual_seed(seed)
-    R = denoiser.resolution
-    x = torch.randn(len(prompts), 3, R, R, generator=g)
-    cond = denoiser.encode(prompts)
-    null = denoiser.encode([""]).expand_as(cond)
-    emb = torch.cat([cond, null])
-    for t in scheduler.timesteps:
-        eps = denoiser.predict_noise(torch.cat([x, x]), int(t), emb)
-        e_c, e_u = eps.chunk(2)
-        x = scheduler.step(e_u + guidance * (e_c - e_u), t, x).prev_sample
-    return ((x + 1) / 2).clamp(0, 1)
-
-
-def _betas(alphas_cumprod: torch.Tensor) -> torch.Tensor:
-    a = alphas_cumprod.double().cpu()
-    prev = torch.cat([torch.ones(1, dtype=a.dtype), a[:-1]])
-    return (1 - a / prev).clamp(0, 0.999).float()
+    """(B,3,R,R) DDIM samples in [0,1] with classifier-free guidance, one per prompt."""
+    return sample_images(denoiser, prompts, steps=steps, guidance_scale=guidance,
+                         generator=torch.Generator().manual_seed(seed), batch=max(1, len(prompts)))
 
 
 def sds_free_images(denoiser, start: torch.Tensor, prompts: list[str], guidance: float, steps: int = 300,
