@@ -21,6 +21,7 @@ dependencies:
   - pip:
       - diffusers>=0.27,<0.44
       - transformers>=5.0
+      - tokenizers>=0.23
       - peft>=0.10,<0.23
       - huggingface_hub>=0.23
       - pygltflib>=1.16

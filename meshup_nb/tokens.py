@@ -68,10 +68,7 @@ def _reserved(tokenizer) -> list[str] | None:
 
 def token_id(denoiser: Denoiser, token: str) -> int:
     """The row of ``token`` in the text encoder's embedding table."""
-    tok = denoiser.text_encoder.tokenizer
-    if hasattr(tok, "index"):  # the bundled WordTokenizer
-        return tok.index[token]
-    return int(tok.convert_tokens_to_ids(token))
+    return int(denoiser.text_encoder.tokenizer.convert_tokens_to_ids(token))
 
 
 def claim_token(denoiser: Denoiser, owner: str = "", token: str | None = None, init: str | None = None) -> str:

@@ -1,7 +1,6 @@
 """Word-level tokenizer and the small text encoder of the bundled model."""
 from __future__ import annotations
 
-import re
 from collections.abc import Sequence
 
 import torch
@@ -14,18 +13,36 @@ PAD = "<pad>"
 SUFFIX = PROMPT_SUFFIX  # the official MeshUp code appends this to every target prompt
 N_RESERVED = 16  # unused slots for textual inversion / DreamBooth tokens: <concept0> ... <concept15>
 _FILLER = ("a", "an", "3d", "rendering", ",")
-_WORD_RE = re.compile(r"<[a-z0-9_\-]+>|[a-z0-9]+|,")
+_WORD_PATTERN = r"<[a-z0-9_\-]+>|[a-z0-9]+|,"  # a <token>, a run of letters/digits, or a comma
 
 
 def default_vocabulary() -> list[str]:
     return [PAD, *_FILLER, *OBJECT_WORDS, *MODIFIER_WORDS, *(f"<concept{i}>" for i in range(N_RESERVED))]
 
 
+def _fast_tokenizer(vocabulary: list[str], max_length: int):
+    """A ``tokenizers`` WordLevel model in transformers' ``PreTrainedTokenizerFast``: lower-case,
+    keep only the word pattern's matches (<token>, runs of a-z0-9, commas), look each up."""
+    from tokenizers import Regex, Tokenizer, normalizers, pre_tokenizers
+    from tokenizers.models import WordLevel
+    from transformers import PreTrainedTokenizerFast
+
+    # unk_token names no entry: unknown words are refused before the model sees them (WordTokenizer.encode)
+    backend = Tokenizer(WordLevel({w: i for i, w in enumerate(vocabulary)}, unk_token=PAD + "unk"))
+    backend.normalizer = normalizers.Lowercase()
+    backend.pre_tokenizer = pre_tokenizers.Split(Regex(_WORD_PATTERN), behavior="removed", invert=True)
+    return PreTrainedTokenizerFast(tokenizer_object=backend, pad_token=PAD, model_max_length=max_length,
+                                   padding_side="right", clean_up_tokenization_spaces=True)
+
+
 class WordTokenizer:
     """Splits a caption into known words; the null prompt "" is all padding.
 
-    Unknown words raise ValueError with the vocabulary, because a silently dropped word would make
-    the denoiser guide towards something other than what the user typed.
+    The work is done by a ``tokenizers`` WordLevel model wrapped in ``PreTrainedTokenizerFast``
+    (``hf_tokenizer``, usable wherever transformers expects a tokenizer); this class adds the
+    bundled model's contract: ids always padded to ``max_length``, and unknown words raise
+    ValueError with the vocabulary, because a silently dropped word would make the denoiser guide
+    towards something other than what the user typed.
     """
 
     def __init__(self, vocabulary: Sequence[str], max_length: int = 12):
@@ -36,15 +53,23 @@ class WordTokenizer:
         if len(self.index) != len(self.vocabulary):
             raise ValueError("the vocabulary has duplicate entries")
         self.max_length = max_length
+        self.hf_tokenizer = _fast_tokenizer(self.vocabulary, max_length)
 
     @property
     def reserved_tokens(self) -> list[str]:
         return [w for w in self.vocabulary if w.startswith("<concept")]
 
     def words(self, text: str) -> list[str]:
-        return _WORD_RE.findall(text.lower())
+        backend = self.hf_tokenizer.backend_tokenizer
+        return [w for w, _ in backend.pre_tokenizer.pre_tokenize_str(backend.normalizer.normalize_str(text))]
 
-    def encode(self, text: str) -> list[int]:
+    def get_vocab(self) -> dict[str, int]:
+        return dict(self.index)
+
+    def convert_tokens_to_ids(self, token: str) -> int:
+        return self.index[token]
+
+    def _check(self, text: str) -> None:
         words = self.words(text)
         unknown = [w for w in words if w not in self.index]
         if unknown:
@@ -58,17 +83,25 @@ class WordTokenizer:
             raise ValueError(
                 f"{text!r} has {len(words)} tokens; the bundled model reads at most {self.max_length}"
             )
-        return [self.index[w] for w in words] + [0] * (self.max_length - len(words))
+
+    def encode(self, text: str) -> list[int]:
+        """One caption -> ``max_length`` ids, padded with 0."""
+        self._check(text)
+        return self.hf_tokenizer(text, padding="max_length", max_length=self.max_length).input_ids
 
     def decode(self, ids: Sequence[int]) -> str:
-        text = " ".join(self.vocabulary[i] for i in ids if i != 0)
-        return text.replace(" ,", ",")
+        return self.hf_tokenizer.decode(list(ids), skip_special_tokens=True)
 
     def __call__(self, texts: Sequence[str]) -> torch.Tensor:
         """texts : list of B captions -> (B, max_length) long token ids."""
         if isinstance(texts, str):
             texts = [texts]
-        return torch.tensor([self.encode(t) for t in texts], dtype=torch.long)
+        if not texts:
+            return torch.zeros(0, self.max_length, dtype=torch.long)
+        for t in texts:
+            self._check(t)
+        return self.hf_tokenizer(list(texts), padding="max_length", max_length=self.max_length,
+                                 return_tensors="pt").input_ids.long()
 
 
 class TinyTextEncoder(nn.Module):
