@@ -46,9 +46,11 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     return Path(path)
 
 
-def read_safetensors(path: str | os.PathLike, file_format: str, version: str, what: str) -> tuple[dict, dict[str, str]]:
+def read_safetensors(path: str | os.PathLike, file_format: str, version: str | tuple[str, ...],
+                     what: str) -> tuple[dict, dict[str, str]]:
     """(tensors, metadata) of a meshup_nb safetensors file whose metadata names ``file_format`` and
-    ``version``; FileNotFoundError / ValueError name the file and what is wrong (``what``: "embedding")."""
+    ``version`` (or one of several readable versions); FileNotFoundError / ValueError name the file
+    and what is wrong (``what``: "embedding")."""
     from safetensors import SafetensorError, safe_open
 
     path = Path(path)
@@ -63,6 +65,8 @@ def read_safetensors(path: str | os.PathLike, file_format: str, version: str, wh
     if meta.get("format") != file_format:
         raise ValueError(f"{path} is not a meshup_nb {what} file (format {meta.get('format')!r}, "
                          f"expected {file_format!r})")
-    if meta.get("version") != version:
-        raise ValueError(f"{path} has {what} file version {meta.get('version')!r}; this meshup_nb reads {version}")
+    versions = (version,) if isinstance(version, str) else tuple(version)
+    if meta.get("version") not in versions:
+        raise ValueError(f"{path} has {what} file version {meta.get('version')!r}; this meshup_nb reads "
+                         f"{', '.join(versions)}")
     return tensors, meta

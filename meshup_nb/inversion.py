@@ -56,7 +56,7 @@ __all__ = [
 ]
 
 FILE_FORMAT = "meshup_nb.embedding"
-FILE_VERSION = "1"
+FILE_VERSION = "2"  # 2: diffusers' {token: (D,)} layout; 1: {"embedding": (D,)}
 MIN_IMAGE_SIDE = 8  # here: below this an image carries no shape to learn
 
 
@@ -215,23 +215,28 @@ class LearnedEmbedding:
         return self.template.format(self.token)
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write a small safetensors file: the (D,) vector plus the base model's identity."""
+        """Write a small safetensors file in diffusers' textual-inversion format - one tensor, named
+        by the token: {token: (D,)}, which ``StableDiffusionPipeline.load_textual_inversion`` reads -
+        with the base model's identity (model, fingerprint), name and template in its metadata."""
         from safetensors.torch import save_file
 
         path = Path(path)
         meta = dict(format=FILE_FORMAT, version=FILE_VERSION, token=self.token, model=json.dumps(self.model),
                     fingerprint=self.fingerprint, name=self.name, template=self.template)
         with atomic_path(path) as tmp:
-            save_file({"embedding": self.vector.detach().float().cpu().contiguous()}, str(tmp), metadata=meta)
+            save_file({self.token: self.vector.detach().float().cpu().contiguous()}, str(tmp), metadata=meta)
         return path
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "LearnedEmbedding":
-        """Read a file written by :meth:`save` (not installed anywhere yet: see install_embedding)."""
-        tensors, meta = read_safetensors(path, FILE_FORMAT, FILE_VERSION, "textual-inversion embedding")
-        if set(tensors) != {"embedding"} or tensors["embedding"].ndim != 1:
-            raise ValueError(f"{path} does not hold one (D,) 'embedding' tensor; it is not a meshup_nb embedding file")
-        return cls(token=meta["token"], vector=tensors["embedding"].float(), model=json.loads(meta["model"]),
+        """Read a file written by :meth:`save` (not installed anywhere yet: see install_embedding);
+        version 1 files (one tensor named "embedding") still load."""
+        tensors, meta = read_safetensors(path, FILE_FORMAT, (FILE_VERSION, "1"), "textual-inversion embedding")
+        key = "embedding" if meta["version"] == "1" else meta["token"]
+        if set(tensors) != {key} or tensors[key].ndim != 1:
+            raise ValueError(f"{path} does not hold one (D,) tensor named {key!r}; it is not a meshup_nb embedding file "
+                             f"(it holds {sorted(tensors)})")
+        return cls(token=meta["token"], vector=tensors[key].float(), model=json.loads(meta["model"]),
                    fingerprint=meta["fingerprint"], name=meta.get("name", ""), template=meta.get("template", "a {}"))
 
 

@@ -51,7 +51,8 @@ __all__ = [
 ]
 
 FILE_FORMAT = "meshup_nb.lora"
-FILE_VERSION = "1"
+FILE_VERSION = "2"  # 2: diffusers' load_lora_weights layout; 1: "lora."-prefixed keys
+UNET_PREFIX = "unet."  # diffusers StableDiffusionLoraLoaderMixin.unet_name
 _CANDIDATE_TARGETS = ("to_q", "to_k", "to_v", "to_out.0", "add_k_proj", "add_v_proj")  # diffusers DreamBooth-LoRA (+ IF's added KV)
 
 
@@ -136,28 +137,51 @@ class LoRAAdapter:
         return LoraConfig(r=self.rank, lora_alpha=self.alpha, init_lora_weights="gaussian",
                           target_modules=list(self.target_modules))
 
+    @property
+    def embedding(self) -> LearnedEmbedding:
+        """The adapter's token as a textual-inversion embedding (its :meth:`~LearnedEmbedding.save`
+        writes the file diffusers' ``load_textual_inversion`` reads, to go with :meth:`save`'s)."""
+        return LearnedEmbedding(token=self.token, vector=self.token_embedding, model=self.model,
+                                fingerprint=self.fingerprint, name=self.name, template=self.template)
+
     def save(self, path: str | os.PathLike) -> Path:
-        """Write the adapter weights, the token's embedding and the base model's identity (safetensors)."""
+        """Write the adapter as diffusers' ``load_lora_weights`` reads it (peft key names under the
+        ``unet.`` prefix, rank / alpha / targets in the "lora_adapter_metadata" entry), in one
+        safetensors file (diffusers' name for it: pytorch_lora_weights.safetensors). The token's
+        embedding and the base model's identity go into the metadata too, for :meth:`load`."""
         from safetensors.torch import save_file
 
         path = Path(path)
-        tensors = {f"lora.{k}": v.detach().float().cpu().contiguous() for k, v in self.weights.items()}
-        tensors["token_embedding"] = self.token_embedding.detach().float().cpu().contiguous()
+        tensors = {f"{UNET_PREFIX}{k}": v.detach().float().cpu().contiguous() for k, v in self.weights.items()}
+        adapter_meta = {f"{UNET_PREFIX}{k}": v for k, v in
+                        dict(r=self.rank, lora_alpha=float(self.alpha), target_modules=list(self.target_modules),
+                             init_lora_weights="gaussian").items()}
+        vector = self.token_embedding.detach().float().cpu()
         meta = dict(format=FILE_FORMAT, version=FILE_VERSION, name=self.name, token=self.token, rank=str(self.rank),
                     alpha=repr(float(self.alpha)), target_modules=json.dumps(list(self.target_modules)),
-                    model=json.dumps(self.model), fingerprint=self.fingerprint, template=self.template, kind=self.kind)
+                    model=json.dumps(self.model), fingerprint=self.fingerprint, template=self.template, kind=self.kind,
+                    # float32 -> Python float -> JSON is exact both ways
+                    token_embedding=json.dumps(vector.double().tolist()),
+                    lora_adapter_metadata=json.dumps(adapter_meta, sort_keys=True))
         with atomic_path(path) as tmp:
             save_file(tensors, str(tmp), metadata=meta)
         return path
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "LoRAAdapter":
-        """Read a file written by :meth:`save` (attach it with :func:`attach_adapter`)."""
-        tensors, meta = read_safetensors(path, FILE_FORMAT, FILE_VERSION, "LoRA adapter")
-        if "token_embedding" not in tensors or not any(k.startswith("lora.") for k in tensors):
+        """Read a file written by :meth:`save` (attach it with :func:`attach_adapter`); version 1
+        files ("lora."-prefixed keys, the embedding as a tensor) still load."""
+        tensors, meta = read_safetensors(path, FILE_FORMAT, (FILE_VERSION, "1"), "LoRA adapter")
+        if meta["version"] == "1":
+            prefix, vector = "lora.", tensors.get("token_embedding")
+        else:
+            prefix = UNET_PREFIX
+            vector = torch.tensor(json.loads(meta["token_embedding"]), dtype=torch.float32) \
+                if "token_embedding" in meta else None
+        weights = {k[len(prefix):]: v.float() for k, v in tensors.items() if k.startswith(prefix)}
+        if vector is None or not weights:
             raise ValueError(f"{path} lacks the LoRA weights or the token embedding; it is not a meshup_nb adapter file")
-        weights = {k[len("lora."):]: v.float() for k, v in tensors.items() if k.startswith("lora.")}
-        return cls(name=meta["name"], token=meta["token"], weights=weights, token_embedding=tensors["token_embedding"].float(),
+        return cls(name=meta["name"], token=meta["token"], weights=weights, token_embedding=vector.float(),
                    rank=int(meta["rank"]), alpha=float(meta["alpha"]), target_modules=tuple(json.loads(meta["target_modules"])),
                    model=json.loads(meta["model"]), fingerprint=meta["fingerprint"], template=meta["template"],
                    kind=meta.get("kind", "mesh"))

@@ -5,6 +5,7 @@ import pytest
 import torch
 from tiny_random import random_tiny_denoiser
 from guidance.guidance_components import if_denoiser, sd_denoiser
+from sd_pipeline import sd_pipeline
 
 from meshup_nb.concepts import image_concept, load_concept, prepare_concepts
 from meshup_nb.deform import DeformConfig, Deformer
@@ -17,6 +18,7 @@ from meshup_nb.inversion import (
     claim_token,
     invert_images,
     load_embedding,
+    model_fingerprint,
     prepare_images,
 )
 from meshup_nb.mesh import icosphere
@@ -149,6 +151,39 @@ def test_mismatched_embedding_files_are_refused(tmp_path):
         LearnedEmbedding.load(foreign)
     with pytest.raises(FileNotFoundError):
         LearnedEmbedding.load(tmp_path / "missing.safetensors")
+
+
+def test_embedding_file_is_what_diffusers_load_textual_inversion_reads(tmp_path):
+    from safetensors import safe_open
+
+    den = sd_denoiser()
+    emb = invert_images(den, _images(side=16), config=_config(steps=2), progress=False)
+    path = emb.save(tmp_path / "learned_embeds.safetensors")
+    with safe_open(str(path), framework="pt") as f:
+        assert list(f.keys()) == [emb.token]  # diffusers' single-tensor layout {token: (D,)}
+    fresh = sd_denoiser()
+    pipe = sd_pipeline(fresh)
+    pipe.load_textual_inversion(str(path))
+    row = pipe.tokenizer.convert_tokens_to_ids(emb.token)
+    assert row != pipe.tokenizer.unk_token_id
+    assert torch.equal(pipe.text_encoder.get_input_embeddings().weight[row], emb.vector)
+    assert torch.equal(fresh.encode([emb.prompt]), den.encode([emb.prompt]))  # the token means the same there
+
+
+def test_version_1_embedding_files_still_load(tmp_path):
+    import json
+
+    from safetensors.torch import save_file
+
+    vector = torch.randn(64, generator=torch.Generator().manual_seed(0))
+    den = _tiny()
+    old = tmp_path / "old.safetensors"
+    save_file({"embedding": vector}, str(old), metadata=dict(
+        format="meshup_nb.embedding", version="1", token="<concept2>", model=json.dumps("tiny"),
+        fingerprint=model_fingerprint(den), name="old", template="a {}"))
+    installed = load_embedding(den, old)
+    assert installed.token == "<concept2>" and torch.equal(installed.vector, vector)
+    assert torch.equal(den.text_encoder.embedding.weight[den.text_encoder.tokenizer.index["<concept2>"]], vector)
 
 
 # ---- images ------------------------------------------------------------------------------------

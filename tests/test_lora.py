@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 from tiny_random import random_tiny_denoiser
-from guidance.guidance_components import if_denoiser
+from guidance.guidance_components import if_denoiser, sd_denoiser
+from sd_pipeline import sd_pipeline
 
 from meshup_nb.concepts import Concept, load_concept, mesh_concept
 from meshup_nb.deform import DeformConfig, Deformer
@@ -154,6 +155,51 @@ def test_ddim_follows_diffusers_scheduler_settings():
     assert s.timesteps.tolist() == list(range(900, -1, -100))  # "leading" spacing, diffusers' default
     assert torch.allclose(s.alphas_cumprod, den.alphas_cumprod.cpu(), atol=1e-6)
     assert s.config.clip_sample and s.final_alpha_cumprod == 1.0
+
+
+def test_adapter_file_is_what_diffusers_load_lora_weights_reads(target, tmp_path):
+    from peft import get_peft_model_state_dict
+
+    den = sd_denoiser()
+    adapter = fit_mesh_lora(den, target, config=_config(iterations=1, views=2, rank=2, alpha=3.0), progress=False)
+    path = adapter.save(tmp_path / "pytorch_lora_weights.safetensors")
+    fresh = sd_denoiser()  # the same base model, with no adapter
+    pipe = sd_pipeline(fresh)
+    pipe.load_lora_weights(str(path), adapter_name="from_meshup")
+    config = pipe.unet.peft_config["from_meshup"]
+    assert (config.r, config.lora_alpha, set(config.target_modules)) == (2, 3.0, set(adapter.target_modules))
+    arrived = get_peft_model_state_dict(pipe.unet, adapter_name="from_meshup")
+    assert arrived.keys() == adapter.weights.keys()
+    assert all(torch.equal(arrived[k], adapter.weights[k]) for k in arrived)
+    # and it computes what the adapter computes in meshup_nb (alpha / rank scaling included)
+    pipe.load_textual_inversion(str(adapter.embedding.save(tmp_path / "token.safetensors")))
+    x = torch.randn(1, 3, 16, 16, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        theirs = fresh.predict_noise(x, 300, fresh.encode([adapter.prompt]))
+        with use_adapters(den, [adapter]):
+            ours = den.predict_noise(x, 300, den.encode([adapter.prompt]))
+        assert not torch.allclose(theirs, den.predict_noise(x, 300, den.encode([adapter.prompt])))
+    assert torch.allclose(theirs, ours, atol=1e-6)
+
+
+def test_version_1_adapter_files_still_load(target, tmp_path):
+    import json
+
+    from safetensors.torch import save_file
+
+    adapter = fit_mesh_lora(_tiny(), target, config=_config(iterations=1), progress=False)
+    old = tmp_path / "old.safetensors"
+    tensors = {f"lora.{k}": v for k, v in adapter.weights.items()} | {"token_embedding": adapter.token_embedding}
+    save_file(tensors, str(old), metadata=dict(
+        format="meshup_nb.lora", version="1", name=adapter.name, token=adapter.token, rank=str(adapter.rank),
+        alpha=repr(adapter.alpha), target_modules=json.dumps(list(adapter.target_modules)), model=json.dumps("tiny"),
+        fingerprint=adapter.fingerprint, template=adapter.template, kind="mesh"))
+    loaded = LoRAAdapter.load(old)
+    assert loaded.weights.keys() == adapter.weights.keys()
+    assert all(torch.equal(loaded.weights[k], adapter.weights[k]) for k in adapter.weights)
+    assert torch.equal(loaded.token_embedding, adapter.token_embedding)
+    new = LoRAAdapter.load(loaded.save(tmp_path / "new.safetensors"))
+    assert torch.equal(new.token_embedding, adapter.token_embedding) and new.alpha == adapter.alpha
 
 
 def test_added_kv_unet_gets_adapters_too(target):
