@@ -3,7 +3,6 @@ from meshup_nb.guidance.attention import (
     AttentionControl,
     ControlledAttnProcessor,
     attention_layers,
-    average_attention_rows,
     controlled_attention,
 )
 from meshup_nb.guidance.bsd import (
@@ -37,7 +36,6 @@ __all__ = [
     "TextEncoder",
     "WeightsNotFoundError",
     "attention_layers",
-    "average_attention_rows",
     "controlled_attention",
     "load_denoiser",
     "load_pretrained",

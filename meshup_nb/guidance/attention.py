@@ -479,18 +479,3 @@ def controlled_attention(unet: nn.Module, control: AttentionControl) -> Iterator
         if handle is not None:
             handle.remove()
 
-
-def average_attention_rows(rows: dict[str, torch.Tensor], size: int | tuple[int, int]) -> torch.Tensor:
-    """Mean over layers of captured rows {name: (B,P,h,w)}, each resized bilinearly to size.
-
-    Returns (B,P,H,W); the paper's per-view ROI map R_m before splatting to vertices.
-    """
-    if not rows:
-        raise ValueError("no captured attention rows to average; pass capture_pixels to the guidance call")
-    size = (size, size) if isinstance(size, int) else tuple(size)
-    maps = []
-    for r in rows.values():
-        B, P = r.shape[:2]
-        m = F.interpolate(r.reshape(B * P, 1, *r.shape[2:]), size=size, mode="bilinear", align_corners=False)
-        maps.append(m.reshape(B, P, *size))
-    return torch.stack(maps).mean(0)

@@ -19,7 +19,6 @@ from meshup_nb.guidance import (
     BlendedScoreDistillation,
     GuidanceConfig,
     attention_layers,
-    average_attention_rows,
     controlled_attention,
 )
 
@@ -229,8 +228,6 @@ def test_captured_self_attention_rows(make, images):
                     continue
                 layer_pix = (pix // 16 // scale) * w + (pix % 16) // scale
                 close(got[b, p].flatten(), probs[b, layer_pix], atol=1e-5)
-    mean = average_attention_rows(out.attention_rows, 16)
-    assert mean.shape == (B, 3, 16, 16)
 
 
 @pytest.mark.parametrize("make", [if_denoiser, sd_denoiser], ids=["if", "sd"])

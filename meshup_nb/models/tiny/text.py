@@ -127,10 +127,9 @@ class TinyTextEncoder(nn.Module):
     def dim(self) -> int:
         return self.embedding.embedding_dim
 
-    def embed_ids(self, ids: torch.Tensor, inputs_embeds: torch.Tensor | None = None) -> torch.Tensor:
-        """ids : (B,L) long; inputs_embeds optionally replaces the token lookup (textual inversion)."""
-        x = self.embedding(ids) if inputs_embeds is None else inputs_embeds
-        return self.norm(self.transformer(x + self.position[None, : ids.shape[1]]))
+    def embed_ids(self, ids: torch.Tensor) -> torch.Tensor:
+        """ids : (B,L) long token ids -> (B,L,D)."""
+        return self.norm(self.transformer(self.embedding(ids) + self.position[None, : ids.shape[1]]))
 
     def forward(self, prompts: Sequence[str] | torch.Tensor) -> torch.Tensor:
         if isinstance(prompts, torch.Tensor):
