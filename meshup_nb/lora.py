@@ -43,6 +43,7 @@ __all__ = [
     "attach_adapter",
     "fit_mesh_lora",
     "fit_source_lora",
+    "ddim_scheduler",
     "remove_adapters",
     "sample_images",
     "source_attention_rows",
@@ -50,7 +51,8 @@ __all__ = [
 ]
 
 FILE_FORMAT = "meshup_nb.lora"
-FILE_VERSION = "1"
+FILE_VERSION = "2"  # 2: diffusers' load_lora_weights layout; 1: "lora."-prefixed keys
+UNET_PREFIX = "unet."  # diffusers StableDiffusionLoraLoaderMixin.unet_name
 _CANDIDATE_TARGETS = ("to_q", "to_k", "to_v", "to_out.0", "add_k_proj", "add_v_proj")  # diffusers DreamBooth-LoRA (+ IF's added KV)
 
 
@@ -135,28 +137,51 @@ class LoRAAdapter:
         return LoraConfig(r=self.rank, lora_alpha=self.alpha, init_lora_weights="gaussian",
                           target_modules=list(self.target_modules))
 
+    @property
+    def embedding(self) -> LearnedEmbedding:
+        """The adapter's token as a textual-inversion embedding (its :meth:`~LearnedEmbedding.save`
+        writes the file diffusers' ``load_textual_inversion`` reads, to go with :meth:`save`'s)."""
+        return LearnedEmbedding(token=self.token, vector=self.token_embedding, model=self.model,
+                                fingerprint=self.fingerprint, name=self.name, template=self.template)
+
     def save(self, path: str | os.PathLike) -> Path:
-        """Write the adapter weights, the token's embedding and the base model's identity (safetensors)."""
+        """Write the adapter as diffusers' ``load_lora_weights`` reads it (peft key names under the
+        ``unet.`` prefix, rank / alpha / targets in the "lora_adapter_metadata" entry), in one
+        safetensors file (diffusers' name for it: pytorch_lora_weights.safetensors). The token's
+        embedding and the base model's identity go into the metadata too, for :meth:`load`."""
         from safetensors.torch import save_file
 
         path = Path(path)
-        tensors = {f"lora.{k}": v.detach().float().cpu().contiguous() for k, v in self.weights.items()}
-        tensors["token_embedding"] = self.token_embedding.detach().float().cpu().contiguous()
+        tensors = {f"{UNET_PREFIX}{k}": v.detach().float().cpu().contiguous() for k, v in self.weights.items()}
+        adapter_meta = {f"{UNET_PREFIX}{k}": v for k, v in
+                        dict(r=self.rank, lora_alpha=float(self.alpha), target_modules=list(self.target_modules),
+                             init_lora_weights="gaussian").items()}
+        vector = self.token_embedding.detach().float().cpu()
         meta = dict(format=FILE_FORMAT, version=FILE_VERSION, name=self.name, token=self.token, rank=str(self.rank),
                     alpha=repr(float(self.alpha)), target_modules=json.dumps(list(self.target_modules)),
-                    model=json.dumps(self.model), fingerprint=self.fingerprint, template=self.template, kind=self.kind)
+                    model=json.dumps(self.model), fingerprint=self.fingerprint, template=self.template, kind=self.kind,
+                    # float32 -> Python float -> JSON is exact both ways
+                    token_embedding=json.dumps(vector.double().tolist()),
+                    lora_adapter_metadata=json.dumps(adapter_meta, sort_keys=True))
         with atomic_path(path) as tmp:
             save_file(tensors, str(tmp), metadata=meta)
         return path
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "LoRAAdapter":
-        """Read a file written by :meth:`save` (attach it with :func:`attach_adapter`)."""
-        tensors, meta = read_safetensors(path, FILE_FORMAT, FILE_VERSION, "LoRA adapter")
-        if "token_embedding" not in tensors or not any(k.startswith("lora.") for k in tensors):
+        """Read a file written by :meth:`save` (attach it with :func:`attach_adapter`); version 1
+        files ("lora."-prefixed keys, the embedding as a tensor) still load."""
+        tensors, meta = read_safetensors(path, FILE_FORMAT, (FILE_VERSION, "1"), "LoRA adapter")
+        if meta["version"] == "1":
+            prefix, vector = "lora.", tensors.get("token_embedding")
+        else:
+            prefix = UNET_PREFIX
+            vector = torch.tensor(json.loads(meta["token_embedding"]), dtype=torch.float32) \
+                if "token_embedding" in meta else None
+        weights = {k[len(prefix):]: v.float() for k, v in tensors.items() if k.startswith(prefix)}
+        if vector is None or not weights:
             raise ValueError(f"{path} lacks the LoRA weights or the token embedding; it is not a meshup_nb adapter file")
-        weights = {k[len("lora."):]: v.float() for k, v in tensors.items() if k.startswith("lora.")}
-        return cls(name=meta["name"], token=meta["token"], weights=weights, token_embedding=tensors["token_embedding"].float(),
+        return cls(name=meta["name"], token=meta["token"], weights=weights, token_embedding=vector.float(),
                    rank=int(meta["rank"]), alpha=float(meta["alpha"]), target_modules=tuple(json.loads(meta["target_modules"])),
                    model=json.loads(meta["model"]), fingerprint=meta["fingerprint"], template=meta["template"],
                    kind=meta.get("kind", "mesh"))
@@ -303,31 +328,49 @@ def _renderer(denoiser: Denoiser, V: torch.Tensor, F_: torch.Tensor, config: LoR
     return draw
 
 
+def ddim_scheduler(denoiser: Denoiser, steps: int):
+    """diffusers' ``DDIMScheduler`` on the denoiser's training schedule, set to ``steps`` steps.
+
+    Deterministic (eta 0 in ``step``), "leading" timesteps (diffusers' default), x0 clipped to
+    [-1, 1] for pixel models only (latents are unbounded), and the last step lands on abar = 1.
+    ``Denoiser.predict_noise`` always returns epsilon, whatever the model predicts.
+    """
+    from diffusers import DDIMScheduler
+
+    abar = denoiser.alphas_cumprod.double().cpu()
+    betas = 1 - abar / torch.cat([torch.ones(1, dtype=abar.dtype), abar[:-1]])
+    scheduler = DDIMScheduler(num_train_timesteps=denoiser.num_train_timesteps,
+                              trained_betas=betas.clamp(0, 0.999).float().numpy(), clip_sample=not denoiser.latent,
+                              set_alpha_to_one=True, prediction_type="epsilon")
+    scheduler.set_timesteps(steps)
+    return scheduler
+
+
 @torch.no_grad()
-def sample_images(denoiser: Denoiser, prompt: str, n: int, *, steps: int = 50, guidance_scale: float = 3.0,
-                  generator: torch.Generator | None = None, batch: int = 16) -> torch.Tensor:
-    """(n,3,R,R) images in [0,1] sampled from the base model (deterministic DDIM, eta 0, CFG) - the
-    class images of prior preservation. guidance_scale : 3 measured on the bundled model (its card)."""
+def sample_images(denoiser: Denoiser, prompt: str | Sequence[str], n: int | None = None, *, steps: int = 50,
+                  guidance_scale: float = 3.0, generator: torch.Generator | None = None,
+                  batch: int = 16) -> torch.Tensor:
+    """(n,3,R,R) images in [0,1] sampled from the base model with :func:`ddim_scheduler` and
+    classifier-free guidance - the class images of prior preservation, and the bundled model's
+    evaluation samples. prompt : one caption for all n images, or a list of n captions (n may
+    then be omitted). guidance_scale : 3 measured on the bundled model (its card)."""
     den = denoiser
-    T = den.num_train_timesteps
-    ts = torch.linspace(T - 1, 0, steps).round().long()
-    abar = den.alphas_cumprod.float().cpu()
-    cond, null = den.encode([prompt]), den.encode([""])
+    prompts = [prompt] * (1 if n is None else n) if isinstance(prompt, str) else list(prompt)
+    n = len(prompts) if n is None else n
+    if len(prompts) != n:
+        raise ValueError(f"got {len(prompts)} prompts for n={n} images; give one prompt, or one per image")
+    null = den.encode([""])
     side, channels = den.model_resolution, den.unet.config.in_channels
+    scheduler = ddim_scheduler(den, steps)
     out = []
     for lo in range(0, n, batch):
         b = min(batch, n - lo)
         x = torch.randn(b, channels, side, side, generator=generator).to(den.device)
+        cond = den.encode(prompts[lo:lo + b])
         emb = torch.cat([cond.expand(b, -1, -1), null.expand(b, -1, -1)])
-        for i, t in enumerate(ts):
+        for t in scheduler.timesteps:
             e_c, e_u = den.predict_noise(torch.cat([x, x]), int(t), emb).chunk(2)
-            eps = e_u + guidance_scale * (e_c - e_u)
-            a_t = abar[t]
-            a_prev = abar[ts[i + 1]] if i + 1 < len(ts) else torch.tensor(1.0)
-            x0 = (x - (1 - a_t).sqrt() * eps) / a_t.sqrt()
-            if not den.latent:
-                x0 = x0.clamp(-1, 1)
-            x = a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps
+            x = scheduler.step(e_u + guidance_scale * (e_c - e_u), t, x).prev_sample
         if den.latent:
             x = den.vae.decode(x.to(den.vae.dtype) / den.vae.config.scaling_factor).sample.float()
         out.append(((x + 1) / 2).clamp(0, 1).cpu())
