@@ -14,6 +14,7 @@ object is 0.8-1.2 at every layer and timestep, so V_R alone is flat over the vis
 """
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -316,11 +317,22 @@ class Localizer:
 
     def final_face_mask(self) -> torch.Tensor | None:
         """(F,) bool faces the final masked solve keeps (the union of the localised concepts' 3D
-        masks), or None when the run has no final masked solve or V_R is still empty."""
-        if not self.uses_final_masked_solve or int(self.roi.updates[self.localized[0]]) == 0:
+        masks), or None when the run has no final masked solve or no V_R has an update yet.
+
+        A localised concept whose V_R never had an update (its control vertices were hidden in
+        every view so far) has no mask: it is left out of the union with a RuntimeWarning."""
+        if not self.uses_final_masked_solve:
+            return None
+        seen = [ci for ci in self.localized if int(self.roi.updates[ci]) > 0]
+        unseen = [ci for ci in self.localized if ci not in seen]
+        if unseen and seen:
+            warnings.warn(f"concepts {unseen} have no ROI yet (their control vertices were never visible): the "
+                          f"final masked solve keeps the masks of concepts {seen} only; run more steps, or "
+                          f"pick control vertices the cameras see", RuntimeWarning, stacklevel=2)
+        if not seen:
             return None
         keep = torch.zeros(len(self.faces), dtype=torch.bool, device=self.faces.device)
-        for ci in self.localized:
+        for ci in seen:
             keep |= self.roi.face_mask(ci, self.faces)
         return keep
 

@@ -174,3 +174,22 @@ def test_fragments_select_equals_rasterising_those_views():
     sub, fresh = rasterize(V, F, cams, 32).select(views), rasterize(V, F, cams[views], 32)
     for name in ("face_id", "pix", "pix_face", "pix_bary", "pix_depth", "clip"):
         assert torch.equal(getattr(sub, name), getattr(fresh, name)), name
+
+
+def test_final_masked_solve_always_with_a_concept_never_seen_skips_it_with_a_warning(sphere, random_denoiser,
+                                                                                    tmp_path):
+    top = np.flatnonzero(sphere.vertices[:, 1] > 0.5)
+    bottom = np.flatnonzero(sphere.vertices[:, 1] < -0.5)
+    d = Deformer(sphere, ["a cube", "a cone"], [0.5, 0.5], control={0: top, 1: bottom}, denoiser=random_denoiser,
+                 config=DeformConfig(iterations=2, views=2, raster_res=64, roi=ROIConfig(final_masked_solve="always")))
+    d.run(progress=False)
+    assert int(d.roi.updates[0]) > 0
+    d.roi.updates[1] = 0  # concept 1's control vertices never seen: it has no V_R
+    d.roi.sums[1] = 0
+    d.roi.counts[1] = 0
+    with pytest.warns(RuntimeWarning, match=r"concepts \[1\] have no ROI yet"):
+        keep = d.localizer.final_face_mask()
+    assert torch.equal(keep, d.roi.face_mask(0, d.faces))
+    with pytest.warns(RuntimeWarning, match="no ROI yet"):
+        paths = d.export(tmp_path)  # used to raise: "the ROI map of concept 1 has no updates yet"
+    assert paths["mesh"].is_file()
