@@ -171,11 +171,18 @@ class Deformer:
         out = render(V, self.faces, cameras, self._render_config)
         Vd = V.detach()
         capture = self.localizer.capture_targets(Vd, cameras, out.fragments)  # control vertices -> pixels (P)
-        masks = self.localizer.attention_masks(self.step_count, c.iterations, Vd, cameras, out.fragments)  # R'_m
-        g = self._distill(out.images, capture, masks)  # BSD (SDS for one full-weight target)
-        rows = g.attention_rows
-        if capture is not None and self.source_lora is not None:
-            rows = self._source_rows(out.images, g.t, capture)
+        rows = None
+        if self.localizer.masks_need_rows and self.localizer.masks_active(self.step_count, c.iterations):
+            # roi.mask_source="2d" (the paper's 3D-ROI ablation): this step's own R_m mask it, so
+            # its rows come from a capture pass before the masked guidance call
+            rows = self._pre_rows(out.images, capture)
+        masks = self.localizer.attention_masks(self.step_count, c.iterations, Vd, cameras, out.fragments,
+                                               rows=rows, capture=capture)  # R'_m
+        g = self._distill(out.images, None if rows is not None else capture, masks)  # BSD (SDS: one target at w=1)
+        if rows is None:
+            rows = g.attention_rows
+            if capture is not None and self.source_lora is not None:
+                rows = self._source_rows(out.images, g.t, capture)
         reg = ((self.J - self._identity) ** 2).mean()
         loss = g.loss + c.reg_weight * reg  # SDS + alpha * mean((J - I)^2) (official form)
         self.optimizer.zero_grad(set_to_none=True)
@@ -216,6 +223,20 @@ class Deformer:
             capture_pixels=None if capture is None or self.source_lora is not None else capture.pixels,
             adapters=adapters, generator=self.generator, step=self.step_count,
         )
+
+    def _pre_rows(self, images: torch.Tensor, capture: CaptureTargets) -> dict:
+        """Self-attention rows of the capture pixels from a pass of their own (null prompt, or the
+        source LoRA's model), at a timestep drawn for it."""
+        t = self.guidance.sample_timestep(self.generator, self.step_count)
+        if self.source_lora is not None:
+            return self._source_rows(images, t, capture)
+        den = self.denoiser
+        with torch.no_grad():
+            x0 = den.prepare(images.detach())
+            noise = torch.randn(x0.shape, generator=self.generator, device=self.generator.device).to(x0)
+            pred = self.guidance.predict(den.add_noise(x0, noise, t), t, [den.encode([""])], [0.0],
+                                         capture_pixels=capture.pixels)
+        return pred.attention_rows or {}
 
     def _source_rows(self, images: torch.Tensor, t: int, capture: CaptureTargets) -> dict:
         """Self-attention rows of the capture pixels from the source LoRA's UNet (paper: sharper)."""

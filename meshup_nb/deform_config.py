@@ -130,6 +130,9 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
             # its self-attention is not local (roi.py), so V_R gets a geodesic prior; 0.15 keeps
             # a flat V_R's mask within ~0.1 of the control vertices (threshold 0.8)
             "roi.proximity": 0.15,
+            # the reduction every bundled-model ROI measurement here (proximity 0.15 above, MODEL_CARD.md)
+            # was taken with; "sum" favours the vertices the top-biased cameras see most often
+            "roi.reduction": "mean",
         }
     return {
         "iterations": 2400,  # paper
@@ -139,6 +142,7 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
         "late_camera": denoiser.camera_config(),  # official: one range throughout
         "late_camera_from": 1.0,
         "roi.proximity": 0.0,  # paper: the ROI comes from self-attention alone
+        "roi.reduction": "sum",  # paper: V_R = sum_m P^-1(R_m)
     }
 
 

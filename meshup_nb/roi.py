@@ -38,8 +38,12 @@ class ROIConfig:
 
     threshold: float = 0.8  # paper: th = 0.8
     # "sum" is the paper's V_R = sum_m P^-1(R_m); "mean" divides by how often each vertex was
-    # seen, so vertices that face the camera more often are not favoured.
-    reduction: Literal["sum", "mean"] = "mean"
+    # seen, so vertices that face the camera more often are not favoured. None: the denoiser's
+    # default (IF/SD "sum": paper; bundled model "mean": deform_config.denoiser_defaults)
+    reduction: Literal["sum", "mean"] | None = None
+    # what masks the cross-attention: "3d" the accumulated 3D map rasterised into each view (R'_m,
+    # paper); "2d" each view's own 2D ROI R_m, thresholded (the paper's 3D-ROI ablation, supplement)
+    mask_source: Literal["3d", "2d"] = "3d"
     roi_resolution: int = 32  # resolution R_m is formed at before splatting (finest attention map)
     # geodesic falloff (sigma, in units of the normalised mesh's longest side) multiplied into V_R
     # around the control vertices; 0: off (paper). None: the denoiser's default (deform_config.denoiser_defaults)
@@ -89,7 +93,7 @@ class ROIAccumulator:
     """V_R for C concepts over N vertices: sums (C,N) and visibility counts (C,N)."""
 
     def __init__(self, n_vertices: int, n_concepts: int, config: ROIConfig | None = None, device=None):
-        self.config = config or ROIConfig()
+        self.config = config or ROIConfig(reduction="mean")  # the default before it became per denoiser
         self.sums = torch.zeros(n_concepts, n_vertices, dtype=torch.float64, device=device)
         self.counts = torch.zeros_like(self.sums)
         self.updates = torch.zeros(n_concepts, dtype=torch.long, device=device)
@@ -120,6 +124,9 @@ class ROIAccumulator:
     def raw(self, concept: int) -> torch.Tensor:
         """(N,) V_R before normalisation (per the configured reduction)."""
         self._check_concept(concept)
+        if self.config.reduction is None:
+            raise ValueError("ROIConfig.reduction is None (the denoiser's default): resolve the config first "
+                             "(deform_config.denoiser_defaults), or give 'sum' or 'mean'")
         v = self.sums[concept] if self.config.reduction == "sum" else self.sums[concept] / self.counts[concept].clamp(min=1)
         return v * self.priors[concept]
 
@@ -209,6 +216,9 @@ class Localizer:
         if config.proximity is None:
             raise ValueError("ROIConfig.proximity is None (the denoiser's default): resolve the config first "
                              "(deform_config.denoiser_defaults), or give a value (0: off)")
+        if config.reduction is None:
+            raise ValueError("ROIConfig.reduction is None (the denoiser's default): resolve the config first "
+                             "(deform_config.denoiser_defaults), or give 'sum' or 'mean'")
         if len(weights) != len(controls):
             raise ValueError(f"got {len(weights)} weights for {len(controls)} concepts")
         self.config = config
@@ -266,25 +276,62 @@ class Localizer:
             start += len(ids)
         return CaptureTargets(torch.cat(parts, dim=1), slices)
 
+    @property
+    def masks_need_rows(self) -> bool:
+        """Whether masks come from this step's own 2D ROIs (``mask_source="2d"``): the step's
+        self-attention rows must then be captured before the masked guidance call."""
+        return self.config.mask_source == "2d" and self.uses_attention_masks
+
     def attention_masks(self, step: int, iterations: int, V: torch.Tensor, cameras: Cameras,
-                        fragments: Fragments | None = None) -> list[torch.Tensor | None] | None:
+                        fragments: Fragments | None = None, *, rows: dict[str, torch.Tensor] | None = None,
+                        capture: CaptureTargets | None = None) -> list[torch.Tensor | None] | None:
         """Per concept its cross-attention mask (B,res,res) or None (not localised, or V_R still
         empty); None for the whole list when no mask applies at this step (one target, warm-up).
-        fragments : the step's render, reused for every concept's mask (see view_masks)."""
+        fragments : the step's render, reused for every concept's mask (see view_masks).
+        rows, capture : this step's captured self-attention rows {layer: (B,K,h,w)} and their
+        targets, required with ``mask_source="2d"`` (masks_need_rows), where they give the masks."""
         if not self.masks_active(step, iterations):
             return None
+        if self.config.mask_source == "2d":
+            if rows is None or capture is None:
+                raise ValueError("roi.mask_source='2d' masks with this step's own 2D ROIs: pass rows= and capture= "
+                                 "(the step's captured self-attention rows)")
+            return [self.cross_attention_mask(ci, V, cameras, fragments, rows=rows, capture=capture)
+                    if ci in capture.slices else None for ci in range(self.n_concepts)]
         return [self.cross_attention_mask(ci, V, cameras, fragments)
                 if ci in self.localized and int(self.roi.updates[ci]) > 0 else None for ci in range(self.n_concepts)]
 
+    def view_roi_masks(self, concept: int, rows: dict[str, torch.Tensor], capture: CaptureTargets) -> torch.Tensor:
+        """(B,res,res) the per-view 2D ROI R_m of one concept, min-max normalised per view and
+        thresholded (the paper's ablation without the 3D ROI); zeros in views where none of its
+        control vertices is visible. rows : {layer: (B,K,h,w)} captured for ``capture``."""
+        sl = capture.slices[concept]
+        visible = capture.pixels[:, sl] >= 0
+        weights = visible.float() / visible.float().sum(1, keepdim=True).clamp(min=1)
+        per_layer = {name: r[:, sl].flatten(2).float() * weights[:, :, None].to(r.device) * weights.shape[1]
+                     for name, r in rows.items()}
+        maps = roi_from_attention_rows(per_layer, self.config.roi_resolution)  # (B,r,r)
+        flat = maps.flatten(1)
+        lo, hi = flat.min(1, keepdim=True).values, flat.max(1, keepdim=True).values
+        normalized = ((flat - lo) / (hi - lo).clamp(min=1e-12)).view_as(maps)
+        mask = (normalized >= self.config.threshold).float() * visible.any(1).float()[:, None, None].to(maps.device)
+        return F.interpolate(mask[:, None], size=(self.resolution, self.resolution), mode="nearest")[:, 0]
+
     def cross_attention_mask(self, concept: int, V: torch.Tensor, cameras: Cameras,
-                             fragments: Fragments | None = None) -> torch.Tensor:
+                             fragments: Fragments | None = None, *, rows: dict[str, torch.Tensor] | None = None,
+                             capture: CaptureTargets | None = None) -> torch.Tensor:
         """(B,h,w) R'_m of one concept, plus the stabilising inverse-mask term where it applies.
+        With ``rows`` and ``capture`` (``mask_source="2d"``) the base mask is the per-view R_m
+        (view_roi_masks) instead of the rasterised 3D mask.
 
         The paper adds w_inv x (~R'_m)-masked cross-attention of its source-fine-tuned UNet to the
         low-weight target's cross-attention. Here every branch runs through one UNet (the source
         LoRA serves the ROI capture pass only), so the term uses that target's own probabilities:
         outside its ROI a low-weight target keeps w_inv of its attention instead of none."""
-        mask = self.roi.view_masks(concept, V, self.faces, cameras, self.resolution, fragments)
+        if rows is not None:
+            mask = self.view_roi_masks(concept, rows, capture).to(V.device)
+        else:
+            mask = self.roi.view_masks(concept, V, self.faces, cameras, self.resolution, fragments)
         if self.uses_inverse_mask and self.weights[concept] < max(self.weights):
             w_inv = self.config.inverse_mask_weight
             mask = mask + w_inv * (1.0 - mask)

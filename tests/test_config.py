@@ -58,7 +58,7 @@ def test_old_flat_config_dicts_still_load():
 
 
 @pytest.mark.parametrize("make, message", [
-    (lambda: ROIConfig(reduction="median"), "reduction='median': allowed values are 'sum' | 'mean'"),
+    (lambda: ROIConfig(reduction="median"), "reduction='median': expected 'sum' | 'mean' or None"),
     (lambda: ROIConfig(final_masked_solve="sometimes"), "allowed values are 'auto' | 'always' | 'never'"),
     (lambda: GuidanceConfig(capture_branch="middle"), "capture_branch='middle': expected 'plain' | 'blend' or int"),
     (lambda: GuidanceConfig(max_batch="4"), "max_batch='4': expected int or None"),

@@ -263,3 +263,16 @@ def test_weights_are_validated_once_per_step(sphere, random_denoiser, monkeypatc
     monkeypatch.setattr(bsd, "validate_weights", lambda *a: calls.append(a) or real(*a))
     d.step()
     assert len(calls) == 1  # at BSD's public boundary; predict's inner path trusts it
+
+
+def test_roi_reduction_defaults_per_denoiser_and_old_checkpoints_keep_theirs(random_denoiser):
+    from meshup_nb.deform_config import resolve_config
+
+    assert resolve_config(DeformConfig(), random_denoiser).roi.reduction == "mean"  # bundled model: measured
+    hub = type(random_denoiser).__new__(type(random_denoiser))
+    hub.__dict__.update(random_denoiser.__dict__, name="if-xl")
+    assert resolve_config(DeformConfig(), hub).roi.reduction == "sum"  # IF/SD: the paper's V_R = sum_m P^-1(R_m)
+    old = DeformConfig().to_dict()
+    old["roi"]["reduction"] = "mean"
+    del old["roi"]["mask_source"]  # written before the field existed
+    assert DeformConfig.from_dict(old).roi == replace_path(DeformConfig(), "roi.reduction", "mean").roi

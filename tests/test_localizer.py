@@ -60,7 +60,7 @@ def _localizer(controls, weights, **roi):
 
     mesh = icosphere(2)
     faces = torch.as_tensor(mesh.faces, dtype=torch.long)
-    config = ROIConfig(**{"proximity": 0.0, **roi})
+    config = ROIConfig(**{"proximity": 0.0, "reduction": "mean", **roi})
     return mesh, faces, Localizer(mesh.vertices, faces, controls, weights, config, resolution=16)
 
 
@@ -89,7 +89,7 @@ def test_accumulate_skips_hidden_control_vertices_and_keeps_each_view_total():
     rows = {"layer": torch.rand(4, 4, 8, 8, generator=torch.Generator().manual_seed(0)).flatten(2).softmax(-1).view(4, 4, 8, 8)}
     loc.accumulate(rows, capture, V, cams)
     # by hand: visible rows only, each view's weights summing to the number of rows
-    expected = ROIAccumulator(len(V), 1, ROIConfig(proximity=0.0))
+    expected = ROIAccumulator(len(V), 1, ROIConfig(proximity=0.0, reduction="mean"))
     visible = capture.pixels >= 0
     w = visible.float() / visible.float().sum(1, keepdim=True).clamp(min=1) * 4
     views = [b for b in range(4) if bool(visible[b].any())]
@@ -193,3 +193,51 @@ def test_final_masked_solve_always_with_a_concept_never_seen_skips_it_with_a_war
     with pytest.warns(RuntimeWarning, match="no ROI yet"):
         paths = d.export(tmp_path)  # used to raise: "the ROI map of concept 1 has no updates yet"
     assert paths["mesh"].is_file()
+
+
+def test_two_d_mask_source_masks_each_view_with_its_own_roi():
+    from meshup_nb.roi import CaptureTargets
+
+    mesh, faces, loc = _localizer([np.array([0, 1]), np.array([40, 41])], [0.5, 0.5], warmup=0.0, mask_source="2d")
+    V = torch.as_tensor(mesh.vertices, dtype=torch.float32)
+    cams = ring_cameras(2, V)
+    capture = CaptureTargets(torch.tensor([[5, 6, 7, 8], [-1, -1, 7, 8]]), {0: slice(0, 2), 1: slice(2, 4)})
+    rows = torch.full((2, 4, 8, 8), 1e-3)
+    rows[:, :, 2, 3] = 1.0  # every row peaks at one cell of the 8x8 layer
+    assert loc.masks_need_rows
+    with pytest.raises(ValueError, match="pass rows= and capture="):
+        loc.attention_masks(0, 10, V, cams)
+    masks = loc.attention_masks(0, 10, V, cams, rows={"layer": rows}, capture=capture)
+    assert int(loc.roi.updates.sum()) == 0  # no V_R needed: the masks are the step's own R_m
+    for mask in (masks[1][0], masks[1][1], masks[0][0]):
+        on = mask.nonzero()
+        # thresholded at 0.8 of the view's range: only the peak cell's area (rows 4-5, cols 6-7 at 16 px)
+        assert len(on) > 0 and set(mask.unique().tolist()) == {0.0, 1.0}
+        assert bool(((on[:, 0] >= 4) & (on[:, 0] < 6) & (on[:, 1] >= 6) & (on[:, 1] < 8)).all())
+    assert torch.equal(masks[0][1], torch.zeros(16, 16))  # view 1 sees no control vertex of concept 0
+
+
+def test_two_d_mask_source_masks_a_run_from_its_first_step(sphere, random_denoiser):
+    top = np.flatnonzero(sphere.vertices[:, 1] > 0.5)
+    bottom = np.flatnonzero(sphere.vertices[:, 1] < -0.5)
+    seen = {}
+    for source in ("3d", "2d"):
+        d = Deformer(sphere, ["a cube", "a cone"], [0.5, 0.5], control={0: top, 1: bottom}, denoiser=random_denoiser,
+                     config=DeformConfig(iterations=2, views=2, raster_res=64,
+                                         roi=ROIConfig(warmup=0.0, mask_source=source)))
+        calls = []
+        guidance = d.guidance.__call__
+
+        def spy(images, targets, weights, *, masks=None, **kw):
+            calls.append((masks, kw["capture_pixels"]))
+            return guidance(images, targets, weights, masks=masks, **kw)
+
+        d.guidance = type("Spy", (), {"__call__": staticmethod(spy), "config": d.guidance.config,
+                                      "sample_timestep": d.guidance.sample_timestep, "predict": d.guidance.predict})()
+        d.run(progress=False)
+        seen[source] = calls
+        assert int(d.roi.updates[0]) == 2  # V_R still accumulates (roi_map, metrics)
+    assert seen["3d"][0][0] == [None, None]  # 3D: V_R is empty at step 0
+    masks, capture = seen["2d"][0]
+    assert capture is None  # rows came from the capture pass before the masked call
+    assert all(m is not None and set(m.unique().tolist()) <= {0.0, 1.0} for m in masks)
