@@ -163,8 +163,38 @@ class Deformer:
 
     # ---------------------------------------------------------------------------- optimise
     def step(self) -> dict:
-        """One optimisation step (paper, section 3); returns its losses and diagnostics."""
+        """One optimisation step (paper, section 3): ``grad_accum`` passes of ``views`` renders, their
+        gradients summed (averaged) into one Adam step; returns its losses and diagnostics."""
         t0 = time.perf_counter()
+        c = self.config
+        self.optimizer.zero_grad(set_to_none=True)
+        passes = [self._accumulate_pass(c.grad_accum) for _ in range(c.grad_accum)]
+        reg = self.regularizer()
+        (c.reg_weight * reg).backward()  # alpha L_I (reg_norm)
+        self.optimizer.step()
+
+        self.step_count += 1
+        with torch.no_grad():
+            self._vertices = self.solver.solve(self.J.detach()).cpu().numpy()
+        sds = sum(p["sds"] for p in passes) / len(passes)
+        ts = [p["t"] for p in passes]
+        record = dict(step=self.step_count, loss=sds + c.reg_weight * reg.item(), sds=sds, reg=reg.item(),
+                      t=ts[0] if len(ts) == 1 else ts, grad_norm=max(p["grad_norm"] for p in passes),
+                      masked=passes[0]["masked"], seconds=time.perf_counter() - t0)
+        self.history.append(record)
+        return record
+
+    def regularizer(self) -> torch.Tensor:
+        """L_I / alpha of the current J: mean_i ||J_i - I||_F^2 ("squared_mean", official code) or
+        sum_i ||J_i - I||_F ("face_l2", paper); differentiable in J."""
+        diff = self.J - self._identity
+        if self.config.reg_norm == "squared_mean":
+            return (diff**2).mean()
+        return torch.linalg.matrix_norm(diff).sum()  # Frobenius per face; its gradient at J_i = I is 0
+
+    def _accumulate_pass(self, n_passes: int) -> dict:
+        """Render ``views`` fresh views, back-propagate their SDS loss / n_passes into J.grad, and
+        accumulate the ROI; returns this pass's diagnostics."""
         c = self.config
         V = self.solver.solve(self.J)  # Poisson: the vertices of the current Jacobians
         cameras = self._sample_views(V)
@@ -183,21 +213,10 @@ class Deformer:
             rows = g.attention_rows
             if capture is not None and self.source_lora is not None:
                 rows = self._source_rows(out.images, g.t, capture)
-        reg = ((self.J - self._identity) ** 2).mean()
-        loss = g.loss + c.reg_weight * reg  # SDS + alpha * mean((J - I)^2) (official form)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
+        (g.loss / n_passes).backward()
         if capture is not None and rows:
             self.localizer.accumulate(rows, capture, Vd, cameras, out.fragments)  # V_R += P^-1(R_m)
-
-        self.step_count += 1
-        with torch.no_grad():
-            self._vertices = self.solver.solve(self.J.detach()).cpu().numpy()
-        record = dict(step=self.step_count, loss=loss.item(), sds=g.loss.item(), reg=reg.item(), t=g.t,
-                      grad_norm=g.grad_norm, masked=masks is not None, seconds=time.perf_counter() - t0)
-        self.history.append(record)
-        return record
+        return dict(sds=g.loss.item(), t=g.t, grad_norm=g.grad_norm, masked=masks is not None)
 
     def _sample_views(self, V: torch.Tensor):
         """This step's random cameras: ``late_camera`` from ``late_camera_from`` x iterations on."""
@@ -227,7 +246,7 @@ class Deformer:
     def _pre_rows(self, images: torch.Tensor, capture: CaptureTargets) -> dict:
         """Self-attention rows of the capture pixels from a pass of their own (null prompt, or the
         source LoRA's model), at a timestep drawn for it."""
-        t = self.guidance.sample_timestep(self.generator, self.step_count)
+        t = self.guidance.sample_timesteps(len(images), self.generator, self.step_count)
         if self.source_lora is not None:
             return self._source_rows(images, t, capture)
         den = self.denoiser
@@ -239,7 +258,9 @@ class Deformer:
         return pred.attention_rows or {}
 
     def _source_rows(self, images: torch.Tensor, t: int, capture: CaptureTargets) -> dict:
-        """Self-attention rows of the capture pixels from the source LoRA's UNet (paper: sharper)."""
+        """Self-attention rows of the capture pixels from the source LoRA's UNet (paper: sharper).
+        t : an int, or one per view (a list or (B,) tensor)."""
+        t = t if isinstance(t, (int, torch.Tensor)) else torch.as_tensor(t)
         return source_attention_rows(self.denoiser, self.source_lora, images, t, capture.pixels,
                                      generator=self.generator, capture_layers=self.guidance.config.capture_layers)
 

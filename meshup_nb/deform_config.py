@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Literal
 
 from meshup_nb.config import ConfigError, check_fields, from_dict, get_path, replace_path, to_dict
 from meshup_nb.guidance import Denoiser, GuidanceConfig
@@ -46,11 +47,20 @@ class DeformConfig:
 
     iterations: int | None = None  # IF: 2400 (paper); tiny: measured, see denoiser_defaults
     lr: float = 0.0025  # Adam on J: official code
-    views: int = 8  # renders per step: official code (paper: 16)
+    views: int = 8  # renders per forward pass: official code (paper: 16 per step, see grad_accum)
+    # passes of `views` renders whose gradients one Adam step sums (each with its own cameras, t and
+    # noise); None: the denoiser's default (IF/SD 2: 8 x 2 = the paper's 16 renders per step, as the
+    # official code's 2 accumulated steps; bundled model 1: its measured defaults)
+    grad_accum: int | None = None
     # x mean((J-I)^2); IF: 500 = official 50000 / 100 (its SDS weight). Self-blending weights set how far
     # the mesh goes only where this binds (Adam evens out the step size): raise it to interpolate
     # (bench concepts: MESH_REG_WEIGHT on the bundled model)
     reg_weight: float | None = None
+    # "squared_mean": reg_weight x mean_i ||J_i - I||_F^2 (official code). "face_l2": reg_weight x
+    # sum_i ||J_i - I||_F (paper, L_I), whose gradient has the same size at every face that moved,
+    # however little; the paper gives no alpha for it (equal pull to squared_mean's at a per-face
+    # deviation d: reg_weight_l2 = 2 d reg_weight_sq / (9 F)). Measured on the bundled model: see REG_NORM_MEASURED
+    reg_norm: Literal["squared_mean", "face_l2"] = "squared_mean"
     raster_res: int = 128  # measured here; the paper rasterises at 512
     guidance: GuidanceConfig = field(default_factory=_deform_guidance)  # defaults: see GuidanceConfig
     roi: ROIConfig = field(default_factory=ROIConfig)  # defaults: see ROIConfig
@@ -71,6 +81,8 @@ class DeformConfig:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.iterations is not None and self.iterations < 0:
             raise ValueError(f"iterations must be >= 0 or None (the denoiser's default), got {self.iterations}")
+        if self.grad_accum is not None and self.grad_accum < 1:
+            raise ValueError(f"grad_accum must be >= 1 (passes of views per Adam step) or None, got {self.grad_accum}")
         if self.checkpoint_every < 1:
             raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
         if self.late_camera_from is not None and not 0.0 <= self.late_camera_from <= 1.0:
@@ -85,6 +97,11 @@ class DeformConfig:
         """Rebuild from ``to_dict``'s output; the flat dicts written before the sections existed
         (checkpoints, config.json, keyframe manifests) are read too (LEGACY_PATHS)."""
         data = dict(data)
+        # every to_dict writes every field: a dict without these was written before they existed,
+        # and keeps the behaviour of then (one pass of views per step, one t per step)
+        data.setdefault("grad_accum", 1)
+        if isinstance(data.get("guidance", {}), dict):
+            data["guidance"] = {"timesteps": "per_step", **data.get("guidance", {})}
         legacy = [(key, data.pop(key)) for key in list(data) if key in LEGACY_PATHS or key in ("t_range", *LEGACY_DROPPED)]
         config = from_dict(cls, data)
         for key, value in legacy:
@@ -130,6 +147,8 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
             # its self-attention is not local (roi.py), so V_R gets a geodesic prior; 0.15 keeps
             # a flat V_R's mask within ~0.1 of the control vertices (threshold 0.8)
             "roi.proximity": 0.15,
+            "grad_accum": 1,  # every bundled-model default here was measured with 8 renders per Adam step
+            "guidance.timesteps": "per_step",  # measured here: TIMESTEPS_MEASURED
             # the reduction every bundled-model ROI measurement here (proximity 0.15 above, MODEL_CARD.md)
             # was taken with; "sum" favours the vertices the top-biased cameras see most often
             "roi.reduction": "mean",
@@ -142,6 +161,8 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
         "late_camera": denoiser.camera_config(),  # official: one range throughout
         "late_camera_from": 1.0,
         "roi.proximity": 0.0,  # paper: the ROI comes from self-attention alone
+        "guidance.timesteps": "per_view",  # official code (one t per view); the paper does not say
+        "grad_accum": 2,  # paper: 16 renders per step; official code: 8 views x 2 accumulated steps (memory)
         "roi.reduction": "sum",  # paper: V_R = sum_m P^-1(R_m)
     }
 

@@ -440,11 +440,12 @@ def fit_source_lora(denoiser: Denoiser, mesh, *, config: LoRAConfig | None = Non
 
 
 # ---- capture with the source LoRA --------------------------------------------------------------
-def source_attention_rows(denoiser: Denoiser, adapter: LoRAAdapter, images: torch.Tensor, t: int,
+def source_attention_rows(denoiser: Denoiser, adapter: LoRAAdapter, images: torch.Tensor, t: int | torch.Tensor,
                           capture_pixels: torch.Tensor, *, generator: torch.Generator | None = None,
                           capture_layers: tuple[str, ...] | None = None) -> dict[str, torch.Tensor]:
     """Self-attention rows {layer: (B,P,h,w)} of ``capture_pixels`` (B,P) for renders ``images``
-    (B,3,H,W), read from the source-LoRA model conditioned on its token at timestep ``t``."""
+    (B,3,H,W), read from the source-LoRA model conditioned on its token at timestep ``t`` (an int,
+    or (B,) one per view)."""
     den = denoiser
     with torch.no_grad():
         x0 = den.prepare(images.detach())

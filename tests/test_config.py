@@ -26,7 +26,7 @@ def test_every_guidance_field_is_reachable_from_deform_config():
     values = dict(guidance_scale=20.0, cfg="modified", t_min=0.1, t_max=0.9, t_max_final=0.5, anneal_end=20,
                   anneal_start=10, weighting="fantasia3d", grad_clip=1.0, nonfinite="raise", max_batch=3,
                   blend_layers=("up_*",), mask_layers=("mid_*",), capture_layers=("down_*",), capture_branch="blend",
-                  blend_text_embedding=False)
+                  blend_text_embedding=False, timesteps="per_view")
     assert set(values) == {f.name for f in dataclasses.fields(GuidanceConfig)}
     for name, value in values.items():
         config = replace_path(config, f"guidance.{name}", value)

@@ -276,3 +276,59 @@ def test_roi_reduction_defaults_per_denoiser_and_old_checkpoints_keep_theirs(ran
     old["roi"]["reduction"] = "mean"
     del old["roi"]["mask_source"]  # written before the field existed
     assert DeformConfig.from_dict(old).roi == replace_path(DeformConfig(), "roi.reduction", "mean").roi
+
+
+def test_face_l2_regulariser_is_the_papers_unsquared_per_face_norm(sphere, random_denoiser):
+    d = Deformer(sphere, ["a cube"], [1.0], denoiser=random_denoiser, config=_config(reg_norm="face_l2"))
+    delta = torch.zeros_like(d.J)
+    delta[3] = torch.tensor([[0.3, 0.0, 0.0], [0.0, 0.0, 0.4], [0.0, 0.0, 0.0]])  # ||.||_F = 0.5
+    delta[7, 1, 1] = 0.01
+    with torch.no_grad():
+        d.J.add_(delta)
+    reg = d.regularizer()
+    assert abs(reg.item() - 0.51) < 1e-6  # sum_i ||J_i - I||_F, not a mean of squares
+    reg.backward()
+    # the same pull on every face that moved, however little; none on the ones at I
+    assert abs(d.J.grad[3].norm().item() - 1.0) < 1e-6 and abs(d.J.grad[7].norm().item() - 1.0) < 1e-6
+    assert d.J.grad[0].abs().max().item() == 0.0
+    squared = Deformer(sphere, ["a cube"], [1.0], denoiser=random_denoiser, config=_config())
+    assert squared.config.reg_norm == "squared_mean"  # the official code's, and the default
+    with torch.no_grad():
+        squared.J.add_(delta)
+    assert abs(squared.regularizer().item() - (0.25 + 1e-4) / delta.numel()) < 1e-9
+
+
+def test_grad_accum_sums_several_passes_of_views_into_one_adam_step(sphere, random_denoiser, monkeypatch):
+    import meshup_nb.deform as deform_module
+
+    renders = []
+    real = deform_module.render
+
+    def counting(V, faces, cameras, config):
+        renders.append(len(cameras))
+        return real(V, faces, cameras, config)
+
+    monkeypatch.setattr(deform_module, "render", counting)
+    d = Deformer(sphere, ["a cube", "a cone"], [0.5, 0.5], denoiser=random_denoiser, config=_config(grad_accum=3))
+    record = d.step()
+    assert renders == [2, 2, 2]  # three passes of `views` renders ...
+    assert d.optimizer.state[d.J]["step"] == 1  # ... and one Adam step
+    assert len(record["t"]) == 3  # one timestep per pass
+    with pytest.raises(ValueError, match="grad_accum must be >= 1"):
+        _config(grad_accum=0)
+
+
+def test_grad_accum_and_timesteps_defaults_per_denoiser_and_for_old_configs(random_denoiser):
+    from meshup_nb.deform_config import resolve_config
+
+    tiny = resolve_config(DeformConfig(), random_denoiser)
+    assert (tiny.grad_accum, tiny.views, tiny.guidance.timesteps) == (1, 8, "per_step")  # measured defaults
+    hub = type(random_denoiser).__new__(type(random_denoiser))
+    hub.__dict__.update(random_denoiser.__dict__, name="if-xl")
+    paper = resolve_config(DeformConfig(), hub)
+    assert paper.grad_accum * paper.views == 16  # the paper's renders per step (official: 8 x 2)
+    assert paper.guidance.timesteps == "per_view"  # official code
+    old = DeformConfig().to_dict()
+    del old["grad_accum"], old["guidance"]["timesteps"]  # written before the fields existed
+    restored = resolve_config(DeformConfig.from_dict(old), hub)
+    assert (restored.grad_accum, restored.guidance.timesteps) == (1, "per_step")  # the behaviour of then

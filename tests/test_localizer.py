@@ -217,7 +217,9 @@ def test_two_d_mask_source_masks_each_view_with_its_own_roi():
     assert torch.equal(masks[0][1], torch.zeros(16, 16))  # view 1 sees no control vertex of concept 0
 
 
-def test_two_d_mask_source_masks_a_run_from_its_first_step(sphere, random_denoiser):
+def test_two_d_mask_source_masks_a_run_from_its_first_step(sphere, random_denoiser, monkeypatch):
+    from meshup_nb.guidance import BlendedScoreDistillation
+
     top = np.flatnonzero(sphere.vertices[:, 1] > 0.5)
     bottom = np.flatnonzero(sphere.vertices[:, 1] < -0.5)
     seen = {}
@@ -226,15 +228,15 @@ def test_two_d_mask_source_masks_a_run_from_its_first_step(sphere, random_denois
                      config=DeformConfig(iterations=2, views=2, raster_res=64,
                                          roi=ROIConfig(warmup=0.0, mask_source=source)))
         calls = []
-        guidance = d.guidance.__call__
+        call = BlendedScoreDistillation.__call__
 
-        def spy(images, targets, weights, *, masks=None, **kw):
+        def spy(self, images, targets, weights, *, masks=None, **kw):
             calls.append((masks, kw["capture_pixels"]))
-            return guidance(images, targets, weights, masks=masks, **kw)
+            return call(self, images, targets, weights, masks=masks, **kw)
 
-        d.guidance = type("Spy", (), {"__call__": staticmethod(spy), "config": d.guidance.config,
-                                      "sample_timestep": d.guidance.sample_timestep, "predict": d.guidance.predict})()
+        monkeypatch.setattr(BlendedScoreDistillation, "__call__", spy)
         d.run(progress=False)
+        monkeypatch.undo()
         seen[source] = calls
         assert int(d.roi.updates[0]) == 2  # V_R still accumulates (roi_map, metrics)
     assert seen["3d"][0][0] == [None, None]  # 3D: V_R is empty at step 0

@@ -55,6 +55,10 @@ class GuidanceConfig:
     cfg: CfgMode = "standard"  # "modified" for self-blending: paper supplement; "auto": resolve_cfg
     t_min: float = 0.02  # x T; official code randint(20, 980), threestudio 0.02
     t_max: float = 0.98  # x T; official code and threestudio
+    # "per_step": one t for every view of a step; "per_view": one t per view (official code, its
+    # batched randint). Every branch of a view shares its t (paper). None: "per_step" here, the
+    # denoiser's default in a DeformConfig (IF/SD "per_view": official; bundled model: measured)
+    timesteps: Literal["per_step", "per_view"] | None = None
     t_max_final: float | None = None  # linear annealing of t_max: threestudio max_step_percent
     anneal_start: int = 0  # step where annealing starts (threestudio)
     anneal_end: int = 0  # step where t_max reaches t_max_final (threestudio)
@@ -86,12 +90,13 @@ class GuidanceConfig:
 
 @dataclass
 class GuidanceOutput:
-    """loss : scalar, d loss / d x0 = SDS gradient / B; t : the timestep used; grad_norm : |g|;
+    """loss : scalar, d loss / d x0 = SDS gradient / B; grad_norm : |g|;
+    t : the timestep used (a list, one per view, with ``timesteps="per_view"``);
     nonfinite : non-finite gradient entries that were zeroed; attention_rows : {layer: (B,P,h,w)}
     captured self-attention rows, or None."""
 
     loss: torch.Tensor
-    t: int
+    t: int | list[int]
     grad_norm: float
     nonfinite: int = 0
     attention_rows: dict[str, torch.Tensor] | None = None
@@ -159,6 +164,15 @@ class BlendedScoreDistillation:
         device = generator.device if generator is not None else "cpu"
         return int(torch.randint(lo, hi + 1, (1,), generator=generator, device=device))
 
+    def sample_timesteps(self, n: int, generator: torch.Generator | None = None, step: int | None = None):
+        """This step's timestep: an int ("per_step", also for None), or a (n,) long tensor, one per
+        view ("per_view")."""
+        if self.config.timesteps != "per_view":
+            return self.sample_timestep(generator, step)
+        lo, hi = self.timestep_range(step)
+        device = generator.device if generator is not None else "cpu"
+        return torch.randint(lo, hi + 1, (n,), generator=generator, device=device).cpu()
+
     def weight(self, t: int) -> float:
         abar = float(self.denoiser.alphas_cumprod[t])
         if self.config.weighting == "sds":
@@ -166,6 +180,13 @@ class BlendedScoreDistillation:
         if self.config.weighting == "uniform":
             return 1.0
         return abar**0.5 * (1.0 - abar)  # fantasia3d, as threestudio
+
+    def _weight_of(self, t, like: torch.Tensor):
+        """w(t) as a float, or for a (B,) tensor of timesteps a (B,1,...) tensor shaped for ``like``."""
+        if isinstance(t, int):
+            return self.weight(t)
+        w = torch.tensor([self.weight(int(ti)) for ti in t], dtype=like.dtype, device=like.device)
+        return w.reshape(-1, *([1] * (like.ndim - 1)))
 
     # ---- public steps -------------------------------------------------------------------------
     def __call__(
@@ -222,7 +243,8 @@ class BlendedScoreDistillation:
                 if rows is not None:
                     rows.set_rows({adapter: torch.cat([torch.ones(B), torch.zeros(B)])})
                 eps = self.denoiser.predict_noise(
-                    torch.cat([x_t, x_t]), t, torch.cat([emb.expand(B, -1, -1), null.expand(B, -1, -1)])
+                    torch.cat([x_t, x_t]), t if isinstance(t, int) else torch.cat([t, t]),
+                    torch.cat([emb.expand(B, -1, -1), null.expand(B, -1, -1)]),
                 )
             return BranchPredictions(blend=eps[:B], plain=eps[B:])
 
@@ -235,14 +257,14 @@ class BlendedScoreDistillation:
             raise ValueError("images contain NaN or inf; check the renderer / the deformation before guidance")
         den, c = self.denoiser, self.config
         x0 = den.prepare(images)
-        t = self.sample_timestep(generator, step)
+        t = self.sample_timesteps(x0.shape[0], generator, step)
         gen_device = generator.device if generator is not None else x0.device
         noise = torch.randn(x0.shape, generator=generator, device=gen_device).to(x0.device, torch.float32)
         with torch.no_grad():
             x_t = den.add_noise(x0.detach().float(), noise, t)
             pred = predict(x_t, t)
             difference = pred.blend - pred.plain
-            s, w = self.guidance_scale, self.weight(t)
+            s, w = self.guidance_scale, self._weight_of(t, difference)
             if cfg == "modified":
                 grad = (w * s) * difference  # w(t) ((eps + s d) - eps)
             else:
@@ -250,7 +272,7 @@ class BlendedScoreDistillation:
             finite = torch.isfinite(grad)
             nonfinite = int((~finite).sum())
             if nonfinite:
-                message = f"{nonfinite} non-finite entries in the SDS gradient at t={t}"
+                message = f"{nonfinite} non-finite entries in the SDS gradient at t={t if isinstance(t, int) else t.tolist()}"
                 if c.nonfinite == "raise":
                     raise FloatingPointError(message + " (GuidanceConfig.nonfinite='raise')")
                 warnings.warn(message + "; they were set to zero", RuntimeWarning, stacklevel=3)
@@ -263,7 +285,7 @@ class BlendedScoreDistillation:
         linear = (x0.float() * grad).sum() / B
         loss = linear - linear.detach() + 0.5 * (grad**2).sum() / B
         return GuidanceOutput(
-            loss=loss, t=t, grad_norm=float(grad.norm()), nonfinite=nonfinite, attention_rows=pred.attention_rows
+            loss=loss, t=t if isinstance(t, int) else t.tolist(), grad_norm=float(grad.norm()), nonfinite=nonfinite, attention_rows=pred.attention_rows
         )
 
     # ---- branches -----------------------------------------------------------------------------
@@ -278,7 +300,7 @@ class BlendedScoreDistillation:
         capture_pixels: torch.Tensor | None = None,
         adapters: Sequence[str | None] | None = None,
     ) -> BranchPredictions:
-        """Run the branches on x_t (B,C,h,w) at timestep t under no_grad.
+        """Run the branches on x_t (B,C,h,w) at timestep t (an int, or (B,) one per image) under no_grad.
 
         target_embeddings : per target (1,L,D) or (B,L,D).  Targets with weight 0 are not run
         (they contribute nothing) unless their self-attention is captured; with all weights 0
@@ -326,8 +348,9 @@ class BlendedScoreDistillation:
                 emb = torch.cat([embeddings[(s.role, s.target)].expand(B, -1, -1)[s.start : s.stop] for s in segments])
                 if rows is not None:
                     rows.set_rows(_adapter_rows(segments, adapters))
+                ts = t if isinstance(t, int) else torch.cat([t[s.start : s.stop] for s in segments])
                 with control.call(segments, x_t.shape[-2:], persist=len(calls) > 1):
-                    eps = den.predict_noise(xs, t, emb)
+                    eps = den.predict_noise(xs, ts, emb)
                 for s in segments:
                     for i in range(s.size):
                         outputs[(s.role, s.target)][s.start + i] = eps[s.row + i]

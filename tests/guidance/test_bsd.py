@@ -277,3 +277,29 @@ def test_capture_branch_blend_at_weight_zero_reads_the_plain_branch(images):
         assert torch.equal(plain.attention_rows[name], blend.attention_rows[name])
     assert any(not torch.allclose(plain.attention_rows[n], target.attention_rows[n]) for n in plain.attention_rows)
     assert set(target.targets) == {0}
+
+
+@pytest.mark.parametrize("make", [sd_denoiser, if_denoiser])
+def test_per_view_timesteps_give_each_view_its_own_t_in_every_branch(make, images):
+    den = make()
+    bsd = BlendedScoreDistillation(den, GuidanceConfig(guidance_scale=7.5, timesteps="per_view", max_batch=3))
+    x = torch.cat([images, images.flip(0)]).clone().requires_grad_(True)  # 4 views
+    targets, weights = ["a dog", "a cat"], [0.3, 0.4]
+    out = bsd(x, targets, weights, generator=torch.Generator().manual_seed(3))
+    out.loss.backward()
+    g = torch.Generator().manual_seed(3)
+    lo, hi = bsd.timestep_range()
+    t = torch.randint(lo, hi + 1, (4,), generator=g)
+    noise = torch.randn(den.prepare(x).shape, generator=g)
+    assert out.t == t.tolist() and len(set(out.t)) > 1
+    x0 = den.prepare(x.detach())
+    for b in range(4):  # each view on its own, at its own t, gives that view's gradient
+        tb = int(t[b])
+        pred = bsd.predict(den.add_noise(x0[b:b + 1], noise[b:b + 1], tb), tb,
+                           [den.encode([p]) for p in targets], weights)
+        grad = (1 - float(den.alphas_cumprod[tb])) * (pred.plain + 7.5 * (pred.blend - pred.plain) - noise[b:b + 1])
+        x_b = x.detach()[b:b + 1].clone().requires_grad_(True)
+        (den.prepare(x_b) * grad).sum().backward()
+        close(x.grad[b:b + 1], x_b.grad / 4, atol=1e-5)
+    assert BlendedScoreDistillation(den).sample_timesteps(4, torch.Generator().manual_seed(0)) == \
+        BlendedScoreDistillation(den).sample_timestep(torch.Generator().manual_seed(0))  # None: one t per step
