@@ -30,7 +30,7 @@ from meshup_nb.guidance import (
     GuidanceOutput,
 )
 from meshup_nb.guidance.bsd import resolve_cfg, validate_weights
-from meshup_nb.lora import attach_adapter, source_attention_rows
+from meshup_nb.lora import attach_adapter, source_attention_rows, source_cross_attention
 from meshup_nb.mesh import Mesh
 from meshup_nb.registry import load_denoiser
 from meshup_nb.render import RenderConfig, render, sample_cameras
@@ -206,8 +206,12 @@ class Deformer:
             # roi.mask_source="2d" (the paper's 3D-ROI ablation): this step's own R_m mask it, so
             # its rows come from a capture pass before the masked guidance call
             rows = self._pre_rows(out.images, capture)
+        source_maps = None
+        if (self.source_lora is not None and self.localizer.uses_inverse_mask
+                and self.localizer.masks_active(self.step_count, c.iterations)):
+            source_maps = self._source_maps(out.images)  # for the paper's inverse-mask term
         masks = self.localizer.attention_masks(self.step_count, c.iterations, Vd, cameras, out.fragments,
-                                               rows=rows, capture=capture)  # R'_m
+                                               rows=rows, capture=capture, source_maps=source_maps)  # R'_m
         g = self._distill(out.images, None if rows is not None else capture, masks)  # BSD (SDS: one target at w=1)
         if rows is None:
             rows = g.attention_rows
@@ -256,6 +260,12 @@ class Deformer:
             pred = self.guidance.predict(den.add_noise(x0, noise, t), t, [den.encode([""])], [0.0],
                                          capture_pixels=capture.pixels)
         return pred.attention_rows or {}
+
+    def _source_maps(self, images: torch.Tensor) -> torch.Tensor:
+        """(B,res,res) the source LoRA's cross-attention map of its token, at a timestep drawn for it."""
+        t = self.guidance.sample_timesteps(len(images), self.generator, self.step_count)
+        return source_cross_attention(self.denoiser, self.source_lora, images, t, generator=self.generator,
+                                      layers=self.guidance.config.mask_layers)
 
     def _source_rows(self, images: torch.Tensor, t: int, capture: CaptureTargets) -> dict:
         """Self-attention rows of the capture pixels from the source LoRA's UNet (paper: sharper).

@@ -32,6 +32,7 @@ import torch.nn.functional as F
 
 from meshup_nb.fileio import atomic_path, read_safetensors
 from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceConfig
+from meshup_nb.guidance.crossmaps import token_attention_maps
 from meshup_nb.inversion import LearnedEmbedding, install_embedding, prepare_images
 from meshup_nb.mesh import Mesh
 from meshup_nb.render import CameraConfig, RenderConfig, render, sample_cameras
@@ -456,3 +457,19 @@ def source_attention_rows(denoiser: Denoiser, adapter: LoRAAdapter, images: torc
         with use_adapters(den, [adapter]):
             pred = guidance.predict(x_t, t, [den.encode([adapter.prompt])], [0.0], capture_pixels=capture_pixels)
     return pred.attention_rows or {}
+
+
+def source_cross_attention(denoiser: Denoiser, adapter: LoRAAdapter, images: torch.Tensor, t: int | torch.Tensor, *,
+                           generator: torch.Generator | None = None,
+                           layers: tuple[str, ...] | None = None) -> torch.Tensor:
+    """(B,res,res) in [0,1]: the source-LoRA model's cross-attention map of its token for renders
+    ``images`` (B,3,H,W) at timestep ``t`` (each view divided by its maximum; guidance.crossmaps).
+    The paper's inverse-mask term adds w_lora x (~R'_m) x this map to a low-weight target's mask."""
+    den = denoiser
+    with torch.no_grad():
+        x0 = den.prepare(images.detach())
+        device = generator.device if generator is not None else "cpu"
+        noise = torch.randn(x0.shape, generator=generator, device=device).to(x0)
+        with use_adapters(den, [adapter]):
+            return token_attention_maps(den, den.add_noise(x0, noise, t), t, adapter.prompt, adapter.token,
+                                        layers=layers)

@@ -49,7 +49,7 @@ class ROIConfig:
     # around the control vertices; 0: off (paper). None: the denoiser's default (deform_config.denoiser_defaults)
     proximity: float | None = None
     warmup: float = 0.25  # fraction of iterations V_R accumulates before masks are applied: here
-    inverse_mask_weight: float = 0.8  # paper supplement (w_lora); 0: off. See Localizer.attention_masks
+    inverse_mask_weight: float = 0.8  # paper supplement (w_lora); 0: off. See Localizer.cross_attention_mask
     final_masked_solve: Literal["auto", "always", "never"] = "auto"  # "auto": single localised target (paper)
     # outside the mask: "fixed" holds the vertices at the source exactly (measured drift 0); "identity"
     # is the paper's J = I re-solve in least squares (outside/inside displacement 0.41 measured)
@@ -284,21 +284,25 @@ class Localizer:
 
     def attention_masks(self, step: int, iterations: int, V: torch.Tensor, cameras: Cameras,
                         fragments: Fragments | None = None, *, rows: dict[str, torch.Tensor] | None = None,
-                        capture: CaptureTargets | None = None) -> list[torch.Tensor | None] | None:
+                        capture: CaptureTargets | None = None,
+                        source_maps: torch.Tensor | None = None) -> list[torch.Tensor | None] | None:
         """Per concept its cross-attention mask (B,res,res) or None (not localised, or V_R still
         empty); None for the whole list when no mask applies at this step (one target, warm-up).
         fragments : the step's render, reused for every concept's mask (see view_masks).
         rows, capture : this step's captured self-attention rows {layer: (B,K,h,w)} and their
-        targets, required with ``mask_source="2d"`` (masks_need_rows), where they give the masks."""
+        targets, required with ``mask_source="2d"`` (masks_need_rows), where they give the masks.
+        source_maps : (B,res,res) the source LoRA's cross-attention map of its token
+        (lora.source_cross_attention), for the paper's inverse-mask term (cross_attention_mask)."""
         if not self.masks_active(step, iterations):
             return None
         if self.config.mask_source == "2d":
             if rows is None or capture is None:
                 raise ValueError("roi.mask_source='2d' masks with this step's own 2D ROIs: pass rows= and capture= "
                                  "(the step's captured self-attention rows)")
-            return [self.cross_attention_mask(ci, V, cameras, fragments, rows=rows, capture=capture)
+            return [self.cross_attention_mask(ci, V, cameras, fragments, rows=rows, capture=capture,
+                                              source_maps=source_maps)
                     if ci in capture.slices else None for ci in range(self.n_concepts)]
-        return [self.cross_attention_mask(ci, V, cameras, fragments)
+        return [self.cross_attention_mask(ci, V, cameras, fragments, source_maps=source_maps)
                 if ci in self.localized and int(self.roi.updates[ci]) > 0 else None for ci in range(self.n_concepts)]
 
     def view_roi_masks(self, concept: int, rows: dict[str, torch.Tensor], capture: CaptureTargets) -> torch.Tensor:
@@ -319,22 +323,28 @@ class Localizer:
 
     def cross_attention_mask(self, concept: int, V: torch.Tensor, cameras: Cameras,
                              fragments: Fragments | None = None, *, rows: dict[str, torch.Tensor] | None = None,
-                             capture: CaptureTargets | None = None) -> torch.Tensor:
+                             capture: CaptureTargets | None = None,
+                             source_maps: torch.Tensor | None = None) -> torch.Tensor:
         """(B,h,w) R'_m of one concept, plus the stabilising inverse-mask term where it applies.
         With ``rows`` and ``capture`` (``mask_source="2d"``) the base mask is the per-view R_m
         (view_roi_masks) instead of the rasterised 3D mask.
 
-        The paper adds w_inv x (~R'_m)-masked cross-attention of its source-fine-tuned UNet to the
-        low-weight target's cross-attention. Here every branch runs through one UNet (the source
-        LoRA serves the ROI capture pass only), so the term uses that target's own probabilities:
-        outside its ROI a low-weight target keeps w_inv of its attention instead of none."""
+        The inverse-mask term (paper supplement; when 1 - max(w) < 0.2, for the targets below the
+        largest weight): with ``source_maps`` A (B,res,res), the cross-attention map of the UNet
+        fine-tuned on the source (the source LoRA), the mask becomes R'_m + w_lora (~R'_m) A, as
+        the paper adds w_lora x the ~R'_m-masked cross-attention of that UNet. Without a source
+        LoRA (fallback, this project's): R'_m + w_lora (~R'_m), i.e. outside its ROI the target
+        keeps w_lora of its own attention; on IF's joint softmax that barely suppresses it."""
         if rows is not None:
             mask = self.view_roi_masks(concept, rows, capture).to(V.device)
         else:
             mask = self.roi.view_masks(concept, V, self.faces, cameras, self.resolution, fragments)
         if self.uses_inverse_mask and self.weights[concept] < max(self.weights):
             w_inv = self.config.inverse_mask_weight
-            mask = mask + w_inv * (1.0 - mask)
+            outside = 1.0 - mask
+            if source_maps is not None:
+                outside = outside * source_maps.to(mask)
+            mask = mask + w_inv * outside
         return mask
 
     def accumulate(self, rows: dict[str, torch.Tensor], capture: CaptureTargets, V: torch.Tensor, cameras: Cameras,

@@ -243,3 +243,44 @@ def test_two_d_mask_source_masks_a_run_from_its_first_step(sphere, random_denois
     masks, capture = seen["2d"][0]
     assert capture is None  # rows came from the capture pass before the masked call
     assert all(m is not None and set(m.unique().tolist()) <= {0.0, 1.0} for m in masks)
+
+
+def test_inverse_mask_term_with_a_source_lora_adds_its_cross_attention_outside_the_mask(sphere, random_denoiser,
+                                                                                       monkeypatch):
+    import meshup_nb.deform as deform_module
+    from meshup_nb.guidance import BlendedScoreDistillation
+    from meshup_nb.lora import LoRAConfig, fit_source_lora, remove_adapters
+    from meshup_nb.roi import ROIAccumulator
+
+    src = fit_source_lora(random_denoiser, sphere, progress=False,
+                          config=LoRAConfig.source(iterations=2, views=2, raster_res=32, lr=1e-2))
+    top = np.flatnonzero(sphere.vertices[:, 1] > 0.5)
+    bottom = np.flatnonzero(sphere.vertices[:, 1] < -0.5)
+    d = Deformer(sphere, ["a cube", "a cone"], [0.9, 0.1], control={0: top, 1: bottom}, denoiser=random_denoiser,
+                 config=DeformConfig(iterations=4, views=3, raster_res=64, roi=ROIConfig(warmup=0.0)), source_lora=src)
+    seen = {"masks": [], "plain": [], "source": []}
+    call, view_masks = BlendedScoreDistillation.__call__, ROIAccumulator.view_masks
+    cross = deform_module.source_cross_attention
+
+    def spy_call(self, images, targets, weights, *, masks=None, **kw):
+        seen["masks"].append((masks, list(seen["plain"][-2:]), seen["source"][-1] if seen["source"] else None))
+        return call(self, images, targets, weights, masks=masks, **kw)
+
+    monkeypatch.setattr(BlendedScoreDistillation, "__call__", spy_call)
+    monkeypatch.setattr(ROIAccumulator, "view_masks", lambda *a, **k: seen["plain"].append(view_masks(*a, **k))
+                        or seen["plain"][-1])
+    monkeypatch.setattr(deform_module, "source_cross_attention", lambda *a, **k: seen["source"].append(cross(*a, **k))
+                        or seen["source"][-1])
+    try:
+        d.run(progress=False)
+    finally:
+        monkeypatch.undo()
+        remove_adapters(random_denoiser)
+    assert seen["masks"][0][0] == [None, None]  # step 0: V_R still empty
+    masks, (R0, R1), A = next(m for m in seen["masks"] if m[0] is not None and None not in m[0])
+    assert A.shape == R1.shape and float(A.min()) >= 0 and torch.allclose(A.flatten(1).max(1).values, torch.ones(3))
+    assert torch.equal(masks[0], R0)  # the dominant target keeps its plain mask
+    torch.testing.assert_close(masks[1], R1 + 0.8 * (1 - R1) * A)  # paper: + w_lora (~R'_m) x source cross-attn
+    outside = R1 == 0
+    # the low-weight target (0.1) stays inside its mask: outside it, far less than the fallback's 0.8
+    assert float(masks[1][outside].mean()) < 0.8 * float(A[outside].mean()) + 1e-6 < 0.8

@@ -1,0 +1,121 @@
+"""Cross-attention maps of chosen text tokens: how much each pixel attends to them, per view.
+
+Used for the paper's inverse-mask term (supplement, localisation details): the cross-attention map
+of the UNet fine-tuned on the source (the source LoRA's token), masked by ~R'_m and weighted by
+w_lora, is added to a low-weight target's cross-attention mask (roi.Localizer.cross_attention_mask).
+
+The maps are read by processors that wrap the UNet's own ones: each computes the probabilities of
+its layer once more (``Attention.get_attention_scores``) and then calls the original processor, so
+the UNet's output is unchanged and the guidance processors (attention.py) are not involved.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from contextlib import contextmanager
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from meshup_nb.guidance.attention import attention_layers
+from meshup_nb.guidance.denoiser import Denoiser, T5TextEncoder
+
+__all__ = ["token_positions", "token_attention_maps"]
+
+
+def token_positions(denoiser: Denoiser, prompt: str, token: str) -> list[int]:
+    """Positions of ``token`` among the text encoder's output positions for ``prompt`` (the
+    suffix included, as ``Denoiser.encode`` encodes it); ValueError when it is not there."""
+    tok = denoiser.text_encoder.tokenizer
+    text = denoiser.prompt_text(prompt)
+    if hasattr(tok, "index"):  # the bundled WordTokenizer
+        ids, token_id = tok.encode(text), tok.index[token]
+    else:
+        if isinstance(denoiser.text_encoder, T5TextEncoder):
+            text = text.lower().strip()  # as T5TextEncoder encodes it
+        ids, token_id = tok(text).input_ids, int(tok.convert_tokens_to_ids(token))
+    positions = [i for i, t in enumerate(ids) if int(t) == token_id]
+    if not positions:
+        raise ValueError(f"token {token!r} is not in the encoding of {text!r}: it cannot give a cross-attention map")
+    return positions
+
+
+class _TokenAttentionRecorder:
+    """Records mean-over-heads attention of every query pixel to ``positions`` at one layer, then
+    runs the original processor."""
+
+    def __init__(self, inner, positions: Sequence[int], store: list, added_kv: bool):
+        self.inner, self.positions, self.store, self.added_kv = inner, list(positions), store, added_kv
+
+    def __call__(self, attn, hidden_states, encoder_hidden_states=None, attention_mask=None, temb=None, **kwargs):
+        if encoder_hidden_states is not None:
+            with torch.no_grad():
+                self.store.append(self._maps(attn, hidden_states, encoder_hidden_states))
+        if temb is not None:
+            kwargs["temb"] = temb
+        return self.inner(attn, hidden_states, encoder_hidden_states=encoder_hidden_states,
+                          attention_mask=attention_mask, **kwargs)
+
+    def _maps(self, attn, hidden_states, text) -> torch.Tensor:
+        """(B, L) attention mass on the tokens at ``positions`` per query pixel, heads averaged."""
+        h = hidden_states
+        if h.ndim == 4:
+            h = h.view(h.shape[0], h.shape[1], -1).transpose(1, 2)
+        if attn.norm_cross:
+            text = attn.norm_encoder_hidden_states(text)
+        if attn.group_norm is not None:
+            h = attn.group_norm(h.transpose(1, 2)).transpose(1, 2)
+        query = attn.head_to_batch_dim(attn.to_q(h))
+        if self.added_kv:
+            key = attn.head_to_batch_dim(attn.add_k_proj(text))
+            if not attn.only_cross_attention:  # IF: one softmax over [text; image]
+                key = torch.cat([key, attn.head_to_batch_dim(attn.to_k(h))], dim=1)
+        else:
+            key = attn.head_to_batch_dim(attn.to_k(text))
+        probs = attn.get_attention_scores(query, key, None)  # (B*heads, L, keys)
+        mass = probs[..., self.positions].float().sum(-1)
+        return mass.view(-1, attn.heads, mass.shape[-1]).mean(1)
+
+
+@contextmanager
+def _recording(unet: nn.Module, positions: Sequence[int], layers: Sequence[str] | None, store: list):
+    from fnmatch import fnmatch
+
+    kinds = attention_layers(unet)
+    modules = dict(unet.named_modules())
+    originals = unet.attn_processors
+    new = {}
+    for key, proc in originals.items():
+        name = key.removesuffix(".processor")
+        chosen = kinds[name] in ("cross", "joint") and (layers is None or any(fnmatch(name, p) for p in layers))
+        added_kv = getattr(modules[name], "added_kv_proj_dim", None) is not None
+        new[key] = _TokenAttentionRecorder(proc, positions, store, added_kv) if chosen else proc
+    unet.set_attn_processor(new)
+    try:
+        yield
+    finally:
+        unet.set_attn_processor(dict(originals))
+
+
+def token_attention_maps(denoiser: Denoiser, x_t: torch.Tensor, t, prompt: str, token: str, *,
+                         layers: Sequence[str] | None = None) -> torch.Tensor:
+    """(B,res,res) in [0,1], res = ``denoiser.model_resolution``: the attention each pixel of x_t
+    (B,C,h,w) gives ``token`` of ``prompt`` at timestep ``t`` (int or (B,)), averaged over heads and
+    the cross-attention layers (fnmatch ``layers``; None: all), each view divided by its maximum.
+
+    Runs the UNet once, as it stands (attach and enable any adapter first)."""
+    positions = token_positions(denoiser, prompt, token)
+    store: list[torch.Tensor] = []
+    res = denoiser.model_resolution
+    with torch.no_grad(), _recording(denoiser.unet, positions, layers, store):
+        denoiser.predict_noise(x_t, t, denoiser.encode([prompt]).expand(len(x_t), -1, -1))
+    if not store:
+        raise ValueError(f"no cross-attention layer matched {layers!r}: no map of {token!r} was recorded")
+    maps = []
+    for m in store:
+        side = int(round(m.shape[-1] ** 0.5))
+        if side * side != m.shape[-1]:
+            raise ValueError(f"a cross-attention layer has {m.shape[-1]} query pixels, not a square map")
+        maps.append(F.interpolate(m.view(-1, 1, side, side), size=(res, res), mode="bilinear", align_corners=False))
+    mean = torch.stack(maps).mean(0)[:, 0].clamp(min=0)
+    return mean / mean.flatten(1).max(1).values.clamp(min=1e-12)[:, None, None]
