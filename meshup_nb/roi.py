@@ -44,6 +44,9 @@ class ROIConfig:
     # what masks the cross-attention: "3d" the accumulated 3D map rasterised into each view (R'_m,
     # paper); "2d" each view's own 2D ROI R_m, thresholded (the paper's 3D-ROI ablation, supplement)
     mask_source: Literal["3d", "2d"] = "3d"
+    # R'_m's edges: "soft" interpolates the 0/1 vertex mask across the faces on its border (values
+    # in between; here, so the mask does not jump by whole faces between steps); "binary" rounds it (paper)
+    mask_edges: Literal["soft", "binary"] = "soft"
     roi_resolution: int = 32  # resolution R_m is formed at before splatting (finest attention map)
     # geodesic falloff (sigma, in units of the normalised mesh's longest side) multiplied into V_R
     # around the control vertices; 0: off (paper). None: the denoiser's default (deform_config.denoiser_defaults)
@@ -163,8 +166,9 @@ class ROIAccumulator:
         fragments : these views' render (reused where its size is a multiple of ``resolution``)."""
         field = self.vertex_mask(concept).to(V.dtype)
         with torch.no_grad():
-            return rasterize_vertex_field(field, V.detach(), faces, cameras, resolution,
+            mask = rasterize_vertex_field(field, V.detach(), faces, cameras, resolution,
                                           fragments=fragments).clamp_(0.0, 1.0)
+        return (mask >= 0.5).to(mask.dtype) if self.config.mask_edges == "binary" else mask
 
     def state_dict(self) -> dict:
         return {"sums": self.sums.clone(), "counts": self.counts.clone(), "updates": self.updates.clone(),

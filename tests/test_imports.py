@@ -13,7 +13,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "meshup_nb"
 LAYERS = [
     ("meshup_nb.config", "meshup_nb.fileio", "meshup_nb.prompts"),
     ("meshup_nb.mesh",),
-    ("meshup_nb.solver",),
+    ("meshup_nb.solver", "meshup_nb.geodesic"),
     ("meshup_nb.render",),
     ("meshup_nb.models.tiny",),
     ("meshup_nb.guidance",),

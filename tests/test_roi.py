@@ -134,3 +134,22 @@ def test_prior_multiplies_the_map_and_survives_a_round_trip(sphere):
     assert torch.equal(a.raw(0), b.raw(0))
     with pytest.raises(ValueError, match="one value per vertex"):
         a.set_prior(0, torch.ones(3))
+
+
+def test_binary_mask_edges_round_the_rasterised_mask():
+    from meshup_nb.mesh import icosphere
+    from meshup_nb.render import ring_cameras
+    from meshup_nb.roi import ROIAccumulator, ROIConfig
+
+    mesh = icosphere(2)
+    V = torch.as_tensor(mesh.vertices, dtype=torch.float32)
+    F = torch.as_tensor(mesh.faces, dtype=torch.long)
+    cams = ring_cameras(2, V)
+    masks = {}
+    for edges in ("soft", "binary"):
+        acc = ROIAccumulator(len(V), 1, ROIConfig(reduction="sum", mask_edges=edges))
+        acc.add(0, torch.rand(2, 8, 8, generator=torch.Generator().manual_seed(0)), V, F, cams)
+        masks[edges] = acc.view_masks(0, V, F, cams, 32)
+    soft = masks["soft"]
+    assert bool(((soft > 0) & (soft < 1)).any())  # soft: values in between on the mask's border
+    assert torch.equal(masks["binary"], (soft >= 0.5).float())  # binary (paper): 0 or 1
