@@ -1,7 +1,8 @@
 """The Deformer: one MeshUp run as a state object a notebook cell can step, inspect and resume.
 
 Per step (paper, section 3):  J (F,3,3) --solver--> V (N,3) --renderer--> B views --BSD--> SDS
-gradient; loss = SDS + reg_weight * mean((J - I)^2); Adam on J. Localised concepts additionally
+gradient, for ``grad_accum`` passes of views; loss = SDS + reg_weight * L_I (``reg_norm``: the
+official mean((J - I)^2) or the paper's sum_i ||J_i - I||); one Adam step on J. Localised concepts additionally
 capture the self-attention rows of their control vertices' pixels, splat them into the 3D ROI map
 V_R, and (several targets) mask their cross-attention by the rasterised 3D mask, or (one target)
 reset J outside the mask to I and re-solve at the end.
