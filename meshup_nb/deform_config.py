@@ -59,7 +59,10 @@ class DeformConfig:
     # "squared_mean": reg_weight x mean_i ||J_i - I||_F^2 (official code). "face_l2": reg_weight x
     # sum_i ||J_i - I||_F (paper, L_I), whose gradient has the same size at every face that moved,
     # however little; the paper gives no alpha for it (equal pull to squared_mean's at a per-face
-    # deviation d: reg_weight_l2 = 2 d reg_weight_sq / (9 F)). Measured on the bundled model: see REG_NORM_MEASURED
+    # deviation d: reg_weight_l2 = 2 d reg_weight_sq / (9 F)). Measured here, bundled model, icosphere
+    # (1280 faces) -> "a cube", 150 steps, seed 0: squared_mean 500: mean displacement 0.1202, rel.
+    # Chamfer 1.011; face_l2 0.0174 (= the formula at d 0.2): 0.1159, 1.0087; face_l2 0.39 (= 500 / F):
+    # 0.0006, 1.001 (frozen). Equal pull, equal result: the squared mean stays the default
     reg_norm: Literal["squared_mean", "face_l2"] = "squared_mean"
     raster_res: int = 128  # measured here; the paper rasterises at 512
     guidance: GuidanceConfig = field(default_factory=_deform_guidance)  # defaults: see GuidanceConfig
@@ -148,7 +151,10 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
             # a flat V_R's mask within ~0.1 of the control vertices (threshold 0.8)
             "roi.proximity": 0.15,
             "grad_accum": 1,  # every bundled-model default here was measured with 8 renders per Adam step
-            "guidance.timesteps": "per_step",  # measured here: TIMESTEPS_MEASURED
+            # measured here (icosphere 1280 faces -> "a cube", 150 steps, seed 0): "per_step" rel. Chamfer
+            # 1.011, mean displacement 0.1202; "per_view" 0.8535, 0.1573. One short seed: kept, as every
+            # other bundled default (450 steps, the view curriculum) was measured with one t per step
+            "guidance.timesteps": "per_step",
             # the reduction every bundled-model ROI measurement here (proximity 0.15 above, MODEL_CARD.md)
             # was taken with; "sum" favours the vertices the top-biased cameras see most often
             "roi.reduction": "mean",
