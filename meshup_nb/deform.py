@@ -1,7 +1,8 @@
 """The Deformer: one MeshUp run as a state object a notebook cell can step, inspect and resume.
 
 Per step (paper, section 3):  J (F,3,3) --solver--> V (N,3) --renderer--> B views --BSD--> SDS
-gradient; loss = SDS + reg_weight * mean((J - I)^2); Adam on J. Localised concepts additionally
+gradient, for ``grad_accum`` passes of views; loss = SDS + reg_weight * L_I (``reg_norm``: the
+official mean((J - I)^2) or the paper's sum_i ||J_i - I||); one Adam step on J. Localised concepts additionally
 capture the self-attention rows of their control vertices' pixels, splat them into the 3D ROI map
 V_R, and (several targets) mask their cross-attention by the rasterised 3D mask, or (one target)
 reset J outside the mask to I and re-solve at the end.
@@ -30,7 +31,7 @@ from meshup_nb.guidance import (
     GuidanceOutput,
 )
 from meshup_nb.guidance.bsd import resolve_cfg, validate_weights
-from meshup_nb.lora import attach_adapter, source_attention_rows
+from meshup_nb.lora import attach_adapter, source_attention_rows, source_cross_attention
 from meshup_nb.mesh import Mesh
 from meshup_nb.registry import load_denoiser
 from meshup_nb.render import RenderConfig, render, sample_cameras
@@ -163,34 +164,64 @@ class Deformer:
 
     # ---------------------------------------------------------------------------- optimise
     def step(self) -> dict:
-        """One optimisation step (paper, section 3); returns its losses and diagnostics."""
+        """One optimisation step (paper, section 3): ``grad_accum`` passes of ``views`` renders, their
+        gradients summed (averaged) into one Adam step; returns its losses and diagnostics."""
         t0 = time.perf_counter()
+        c = self.config
+        self.optimizer.zero_grad(set_to_none=True)
+        passes = [self._accumulate_pass(c.grad_accum) for _ in range(c.grad_accum)]
+        reg = self.regularizer()
+        (c.reg_weight * reg).backward()  # alpha L_I (reg_norm)
+        self.optimizer.step()
+
+        self.step_count += 1
+        with torch.no_grad():
+            self._vertices = self.solver.solve(self.J.detach()).cpu().numpy()
+        sds = sum(p["sds"] for p in passes) / len(passes)
+        ts = [p["t"] for p in passes]
+        record = dict(step=self.step_count, loss=sds + c.reg_weight * reg.item(), sds=sds, reg=reg.item(),
+                      t=ts[0] if len(ts) == 1 else ts, grad_norm=max(p["grad_norm"] for p in passes),
+                      masked=passes[0]["masked"], seconds=time.perf_counter() - t0)
+        self.history.append(record)
+        return record
+
+    def regularizer(self) -> torch.Tensor:
+        """L_I / alpha of the current J: mean_i ||J_i - I||_F^2 ("squared_mean", official code) or
+        sum_i ||J_i - I||_F ("face_l2", paper); differentiable in J."""
+        diff = self.J - self._identity
+        if self.config.reg_norm == "squared_mean":
+            return (diff**2).mean()
+        return torch.linalg.matrix_norm(diff).sum()  # Frobenius per face; its gradient at J_i = I is 0
+
+    def _accumulate_pass(self, n_passes: int) -> dict:
+        """Render ``views`` fresh views, back-propagate their SDS loss / n_passes into J.grad, and
+        accumulate the ROI; returns this pass's diagnostics."""
         c = self.config
         V = self.solver.solve(self.J)  # Poisson: the vertices of the current Jacobians
         cameras = self._sample_views(V)
         out = render(V, self.faces, cameras, self._render_config)
         Vd = V.detach()
         capture = self.localizer.capture_targets(Vd, cameras, out.fragments)  # control vertices -> pixels (P)
-        masks = self.localizer.attention_masks(self.step_count, c.iterations, Vd, cameras, out.fragments)  # R'_m
-        g = self._distill(out.images, capture, masks)  # BSD (SDS for one full-weight target)
-        rows = g.attention_rows
-        if capture is not None and self.source_lora is not None:
-            rows = self._source_rows(out.images, g.t, capture)
-        reg = ((self.J - self._identity) ** 2).mean()
-        loss = g.loss + c.reg_weight * reg  # SDS + alpha * mean((J - I)^2) (official form)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
+        rows = None
+        if self.localizer.masks_need_rows and self.localizer.masks_active(self.step_count, c.iterations):
+            # roi.mask_source="2d" (the paper's 3D-ROI ablation): this step's own R_m mask it, so
+            # its rows come from a capture pass before the masked guidance call
+            rows = self._pre_rows(out.images, capture)
+        source_maps = None
+        if (self.source_lora is not None and self.localizer.uses_inverse_mask
+                and self.localizer.masks_active(self.step_count, c.iterations)):
+            source_maps = self._source_maps(out.images)  # for the paper's inverse-mask term
+        masks = self.localizer.attention_masks(self.step_count, c.iterations, Vd, cameras, out.fragments,
+                                               rows=rows, capture=capture, source_maps=source_maps)  # R'_m
+        g = self._distill(out.images, None if rows is not None else capture, masks)  # BSD (SDS: one target at w=1)
+        if rows is None:
+            rows = g.attention_rows
+            if capture is not None and self.source_lora is not None:
+                rows = self._source_rows(out.images, g.t, capture)
+        (g.loss / n_passes).backward()
         if capture is not None and rows:
             self.localizer.accumulate(rows, capture, Vd, cameras, out.fragments)  # V_R += P^-1(R_m)
-
-        self.step_count += 1
-        with torch.no_grad():
-            self._vertices = self.solver.solve(self.J.detach()).cpu().numpy()
-        record = dict(step=self.step_count, loss=loss.item(), sds=g.loss.item(), reg=reg.item(), t=g.t,
-                      grad_norm=g.grad_norm, masked=masks is not None, seconds=time.perf_counter() - t0)
-        self.history.append(record)
-        return record
+        return dict(sds=g.loss.item(), t=g.t, grad_norm=g.grad_norm, masked=masks is not None)
 
     def _sample_views(self, V: torch.Tensor):
         """This step's random cameras: ``late_camera`` from ``late_camera_from`` x iterations on."""
@@ -217,8 +248,30 @@ class Deformer:
             adapters=adapters, generator=self.generator, step=self.step_count,
         )
 
+    def _pre_rows(self, images: torch.Tensor, capture: CaptureTargets) -> dict:
+        """Self-attention rows of the capture pixels from a pass of their own (null prompt, or the
+        source LoRA's model), at a timestep drawn for it."""
+        t = self.guidance.sample_timesteps(len(images), self.generator, self.step_count)
+        if self.source_lora is not None:
+            return self._source_rows(images, t, capture)
+        den = self.denoiser
+        with torch.no_grad():
+            x0 = den.prepare(images.detach())
+            noise = torch.randn(x0.shape, generator=self.generator, device=self.generator.device).to(x0)
+            pred = self.guidance.predict(den.add_noise(x0, noise, t), t, [den.encode([""])], [0.0],
+                                         capture_pixels=capture.pixels)
+        return pred.attention_rows or {}
+
+    def _source_maps(self, images: torch.Tensor) -> torch.Tensor:
+        """(B,res,res) the source LoRA's cross-attention map of its token, at a timestep drawn for it."""
+        t = self.guidance.sample_timesteps(len(images), self.generator, self.step_count)
+        return source_cross_attention(self.denoiser, self.source_lora, images, t, generator=self.generator,
+                                      layers=self.guidance.config.mask_layers)
+
     def _source_rows(self, images: torch.Tensor, t: int, capture: CaptureTargets) -> dict:
-        """Self-attention rows of the capture pixels from the source LoRA's UNet (paper: sharper)."""
+        """Self-attention rows of the capture pixels from the source LoRA's UNet (paper: sharper).
+        t : an int, or one per view (a list or (B,) tensor)."""
+        t = t if isinstance(t, (int, torch.Tensor)) else torch.as_tensor(t)
         return source_attention_rows(self.denoiser, self.source_lora, images, t, capture.pixels,
                                      generator=self.generator, capture_layers=self.guidance.config.capture_layers)
 

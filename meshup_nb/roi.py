@@ -14,6 +14,7 @@ object is 0.8-1.2 at every layer and timestep, so V_R alone is flat over the vis
 """
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -36,8 +37,15 @@ class ROIConfig:
 
     threshold: float = 0.8  # paper: th = 0.8
     # "sum" is the paper's V_R = sum_m P^-1(R_m); "mean" divides by how often each vertex was
-    # seen, so vertices that face the camera more often are not favoured.
-    reduction: Literal["sum", "mean"] = "mean"
+    # seen, so vertices that face the camera more often are not favoured. None: the denoiser's
+    # default (IF/SD "sum": paper; bundled model "mean": deform_config.denoiser_defaults)
+    reduction: Literal["sum", "mean"] | None = None
+    # what masks the cross-attention: "3d" the accumulated 3D map rasterised into each view (R'_m,
+    # paper); "2d" each view's own 2D ROI R_m, thresholded (the paper's 3D-ROI ablation, supplement)
+    mask_source: Literal["3d", "2d"] = "3d"
+    # R'_m's edges: "soft" interpolates the 0/1 vertex mask across the faces on its border (values
+    # in between; here, so the mask does not jump by whole faces between steps); "binary" rounds it (paper)
+    mask_edges: Literal["soft", "binary"] = "soft"
     roi_resolution: int = 32  # least size R_m is formed at before splatting; finer captured grids raise it
     # geodesic falloff (sigma, in units of the normalised mesh's longest side) multiplied into V_R
     # around the control vertices; 0: off (paper). None: the denoiser's default (deform_config.denoiser_defaults)
@@ -46,7 +54,7 @@ class ROIConfig:
     # Dijkstra, the measurements behind proximity=0.15 were made with it) overestimates by 5-10%
     proximity_geodesic: Literal["heat", "exact", "edges"] = "heat"
     warmup: float = 0.25  # fraction of iterations V_R accumulates before masks are applied: here
-    inverse_mask_weight: float = 0.8  # paper supplement (w_lora); 0: off. See Localizer.attention_masks
+    inverse_mask_weight: float = 0.8  # paper supplement (w_lora); 0: off. See Localizer.cross_attention_mask
     final_masked_solve: Literal["auto", "always", "never"] = "auto"  # "auto": single localised target (paper)
     # outside the mask: "fixed" holds the vertices at the source exactly (measured drift 0); "identity"
     # is the paper's J = I re-solve in least squares (outside/inside displacement 0.41 measured)
@@ -90,7 +98,7 @@ class ROIAccumulator:
     """V_R for C concepts over N vertices: sums (C,N) and visibility counts (C,N)."""
 
     def __init__(self, n_vertices: int, n_concepts: int, config: ROIConfig | None = None, device=None):
-        self.config = config or ROIConfig()
+        self.config = config or ROIConfig(reduction="mean")  # the default before it became per denoiser
         self.sums = torch.zeros(n_concepts, n_vertices, dtype=torch.float64, device=device)
         self.counts = torch.zeros_like(self.sums)
         self.updates = torch.zeros(n_concepts, dtype=torch.long, device=device)
@@ -121,6 +129,9 @@ class ROIAccumulator:
     def raw(self, concept: int) -> torch.Tensor:
         """(N,) V_R before normalisation (per the configured reduction)."""
         self._check_concept(concept)
+        if self.config.reduction is None:
+            raise ValueError("ROIConfig.reduction is None (the denoiser's default): resolve the config first "
+                             "(deform_config.denoiser_defaults), or give 'sum' or 'mean'")
         v = self.sums[concept] if self.config.reduction == "sum" else self.sums[concept] / self.counts[concept].clamp(min=1)
         return v * self.priors[concept]
 
@@ -157,8 +168,9 @@ class ROIAccumulator:
         fragments : these views' render (reused where its size is a multiple of ``resolution``)."""
         field = self.vertex_mask(concept).to(V.dtype)
         with torch.no_grad():
-            return rasterize_vertex_field(field, V.detach(), faces, cameras, resolution,
+            mask = rasterize_vertex_field(field, V.detach(), faces, cameras, resolution,
                                           fragments=fragments).clamp_(0.0, 1.0)
+        return (mask >= 0.5).to(mask.dtype) if self.config.mask_edges == "binary" else mask
 
     def state_dict(self) -> dict:
         return {"sums": self.sums.clone(), "counts": self.counts.clone(), "updates": self.updates.clone(),
@@ -210,6 +222,9 @@ class Localizer:
         if config.proximity is None:
             raise ValueError("ROIConfig.proximity is None (the denoiser's default): resolve the config first "
                              "(deform_config.denoiser_defaults), or give a value (0: off)")
+        if config.reduction is None:
+            raise ValueError("ROIConfig.reduction is None (the denoiser's default): resolve the config first "
+                             "(deform_config.denoiser_defaults), or give 'sum' or 'mean'")
         if len(weights) != len(controls):
             raise ValueError(f"got {len(weights)} weights for {len(controls)} concepts")
         self.config = config
@@ -268,28 +283,75 @@ class Localizer:
             start += len(ids)
         return CaptureTargets(torch.cat(parts, dim=1), slices)
 
+    @property
+    def masks_need_rows(self) -> bool:
+        """Whether masks come from this step's own 2D ROIs (``mask_source="2d"``): the step's
+        self-attention rows must then be captured before the masked guidance call."""
+        return self.config.mask_source == "2d" and self.uses_attention_masks
+
     def attention_masks(self, step: int, iterations: int, V: torch.Tensor, cameras: Cameras,
-                        fragments: Fragments | None = None) -> list[torch.Tensor | None] | None:
+                        fragments: Fragments | None = None, *, rows: dict[str, torch.Tensor] | None = None,
+                        capture: CaptureTargets | None = None,
+                        source_maps: torch.Tensor | None = None) -> list[torch.Tensor | None] | None:
         """Per concept its cross-attention mask (B,res,res) or None (not localised, or V_R still
         empty); None for the whole list when no mask applies at this step (one target, warm-up).
-        fragments : the step's render, reused for every concept's mask (see view_masks)."""
+        fragments : the step's render, reused for every concept's mask (see view_masks).
+        rows, capture : this step's captured self-attention rows {layer: (B,K,h,w)} and their
+        targets, required with ``mask_source="2d"`` (masks_need_rows), where they give the masks.
+        source_maps : (B,res,res) the source LoRA's cross-attention map of its token
+        (lora.source_cross_attention), for the paper's inverse-mask term (cross_attention_mask)."""
         if not self.masks_active(step, iterations):
             return None
-        return [self.cross_attention_mask(ci, V, cameras, fragments)
+        if self.config.mask_source == "2d":
+            if rows is None or capture is None:
+                raise ValueError("roi.mask_source='2d' masks with this step's own 2D ROIs: pass rows= and capture= "
+                                 "(the step's captured self-attention rows)")
+            return [self.cross_attention_mask(ci, V, cameras, fragments, rows=rows, capture=capture,
+                                              source_maps=source_maps)
+                    if ci in capture.slices else None for ci in range(self.n_concepts)]
+        return [self.cross_attention_mask(ci, V, cameras, fragments, source_maps=source_maps)
                 if ci in self.localized and int(self.roi.updates[ci]) > 0 else None for ci in range(self.n_concepts)]
 
-    def cross_attention_mask(self, concept: int, V: torch.Tensor, cameras: Cameras,
-                             fragments: Fragments | None = None) -> torch.Tensor:
-        """(B,h,w) R'_m of one concept, plus the stabilising inverse-mask term where it applies.
+    def view_roi_masks(self, concept: int, rows: dict[str, torch.Tensor], capture: CaptureTargets) -> torch.Tensor:
+        """(B,res,res) the per-view 2D ROI R_m of one concept, min-max normalised per view and
+        thresholded (the paper's ablation without the 3D ROI); zeros in views where none of its
+        control vertices is visible. rows : {layer: (B,K,h,w)} captured for ``capture``."""
+        sl = capture.slices[concept]
+        visible = capture.pixels[:, sl] >= 0
+        weights = visible.float() / visible.float().sum(1, keepdim=True).clamp(min=1)
+        per_layer = {name: r[:, sl].flatten(2).float() * weights[:, :, None].to(r.device) * weights.shape[1]
+                     for name, r in rows.items()}
+        maps = roi_from_attention_rows(per_layer, self.config.roi_resolution)  # (B,r,r)
+        flat = maps.flatten(1)
+        lo, hi = flat.min(1, keepdim=True).values, flat.max(1, keepdim=True).values
+        normalized = ((flat - lo) / (hi - lo).clamp(min=1e-12)).view_as(maps)
+        mask = (normalized >= self.config.threshold).float() * visible.any(1).float()[:, None, None].to(maps.device)
+        return F.interpolate(mask[:, None], size=(self.resolution, self.resolution), mode="nearest")[:, 0]
 
-        The paper adds w_inv x (~R'_m)-masked cross-attention of its source-fine-tuned UNet to the
-        low-weight target's cross-attention. Here every branch runs through one UNet (the source
-        LoRA serves the ROI capture pass only), so the term uses that target's own probabilities:
-        outside its ROI a low-weight target keeps w_inv of its attention instead of none."""
-        mask = self.roi.view_masks(concept, V, self.faces, cameras, self.resolution, fragments)
+    def cross_attention_mask(self, concept: int, V: torch.Tensor, cameras: Cameras,
+                             fragments: Fragments | None = None, *, rows: dict[str, torch.Tensor] | None = None,
+                             capture: CaptureTargets | None = None,
+                             source_maps: torch.Tensor | None = None) -> torch.Tensor:
+        """(B,h,w) R'_m of one concept, plus the stabilising inverse-mask term where it applies.
+        With ``rows`` and ``capture`` (``mask_source="2d"``) the base mask is the per-view R_m
+        (view_roi_masks) instead of the rasterised 3D mask.
+
+        The inverse-mask term (paper supplement; when 1 - max(w) < 0.2, for the targets below the
+        largest weight): with ``source_maps`` A (B,res,res), the cross-attention map of the UNet
+        fine-tuned on the source (the source LoRA), the mask becomes R'_m + w_lora (~R'_m) A, as
+        the paper adds w_lora x the ~R'_m-masked cross-attention of that UNet. Without a source
+        LoRA (fallback, this project's): R'_m + w_lora (~R'_m), i.e. outside its ROI the target
+        keeps w_lora of its own attention; on IF's joint softmax that barely suppresses it."""
+        if rows is not None:
+            mask = self.view_roi_masks(concept, rows, capture).to(V.device)
+        else:
+            mask = self.roi.view_masks(concept, V, self.faces, cameras, self.resolution, fragments)
         if self.uses_inverse_mask and self.weights[concept] < max(self.weights):
             w_inv = self.config.inverse_mask_weight
-            mask = mask + w_inv * (1.0 - mask)
+            outside = 1.0 - mask
+            if source_maps is not None:
+                outside = outside * source_maps.to(mask)
+            mask = mask + w_inv * outside
         return mask
 
     def accumulate(self, rows: dict[str, torch.Tensor], capture: CaptureTargets, V: torch.Tensor, cameras: Cameras,
@@ -322,11 +384,22 @@ class Localizer:
 
     def final_face_mask(self) -> torch.Tensor | None:
         """(F,) bool faces the final masked solve keeps (the union of the localised concepts' 3D
-        masks), or None when the run has no final masked solve or V_R is still empty."""
-        if not self.uses_final_masked_solve or int(self.roi.updates[self.localized[0]]) == 0:
+        masks), or None when the run has no final masked solve or no V_R has an update yet.
+
+        A localised concept whose V_R never had an update (its control vertices were hidden in
+        every view so far) has no mask: it is left out of the union with a RuntimeWarning."""
+        if not self.uses_final_masked_solve:
+            return None
+        seen = [ci for ci in self.localized if int(self.roi.updates[ci]) > 0]
+        unseen = [ci for ci in self.localized if ci not in seen]
+        if unseen and seen:
+            warnings.warn(f"concepts {unseen} have no ROI yet (their control vertices were never visible): the "
+                          f"final masked solve keeps the masks of concepts {seen} only; run more steps, or "
+                          f"pick control vertices the cameras see", RuntimeWarning, stacklevel=2)
+        if not seen:
             return None
         keep = torch.zeros(len(self.faces), dtype=torch.bool, device=self.faces.device)
-        for ci in self.localized:
+        for ci in seen:
             keep |= self.roi.face_mask(ci, self.faces)
         return keep
 

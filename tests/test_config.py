@@ -26,7 +26,7 @@ def test_every_guidance_field_is_reachable_from_deform_config():
     values = dict(guidance_scale=20.0, cfg="modified", t_min=0.1, t_max=0.9, t_max_final=0.5, anneal_end=20,
                   anneal_start=10, weighting="fantasia3d", grad_clip=1.0, nonfinite="raise", max_batch=3,
                   blend_layers=("up_*",), mask_layers=("mid_*",), capture_layers=("down_*",), capture_branch="blend",
-                  blend_text_embedding=False)
+                  blend_text_embedding=False, timesteps="per_view")
     assert set(values) == {f.name for f in dataclasses.fields(GuidanceConfig)}
     for name, value in values.items():
         config = replace_path(config, f"guidance.{name}", value)
@@ -58,7 +58,7 @@ def test_old_flat_config_dicts_still_load():
 
 
 @pytest.mark.parametrize("make, message", [
-    (lambda: ROIConfig(reduction="median"), "reduction='median': allowed values are 'sum' | 'mean'"),
+    (lambda: ROIConfig(reduction="median"), "reduction='median': expected 'sum' | 'mean' or None"),
     (lambda: ROIConfig(final_masked_solve="sometimes"), "allowed values are 'auto' | 'always' | 'never'"),
     (lambda: GuidanceConfig(capture_branch="middle"), "capture_branch='middle': expected 'plain' | 'blend' or int"),
     (lambda: GuidanceConfig(max_batch="4"), "max_batch='4': expected int or None"),

@@ -62,7 +62,7 @@ def _localizer(controls, weights, **roi):
 
     mesh = icosphere(2)
     faces = torch.as_tensor(mesh.faces, dtype=torch.long)
-    config = ROIConfig(**{"proximity": 0.0, **roi})
+    config = ROIConfig(**{"proximity": 0.0, "reduction": "mean", **roi})
     return mesh, faces, Localizer(mesh.vertices, faces, controls, weights, config, resolution=16)
 
 
@@ -91,7 +91,7 @@ def test_accumulate_skips_hidden_control_vertices_and_keeps_each_view_total():
     rows = {"layer": torch.rand(4, 4, 8, 8, generator=torch.Generator().manual_seed(0)).flatten(2).softmax(-1).view(4, 4, 8, 8)}
     loc.accumulate(rows, capture, V, cams)
     # by hand: visible rows only, each view's weights summing to the number of rows
-    expected = ROIAccumulator(len(V), 1, ROIConfig(proximity=0.0))
+    expected = ROIAccumulator(len(V), 1, ROIConfig(proximity=0.0, reduction="mean"))
     visible = capture.pixels >= 0
     w = visible.float() / visible.float().sum(1, keepdim=True).clamp(min=1) * 4
     views = [b for b in range(4) if bool(visible[b].any())]
@@ -176,3 +176,113 @@ def test_fragments_select_equals_rasterising_those_views():
     sub, fresh = rasterize(V, F, cams, 32).select(views), rasterize(V, F, cams[views], 32)
     for name in ("face_id", "pix", "pix_face", "pix_bary", "pix_depth", "clip"):
         assert torch.equal(getattr(sub, name), getattr(fresh, name)), name
+
+
+def test_final_masked_solve_always_with_a_concept_never_seen_skips_it_with_a_warning(sphere, random_denoiser,
+                                                                                    tmp_path):
+    top = np.flatnonzero(sphere.vertices[:, 1] > 0.5)
+    bottom = np.flatnonzero(sphere.vertices[:, 1] < -0.5)
+    d = Deformer(sphere, ["a cube", "a cone"], [0.5, 0.5], control={0: top, 1: bottom}, denoiser=random_denoiser,
+                 config=DeformConfig(iterations=2, views=2, raster_res=64, roi=ROIConfig(final_masked_solve="always")))
+    d.run(progress=False)
+    assert int(d.roi.updates[0]) > 0
+    d.roi.updates[1] = 0  # concept 1's control vertices never seen: it has no V_R
+    d.roi.sums[1] = 0
+    d.roi.counts[1] = 0
+    with pytest.warns(RuntimeWarning, match=r"concepts \[1\] have no ROI yet"):
+        keep = d.localizer.final_face_mask()
+    assert torch.equal(keep, d.roi.face_mask(0, d.faces))
+    with pytest.warns(RuntimeWarning, match="no ROI yet"):
+        paths = d.export(tmp_path)  # used to raise: "the ROI map of concept 1 has no updates yet"
+    assert paths["mesh"].is_file()
+
+
+def test_two_d_mask_source_masks_each_view_with_its_own_roi():
+    from meshup_nb.roi import CaptureTargets
+
+    mesh, faces, loc = _localizer([np.array([0, 1]), np.array([40, 41])], [0.5, 0.5], warmup=0.0, mask_source="2d")
+    V = torch.as_tensor(mesh.vertices, dtype=torch.float32)
+    cams = ring_cameras(2, V)
+    capture = CaptureTargets(torch.tensor([[5, 6, 7, 8], [-1, -1, 7, 8]]), {0: slice(0, 2), 1: slice(2, 4)})
+    rows = torch.full((2, 4, 8, 8), 1e-3)
+    rows[:, :, 2, 3] = 1.0  # every row peaks at one cell of the 8x8 layer
+    assert loc.masks_need_rows
+    with pytest.raises(ValueError, match="pass rows= and capture="):
+        loc.attention_masks(0, 10, V, cams)
+    masks = loc.attention_masks(0, 10, V, cams, rows={"layer": rows}, capture=capture)
+    assert int(loc.roi.updates.sum()) == 0  # no V_R needed: the masks are the step's own R_m
+    for mask in (masks[1][0], masks[1][1], masks[0][0]):
+        on = mask.nonzero()
+        # thresholded at 0.8 of the view's range: only the peak cell's area (rows 4-5, cols 6-7 at 16 px)
+        assert len(on) > 0 and set(mask.unique().tolist()) == {0.0, 1.0}
+        assert bool(((on[:, 0] >= 4) & (on[:, 0] < 6) & (on[:, 1] >= 6) & (on[:, 1] < 8)).all())
+    assert torch.equal(masks[0][1], torch.zeros(16, 16))  # view 1 sees no control vertex of concept 0
+
+
+def test_two_d_mask_source_masks_a_run_from_its_first_step(sphere, random_denoiser, monkeypatch):
+    from meshup_nb.guidance import BlendedScoreDistillation
+
+    top = np.flatnonzero(sphere.vertices[:, 1] > 0.5)
+    bottom = np.flatnonzero(sphere.vertices[:, 1] < -0.5)
+    seen = {}
+    for source in ("3d", "2d"):
+        d = Deformer(sphere, ["a cube", "a cone"], [0.5, 0.5], control={0: top, 1: bottom}, denoiser=random_denoiser,
+                     config=DeformConfig(iterations=2, views=2, raster_res=64,
+                                         roi=ROIConfig(warmup=0.0, mask_source=source)))
+        calls = []
+        call = BlendedScoreDistillation.__call__
+
+        def spy(self, images, targets, weights, *, masks=None, **kw):
+            calls.append((masks, kw["capture_pixels"]))
+            return call(self, images, targets, weights, masks=masks, **kw)
+
+        monkeypatch.setattr(BlendedScoreDistillation, "__call__", spy)
+        d.run(progress=False)
+        monkeypatch.undo()
+        seen[source] = calls
+        assert int(d.roi.updates[0]) == 2  # V_R still accumulates (roi_map, metrics)
+    assert seen["3d"][0][0] == [None, None]  # 3D: V_R is empty at step 0
+    masks, capture = seen["2d"][0]
+    assert capture is None  # rows came from the capture pass before the masked call
+    assert all(m is not None and set(m.unique().tolist()) <= {0.0, 1.0} for m in masks)
+
+
+def test_inverse_mask_term_with_a_source_lora_adds_its_cross_attention_outside_the_mask(sphere, random_denoiser,
+                                                                                       monkeypatch):
+    import meshup_nb.deform as deform_module
+    from meshup_nb.guidance import BlendedScoreDistillation
+    from meshup_nb.lora import LoRAConfig, fit_source_lora, remove_adapters
+    from meshup_nb.roi import ROIAccumulator
+
+    src = fit_source_lora(random_denoiser, sphere, progress=False,
+                          config=LoRAConfig.source(iterations=2, views=2, raster_res=32, lr=1e-2))
+    top = np.flatnonzero(sphere.vertices[:, 1] > 0.5)
+    bottom = np.flatnonzero(sphere.vertices[:, 1] < -0.5)
+    d = Deformer(sphere, ["a cube", "a cone"], [0.9, 0.1], control={0: top, 1: bottom}, denoiser=random_denoiser,
+                 config=DeformConfig(iterations=4, views=3, raster_res=64, roi=ROIConfig(warmup=0.0)), source_lora=src)
+    seen = {"masks": [], "plain": [], "source": []}
+    call, view_masks = BlendedScoreDistillation.__call__, ROIAccumulator.view_masks
+    cross = deform_module.source_cross_attention
+
+    def spy_call(self, images, targets, weights, *, masks=None, **kw):
+        seen["masks"].append((masks, list(seen["plain"][-2:]), seen["source"][-1] if seen["source"] else None))
+        return call(self, images, targets, weights, masks=masks, **kw)
+
+    monkeypatch.setattr(BlendedScoreDistillation, "__call__", spy_call)
+    monkeypatch.setattr(ROIAccumulator, "view_masks", lambda *a, **k: seen["plain"].append(view_masks(*a, **k))
+                        or seen["plain"][-1])
+    monkeypatch.setattr(deform_module, "source_cross_attention", lambda *a, **k: seen["source"].append(cross(*a, **k))
+                        or seen["source"][-1])
+    try:
+        d.run(progress=False)
+    finally:
+        monkeypatch.undo()
+        remove_adapters(random_denoiser)
+    assert seen["masks"][0][0] == [None, None]  # step 0: V_R still empty
+    masks, (R0, R1), A = next(m for m in seen["masks"] if m[0] is not None and None not in m[0])
+    assert A.shape == R1.shape and float(A.min()) >= 0 and torch.allclose(A.flatten(1).max(1).values, torch.ones(3))
+    assert torch.equal(masks[0], R0)  # the dominant target keeps its plain mask
+    torch.testing.assert_close(masks[1], R1 + 0.8 * (1 - R1) * A)  # paper: + w_lora (~R'_m) x source cross-attn
+    outside = R1 == 0
+    # the low-weight target (0.1) stays inside its mask: outside it, far less than the fallback's 0.8
+    assert float(masks[1][outside].mean()) < 0.8 * float(A[outside].mean()) + 1e-6 < 0.8

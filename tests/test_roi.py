@@ -150,3 +150,22 @@ def test_the_proximity_prior_follows_the_surface_distance():
                                    np.exp(-0.5 * (d / 0.3) ** 2))
     # edge paths overestimate the distance, so their prior falls off faster
     assert proximity_prior(m.vertices, m.faces, top, 0.3).sum() > proximity_prior(m.vertices, m.faces, top, 0.3, method="edges").sum()
+
+
+def test_binary_mask_edges_round_the_rasterised_mask():
+    from meshup_nb.mesh import icosphere
+    from meshup_nb.render import ring_cameras
+    from meshup_nb.roi import ROIAccumulator, ROIConfig
+
+    mesh = icosphere(2)
+    V = torch.as_tensor(mesh.vertices, dtype=torch.float32)
+    F = torch.as_tensor(mesh.faces, dtype=torch.long)
+    cams = ring_cameras(2, V)
+    masks = {}
+    for edges in ("soft", "binary"):
+        acc = ROIAccumulator(len(V), 1, ROIConfig(reduction="sum", mask_edges=edges))
+        acc.add(0, torch.rand(2, 8, 8, generator=torch.Generator().manual_seed(0)), V, F, cams)
+        masks[edges] = acc.view_masks(0, V, F, cams, 32)
+    soft = masks["soft"]
+    assert bool(((soft > 0) & (soft < 1)).any())  # soft: values in between on the mask's border
+    assert torch.equal(masks["binary"], (soft >= 0.5).float())  # binary (paper): 0 or 1
