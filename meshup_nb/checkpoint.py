@@ -1,37 +1,52 @@
 """Checkpoints of a Deformer: what a resume needs, written atomically, read back with checks.
 
-A checkpoint is one ``torch.save`` dict: J, the Adam state, V_R (the Localizer's accumulator), the
-RNG, the step and history, the config tree (``DeformConfig.to_dict``; the flat dicts written before
-the config had sections are read too), the concepts, the weights, the denoiser's name and the source
-mesh. Learned concepts' tokens and adapters are not stored: a resume gets them as Concept objects.
+A checkpoint is one ``torch.save`` dict (a zip file): J, the Adam state, V_R (the Localizer's
+accumulator), the RNG, the step and history, the config tree (``DeformConfig.to_dict``; the flat
+dicts written before the config had sections are read too), the concepts (``Concept.to_dict``:
+learned artifacts by file, sha256 and base model, saved beside the checkpoint when they have no
+file yet), the weights, the denoiser's name and the source mesh.
+
+``read`` verifies before anything is used: the zip's CRC32 of every member (``torch.load`` does not
+check them, so flipped bytes would land in J), the keys and types, J finite and plausible, the step
+against the history, the weights, the RNG state and the config.
 """
 from __future__ import annotations
 
+import math
 import os
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from meshup_nb.concepts import Concept
-from meshup_nb.config import ConfigError
+from meshup_nb.concepts import Concept, ConceptArtifactError
+from meshup_nb.config import ConfigError, to_dict
 from meshup_nb.deform_config import DeformConfig
 from meshup_nb.fileio import atomic_path
+from meshup_nb.guidance.bsd import validate_weights
 from meshup_nb.mesh import Mesh
 
-__all__ = ["CHECKPOINT_VERSION", "CheckpointError", "state_dict", "save", "load_state", "read", "resume"]
+__all__ = ["CHECKPOINT_VERSION", "CheckpointError", "state_dict", "save", "load_state", "read", "resume",
+           "differences"]
 
 CHECKPOINT_VERSION = 1
-REQUIRED_KEYS = ("version", "J", "optimizer", "roi", "generator", "step", "config", "concepts", "weights", "mesh")
+REQUIRED_KEYS = ("version", "J", "optimizer", "roi", "generator", "step", "history", "config", "concepts", "weights",
+                 "mesh")
+# |J| entries above this are not a deformation a run reaches (J starts at I and the regulariser pulls
+# it back; a 1000x local stretch renders as a spike): a damaged or hand-edited file
+J_PLAUSIBLE = 1e3
+_DAMAGED = "delete it to start over, or resume from an earlier copy"
 
 
 class CheckpointError(RuntimeError):
     """A checkpoint that cannot be read or does not belong to this run."""
 
 
-def state_dict(deformer) -> dict:
-    """Everything ``resume`` needs to continue ``deformer`` bit for bit."""
+def state_dict(deformer, folder: str | os.PathLike | None = None) -> dict:
+    """Everything ``resume`` needs to continue ``deformer`` bit for bit (learned concepts' artifacts
+    without a file are saved into ``folder``)."""
     return dict(
         version=CHECKPOINT_VERSION,
         J=deformer.J.detach().cpu().clone(),
@@ -41,19 +56,29 @@ def state_dict(deformer) -> dict:
         step=deformer.step_count,
         history=list(deformer.history),
         config=deformer.config.to_dict(),
-        concepts=[dict(prompt=c.prompt, control=None if c.control is None else c.control.tolist(),
-                       kind=c.kind, name=c.name) for c in deformer.concepts],
+        concepts=[c.to_dict(folder) for c in deformer.concepts],
         weights=list(deformer.weights),
         denoiser=deformer.denoiser.name,
         mesh=dict(vertices=deformer.source.vertices, faces=deformer.source.faces, path=deformer.source.source),
     )
 
 
-def save(deformer, path: str | os.PathLike) -> Path:
-    """Write ``state_dict(deformer)`` to ``path`` atomically (write beside it, then rename)."""
+def save(deformer, path: str | os.PathLike, state: dict | None = None) -> Path:
+    """Write ``state`` (default ``state_dict(deformer)``) to ``path`` atomically (write beside it,
+    then rename): a failed write (full disk) leaves the old checkpoint and no temporary file, and
+    raises OSError naming the file."""
     path = Path(path)
-    with atomic_path(path) as tmp:
-        torch.save(state_dict(deformer), tmp)
+    state = state_dict(deformer, path.parent) if state is None else state
+    if not torch.isfinite(state["J"]).all():
+        raise ValueError(f"the run diverged: J is not finite at step {state['step']}; not saving it over {path}. "
+                         f"Lower lr or guidance.guidance_scale, or raise reg_weight")
+    try:
+        with atomic_path(path) as tmp:
+            torch.save(state, tmp)
+    except OSError as exc:
+        raise OSError(exc.errno, f"could not write checkpoint {path}: {exc.strerror or exc}") from exc
+    except RuntimeError as exc:  # torch's zip writer reports a failed write (ENOSPC) as "enforce fail"
+        raise OSError(f"could not write checkpoint {path} ({exc}); is the disk full?") from exc
     return path
 
 
@@ -62,35 +87,115 @@ def load_state(deformer, state: dict) -> None:
     if state["J"].shape != deformer.J.shape:
         raise CheckpointError(f"checkpoint Jacobians have shape {tuple(state['J'].shape)}, this mesh needs "
                               f"{tuple(deformer.J.shape)}: the checkpoint belongs to another mesh")
+    try:
+        deformer.optimizer.load_state_dict(state["optimizer"])
+        deformer.localizer.load_state_dict(state["roi"])
+        deformer.generator.set_state(state["generator"])
+    except (ValueError, RuntimeError, KeyError, TypeError, IndexError) as exc:
+        raise CheckpointError(f"checkpoint optimiser / ROI / RNG state does not fit this run "
+                              f"({type(exc).__name__}: {exc}); {_DAMAGED}") from exc
     with torch.no_grad():
         deformer.J.copy_(state["J"].to(deformer.J))
-    deformer.optimizer.load_state_dict(state["optimizer"])
-    deformer.localizer.load_state_dict(state["roi"])
-    deformer.generator.set_state(state["generator"])
     deformer.step_count = int(state["step"])
     deformer.history = list(state["history"])
     with torch.no_grad():
         deformer._vertices = deformer.solver.solve(deformer.J.detach()).cpu().numpy()
 
 
+def _verify_zip(path: Path) -> None:
+    """CheckpointError unless every member of the zip matches its CRC32."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            bad = zf.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint {path} is not a checkpoint, or corrupt or truncated ({exc}); {_DAMAGED}") from exc
+    except Exception as exc:  # zlib.error and friends from a damaged compressed member
+        raise CheckpointError(f"checkpoint {path} is damaged ({type(exc).__name__}: {exc}); {_DAMAGED}") from exc
+    if bad is not None:
+        raise CheckpointError(f"checkpoint {path} is damaged: {bad} does not match its CRC32, so its bytes changed "
+                              f"after it was written (disk or copy error, or an edit); {_DAMAGED}")
+
+
+def _check(state: dict, path: Path) -> None:
+    """Types and values of a loaded checkpoint's entries; CheckpointError with the advice."""
+    def bad(what: str, advice: str = _DAMAGED):
+        raise CheckpointError(f"checkpoint {path}: {what}; {advice}")
+
+    J = state["J"]
+    if not isinstance(J, torch.Tensor) or J.ndim != 3 or tuple(J.shape[1:]) != (3, 3) or not J.is_floating_point():
+        bad(f"J must be an (F,3,3) float tensor, got {type(J).__name__} {tuple(getattr(J, 'shape', ()))}")
+    nonfinite = int((~torch.isfinite(J)).sum())
+    if nonfinite:
+        bad(f"J holds {nonfinite} non-finite entries; runs never save such a J, so the file was damaged or edited")
+    big = float(J.abs().max()) if J.numel() else 0.0
+    if big > J_PLAUSIBLE:
+        bad(f"J has an entry of magnitude {big:.4g} (a deformation holds |J| < {J_PLAUSIBLE:g}), so the file was "
+            f"damaged or edited")
+    step, history = state["step"], state["history"]
+    if not isinstance(history, list) or not all(isinstance(h, dict) for h in history):
+        bad(f"history must be a list of per-step records, got {type(history).__name__}")
+    if isinstance(step, bool) or not isinstance(step, int) or step < 0 or step != len(history):
+        bad(f"step {step!r} does not match its history of {len(history)} steps")
+    opt = state["optimizer"]
+    if not isinstance(opt, dict) or not {"state", "param_groups"} <= set(opt):
+        bad("the optimizer entry is not an Adam state dict")
+    gen = state["generator"]
+    try:
+        torch.Generator(device="cpu").set_state(gen)
+    except (TypeError, RuntimeError, ValueError) as exc:
+        bad(f"the random generator state is invalid ({exc})")
+    concepts = state["concepts"]
+    if not isinstance(concepts, list) or not concepts or not all(isinstance(c, dict) and isinstance(c.get("prompt"), str)
+                                                                  for c in concepts):
+        bad(f"concepts must be a non-empty list of concept records, got {concepts!r}")
+    weights = state["weights"]
+    try:
+        if not isinstance(weights, (list, tuple)):
+            raise ValueError(f"weights must be a list, got {weights!r}")
+        validate_weights(weights, len(concepts))
+    except (ValueError, TypeError) as exc:
+        bad(f"weights are invalid ({exc})")
+    mesh = state["mesh"]
+    if not isinstance(mesh, dict) or not {"vertices", "faces", "path"} <= set(mesh):
+        bad("the mesh entry lacks vertices, faces or path")
+    if not isinstance(state["config"], dict):
+        bad(f"config must be a dict, got {type(state['config']).__name__}")
+
+
 def read(path: str | os.PathLike) -> dict:
-    """The contents of a checkpoint file, checked: CheckpointError names what is wrong."""
+    """The contents of a checkpoint file, verified (see the module docstring): CheckpointError names
+    what is wrong and what to do."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"no checkpoint at {path}")
+    _verify_zip(path)
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # torch raises several types for a damaged zip/pickle
         raise CheckpointError(
-            f"checkpoint {path} is corrupt or truncated ({type(exc).__name__}: {exc}); delete it to "
-            f"start over, or resume from an earlier copy"
+            f"checkpoint {path} is corrupt or truncated ({type(exc).__name__}: {exc}); {_DAMAGED}"
         ) from exc
-    missing = set(REQUIRED_KEYS) - set(state) if isinstance(state, dict) else set(REQUIRED_KEYS)
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path} is not a meshup_nb checkpoint (it holds a {type(state).__name__}, not a dict)")
+    missing = set(REQUIRED_KEYS) - set(state)
     if missing:
-        raise CheckpointError(f"{path} is not a meshup_nb checkpoint (missing {sorted(missing)})")
+        raise CheckpointError(f"{path} is not a complete meshup_nb checkpoint (missing {sorted(missing)}); {_DAMAGED}")
     if state["version"] != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{path} has checkpoint version {state['version']}, this meshup_nb reads {CHECKPOINT_VERSION}")
+        raise CheckpointError(f"{path} has checkpoint version {state['version']!r}, this meshup_nb reads "
+                              f"{CHECKPOINT_VERSION}: use the meshup_nb that wrote it, or start over")
+    _check(state, path)
+    _config(state, path)
     return state
+
+
+def _config(state: dict, path: Path) -> DeformConfig:
+    try:
+        return DeformConfig.from_dict(state["config"])
+    except ConfigError as exc:
+        newer = "not a setting" in str(exc)
+        advice = ("it was probably written by a newer meshup_nb: upgrade to resume it, or start over"
+                  if newer else _DAMAGED)
+        raise CheckpointError(f"checkpoint {path} holds a config this meshup_nb cannot read ({exc}); {advice}") from exc
 
 
 def resume(
@@ -104,6 +209,7 @@ def resume(
     concepts: Sequence[Concept] | None = None,
 ):
     """Rebuild a ``deformer_cls`` (Deformer) from a checkpoint; see ``Deformer.resume``."""
+    path = Path(path)
     state = read(path)
     m = state["mesh"]
     if source is None:
@@ -112,31 +218,73 @@ def resume(
         else:
             source = Mesh.from_arrays(m["vertices"], m["faces"], repair=False)
     mesh = source if isinstance(source, Mesh) else Mesh.load(source)
-    if mesh.vertices.shape != m["vertices"].shape or not np.array_equal(mesh.faces, m["faces"]):
+    if mesh.vertices.shape != np.shape(m["vertices"]) or not np.array_equal(mesh.faces, m["faces"]):
         raise CheckpointError(
             f"checkpoint {path} was written for a mesh with {len(m['vertices'])} vertices / {len(m['faces'])} "
             f"faces, not this one ({mesh.n_vertices} / {mesh.n_faces})"
         )
+    moved = np.abs(np.asarray(mesh.vertices, dtype=np.float64) - np.asarray(m["vertices"], dtype=np.float64))
+    if moved.max(initial=0.0) > 0.0:
+        n = int((moved.max(axis=1) > 0).sum())
+        raise CheckpointError(
+            f"the source {mesh.source or 'mesh'} changed since checkpoint {path} was written: {n} vertices moved "
+            f"(up to {moved.max():.3g}); its Jacobians belong to the old shape. Restore the source, or start "
+            f"over without --resume"
+        )
     if concepts is None:
-        learned = [c["name"] for c in state["concepts"] if c["kind"] != "text"]
-        if learned:
-            raise CheckpointError(
-                f"checkpoint {path} uses learned concepts {learned}, whose tokens and adapters are not "
-                f"stored in it; pass concepts=[...] (the Concept objects from image_concept / mesh_concept "
-                f"/ load_concept) to resume"
-            )
-        concepts = [Concept(prompt=c["prompt"], control=None if c["control"] is None else np.asarray(c["control"]),
-                            kind=c["kind"], name=c["name"]) for c in state["concepts"]]
+        try:
+            concepts = [Concept.from_dict(c, folder=path.parent) for c in state["concepts"]]
+        except (ConceptArtifactError, ValueError) as exc:
+            raise CheckpointError(f"checkpoint {path}: {exc}") from exc
     elif [c.prompt for c in concepts] != [c["prompt"] for c in state["concepts"]]:
         raise CheckpointError(
             f"concepts {[c.prompt for c in concepts]} differ from the checkpoint's "
             f"{[c['prompt'] for c in state['concepts']]}"
         )
+    config = _config(state, path)
     try:
-        config = DeformConfig.from_dict(state["config"])
-    except ConfigError as exc:
-        raise CheckpointError(f"checkpoint {path} holds a config this meshup_nb cannot read: {exc}") from exc
-    deformer = deformer_cls(mesh, concepts, state["weights"], denoiser=denoiser or state["denoiser"], config=config,
-                            checkpoint=path, device=device, source_lora=source_lora)
+        deformer = deformer_cls(mesh, concepts, state["weights"], denoiser=denoiser or state["denoiser"],
+                                config=config, checkpoint=path, device=device, source_lora=source_lora)
+    except ValueError as exc:  # ModelMismatchError: learned concepts of another base model
+        raise CheckpointError(f"checkpoint {path} cannot be resumed with this model: {exc}") from exc
     load_state(deformer, state)
     return deformer
+
+
+def _flat(data, prefix: str = "") -> dict:
+    if isinstance(data, dict):
+        out = {}
+        for k, v in data.items():
+            out.update(_flat(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: data}
+
+
+def differences(deformer, *, concepts: Sequence[Concept] | None = None, weights: Sequence[float] | None = None,
+                config: DeformConfig | None = None, control: dict | None = None) -> list[str]:
+    """What a new command asks for that the resumed ``deformer`` does not do, one line each
+    ("concepts: ['a cone'] (checkpoint: ['a cube'])", "iterations: 20 (checkpoint: 6)")."""
+    out = []
+    if concepts is not None:
+        mine = [c.prompt for c in deformer.concepts]
+        asked = [c if isinstance(c, str) else c.prompt for c in concepts]
+        if asked != mine:
+            out.append(f"concepts: {asked} (checkpoint: {mine})")
+    if weights is not None and not np.allclose(np.asarray(weights, float), deformer.weights, rtol=0, atol=1e-9):
+        out.append(f"weights: {list(weights)} (checkpoint: {list(deformer.weights)})")
+    if control is not None:
+        for i, c in enumerate(deformer.concepts):
+            asked = control.get(i)
+            asked = None if asked is None else np.unique(np.asarray(asked, dtype=np.int64))
+            mine = c.control
+            if (asked is None) != (mine is None) or (asked is not None and not np.array_equal(asked, mine)):
+                out.append(f"control of concept {i}: {'none' if asked is None else f'{len(asked)} vertices'} "
+                           f"(checkpoint: {'none' if mine is None else f'{len(mine)} vertices'})")
+    if config is not None:
+        from meshup_nb.deform_config import resolve_config
+
+        asked, mine = _flat(to_dict(resolve_config(config, deformer.denoiser))), _flat(deformer.config.to_dict())
+        for key in sorted(set(asked) | set(mine)):
+            if asked.get(key) != mine.get(key):
+                out.append(f"{key}: {asked.get(key)!r} (checkpoint: {mine.get(key)!r})")
+    return out

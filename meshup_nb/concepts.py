@@ -7,6 +7,7 @@ Weights are not part of a concept: the same concepts are blended at many weights
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass, field, replace
@@ -18,6 +19,7 @@ __all__ = [
     "read_vertex_ids",
     "write_vertex_ids",
     "Concept",
+    "ConceptArtifactError",
     "as_concepts",
     "image_concept",
     "load_concept",
@@ -102,6 +104,21 @@ def write_vertex_ids(path: str | os.PathLike, ids, numbering: str | None = None)
     return p
 
 
+_ARTIFACT = {"image": "embedding", "mesh": "LoRA adapter"}
+
+
+class ConceptArtifactError(ValueError):
+    """A learned concept's artifact file is missing, changed, or belongs to another base model."""
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 @dataclass
 class Concept:
     """One target of the blend.
@@ -134,6 +151,100 @@ class Concept:
     @property
     def localized(self) -> bool:
         return self.control is not None
+
+    # ---- one serialisation for manifests, checkpoints, config.json and the CLI -----------------
+    @property
+    def artifact(self):
+        """The learned artifact (LearnedEmbedding of an image concept, LoRAAdapter of a mesh
+        concept) or None for a text concept."""
+        return self.extras.get("embedding", self.extras.get("lora"))
+
+    def to_dict(self, folder: str | os.PathLike | None = None) -> dict:
+        """A JSON-able dict that :meth:`from_dict` turns back into this concept.
+
+        A learned concept's artifact is referenced by file, sha256 and the base model's identity
+        (name and fingerprint), never copied into the dict. Its file is the one it was saved to or
+        loaded from (``extras["path"]``) while that still has the recorded content; otherwise it is
+        saved into ``folder`` as ``concept_<name>.safetensors`` (no folder: ValueError).
+        A path inside ``folder`` is stored relative to it, so the folder can move."""
+        data = dict(prompt=self.prompt, kind=self.kind, name=self.name,
+                    control=None if self.control is None else self.control.tolist())
+        artifact = self.artifact
+        if artifact is None:
+            return data
+        path = self.extras.get("path")
+        if path is None or not Path(path).is_file() or _sha256(Path(path)) != self.extras.get("sha256"):
+            if folder is None:
+                raise ValueError(f"concept {self.name!r}: its learned {_ARTIFACT[self.kind]} has no file yet; "
+                                 f"save it (concept.artifact.save(path)) or give a folder to write it into")
+            safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in self.name) or "concept"
+            path = artifact.save(Path(folder) / f"concept_{safe}.safetensors")
+            self.extras.update(path=str(path), sha256=_sha256(Path(path)))
+        path = Path(path)
+        if folder is not None and path.resolve().is_relative_to(Path(folder).resolve()):
+            stored = str(path.resolve().relative_to(Path(folder).resolve()))
+        else:
+            stored = str(path.resolve())
+        data["artifact"] = dict(path=stored, sha256=self.extras["sha256"], model=artifact.model,
+                                fingerprint=artifact.fingerprint)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict, denoiser=None, folder: str | os.PathLike | None = None) -> "Concept":
+        """The concept :meth:`to_dict` wrote. A learned concept's artifact is read from its file
+        (relative paths against ``folder``), checked against the recorded sha256 and installed into
+        ``denoiser``; ConceptArtifactError when the file is missing, changed, or belongs to another
+        model than ``denoiser``."""
+        if not isinstance(data, dict) or not isinstance(data.get("prompt"), str):
+            raise ValueError(f"a concept record needs at least a 'prompt' string, got {data!r}")
+        unknown = set(data) - {"prompt", "kind", "name", "control", "artifact"}
+        if unknown:
+            raise ValueError(f"concept record {data.get('prompt')!r} has unknown keys {sorted(unknown)}")
+        control = data.get("control")
+        try:
+            control = None if control is None else np.asarray(control, dtype=np.int64)
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise ValueError(f"concept {data['prompt']!r}: control must be a list of vertex ids ({exc})") from exc
+        kind, name, record = data.get("kind", "text"), data.get("name", ""), data.get("artifact")
+        if record is None:
+            if kind != "text":
+                raise ConceptArtifactError(
+                    f"concept {name or data['prompt']!r} is a learned {kind} concept but the record names no "
+                    f"artifact file (written by an older meshup_nb?); pass the concept object itself, or learn it again")
+            return cls(prompt=data["prompt"], control=control, kind=kind, name=name)
+        if not isinstance(record, dict) or not {"path", "sha256"} <= set(record):
+            raise ValueError(f"concept {name!r}: artifact must be {{'path', 'sha256', 'model', 'fingerprint'}}, got {record!r}")
+        path = Path(record["path"])
+        if not path.is_absolute() and folder is not None:
+            path = Path(folder) / path
+        what = f"concept {name!r}: learned {_ARTIFACT.get(kind, 'artifact')} {path}"
+        if not path.is_file():
+            raise ConceptArtifactError(f"{what} is missing; restore the file, or learn the concept again")
+        digest = _sha256(path)
+        if digest != record["sha256"]:
+            raise ConceptArtifactError(f"{what} changed since it was recorded (sha256 {digest[:12]}..., recorded "
+                                       f"{str(record['sha256'])[:12]}...); restore the original file or start a new run")
+        if denoiser is not None and "fingerprint" in record:
+            from meshup_nb.tokens import model_fingerprint
+
+            mine = model_fingerprint(denoiser)
+            if record["fingerprint"] != mine:
+                raise ConceptArtifactError(
+                    f"{what} was learned on model {record.get('model')!r} (fingerprint {record['fingerprint']}), "
+                    f"not on this denoiser {denoiser.name!r} (fingerprint {mine}); use that model, or learn it again")
+        if kind == "image":
+            from meshup_nb.inversion import LearnedEmbedding
+
+            extras = {"embedding": LearnedEmbedding.load(path)}
+        elif kind == "mesh":
+            from meshup_nb.lora import LoRAAdapter
+
+            extras = {"lora": LoRAAdapter.load(path)}
+        else:
+            raise ValueError(f"concept {name!r}: a {kind!r} concept has no learned artifact")
+        extras.update(path=str(path), sha256=digest)
+        concept = cls(prompt=data["prompt"], control=control, kind=kind, name=name, extras=extras)
+        return prepare_concepts(denoiser, [concept])[0] if denoiser is not None else concept
 
     def check_control(self, n_vertices: int) -> None:
         if self.control is not None and (self.control.min() < 0 or self.control.max() >= n_vertices):
@@ -201,11 +312,11 @@ def load_concept(denoiser, path, *, name: str = "", control=None) -> Concept:
     if file_format == EMBEDDING_FORMAT:
         emb = install_embedding(denoiser, LearnedEmbedding.load(path))
         return Concept(prompt=emb.prompt, control=control, kind="image", name=name or emb.name or emb.token,
-                       extras={"embedding": emb})
+                       extras={"embedding": emb, "path": str(path), "sha256": _sha256(Path(path))})
     if file_format == LORA_FORMAT:
         adapter = attach_adapter(denoiser, LoRAAdapter.load(path))
         return Concept(prompt=adapter.prompt, control=control, kind="mesh", name=name or adapter.token,
-                       extras={"lora": adapter})
+                       extras={"lora": adapter, "path": str(path), "sha256": _sha256(Path(path))})
     raise ValueError(f"{path} is neither a meshup_nb embedding nor a LoRA adapter file (format {file_format!r})")
 
 

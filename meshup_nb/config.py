@@ -13,13 +13,14 @@ This module imports nothing from the package, so every layer may use it.
 from __future__ import annotations
 
 import dataclasses
+import math
 import numbers
 import types
 import typing
 from typing import Any, Literal, Union
 
 __all__ = ["ConfigError", "check_fields", "describe_type", "field_types", "from_dict", "get_path",
-           "replace_path", "to_dict"]
+           "ranged", "replace_path", "to_dict"]
 
 
 class ConfigError(ValueError):
@@ -108,13 +109,55 @@ def coerce(hint, value, path: str):
     raise ConfigError(f"{path}={value!r}: expected {describe_type(hint)}, got {type(value).__name__}")
 
 
-def check_fields(config) -> None:
-    """Check and normalise every field of a (frozen) dataclass instance against its type hint.
+_BOUNDS = {"ge": (">=", lambda v, b: v >= b), "gt": (">", lambda v, b: v > b),
+           "le": ("<=", lambda v, b: v <= b), "lt": ("<", lambda v, b: v < b)}
 
-    Call it first in ``__post_init__``; range checks that types cannot express follow it."""
+
+def ranged(default=dataclasses.MISSING, *, ge=None, gt=None, le=None, lt=None, allow_inf: bool = False,
+           default_factory=dataclasses.MISSING) -> dataclasses.Field:
+    """A dataclass field whose numeric value (each number inside a tuple too) :func:`check_fields`
+    checks against bounds: ``lr: float = ranged(0.0025, gt=0)``. ``None`` values are not checked."""
+    bounds = {k: v for k, v in dict(ge=ge, gt=gt, le=le, lt=lt).items() if v is not None}
+    return dataclasses.field(default=default, default_factory=default_factory,
+                             metadata={"bounds": bounds, "allow_inf": allow_inf})
+
+
+def _numbers(value, path: str):
+    """(path, number) of every int/float leaf of a checked value (tuples walked, sections not)."""
+    if isinstance(value, bool):
+        return
+    if isinstance(value, numbers.Real):
+        yield path, value
+    elif isinstance(value, tuple):
+        for i, v in enumerate(value):
+            yield from _numbers(v, f"{path}[{i}]")
+
+
+def check_value(f: dataclasses.Field, value, path: str) -> None:
+    """Every number in ``value`` finite (unless the field allows inf; NaN never) and within the
+    field's :func:`ranged` bounds; ConfigError naming ``path``, the value and the allowed range."""
+    bounds = f.metadata.get("bounds", {})
+    for where, v in _numbers(value, path):
+        if math.isnan(v) or (math.isinf(v) and not f.metadata.get("allow_inf", False)):
+            raise ConfigError(f"{where}={v!r}: must be a finite number")
+        for key, bound in bounds.items():
+            op, ok = _BOUNDS[key]
+            if not ok(v, bound):
+                allowed = " and ".join(f"{_BOUNDS[k][0]} {b}" for k, b in bounds.items())
+                raise ConfigError(f"{where}={v!r}: must be {allowed}")
+
+
+def check_fields(config) -> None:
+    """Check and normalise every field of a (frozen) dataclass instance against its type hint, and
+    its numbers as finite and within the field's :func:`ranged` bounds, so a new field gets the
+    checks by its type and declaration alone.
+
+    Call it first in ``__post_init__``; checks that involve several fields follow it."""
+    fields = {f.name: f for f in dataclasses.fields(config)}
     for name, hint in field_types(type(config)).items():
         value = getattr(config, name)
         checked = coerce(hint, value, name)
+        check_value(fields[name], checked, name)
         if checked is not value:
             object.__setattr__(config, name, checked)
 

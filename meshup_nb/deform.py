@@ -8,8 +8,11 @@ reset J outside the mask to I and re-solve at the end.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
+import signal
+import threading
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -38,6 +41,27 @@ from meshup_nb.roi import CaptureTargets, Localizer, ROIAccumulator
 from meshup_nb.solver import PoissonSolver
 
 __all__ = ["DeformConfig", "Deformer", "CheckpointError", "denoiser_defaults"]
+
+
+@contextlib.contextmanager
+def _deferred_sigint():
+    """While active (main thread only), the first SIGINT only sets a flag the run loop checks at the
+    next step boundary; a second one raises KeyboardInterrupt at once. Yields ``pending()``."""
+    hits = []
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: False
+        return
+
+    def handler(signum, frame):
+        hits.append(signum)
+        if len(hits) > 1:
+            raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield lambda: bool(hits)
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 class Deformer:
@@ -236,35 +260,54 @@ class Deformer:
         """Run up to ``iterations`` more steps (default: until config.iterations).
 
         Each callback gets (deformer, record) after every step; returning False stops the run.
-        Ctrl-C / a kernel interrupt saves a checkpoint (when a path is set) and returns, so the
-        run continues with another ``run()`` or ``Deformer.resume(path)``.
+        Ctrl-C / a kernel interrupt (SIGINT) lets the current step finish, then saves a checkpoint
+        (when a path is set) and returns, so ``run()`` again or ``Deformer.resume(path)`` continues
+        exactly as an uninterrupted run would. A second Ctrl-C stops mid-step without saving (the
+        last checkpoint stays the resume point).
         """
         from tqdm.auto import tqdm
 
         target = self.config.iterations if iterations is None else self.step_count + int(iterations)
+        if target is None:
+            raise ValueError("config.iterations is None: resolve the config (Deformer does) or pass iterations")
         self._stop, self.interrupted = False, False
+        start = self.step_count
         bar = tqdm(total=target, initial=self.step_count, desc="MeshUp", disable=not progress, leave=True)
-        try:
-            while self.step_count < target and not self._stop:
-                record = self.step()
-                bar.update(1)
-                bar.set_postfix(loss=f"{record['loss']:.4g}", t=record["t"])
-                if self.checkpoint_path and self.step_count % self.config.checkpoint_every == 0:
+        in_step = False
+        with _deferred_sigint() as pending:
+            try:
+                while self.step_count < target and not self._stop:
+                    in_step = True
+                    record = self.step()
+                    in_step = False
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{record['loss']:.4g}", t=record["t"])
+                    if self.checkpoint_path and self.step_count % self.config.checkpoint_every == 0:
+                        self.save_checkpoint(self.checkpoint_path)
+                    if pending():
+                        raise KeyboardInterrupt
+                    if any(cb(self, record) is False for cb in callbacks):
+                        break
+            except KeyboardInterrupt:
+                self.interrupted = True
+                # a step cut short has advanced the RNG or Adam half-way: that state would not resume exactly
+                consistent = not in_step
+                if self.checkpoint_path and consistent:
                     self.save_checkpoint(self.checkpoint_path)
-                if any(cb(self, record) is False for cb in callbacks):
-                    break
-        except KeyboardInterrupt:
-            self.interrupted = True
-            if self.checkpoint_path:
-                self.save_checkpoint(self.checkpoint_path)
-            warnings.warn(
-                f"interrupted at step {self.step_count}"
-                + (f"; state saved to {self.checkpoint_path}" if self.checkpoint_path else "")
-                + "; call run() again to continue", RuntimeWarning, stacklevel=2,
-            )
-        finally:
-            bar.close()
-        if self.checkpoint_path and not self.interrupted:
+                if consistent:
+                    message = (f"interrupted at step {self.step_count}"
+                               + (f"; state saved to {self.checkpoint_path}" if self.checkpoint_path else "")
+                               + "; call run() again to continue")
+                else:
+                    message = (f"interrupted during step {self.step_count + 1}, which was cut short: this "
+                               f"Deformer's state is half-stepped"
+                               + (f"; resume from the last checkpoint {self.checkpoint_path}" if self.checkpoint_path
+                                  else ""))
+                warnings.warn(message, RuntimeWarning, stacklevel=2)
+            finally:
+                bar.close()
+        # a resumed run that was already finished has nothing new to save
+        if self.checkpoint_path and not self.interrupted and self.step_count > start:
             self.save_checkpoint(self.checkpoint_path)
         return self
 

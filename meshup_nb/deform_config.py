@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from meshup_nb.config import ConfigError, check_fields, from_dict, get_path, replace_path, to_dict
+from meshup_nb.config import ConfigError, check_fields, from_dict, get_path, ranged, replace_path, to_dict
 from meshup_nb.guidance import Denoiser, GuidanceConfig
 from meshup_nb.render import CameraConfig
 from meshup_nb.roi import ROIConfig
@@ -44,14 +44,14 @@ class DeformConfig:
     layers, max_batch; guidance.bsd.GuidanceConfig), ``roi`` (localisation; roi.ROIConfig),
     ``camera`` and ``late_camera`` (view distributions; render.CameraConfig)."""
 
-    iterations: int | None = None  # IF: 2400 (paper); tiny: measured, see denoiser_defaults
-    lr: float = 0.0025  # Adam on J: official code
-    views: int = 8  # renders per step: official code (paper: 16)
+    iterations: int | None = ranged(None, ge=1)  # IF: 2400 (paper); tiny: measured, see denoiser_defaults
+    lr: float = ranged(0.0025, gt=0)  # Adam on J: official code
+    views: int = ranged(8, ge=1)  # renders per step: official code (paper: 16)
     # x mean((J-I)^2); IF: 500 = official 50000 / 100 (its SDS weight). Self-blending weights set how far
     # the mesh goes only where this binds (Adam evens out the step size): raise it to interpolate
     # (bench concepts: MESH_REG_WEIGHT on the bundled model)
-    reg_weight: float | None = None
-    raster_res: int = 128  # measured here; the paper rasterises at 512
+    reg_weight: float | None = ranged(None, ge=0)
+    raster_res: int = ranged(128, ge=1)  # measured here; the paper rasterises at 512
     guidance: GuidanceConfig = field(default_factory=_deform_guidance)  # defaults: see GuidanceConfig
     roi: ROIConfig = field(default_factory=ROIConfig)  # defaults: see ROIConfig
     camera: CameraConfig | None = None  # None: the denoiser's training distribution / official ranges
@@ -59,23 +59,13 @@ class DeformConfig:
     # None: the denoiser's default (tiny: views from above after the first third, see
     # denoiser_defaults; IF/SD: no switch). An explicit `camera` alone also means no switch.
     late_camera: CameraConfig | None = None
-    late_camera_from: float | None = None
-    checkpoint_every: int = 50  # steps between checkpoints (with a checkpoint path): here, a Ctrl-C loses <= 50
-    seed: int = 0  # drives cameras, timesteps and noise: here, any fixed value
+    late_camera_from: float | None = ranged(None, ge=0, le=1)  # a fraction of the iterations (1: no switch)
+    checkpoint_every: int = ranged(50, ge=1)  # steps between checkpoints (with a checkpoint path): here, a Ctrl-C loses <= 50
+    # drives cameras, timesteps and noise: here, any fixed value in torch.Generator.manual_seed's range
+    seed: int = ranged(0, ge=0, le=2**64 - 1)
 
     def __post_init__(self) -> None:
-        check_fields(self)
-        if self.views < 1:
-            raise ValueError(f"views must be >= 1, got {self.views}")
-        if self.lr <= 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
-        if self.iterations is not None and self.iterations < 0:
-            raise ValueError(f"iterations must be >= 0 or None (the denoiser's default), got {self.iterations}")
-        if self.checkpoint_every < 1:
-            raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
-        if self.late_camera_from is not None and not 0.0 <= self.late_camera_from <= 1.0:
-            raise ValueError(f"late_camera_from is a fraction of the iterations in [0, 1] (1: no switch), "
-                             f"got {self.late_camera_from}")
+        check_fields(self)  # types, finiteness and every field's ranged() bounds
 
     def to_dict(self) -> dict:
         return to_dict(self)

@@ -111,7 +111,7 @@ def test_set_overrides_deform_config_and_names_bad_keys():
     assert (config.guidance.t_min, config.guidance.t_max) == (0.2, 0.9) and config.roi.threshold == 0.7
     assert config.roi.masked_solve_outside == "identity"
     for bad, message in [("guidance=20", "guidance=20: expected a GuidanceConfig object"), ("views", "PATH=VALUE"),
-                         ("views=0", "views must be >= 1"), ("roi.threshold=2", "threshold"),
+                         ("views=0", "views=0: must be >= 1"), ("roi.threshold=2", "threshold"),
                          ("nope=1", "'nope' is not a setting of DeformConfig")]:
         with pytest.raises(cli.CLIError, match=message):
             cli._config_from_args(argparse.Namespace(iters=None, seed=0, set=[bad]))
