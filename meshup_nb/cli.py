@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -67,15 +68,23 @@ def _parse_control(items: list[str], n_concepts: int, source: Mesh,
             raise CLIError(f"--control takes CONCEPT_INDEX:FILE (e.g. 0:head_ids.txt), got {item!r}")
         if int(index) >= n_concepts:
             raise CLIError(f"--control {item!r}: concept index {index} out of range for {n_concepts} concept(s)")
+        if int(index) in control:
+            raise CLIError(f"--control {item!r}: concept {index} already has a --control file; give one file per "
+                           f"concept (merge the ids into one file)")
         control[int(index)] = _read_ids(path, source, default_numbering)
     return control
 
 
-def prepare_output(out: Path, overwrite: bool, resume: bool) -> None:
-    """Refuse to write into a folder holding someone else's files unless --overwrite."""
-    if out.exists() and not out.is_dir():
-        raise CLIError(f"--out {out} exists and is not a folder")
-    if out.is_dir() and any(p.name != OWNER_MARK for p in out.iterdir()):
+def check_output(out: Path, overwrite: bool, resume: bool) -> None:
+    """Refuse a folder holding someone else's files unless --overwrite, and an --out below a file."""
+    from meshup_nb.fileio import LOCK_NAME
+
+    for parent in [out, *out.parents]:
+        if parent.exists() and not parent.is_dir():
+            raise CLIError(f"--out {out}: {parent} exists and is not a folder; choose another --out")
+        if parent.exists():
+            break
+    if out.is_dir() and any(p.name not in (OWNER_MARK, LOCK_NAME) for p in out.iterdir()):
         ours = (out / OWNER_MARK).is_file()
         if not (ours and resume) and not overwrite:
             owner = "an earlier meshup-nb run" if ours else "files meshup-nb did not write"
@@ -83,6 +92,11 @@ def prepare_output(out: Path, overwrite: bool, resume: bool) -> None:
                 f"--out {out} already holds {owner}; pass --resume to continue that run, --overwrite to "
                 f"replace it, or choose another folder"
             )
+
+
+def prepare_output(out: Path, overwrite: bool, resume: bool) -> None:
+    """``check_output``, then create the folder and mark it as this command's."""
+    check_output(out, overwrite, resume)
     out.mkdir(parents=True, exist_ok=True)
     (out / OWNER_MARK).write_text("written by meshup-nb\n")
 
@@ -95,10 +109,12 @@ def _config_from_args(args):
     from meshup_nb.config import ConfigError, replace_path
     from meshup_nb.deform_config import LEGACY_PATHS, DeformConfig
 
-    try:
-        config = DeformConfig(iterations=args.iters, seed=args.seed)
-    except ValueError as exc:
-        raise CLIError(str(exc)) from exc
+    config = DeformConfig()
+    for flag, path, value in (("--iters", "iterations", args.iters), ("--seed", "seed", args.seed)):
+        try:
+            config = replace_path(config, path, value)
+        except ConfigError as exc:
+            raise CLIError(f"{flag} {value}: {str(exc).partition(': ')[2]}") from exc
     for item in getattr(args, "set", None) or []:
         key, sep, raw = item.partition("=")
         key = key.strip()
@@ -118,47 +134,213 @@ def _config_from_args(args):
     return config
 
 
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp")
+
+
+class _ConceptAction(argparse.Action):
+    """--concept / --image-concept / --mesh-concept append (kind, value) to one list, so the
+    concepts keep the command line's order (weights and --control indices follow it)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        items = list(getattr(namespace, self.dest, None) or [])
+        items.append((self.const, values))
+        setattr(namespace, self.dest, items)
+
+
+def _named(spec: str, flag: str) -> tuple[str, str]:
+    name, sep, value = spec.partition("=")
+    if not sep or not name.strip() or not value.strip():
+        raise CLIError(f"{flag} takes NAME=PATH (e.g. {flag} mug=photos/), got {spec!r}")
+    return name.strip(), value.strip()
+
+
+def _image_files(value: str, flag: str) -> list[Path]:
+    """The image files of DIR or of FILE[,FILE...] (sorted, so the cache key is stable)."""
+    paths = [Path(v) for v in value.split(",") if v]
+    files = []
+    for p in paths:
+        if p.is_dir():
+            found = sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
+            if not found:
+                raise CLIError(f"{flag}: folder {p} holds no images ({', '.join(IMAGE_SUFFIXES)})")
+            files += found
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise CLIError(f"{flag}: {p} does not exist")
+    return files
+
+
+def _cache_key(*parts) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for part in parts:
+        h.update(Path(part).read_bytes() if isinstance(part, Path) else repr(part).encode())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def _cached_artifact(out: Path, name: str, key: str, learn, load):
+    """The artifact cached as out/concepts/NAME.safetensors when it was learned from the same
+    inputs (``key``), else ``learn()`` saved there; returns what ``load(path)`` gives."""
+    from meshup_nb.fileio import atomic_write_text
+
+    folder = out / "concepts"
+    path, meta = folder / f"{name}.safetensors", folder / f"{name}.json"
+    if path.is_file() and meta.is_file():
+        try:
+            if json.loads(meta.read_text()).get("key") == key:
+                print(f"concept {name}: reusing {path}")
+                return load(path)
+        except (ValueError, OSError):
+            pass  # a damaged cache entry is learned again
+    print(f"concept {name}: learning it (cached in {path})")
+    learn().save(path)
+    atomic_write_text(meta, json.dumps({"key": key}) + "\n")
+    return load(path)
+
+
+def _concepts_from_args(args, denoiser, out: Path, source: "Mesh") -> list:
+    """Concept objects of --concept / --image-concept / --mesh-concept, in command-line order;
+    learned ones come from the output folder's cache when their inputs are unchanged."""
+    from meshup_nb.concepts import Concept, load_concept
+    from meshup_nb.inversion import InversionConfig, invert_images
+    from meshup_nb.lora import LoRAConfig, fit_mesh_lora
+    from meshup_nb.mesh import Mesh, MeshError
+    from meshup_nb.tokens import model_fingerprint
+
+    concepts, names = [], set()
+    steps = args.learn_steps
+    for kind, spec in args.concepts or []:
+        if kind == "text":
+            concepts.append(Concept(spec))
+            continue
+        flag = f"--{kind}-concept"
+        name, value = _named(spec, flag)
+        if name in names:
+            raise CLIError(f"{flag} {spec!r}: a concept named {name!r} is given twice; use distinct names")
+        names.add(name)
+        fingerprint = model_fingerprint(denoiser)
+        if kind == "image":
+            files = _image_files(value, flag)
+            config = InversionConfig(steps=steps)
+            key = _cache_key("image", name, fingerprint, config, *files)
+            learn = lambda: invert_images(denoiser, [str(f) for f in files], name=name, config=config,  # noqa: E731
+                                          progress=not args.no_progress)
+        else:
+            try:
+                mesh = Mesh.load(value)
+            except MeshError as exc:
+                raise CLIError(f"{flag} {spec!r}: {exc}") from exc
+            config = LoRAConfig(iterations=steps, views=min(48, steps or 48))
+            key = _cache_key("mesh", name, fingerprint, config, Path(value))
+            learn = lambda: fit_mesh_lora(denoiser, mesh, config=config, progress=not args.no_progress)  # noqa: E731
+        try:
+            concepts.append(_cached_artifact(out, name, key, learn,
+                                             lambda path: load_concept(denoiser, path, name=name)))
+        except ValueError as exc:
+            raise CLIError(f"{flag} {spec!r}: {exc}") from exc
+    if not concepts:
+        raise CLIError("give at least one --concept, --image-concept or --mesh-concept")
+    return concepts
+
+
+def _source_lora(args, denoiser, out: Path, source: "Mesh"):
+    """--source-lora FILE (a saved adapter) or 'fit' (fitted on the source, cached in --out)."""
+    if not args.source_lora:
+        return None
+    from meshup_nb.lora import LoRAAdapter, LoRAConfig, fit_source_lora
+    from meshup_nb.tokens import model_fingerprint
+
+    try:
+        if args.source_lora != "fit":
+            return LoRAAdapter.load(args.source_lora)
+        config = LoRAConfig.source()
+        if args.learn_steps:
+            config = dataclasses.replace(config, iterations=args.learn_steps, views=min(config.views, args.learn_steps))
+        key = _cache_key("source", model_fingerprint(denoiser), config, source.vertices.tobytes(), source.faces.tobytes())
+        return _cached_artifact(out, "source_lora", key,
+                                lambda: fit_source_lora(denoiser, source, config=config, progress=not args.no_progress),
+                                LoRAAdapter.load)
+    except (ValueError, FileNotFoundError) as exc:
+        raise CLIError(f"--source-lora {args.source_lora}: {exc}") from exc
+
+
+def _describe_concepts(concepts) -> list[str]:
+    return [c.prompt if c.kind == "text" else f"{c.kind} concept {c.name!r}" for c in concepts]
+
+
 def _build_deformer(args, out: Path):
+    from meshup_nb import checkpoint as checkpoint_io
     from meshup_nb.deform import CheckpointError, Deformer
+    from meshup_nb.registry import load_denoiser
 
     checkpoint = out / "checkpoint.pt"
     model = MODEL_ALIASES.get(args.model, args.model)
+    source = _load_source(args.source)
+    config = _config_from_args(args)
+    if not args.concepts:
+        raise CLIError("give at least one --concept, --image-concept or --mesh-concept")
+    weights = args.weights
+    if weights is not None and len(weights) != len(args.concepts):
+        raise CLIError(f"got {len(weights)} --weights {weights} for {len(args.concepts)} concept(s); give one weight "
+                       f"per concept")
+    control = _parse_control(args.control, len(args.concepts), source, args.control_numbering)
+    try:
+        denoiser = load_denoiser(model)
+    except (ValueError, FileNotFoundError) as exc:
+        raise CLIError(str(exc)) from exc
+    source_lora = _source_lora(args, denoiser, out, source)
     if args.resume and checkpoint.is_file():
         try:
-            return Deformer.resume(checkpoint, denoiser=model)
+            deformer = Deformer.resume(checkpoint, source=source, denoiser=denoiser, source_lora=source_lora)
         except CheckpointError as exc:
             raise CLIError(str(exc)) from exc
-    source = _load_source(args.source)
-    concepts = args.concept
-    if not concepts:
-        raise CLIError("give at least one --concept")
-    weights = args.weights
-    if weights is not None and len(weights) != len(concepts):
-        raise CLIError(f"got {len(weights)} --weights {weights} for {len(concepts)} --concept(s); give one weight per concept")
-    control = _parse_control(args.control, len(concepts), source, args.control_numbering)
-    config = _config_from_args(args)
+        asked = [c if kind == "text" else f"{kind} concept {_named(c, '--' + kind + '-concept')[0]!r}"
+                 for kind, c in args.concepts]
+        diffs = [] if asked == _describe_concepts(deformer.concepts) else [
+            f"concepts: {asked} (checkpoint: {_describe_concepts(deformer.concepts)})"]
+        diffs += checkpoint_io.differences(
+            deformer, weights=weights if weights is not None else [1.0 / len(asked)] * len(asked), config=config,
+            control=control)
+        if diffs:
+            raise CLIError(f"--resume: this command differs from the run checkpointed in {checkpoint}: "
+                           + "; ".join(diffs) + ". Repeat the original arguments to resume it, or start a new run "
+                           "(another --out, or --overwrite)")
+        return deformer
+    concepts = _concepts_from_args(args, denoiser, out, source)
     try:
-        return Deformer(source, concepts, weights, control=control, denoiser=model, config=config, checkpoint=checkpoint)
+        return Deformer(source, concepts, weights, control=control, denoiser=denoiser, config=config,
+                        checkpoint=checkpoint, source_lora=source_lora)
     except (ValueError, FileNotFoundError) as exc:
         raise CLIError(str(exc)) from exc
 
 
 def _cmd_deform(args: argparse.Namespace) -> int:
+    from meshup_nb.export import check_not_source, output_paths
+    from meshup_nb.fileio import locked_folder
+
     out = Path(args.out)
-    if args.resume:
-        prepare_output(out, args.overwrite, resume=True)
-    deformer = _build_deformer(args, out)  # validates every input before anything is written
-    src = deformer.source.source
-    if src and Path(src).resolve().parent == out.resolve() and Path(src).stem == "deformed":
-        raise CLIError(f"the result would be written over the source {src}; choose another --out")
-    if not args.resume:
-        prepare_output(out, args.overwrite, resume=False)
-    print(deformer)
-    deformer.run(progress=not args.no_progress)
-    if deformer.interrupted:
-        print(f"interrupted: resume with the same command plus --resume (checkpoint in {out})")
-        return 130
-    paths = deformer.export(out)
+    check_output(out, args.overwrite, resume=args.resume)
+    learned = any(kind != "text" for kind, _ in args.concepts or []) or args.source_lora
+    # text concepts: every input is checked before anything is written; learned ones are cached in --out
+    deformer = None if learned or args.resume else _build_deformer(args, out)
+    with locked_folder(out):
+        prepare_output(out, args.overwrite, resume=args.resume)
+        if deformer is None:
+            deformer = _build_deformer(args, out)
+        try:
+            check_not_source(output_paths(deformer, out).values(), deformer.source.source)
+        except ValueError as exc:
+            raise CLIError(str(exc)) from exc
+        print(deformer)
+        deformer.run(progress=not args.no_progress)
+        if deformer.interrupted:
+            print(f"interrupted at step {deformer.step_count}; rerun the same command with --resume to continue "
+                  f"(checkpoint in {out})")
+            return 130
+        paths = deformer.export(out)
     for what, path in paths.items():
         print(f"{what:>15}: {path}")
     return 0
@@ -238,7 +420,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     deform = sub.add_parser("deform", help="deform a mesh towards weighted concepts")
     deform.add_argument("source", help="mesh file (obj, ply, off, stl, glb, gltf) or icosphere[:LEVEL]")
-    deform.add_argument("--concept", action="append", default=[], help="a target prompt; repeat for a blend")
+    deform.add_argument("--concept", dest="concepts", action=_ConceptAction, const="text", default=[],
+                        help="a target prompt; repeat for a blend")
+    deform.add_argument("--image-concept", dest="concepts", action=_ConceptAction, const="image",
+                        metavar="NAME=DIR_OR_FILES",
+                        help="an image target: textual inversion of the images in DIR (or FILE,FILE,...); "
+                             "learned once and cached in --out/concepts")
+    deform.add_argument("--mesh-concept", dest="concepts", action=_ConceptAction, const="mesh", metavar="NAME=MESH",
+                        help="a mesh target: DreamBooth-LoRA on renders of MESH; cached in --out/concepts")
+    deform.add_argument("--learn-steps", type=int, default=None,
+                        help="steps of textual inversion / LoRA iterations for learned concepts (default: the model's)")
+    deform.add_argument("--source-lora", default=None, metavar="FILE|fit",
+                        help="localise with the self-attention of a LoRA fitted to the source: a saved adapter "
+                             "file, or 'fit' to fit one (cached in --out/concepts)")
     deform.add_argument("--weights", type=float, nargs="+", help="one weight per concept, >= 0, sum <= 1")
     deform.add_argument("--control", action="append", default=[], metavar="CONCEPT_INDEX:FILE",
                         help="localise a concept to the vertex ids in FILE (txt, json or npy)")
@@ -292,13 +486,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from meshup_nb.checkpoint import CheckpointError
+    from meshup_nb.concepts import ConceptArtifactError
+    from meshup_nb.fileio import FolderInUseError
+
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except CLIError as exc:
+    except (CLIError, FolderInUseError, CheckpointError, ConceptArtifactError) as exc:
         print(f"meshup-nb {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a read-only folder, a full disk: the file and the reason, not a traceback
+        print(f"meshup-nb {args.command}: error: {exc}; check that the output folder is writable and the disk "
+              f"has space", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"meshup-nb {args.command}: interrupted; rerun the same command (with --resume for deform) to resume",
+              file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -47,20 +47,30 @@ def read_control_file(path: str | os.PathLike) -> tuple[np.ndarray, str | None]:
         raise FileNotFoundError(f"vertex id file {p} does not exist")
     numbering = None
     if p.suffix == ".npy":
-        ids = np.load(p)
+        try:
+            ids = np.load(p)
+        except Exception as exc:  # numpy raises ValueError, EOFError, UnpicklingError ... for a damaged file
+            raise ValueError(f"vertex id file {p} is not a readable .npy array ({type(exc).__name__}: {exc})") from exc
+        if not isinstance(ids, np.ndarray):
+            raise ValueError(f"vertex id file {p} holds {type(ids).__name__}, not an array of ids")
         if ids.dtype.names is not None:
             if len(ids.dtype.names) != 1 or ids.dtype.names[0] not in VERTEX_NUMBERINGS:
                 raise ValueError(f"vertex id file {p} has fields {ids.dtype.names}; expected one of {VERTEX_NUMBERINGS}")
             numbering = ids.dtype.names[0]
             ids = ids[numbering]
     elif p.suffix == ".json":
-        data = json.loads(p.read_text())
+        try:
+            data = json.loads(p.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ValueError(f"vertex id file {p} is not valid JSON ({exc})") from exc
         if isinstance(data, dict):
             if set(data) != {"numbering", "ids"}:
                 raise ValueError(f"vertex id file {p} must hold a list of ids or {{\"numbering\": ..., \"ids\": [...]}}, "
                                  f"got keys {sorted(data)}")
             numbering, data = data["numbering"], data["ids"]
-        ids = np.asarray(data)
+        if not isinstance(data, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in data):
+            raise ValueError(f"vertex id file {p} must hold a flat list of integer ids, got {str(data)[:60]}")
+        ids = np.asarray(data, dtype=object)
     else:
         lines = p.read_text().splitlines()
         for line in lines:
@@ -68,13 +78,16 @@ def read_control_file(path: str | os.PathLike) -> tuple[np.ndarray, str | None]:
                 numbering = line[len(_TXT_HEADER):].strip()
         words = " ".join(line for line in lines if not line.lstrip().startswith("#")).replace(",", " ").split()
         try:
-            ids = np.asarray([int(w) for w in words], dtype=np.int64)
+            ids = np.asarray([int(w) for w in words], dtype=object)
         except ValueError as exc:
             raise ValueError(f"vertex id file {p} must hold integer vertex ids: {exc}") from exc
     if numbering is not None and numbering not in VERTEX_NUMBERINGS:
         raise ValueError(f"vertex id file {p} states numbering {numbering!r}; expected one of {VERTEX_NUMBERINGS}")
-    if ids.size and not np.issubdtype(ids.dtype, np.integer):
+    if ids.size and ids.dtype != object and not np.issubdtype(ids.dtype, np.integer):
         raise ValueError(f"vertex id file {p} holds {ids.dtype} values; vertex ids are integers")
+    big = [int(i) for i in ids.ravel() if not -2**63 <= int(i) < 2**63]
+    if big:
+        raise ValueError(f"vertex id file {p} holds ids {big[:3]} too large to be vertex ids")
     return ids.astype(np.int64).ravel(), numbering
 
 

@@ -13,11 +13,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from meshup_nb.fileio import atomic_write_text
+from meshup_nb.fileio import atomic_path, atomic_write_text
 from meshup_nb.mesh import Mesh
 from meshup_nb.render import Cameras, RenderConfig, render, ring_cameras
 
-__all__ = ["render_preview", "preview_strip", "export", "metrics", "describe", "MESH_SUFFIXES"]
+__all__ = ["render_preview", "preview_strip", "export", "output_paths", "check_not_source", "metrics", "describe",
+           "MESH_SUFFIXES"]
 
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".off", ".stl")  # what Mesh.save writes with UVs kept
 
@@ -41,28 +42,52 @@ def preview_strip(vertices, faces, *, n_views: int = 8, resolution: int = 128) -
     return views.transpose(1, 0, 2, 3).reshape(resolution, n_views * resolution, 3)
 
 
+def output_paths(deformer, out_dir: str | os.PathLike, *, name: str = "deformed") -> dict[str, Path]:
+    """{what: path} of every file ``export`` writes into ``out_dir``."""
+    out = Path(out_dir)
+    src = deformer.source.source
+    ext = Path(src).suffix.lower() if src else ".obj"
+    ext = ext if ext in MESH_SUFFIXES else ".obj"
+    return {"mesh": out / f"{name}{ext}", "correspondence": out / f"{name}_correspondence.ply",
+            "preview": out / f"{name}_before_after.png", "metrics": out / "metrics.json", "config": out / "config.json"}
+
+
+def check_not_source(paths, source: str | os.PathLike | None) -> None:
+    """ValueError when any of ``paths`` is the ``source`` file (it would be overwritten)."""
+    if not source:
+        return
+    src = Path(source).resolve()
+    for path in paths:
+        if Path(path).resolve() == src:
+            raise ValueError(f"the output {path} would be written over the source {source}; choose another output "
+                             f"folder (or move or rename the source)")
+
+
 def export(deformer, out_dir: str | os.PathLike, *, name: str = "deformed") -> dict:
-    """Write a Deformer's result into ``out_dir``; returns {what: path} (see the module docstring)."""
+    """Write a Deformer's result into ``out_dir``; returns {what: path} (see the module docstring).
+
+    Refuses (ValueError, before writing anything) when any output would replace the source file."""
     from PIL import Image
 
     d = deformer
     out = Path(out_dir)
+    targets = output_paths(d, out, name=name)
+    check_not_source(targets.values(), d.source.source)
     out.mkdir(parents=True, exist_ok=True)
     V_final = d.result_vertices(source_units=True)
-    ext = Path(d.source.source).suffix.lower() if d.source.source else ".obj"
-    ext = ext if ext in MESH_SUFFIXES else ".obj"
-    paths = {"mesh": d.source.save(out / f"{name}{ext}", vertices=V_final)}
+    paths = {"mesh": d.source.save(targets["mesh"], vertices=V_final)}  # refuses to replace the source's own files
     # correspondence colours: each vertex coloured by where it started (dense correspondence is free)
     src = d.mesh.vertices
     colors = np.concatenate([(src - src.min(0)) / np.ptp(src, 0).clip(1e-9), np.ones((d.mesh.n_vertices, 1))], 1)
     corr = Mesh.from_arrays(V_final, d.mesh.faces, vertex_colors=(colors * 255).astype(np.uint8), repair=False)
-    paths["correspondence"] = corr.save(out / f"{name}_correspondence.ply")
+    paths["correspondence"] = corr.save(targets["correspondence"])
     before = d.preview(vertices=src)
     after = d.preview(vertices=d.result_vertices(source_units=False))
-    Image.fromarray(np.concatenate([before, after], axis=0)).save(out / f"{name}_before_after.png")
-    paths["preview"] = out / f"{name}_before_after.png"
-    paths["metrics"] = atomic_write_text(out / "metrics.json", json.dumps(metrics(d), indent=2) + "\n")
-    paths["config"] = atomic_write_text(out / "config.json", json.dumps(describe(d), indent=2, default=str) + "\n")
+    with atomic_path(targets["preview"]) as tmp:
+        Image.fromarray(np.concatenate([before, after], axis=0)).save(tmp)
+    paths["preview"] = targets["preview"]
+    paths["metrics"] = atomic_write_text(targets["metrics"], json.dumps(metrics(d), indent=2) + "\n")
+    paths["config"] = atomic_write_text(targets["config"], json.dumps(describe(d, out), indent=2, default=str) + "\n")
     return paths
 
 
@@ -84,15 +109,16 @@ def metrics(deformer) -> dict:
     )
 
 
-def describe(deformer) -> dict:
-    """config.json: the source, its size, the concepts, weights, denoiser, CFG used and config tree."""
+def describe(deformer, folder: str | os.PathLike | None = None) -> dict:
+    """config.json: the source, its size, the concepts (``Concept.to_dict``: learned artifacts by
+    file and fingerprint, saved into ``folder`` when they have no file yet), weights, denoiser, CFG
+    used and config tree."""
     d = deformer
     return dict(
         source=d.source.source,
         vertices=d.mesh.n_vertices,
         faces=d.mesh.n_faces,
-        concepts=[dict(prompt=c.prompt, kind=c.kind, control_vertices=0 if c.control is None else int(len(c.control)))
-                  for c in d.concepts],
+        concepts=[c.to_dict(folder) for c in d.concepts],
         weights=d.weights,
         denoiser=d.denoiser.name,
         cfg=d.guidance.config.cfg,

@@ -14,7 +14,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write_text", "atomic_write_bytes", "read_safetensors"]
+__all__ = ["FolderInUseError", "atomic_path", "atomic_write_text", "atomic_write_bytes", "locked_folder", "read_safetensors"]
 
 
 @contextmanager
@@ -66,3 +66,54 @@ def read_safetensors(path: str | os.PathLike, file_format: str, version: str, wh
     if meta.get("version") != version:
         raise ValueError(f"{path} has {what} file version {meta.get('version')!r}; this meshup_nb reads {version}")
     return tensors, meta
+
+
+class FolderInUseError(RuntimeError):
+    """Another live process holds the folder's lock; the message names its pid."""
+
+
+LOCK_NAME = ".meshup_nb.lock"
+
+
+@contextmanager
+def locked_folder(folder: str | os.PathLike, what: str = "meshup-nb run") -> Iterator[Path]:
+    """Hold ``folder/.meshup_nb.lock`` (holding this process's pid) for the block, so two runs
+    never write into one folder. A lock whose pid is no longer alive (a killed run) is taken over;
+    a live one raises FolderInUseError "in use by another meshup-nb run (pid N)"."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = folder / LOCK_NAME
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text().strip() or 0)
+            except (OSError, ValueError):
+                pid = 0  # unreadable or half-written: no live holder can be named
+            if pid and pid != os.getpid() and _alive(pid):
+                raise FolderInUseError(f"{folder} is in use by another {what} (pid {pid}); wait for it to finish, "
+                                       f"stop it, or choose another folder") from None
+            lock.unlink(missing_ok=True)  # stale: its process is gone
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(f"{os.getpid()}\n")
+        break
+    else:
+        raise FolderInUseError(f"could not take the lock {lock}; another run keeps recreating it")
+    try:
+        yield lock
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # exists, owned by someone else
+    except OverflowError:
+        return False
+    return True
