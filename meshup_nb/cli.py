@@ -380,25 +380,43 @@ def _cmd_keyframes(args: argparse.Namespace) -> int:
         raise CLIError("a blend space needs at least two --concept")
     if args.grid < 1:
         raise CLIError(f"--grid must be >= 1 (divisions of each simplex edge), got {args.grid}")
+    from meshup_nb.fileio import locked_folder
+    from meshup_nb.registry import load_denoiser
+
     out = Path(args.out)
-    prepare_output(out, args.overwrite, resume=True)
+    check_output(out, args.overwrite, resume=True)
     source = _load_source(args.source)
     weights = simplex_grid(len(args.concept), args.grid)
     config = _config_from_args(args)
+    model = MODEL_ALIASES.get(args.model, args.model)
     try:
-        keyframes = KeyframeSet(source, args.concept, weights, out, config=config,
-                                denoiser=MODEL_ALIASES.get(args.model, args.model))
+        denoiser = load_denoiser(model)
+        for concept in args.concept:
+            denoiser.encode([concept])  # an unknown word fails here, before the folder and manifest exist
+        keyframes = KeyframeSet(source, args.concept, weights, out, config=config, denoiser=model)
         keyframes.manifest()
     except ValueError as exc:
         raise CLIError(str(exc)) from exc
-    print(f"{len(weights)} keyframes, {len(keyframes.pending())} to run, in {out}")
-    executor = None
-    if args.scheduler:
-        from dask.distributed import Client
+    del denoiser
+    with locked_folder(out):
+        prepare_output(out, args.overwrite, resume=True)
+        print(f"{len(weights)} keyframes, {len(keyframes.pending())} to run, in {out}")
+        executor = None
+        if args.scheduler:
+            from dask.distributed import Client
 
-        executor = Client(args.scheduler)
-    keyframes.run(executor, threads=args.threads, progress=not args.no_progress)
-    paths = keyframes.export(out, mp4=args.mp4)
+            executor = Client(args.scheduler)
+        try:
+            keyframes.run(executor, threads=args.threads, progress=not args.no_progress)
+        except KeyboardInterrupt:
+            done = len(weights) - len(keyframes.pending())
+            print(f"interrupted; {done} of {len(weights)} keyframes are done and recorded in "
+                  f"{keyframes.manifest_path}; rerun the same command to resume")
+            return 130
+        try:
+            paths = keyframes.export(out, mp4=args.mp4)
+        except (ValueError, RuntimeError) as exc:
+            raise CLIError(str(exc)) from exc
     for what in ("glb", "gif", "mp4"):
         if what in paths:
             print(f"{what:>5}: {paths[what]}")

@@ -27,7 +27,7 @@ from meshup_nb.guidance.bsd import validate_weights
 from meshup_nb.mesh import Mesh
 from meshup_nb.render import ring_cameras
 
-__all__ = ["simplex_grid", "BlendSpace", "KeyframeSet", "export_glb_morph", "render_morph_animation"]
+__all__ = ["simplex_grid", "BlendSpace", "KeyframeSet", "export_glb_morph", "read_manifest", "render_morph_animation"]
 
 MANIFEST = "manifest.json"
 
@@ -165,6 +165,47 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def _keyframe_file(index: int) -> str:
+    return f"keyframe_{index:03d}.npy"
+
+
+def _ignore_sigint() -> None:
+    """Pool workers ignore Ctrl-C while idle (no traceback per worker); a running Deformer takes
+    SIGINT itself, finishes its step and saves its checkpoint."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def read_manifest(path: str | os.PathLike) -> dict:
+    """A keyframe folder's manifest.json, checked: ValueError naming the file and what is wrong
+    (invalid JSON, missing keys, wrong types, keyframe entries out of order)."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path} is not valid JSON ({exc}); delete it to start the keyframes over") from exc
+    types = dict(concepts=list, config=dict, denoiser=str, n_vertices=int, keyframes=list)
+    problems = [f"missing {k!r}" for k in types if not isinstance(data, dict) or k not in data] if isinstance(data, dict) \
+        else ["not a JSON object"]
+    problems += [f"{k!r} must be a {t.__name__}" for k, t in types.items()
+                 if isinstance(data, dict) and k in data and not isinstance(data[k], t)]
+    if not problems:
+        for i, entry in enumerate(data["keyframes"]):
+            if not isinstance(entry, dict) or not isinstance(entry.get("weights"), list):
+                problems.append(f"keyframes[{i}] must be an object with a 'weights' list")
+            elif entry.get("index", i) != i:
+                problems.append(f"keyframes[{i}] has index {entry.get('index')!r}")
+            elif entry.get("status") == "done" and (entry.get("file") != _keyframe_file(i)
+                                                     or not isinstance(entry.get("sha256"), str)):
+                problems.append(f"keyframes[{i}] is 'done' but names file {entry.get('file')!r} "
+                                f"(expected {_keyframe_file(i)!r} with its sha256)")
+    if problems:
+        raise ValueError(f"{path} is not a valid keyframe manifest: {'; '.join(problems)}. Delete it (finished "
+                         f"keyframes are then run again) or restore it")
+    return data
+
+
 def run_keyframe(job: dict) -> dict:
     """Run one keyframe (in any process or on any Dask worker) and write it atomically.
 
@@ -181,14 +222,14 @@ def run_keyframe(job: dict) -> dict:
     if ckpt.is_file():
         deformer = Deformer.resume(ckpt, source=job["source"], denoiser=job["denoiser"], device=job["device"])
     else:
-        concepts = [Concept(**c) for c in job["concepts"]]
+        concepts = [Concept.from_dict(c, folder=folder) for c in job["concepts"]]  # learned artifacts by file
         deformer = Deformer(job["source"], concepts, job["weights"], denoiser=job["denoiser"],
                             config=DeformConfig.from_dict(job["config"]), checkpoint=ckpt, device=job["device"])
     deformer.run(progress=False)
     if deformer.interrupted:
         raise KeyboardInterrupt(f"keyframe {job['index']} interrupted")
     V = deformer.result_vertices(source_units=True).astype(np.float32)
-    out = folder / f"keyframe_{job['index']:03d}.npy"
+    out = folder / _keyframe_file(job["index"])
     with atomic_path(out) as tmp:
         np.save(tmp, V)
     ckpt.unlink(missing_ok=True)
@@ -229,8 +270,7 @@ class KeyframeSet:
 
     def _fresh_manifest(self) -> dict:
         return dict(
-            concepts=[dict(prompt=c.prompt, kind=c.kind, name=c.name,
-                           control=None if c.control is None else c.control.tolist()) for c in self.concepts],
+            concepts=[c.to_dict(self.folder) for c in self.concepts],  # learned artifacts by file, sha256, model
             config=self.config.to_dict(),
             denoiser=self.denoiser,
             source=self.source.source,
@@ -241,7 +281,7 @@ class KeyframeSet:
     def manifest(self) -> dict:
         if not self.manifest_path.is_file():
             return self._fresh_manifest()
-        data = json.loads(self.manifest_path.read_text())
+        data = read_manifest(self.manifest_path)
         mine = self._fresh_manifest()
         for key in ("concepts", "config", "denoiser", "n_vertices"):
             if json.dumps(data[key], sort_keys=True) != json.dumps(mine[key], sort_keys=True):
@@ -257,6 +297,8 @@ class KeyframeSet:
 
     def _is_done(self, entry: dict) -> bool:
         if entry.get("status") != "done":
+            return False
+        if entry.get("file") != _keyframe_file(entry["index"]):  # an edited entry naming another keyframe's file
             return False
         path = self.folder / entry["file"]
         return path.is_file() and _sha256(path) == entry.get("sha256")
@@ -291,17 +333,36 @@ class KeyframeSet:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 
-            executor = ProcessPoolExecutor(max_workers=max(1, (os.cpu_count() or 2) // 2), mp_context=mp.get_context("spawn"))
+            executor = ProcessPoolExecutor(max_workers=max(1, (os.cpu_count() or 2) // 2), mp_context=mp.get_context("spawn"),
+                                           initializer=_ignore_sigint)
         elif hasattr(executor, "get_executor"):  # dask.distributed.Client
             executor = executor.get_executor()
+        futures, recorded = {}, set()
+
+        def record(future) -> None:
+            result = future.result()
+            manifest["keyframes"][result["index"]].update(
+                status="done", file=result["file"], sha256=result["sha256"], seconds=result["seconds"],
+                metrics=result["metrics"])
+            atomic_write_text(self.manifest_path, json.dumps(manifest, indent=2))
+            recorded.add(future)
+
         try:
             futures = {executor.submit(run_keyframe, job): job["index"] for job in jobs}
             for future in tqdm(as_completed(futures), total=len(futures), desc="keyframes", disable=not progress):
-                result = future.result()
-                entry = manifest["keyframes"][result["index"]]
-                entry.update(status="done", file=result["file"], sha256=result["sha256"],
-                             seconds=result["seconds"], metrics=result["metrics"])
-                atomic_write_text(self.manifest_path, json.dumps(manifest, indent=2))
+                record(future)
+        except KeyboardInterrupt:
+            # Ctrl-C: nothing new starts; keyframes that finished meanwhile are recorded, the running
+            # ones stop at their step boundary and keep a checkpoint for the rerun
+            for future in futures:
+                future.cancel()
+            for future in futures:
+                if future not in recorded and future.done() and not future.cancelled() and future.exception() is None:
+                    record(future)
+            if own:
+                executor.shutdown(wait=False, cancel_futures=True)
+                own = False
+            raise
         finally:
             if own:
                 executor.shutdown()
@@ -313,23 +374,27 @@ class KeyframeSet:
         missing = self.pending()
         if missing:
             raise RuntimeError(f"keyframes {missing} of {self.folder} are not finished; call run() first")
-        return np.stack([np.load(self.folder / f"keyframe_{i:03d}.npy") for i in range(len(self.weights))])
+        return np.stack([np.load(self.folder / _keyframe_file(i)) for i in range(len(self.weights))])
 
     def blend_space(self) -> BlendSpace:
         return BlendSpace(self.weights, self.vertices(), source=self.source.vertices)
 
     @classmethod
     def open(cls, folder: str | os.PathLike, source: Mesh | str | None = None) -> "KeyframeSet":
-        """Reopen a keyframe folder from its manifest."""
+        """Reopen a keyframe folder from its manifest (learned concepts from their recorded files)."""
         folder = Path(folder)
-        data = json.loads((folder / MANIFEST).read_text())
+        path = folder / MANIFEST
+        data = read_manifest(path)
         source = source if source is not None else data["source"]
         if source is None:
             raise ValueError(f"{folder}'s source mesh was built in memory; pass source=")
-        concepts = [Concept(prompt=c["prompt"], kind=c["kind"], name=c["name"],
-                            control=None if c["control"] is None else np.asarray(c["control"])) for c in data["concepts"]]
+        try:
+            concepts = [Concept.from_dict(c, folder=folder) for c in data["concepts"]]
+            config = DeformConfig.from_dict(data["config"])
+        except ValueError as exc:  # ConceptArtifactError stays one, for callers that tell them apart
+            raise type(exc)(f"{path}: {exc}") from exc
         return cls(source, concepts, np.array([k["weights"] for k in data["keyframes"]]), folder,
-                   config=DeformConfig.from_dict(data["config"]), denoiser=data["denoiser"])
+                   config=config, denoiser=data["denoiser"])
 
     def export(self, out: str | os.PathLike | None = None, *, per_keyframe: str = ".obj", gif: bool = True,
                mp4: bool = False, path_weights: np.ndarray | None = None) -> dict:
