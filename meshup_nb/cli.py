@@ -233,7 +233,7 @@ def _concepts_from_args(args, denoiser, out: Path, source: "Mesh") -> list:
                 mesh = Mesh.load(value)
             except MeshError as exc:
                 raise CLIError(f"{flag} {spec!r}: {exc}") from exc
-            config = LoRAConfig(iterations=steps, views=min(48, steps or 48))
+            config = LoRAConfig(iterations=steps)
             key = _cache_key("mesh", name, fingerprint, config, Path(value))
             learn = lambda: fit_mesh_lora(denoiser, mesh, config=config, progress=not args.no_progress)  # noqa: E731
         try:
@@ -258,7 +258,7 @@ def _source_lora(args, denoiser, out: Path, source: "Mesh"):
             return LoRAAdapter.load(args.source_lora)
         config = LoRAConfig.source()
         if args.learn_steps:
-            config = dataclasses.replace(config, iterations=args.learn_steps, views=min(config.views, args.learn_steps))
+            config = dataclasses.replace(config, iterations=args.learn_steps)
         key = _cache_key("source", model_fingerprint(denoiser), config, source.vertices.tobytes(), source.faces.tobytes())
         return _cached_artifact(out, "source_lora", key,
                                 lambda: fit_source_lora(denoiser, source, config=config, progress=not args.no_progress),

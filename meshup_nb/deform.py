@@ -363,9 +363,10 @@ class Deformer:
         """Steps, timings, final loss, displacements and ROI sizes of the run so far."""
         return export_io.metrics(self)
 
-    def describe(self) -> dict:
-        """What config.json records: source, sizes, concepts, weights, denoiser, CFG and config."""
-        return export_io.describe(self)
+    def describe(self, folder: str | os.PathLike | None = None) -> dict:
+        """What config.json records: source, sizes, concepts (learned ones by file and fingerprint,
+        saved into ``folder`` when they have no file yet), weights, denoiser, CFG and config."""
+        return export_io.describe(self, folder)
 
     def __repr__(self) -> str:
         names = ", ".join(f"{c.name}:{w:.2f}" for c, w in zip(self.concepts, self.weights))

@@ -7,6 +7,7 @@ keyframes, continuous across cells, and cheap enough for a slider (a weighted su
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import itertools
 import json
@@ -175,6 +176,24 @@ def _ignore_sigint() -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@contextlib.contextmanager
+def _workers_ignore_sigint(active: bool):
+    """While the pool starts its workers (in ``submit``), ignore SIGINT here: a spawned worker
+    inherits that, so a Ctrl-C while it is still importing gives no traceback. The parent's own
+    handler is back before it waits for results."""
+    import signal
+    import threading
+
+    if not active or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def read_manifest(path: str | os.PathLike) -> dict:
@@ -348,7 +367,8 @@ class KeyframeSet:
             recorded.add(future)
 
         try:
-            futures = {executor.submit(run_keyframe, job): job["index"] for job in jobs}
+            with _workers_ignore_sigint(own):
+                futures = {executor.submit(run_keyframe, job): job["index"] for job in jobs}
             for future in tqdm(as_completed(futures), total=len(futures), desc="keyframes", disable=not progress):
                 record(future)
         except KeyboardInterrupt:

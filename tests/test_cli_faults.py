@@ -2,6 +2,7 @@
 folder, changed arguments or sources on --resume, outputs named like the source, read-only and full
 disks, and the bad arguments that used to raise tracebacks (exit 2, one line naming the fix)."""
 import errno
+import json
 import os
 import random
 import signal
@@ -37,7 +38,10 @@ def test_sigint_at_a_random_point_then_resume_is_bit_identical(tmp_path):
     full = _cli(*run, "--out", str(tmp_path / "full"))
     cut = _cli(*run, "--out", str(tmp_path / "cut"))
     assert cut.stdout.readline().startswith("Deformer(")  # the run loop is starting
-    time.sleep(random.Random(os.getpid()).uniform(0.2, 2.0))  # a random point, mid-step or not
+    while not (tmp_path / "cut" / "checkpoint.pt").exists():  # step 7 is done: 23 steps to go
+        assert cut.poll() is None, cut.communicate()
+        time.sleep(0.02)
+    time.sleep(random.Random(os.getpid()).uniform(0.0, 0.5))  # a random point, mid-step or not
     cut.send_signal(signal.SIGINT)
     out, err = cut.communicate(timeout=300)
     assert cut.returncode == 130, (out, err)
@@ -200,3 +204,83 @@ def test_a_full_disk_at_export_is_one_line_and_leaves_no_temporary_file(tmp_path
     assert "No space left on device" in err and "disk has space" in err
     names = [p.name for p in (tmp_path / "out").iterdir()]
     assert "metrics.json" not in names and not [n for n in names if ".tmp" in n]
+
+
+def _square_images(folder: Path) -> Path:
+    from PIL import Image
+
+    folder.mkdir()
+    for i in range(2):
+        img = np.full((40, 40, 3), 255, np.uint8)
+        img[10 - i:30 + i, 10 - i:30 + i] = 70
+        Image.fromarray(img).save(folder / f"{i}.png")
+    return folder
+
+
+@pytest.mark.slow
+def test_image_and_mesh_concepts_from_the_command_line_are_cached_and_resumed(tmp_path, capsys):
+    from meshup_nb.mesh import icosphere
+
+    images = _square_images(tmp_path / "imgs")
+    icosphere(1).save(tmp_path / "blob.obj")
+    args = ["deform", "icosphere:1", "--image-concept", f"square={images}", "--mesh-concept",
+            f"blob={tmp_path / 'blob.obj'}", "--concept", "a cube", "--weights", "0.4", "0.3", "0.3",
+            "--learn-steps", "1", "--iters", "2", "--set", "checkpoint_every=1", *TINY, "--out", str(tmp_path / "out")]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "concept square: learning it" in out and "concept blob: learning it" in out
+    config = json.loads((tmp_path / "out" / "config.json").read_text())
+    square, blob = config["concepts"][0], config["concepts"][1]
+    assert square["kind"] == "image" and square["artifact"]["path"] == "concepts/square.safetensors"
+    assert blob["kind"] == "mesh" and len(blob["artifact"]["sha256"]) == 64
+    # --resume takes the artifacts the checkpoint names (fingerprint-checked), learning nothing again
+    assert main([*args, "--resume"]) == 0
+    assert "learning" not in capsys.readouterr().out
+    # a new run over the same inputs reuses the cache
+    assert main([*args, "--overwrite"]) == 0
+    out = capsys.readouterr().out
+    assert "concept square: reusing" in out and "concept blob: reusing" in out
+    # a checkpointed artifact that changed stops the resume
+    (tmp_path / "out" / "concepts" / "square.safetensors").write_bytes(b"edited")
+    assert main([*args, "--resume"]) == 2
+    assert "changed since it was recorded" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_source_lora_is_fitted_once_and_reused_on_resume(tmp_path, capsys):
+    (tmp_path / "ids.txt").write_text("0 1 2 3\n")
+    args = ["deform", "icosphere:1", "--concept", "a cube", "--concept", "a cone", "--control",
+            f"0:{tmp_path / 'ids.txt'}", "--source-lora", "fit", "--learn-steps", "1", "--iters", "2", *TINY,
+            "--set", "roi.warmup=0", "--out", str(tmp_path / "out")]
+    assert main(args) == 0
+    assert "concept source_lora: learning it" in capsys.readouterr().out
+    assert (tmp_path / "out" / "concepts" / "source_lora.safetensors").is_file()
+    assert main([*args, "--resume"]) == 0
+    assert "concept source_lora: reusing" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_keyframes_ctrl_c_to_the_process_group_is_one_line_and_resumes(tmp_path):
+    run = ["keyframes", "icosphere:1", "--concept", "a cube", "--concept", "a cone", "--grid", "1", "--iters", "20",
+           *TINY, "--set", "checkpoint_every=1", "--threads", "1", "--out", str(tmp_path / "kf")]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "meshup_nb.cli", *run], cwd=ROOT, env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    assert "2 keyframes, 2 to run" in proc.stdout.readline()
+    while not list((tmp_path / "kf").glob("keyframe_000*")):  # the first keyframe has taken a step
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    time.sleep(random.Random(os.getpid()).uniform(0.0, 0.5))
+    os.killpg(proc.pid, signal.SIGINT)  # as Ctrl-C in a terminal: the command and its workers
+    out, err = proc.communicate(timeout=300)
+    if proc.returncode == 0:
+        pytest.fail("the grid finished before the interrupt; raise --iters")  # pragma: no cover
+    assert proc.returncode == 130, err
+    assert "interrupted;" in out and "rerun the same command to resume" in out
+    assert "Traceback" not in err, err
+    manifest = json.loads((tmp_path / "kf" / "manifest.json").read_text())
+    done = [k["index"] for k in manifest["keyframes"] if k["status"] == "done"]
+    rerun = subprocess.run([sys.executable, "-m", "meshup_nb.cli", *run], cwd=ROOT, env=env, text=True,
+                           capture_output=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr
+    assert f"{2 - len(done)} to run" in rerun.stdout
