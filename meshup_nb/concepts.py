@@ -198,8 +198,9 @@ class Concept:
             stored = str(path.resolve().relative_to(Path(folder).resolve()))
         else:
             stored = str(path.resolve())
+        # token: the one the prompt holds now (a taken slot may have moved it from the file's own)
         data["artifact"] = dict(path=stored, sha256=self.extras["sha256"], model=artifact.model,
-                                fingerprint=artifact.fingerprint)
+                                fingerprint=artifact.fingerprint, token=artifact.token)
         return data
 
     @classmethod
@@ -256,7 +257,9 @@ class Concept:
         else:
             raise ValueError(f"concept {name!r}: a {kind!r} concept has no learned artifact")
         extras.update(path=str(path), sha256=digest)
-        concept = cls(prompt=data["prompt"], control=control, kind=kind, name=name, extras=extras)
+        loaded = extras.get("embedding", extras.get("lora"))
+        prompt = data["prompt"].replace(record.get("token") or loaded.token, loaded.token)
+        concept = cls(prompt=prompt, control=control, kind=kind, name=name, extras=extras)
         return prepare_concepts(denoiser, [concept])[0] if denoiser is not None else concept
 
     def check_control(self, n_vertices: int) -> None:

@@ -343,7 +343,9 @@ class Deformer:
 
         source : the source mesh (default: the file it was loaded from, else the stored geometry).
         source_lora : the source LoRA the run used, if any (adapters are not stored in checkpoints).
-        concepts : the Concept objects of learned concepts (their tokens and adapters are not stored).
+        concepts : Concept objects to use instead of the checkpoint's records (default: rebuilt from
+            them; learned concepts' artifacts are read from the files the records name, checked by
+            sha256 and base model).
         """
         return checkpoint_io.resume(cls, path, source=source, denoiser=denoiser, device=device,
                                  source_lora=source_lora, concepts=concepts)
