@@ -7,6 +7,7 @@ Weights are not part of a concept: the same concepts are blended at many weights
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass, field, replace
@@ -18,6 +19,7 @@ __all__ = [
     "read_vertex_ids",
     "write_vertex_ids",
     "Concept",
+    "ConceptArtifactError",
     "as_concepts",
     "image_concept",
     "load_concept",
@@ -45,20 +47,30 @@ def read_control_file(path: str | os.PathLike) -> tuple[np.ndarray, str | None]:
         raise FileNotFoundError(f"vertex id file {p} does not exist")
     numbering = None
     if p.suffix == ".npy":
-        ids = np.load(p)
+        try:
+            ids = np.load(p)
+        except Exception as exc:  # numpy raises ValueError, EOFError, UnpicklingError ... for a damaged file
+            raise ValueError(f"vertex id file {p} is not a readable .npy array ({type(exc).__name__}: {exc})") from exc
+        if not isinstance(ids, np.ndarray):
+            raise ValueError(f"vertex id file {p} holds {type(ids).__name__}, not an array of ids")
         if ids.dtype.names is not None:
             if len(ids.dtype.names) != 1 or ids.dtype.names[0] not in VERTEX_NUMBERINGS:
                 raise ValueError(f"vertex id file {p} has fields {ids.dtype.names}; expected one of {VERTEX_NUMBERINGS}")
             numbering = ids.dtype.names[0]
             ids = ids[numbering]
     elif p.suffix == ".json":
-        data = json.loads(p.read_text())
+        try:
+            data = json.loads(p.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ValueError(f"vertex id file {p} is not valid JSON ({exc})") from exc
         if isinstance(data, dict):
             if set(data) != {"numbering", "ids"}:
                 raise ValueError(f"vertex id file {p} must hold a list of ids or {{\"numbering\": ..., \"ids\": [...]}}, "
                                  f"got keys {sorted(data)}")
             numbering, data = data["numbering"], data["ids"]
-        ids = np.asarray(data)
+        if not isinstance(data, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in data):
+            raise ValueError(f"vertex id file {p} must hold a flat list of integer ids, got {str(data)[:60]}")
+        ids = np.asarray(data, dtype=object)
     else:
         lines = p.read_text().splitlines()
         for line in lines:
@@ -66,13 +78,16 @@ def read_control_file(path: str | os.PathLike) -> tuple[np.ndarray, str | None]:
                 numbering = line[len(_TXT_HEADER):].strip()
         words = " ".join(line for line in lines if not line.lstrip().startswith("#")).replace(",", " ").split()
         try:
-            ids = np.asarray([int(w) for w in words], dtype=np.int64)
+            ids = np.asarray([int(w) for w in words], dtype=object)
         except ValueError as exc:
             raise ValueError(f"vertex id file {p} must hold integer vertex ids: {exc}") from exc
     if numbering is not None and numbering not in VERTEX_NUMBERINGS:
         raise ValueError(f"vertex id file {p} states numbering {numbering!r}; expected one of {VERTEX_NUMBERINGS}")
-    if ids.size and not np.issubdtype(ids.dtype, np.integer):
+    if ids.size and ids.dtype != object and not np.issubdtype(ids.dtype, np.integer):
         raise ValueError(f"vertex id file {p} holds {ids.dtype} values; vertex ids are integers")
+    big = [int(i) for i in ids.ravel() if not -2**63 <= int(i) < 2**63]
+    if big:
+        raise ValueError(f"vertex id file {p} holds ids {big[:3]} too large to be vertex ids")
     return ids.astype(np.int64).ravel(), numbering
 
 
@@ -100,6 +115,21 @@ def write_vertex_ids(path: str | os.PathLike, ids, numbering: str | None = None)
         header = "" if numbering is None else f"{_TXT_HEADER}{numbering}\n"
         p.write_text(header + "".join(f"{i}\n" for i in ids))
     return p
+
+
+_ARTIFACT = {"image": "embedding", "mesh": "LoRA adapter"}
+
+
+class ConceptArtifactError(ValueError):
+    """A learned concept's artifact file is missing, changed, or belongs to another base model."""
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 @dataclass
@@ -134,6 +164,103 @@ class Concept:
     @property
     def localized(self) -> bool:
         return self.control is not None
+
+    # ---- one serialisation for manifests, checkpoints, config.json and the CLI -----------------
+    @property
+    def artifact(self):
+        """The learned artifact (LearnedEmbedding of an image concept, LoRAAdapter of a mesh
+        concept) or None for a text concept."""
+        return self.extras.get("embedding", self.extras.get("lora"))
+
+    def to_dict(self, folder: str | os.PathLike | None = None) -> dict:
+        """A JSON-able dict that :meth:`from_dict` turns back into this concept.
+
+        A learned concept's artifact is referenced by file, sha256 and the base model's identity
+        (name and fingerprint), never copied into the dict. Its file is the one it was saved to or
+        loaded from (``extras["path"]``) while that still has the recorded content; otherwise it is
+        saved into ``folder`` as ``concept_<name>.safetensors`` (no folder: ValueError).
+        A path inside ``folder`` is stored relative to it, so the folder can move."""
+        data = dict(prompt=self.prompt, kind=self.kind, name=self.name,
+                    control=None if self.control is None else self.control.tolist())
+        artifact = self.artifact
+        if artifact is None:
+            return data
+        path = self.extras.get("path")
+        if path is None or not Path(path).is_file() or _sha256(Path(path)) != self.extras.get("sha256"):
+            if folder is None:
+                raise ValueError(f"concept {self.name!r}: its learned {_ARTIFACT[self.kind]} has no file yet; "
+                                 f"save it (concept.artifact.save(path)) or give a folder to write it into")
+            safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in self.name) or "concept"
+            path = artifact.save(Path(folder) / f"concept_{safe}.safetensors")
+            self.extras.update(path=str(path), sha256=_sha256(Path(path)))
+        path = Path(path)
+        if folder is not None and path.resolve().is_relative_to(Path(folder).resolve()):
+            stored = str(path.resolve().relative_to(Path(folder).resolve()))
+        else:
+            stored = str(path.resolve())
+        # token: the one the prompt holds now (a taken slot may have moved it from the file's own)
+        data["artifact"] = dict(path=stored, sha256=self.extras["sha256"], model=artifact.model,
+                                fingerprint=artifact.fingerprint, token=artifact.token)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict, denoiser=None, folder: str | os.PathLike | None = None) -> "Concept":
+        """The concept :meth:`to_dict` wrote. A learned concept's artifact is read from its file
+        (relative paths against ``folder``), checked against the recorded sha256 and installed into
+        ``denoiser``; ConceptArtifactError when the file is missing, changed, or belongs to another
+        model than ``denoiser``."""
+        if not isinstance(data, dict) or not isinstance(data.get("prompt"), str):
+            raise ValueError(f"a concept record needs at least a 'prompt' string, got {data!r}")
+        unknown = set(data) - {"prompt", "kind", "name", "control", "artifact"}
+        if unknown:
+            raise ValueError(f"concept record {data.get('prompt')!r} has unknown keys {sorted(unknown)}")
+        control = data.get("control")
+        try:
+            control = None if control is None else np.asarray(control, dtype=np.int64)
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise ValueError(f"concept {data['prompt']!r}: control must be a list of vertex ids ({exc})") from exc
+        kind, name, record = data.get("kind", "text"), data.get("name", ""), data.get("artifact")
+        if record is None:
+            if kind != "text":
+                raise ConceptArtifactError(
+                    f"concept {name or data['prompt']!r} is a learned {kind} concept but the record names no "
+                    f"artifact file (written by an older meshup_nb?); pass the concept object itself, or learn it again")
+            return cls(prompt=data["prompt"], control=control, kind=kind, name=name)
+        if not isinstance(record, dict) or not {"path", "sha256"} <= set(record):
+            raise ValueError(f"concept {name!r}: artifact must be {{'path', 'sha256', 'model', 'fingerprint'}}, got {record!r}")
+        path = Path(record["path"])
+        if not path.is_absolute() and folder is not None:
+            path = Path(folder) / path
+        what = f"concept {name!r}: learned {_ARTIFACT.get(kind, 'artifact')} {path}"
+        if not path.is_file():
+            raise ConceptArtifactError(f"{what} is missing; restore the file, or learn the concept again")
+        digest = _sha256(path)
+        if digest != record["sha256"]:
+            raise ConceptArtifactError(f"{what} changed since it was recorded (sha256 {digest[:12]}..., recorded "
+                                       f"{str(record['sha256'])[:12]}...); restore the original file or start a new run")
+        if denoiser is not None and "fingerprint" in record:
+            from meshup_nb.tokens import model_fingerprint
+
+            mine = model_fingerprint(denoiser)
+            if record["fingerprint"] != mine:
+                raise ConceptArtifactError(
+                    f"{what} was learned on model {record.get('model')!r} (fingerprint {record['fingerprint']}), "
+                    f"not on this denoiser {denoiser.name!r} (fingerprint {mine}); use that model, or learn it again")
+        if kind == "image":
+            from meshup_nb.inversion import LearnedEmbedding
+
+            extras = {"embedding": LearnedEmbedding.load(path)}
+        elif kind == "mesh":
+            from meshup_nb.lora import LoRAAdapter
+
+            extras = {"lora": LoRAAdapter.load(path)}
+        else:
+            raise ValueError(f"concept {name!r}: a {kind!r} concept has no learned artifact")
+        extras.update(path=str(path), sha256=digest)
+        loaded = extras.get("embedding", extras.get("lora"))
+        prompt = data["prompt"].replace(record.get("token") or loaded.token, loaded.token)
+        concept = cls(prompt=prompt, control=control, kind=kind, name=name, extras=extras)
+        return prepare_concepts(denoiser, [concept])[0] if denoiser is not None else concept
 
     def check_control(self, n_vertices: int) -> None:
         if self.control is not None and (self.control.min() < 0 or self.control.max() >= n_vertices):
@@ -201,11 +328,11 @@ def load_concept(denoiser, path, *, name: str = "", control=None) -> Concept:
     if file_format == EMBEDDING_FORMAT:
         emb = install_embedding(denoiser, LearnedEmbedding.load(path))
         return Concept(prompt=emb.prompt, control=control, kind="image", name=name or emb.name or emb.token,
-                       extras={"embedding": emb})
+                       extras={"embedding": emb, "path": str(path), "sha256": _sha256(Path(path))})
     if file_format == LORA_FORMAT:
         adapter = attach_adapter(denoiser, LoRAAdapter.load(path))
         return Concept(prompt=adapter.prompt, control=control, kind="mesh", name=name or adapter.token,
-                       extras={"lora": adapter})
+                       extras={"lora": adapter, "path": str(path), "sha256": _sha256(Path(path))})
     raise ValueError(f"{path} is neither a meshup_nb embedding nor a LoRA adapter file (format {file_format!r})")
 
 
