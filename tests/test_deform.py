@@ -319,7 +319,7 @@ def test_grad_accum_sums_several_passes_of_views_into_one_adam_step(sphere, rand
     assert renders == [2, 2, 2]  # three passes of `views` renders ...
     assert d.optimizer.state[d.J]["step"] == 1  # ... and one Adam step
     assert len(record["t"]) == 3  # one timestep per pass
-    with pytest.raises(ValueError, match="grad_accum must be >= 1"):
+    with pytest.raises(ValueError, match="grad_accum=0: must be >= 1"):
         _config(grad_accum=0)
 
 

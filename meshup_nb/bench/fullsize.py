@@ -243,7 +243,7 @@ def _finite_nonzero(t: torch.Tensor | None, what: str) -> float:
 
 
 # ---- the checks --------------------------------------------------------------------------------
-def _source(subdivisions: int = 2):
+def source_mesh(subdivisions: int = 2):
     from meshup_nb.mesh import icosphere
 
     return icosphere(subdivisions)  # 2: 320 faces, enough to cover the view
@@ -266,8 +266,9 @@ class _RecordingGuidance:
 def _deformer(den, control=None, **config):
     from meshup_nb.deform import DeformConfig, Deformer
 
-    cfg = DeformConfig(views=1, iterations=1, raster_res=den.resolution, **config)
-    return Deformer(_source(), ["a dog", "a cat"], [0.5, 0.3], control=control, denoiser=den, config=cfg)
+    # one pass of one view per step: the IF/SD default of 2 accumulated passes would update V_R twice
+    cfg = DeformConfig(views=1, grad_accum=1, iterations=1, raster_res=den.resolution, **config)
+    return Deformer(source_mesh(), ["a dog", "a cat"], [0.5, 0.3], control=control, denoiser=den, config=cfg)
 
 
 def check_bsd(den) -> dict:
@@ -323,7 +324,7 @@ def check_localised(den) -> dict:
 def _renders(den, n: int = 1):
     from meshup_nb.render import RenderConfig, render, sample_cameras
 
-    mesh = _source()
+    mesh = source_mesh()
     V, F = torch.as_tensor(mesh.vertices, dtype=torch.float32), torch.as_tensor(mesh.faces)
     cams = sample_cameras(n, V, generator=torch.Generator().manual_seed(3))
     with torch.no_grad():
@@ -356,7 +357,7 @@ def check_lora(den) -> dict:
     before = den.unet.attn_processors
     n_params = sum(p.numel() for p in den.unet.parameters())
     with ProcessorProbe(den.unet) as probe:
-        adapter = fit_source_lora(den, _source(), config=LoRAConfig.source(iterations=1, views=1), progress=False)
+        adapter = fit_source_lora(den, source_mesh(), config=LoRAConfig.source(iterations=1, views=1), progress=False)
     out = probe.check({1}, den.model_resolution)
     _require(len(adapter.losses) == 1 and math.isfinite(adapter.losses[0]), f"LoRA losses {adapter.losses}")
     lora_b = [v for k, v in adapter.weights.items() if "lora_B" in k]

@@ -44,7 +44,7 @@ def _timed(fn, steps: int) -> dict:
 
 
 def _setting(den, concepts, weights, *, localised: bool, max_batch: int | None, steps: int) -> dict:
-    from meshup_nb.bench.fullsize import _source
+    from meshup_nb.bench.fullsize import source_mesh
     from meshup_nb.deform import DeformConfig, Deformer
     from meshup_nb.render import sample_cameras
 
@@ -54,7 +54,7 @@ def _setting(den, concepts, weights, *, localised: bool, max_batch: int | None, 
     config = DeformConfig(views=VIEWS, iterations=10**6, roi=ROIConfig(warmup=0.0),
                           guidance=GuidanceConfig(max_batch=max_batch))
     control = {0: list(range(0, 642, 8))} if localised else None  # icosphere(3): 642 vertices
-    d = Deformer(_source(3), concepts, weights, control=control, denoiser=den, config=config, device=DEVICE)
+    d = Deformer(source_mesh(3), concepts, weights, control=control, denoiser=den, config=config, device=DEVICE)
     if localised:  # seed V_R so that every timed step masks the cross-attention, as after the warm-up
         V = torch.as_tensor(d.vertices, device=DEVICE)
         side = den.model_resolution
@@ -90,10 +90,10 @@ def _guidance(model: str, steps: int) -> dict:
 
 
 def _renderers(steps: int) -> dict:
-    from meshup_nb.bench.fullsize import _source
+    from meshup_nb.bench.fullsize import source_mesh
     from meshup_nb.render import RenderConfig, render, sample_cameras
 
-    mesh = _source(5)  # 20480 faces: the paper's meshes have 10k-30k
+    mesh = source_mesh(5)  # 20480 faces: the paper's meshes have 10k-30k
     V = torch.as_tensor(mesh.vertices, dtype=torch.float32, device=DEVICE).requires_grad_(True)
     F = torch.as_tensor(mesh.faces, device=DEVICE)
     cams = sample_cameras(VIEWS, V.detach().cpu(), generator=torch.Generator().manual_seed(0)).to(DEVICE)
@@ -118,10 +118,10 @@ def _renderers(steps: int) -> dict:
 
 
 def _poisson(steps: int) -> dict:
-    from meshup_nb.bench.fullsize import _source
+    from meshup_nb.bench.fullsize import source_mesh
     from meshup_nb.solver import PoissonSolver
 
-    mesh = _source(5)
+    mesh = source_mesh(5)
     solver = PoissonSolver(mesh.vertices, mesh.faces)
     J = solver.identity_jacobians(device=DEVICE).requires_grad_(True)
 

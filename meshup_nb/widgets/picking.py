@@ -309,7 +309,7 @@ class ControlPicker:
             f"<span style='color:{col};font-weight:{'bold' if i == self.active else 'normal'}'>&#9679; {n}: "
             f"{len(s)}</span>" for i, (n, col, s) in enumerate(zip(self.names, self.colors, self._sets))
         )
-        self._ui["counts"].value = f"control vertices (of {self.n_vertices}) {rows}"
+        self._ui["counts"].value = f"control vertices {rows} <small>(of {self.n_vertices})</small>"
         self._ui["status"].value = f"<small>{self.status}</small>"
 
     def _ipython_display_(self) -> None:

@@ -163,15 +163,10 @@ def attention_locality(denoiser, *, prompts=("a cube", "a cone"), timesteps=(200
 def ddim_sample(denoiser, prompts: list[str], guidance: float, steps: int = 50, seed: int = 0) -> torch.Tensor:
     """(B,3,R,R) DDIM samples in [0,1] with classifier-free guidance; latent models' samples are
     decoded by their autoencoder."""
-    from diffusers import DDIMScheduler
-
-    from meshup_nb.models.tiny.evaluate import _betas
+    from meshup_nb.lora import ddim_scheduler
 
     latent = denoiser.latent
-    scheduler = DDIMScheduler(num_train_timesteps=denoiser.num_train_timesteps,
-                              trained_betas=_betas(denoiser.alphas_cumprod).numpy(), clip_sample=not latent,
-                              set_alpha_to_one=True, prediction_type="epsilon")
-    scheduler.set_timesteps(steps)
+    scheduler = ddim_scheduler(denoiser, steps)
     g = torch.Generator().manual_seed(seed)
     R = denoiser.model_resolution
     channels = denoiser.unet.config.in_channels
