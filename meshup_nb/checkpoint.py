@@ -12,7 +12,6 @@ against the history, the weights, the RNG state and the config.
 """
 from __future__ import annotations
 
-import math
 import os
 import zipfile
 from collections.abc import Sequence

@@ -201,7 +201,7 @@ def _cached_artifact(out: Path, name: str, key: str, learn, load):
     return load(path)
 
 
-def _concepts_from_args(args, denoiser, out: Path, source: "Mesh") -> list:
+def _concepts_from_args(args, denoiser, out: Path, source: Mesh) -> list:
     """Concept objects of --concept / --image-concept / --mesh-concept, in command-line order;
     learned ones come from the output folder's cache when their inputs are unchanged."""
     from meshup_nb.concepts import Concept, load_concept
@@ -226,7 +226,7 @@ def _concepts_from_args(args, denoiser, out: Path, source: "Mesh") -> list:
             files = _image_files(value, flag)
             config = InversionConfig(steps=steps)
             key = _cache_key("image", name, fingerprint, config, *files)
-            learn = lambda: invert_images(denoiser, [str(f) for f in files], name=name, config=config,  # noqa: E731
+            learn = lambda: invert_images(denoiser, [str(f) for f in files], name=name, config=config,  # noqa: E731, B023
                                           progress=not args.no_progress)
         else:
             try:
@@ -235,10 +235,10 @@ def _concepts_from_args(args, denoiser, out: Path, source: "Mesh") -> list:
                 raise CLIError(f"{flag} {spec!r}: {exc}") from exc
             config = LoRAConfig(iterations=steps)
             key = _cache_key("mesh", name, fingerprint, config, Path(value))
-            learn = lambda: fit_mesh_lora(denoiser, mesh, config=config, progress=not args.no_progress)  # noqa: E731
+            learn = lambda: fit_mesh_lora(denoiser, mesh, config=config, progress=not args.no_progress)  # noqa: E731, B023
         try:
             concepts.append(_cached_artifact(out, name, key, learn,
-                                             lambda path: load_concept(denoiser, path, name=name)))
+                                             lambda path: load_concept(denoiser, path, name=name)))  # noqa: B023
         except ValueError as exc:
             raise CLIError(f"{flag} {spec!r}: {exc}") from exc
     if not concepts:
@@ -246,7 +246,7 @@ def _concepts_from_args(args, denoiser, out: Path, source: "Mesh") -> list:
     return concepts
 
 
-def _source_lora(args, denoiser, out: Path, source: "Mesh"):
+def _source_lora(args, denoiser, out: Path, source: Mesh):
     """--source-lora FILE (a saved adapter) or 'fit' (fitted on the source, cached in --out)."""
     if not args.source_lora:
         return None

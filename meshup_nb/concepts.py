@@ -204,7 +204,7 @@ class Concept:
         return data
 
     @classmethod
-    def from_dict(cls, data: dict, denoiser=None, folder: str | os.PathLike | None = None) -> "Concept":
+    def from_dict(cls, data: dict, denoiser=None, folder: str | os.PathLike | None = None) -> Concept:
         """The concept :meth:`to_dict` wrote. A learned concept's artifact is read from its file
         (relative paths against ``folder``), checked against the recorded sha256 and installed into
         ``denoiser``; ConceptArtifactError when the file is missing, changed, or belongs to another
@@ -317,8 +317,10 @@ def load_concept(denoiser, path, *, name: str = "", control=None) -> Concept:
     into ``denoiser``; a file learned on another base model raises ModelMismatchError."""
     from safetensors import safe_open
 
-    from meshup_nb.inversion import FILE_FORMAT as EMBEDDING_FORMAT, LearnedEmbedding, install_embedding
-    from meshup_nb.lora import FILE_FORMAT as LORA_FORMAT, LoRAAdapter, attach_adapter
+    from meshup_nb.inversion import FILE_FORMAT as EMBEDDING_FORMAT
+    from meshup_nb.inversion import LearnedEmbedding, install_embedding
+    from meshup_nb.lora import FILE_FORMAT as LORA_FORMAT
+    from meshup_nb.lora import LoRAAdapter, attach_adapter
 
     try:
         with safe_open(str(path), framework="pt") as f:

@@ -307,9 +307,9 @@ class Deformer:
         self,
         iterations: int | None = None,
         *,
-        callbacks: Sequence[Callable[["Deformer", dict], object]] = (),
+        callbacks: Sequence[Callable[[Deformer, dict], object]] = (),
         progress: bool = True,
-    ) -> "Deformer":
+    ) -> Deformer:
         """Run up to ``iterations`` more steps (default: until config.iterations).
 
         Each callback gets (deformer, record) after every step; returning False stops the run.
@@ -391,7 +391,7 @@ class Deformer:
         device: str | torch.device = "cpu",
         source_lora=None,
         concepts: Sequence[Concept] | None = None,
-    ) -> "Deformer":
+    ) -> Deformer:
         """Rebuild a Deformer from a checkpoint and continue where it stopped.
 
         source : the source mesh (default: the file it was loaded from, else the stored geometry).

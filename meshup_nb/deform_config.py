@@ -84,7 +84,7 @@ class DeformConfig:
         return to_dict(self)
 
     @classmethod
-    def from_dict(cls, data: dict) -> "DeformConfig":
+    def from_dict(cls, data: dict) -> DeformConfig:
         """Rebuild from ``to_dict``'s output; the flat dicts written before the sections existed
         (checkpoints, config.json, keyframe manifests) are read too (LEGACY_PATHS)."""
         data = dict(data)
@@ -100,7 +100,7 @@ class DeformConfig:
         return config
 
     @staticmethod
-    def apply_legacy(config: "DeformConfig", key: str, value) -> "DeformConfig":
+    def apply_legacy(config: DeformConfig, key: str, value) -> DeformConfig:
         """``config`` with one setting of the old flat config applied at its new place (None: the
         default, kept)."""
         if key in LEGACY_DROPPED or value is None:

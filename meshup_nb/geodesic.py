@@ -61,7 +61,8 @@ class SurfaceDistance:
         if sources.size == 0:
             raise ValueError("geodesic distance needs at least one source vertex")
         if sources.min() < 0 or sources.max() >= n:
-            raise ValueError(f"source vertex ids must lie in 0..{n - 1}, got {sources[(sources < 0) | (sources >= n)][:5].tolist()}")
+            bad = sources[(sources < 0) | (sources >= n)]
+            raise ValueError(f"source vertex ids must lie in 0..{n - 1}, got {bad[:5].tolist()}")
         d = np.full(n, np.inf)
         if self.method == "edges":
             d = dijkstra(self._graph, directed=False, indices=sources, min_only=True)

@@ -64,7 +64,8 @@ MIN_IMAGE_SIDE = 8  # here: below this an image carries no shape to learn
 class InversionConfig:
     """Settings of one textual inversion."""
 
-    steps: int | None = None  # None: 400 bundled model (measured here: held-out loss flat after ~100); 3000 otherwise (diffusers README)
+    # None: 400 bundled model (measured here: held-out loss flat after ~100); 3000 otherwise (diffusers README)
+    steps: int | None = None
     lr: float = 5e-3  # Adam: Gal et al.'s base rate (2e-2 measured no better on the bundled model)
     batch_size: int = 8  # images per step, drawn with replacement: here
     t_range: tuple[float, float] = (0.02, 0.98)  # x T; the SDS range the token will be used at (official randint(20, 980))
@@ -93,7 +94,7 @@ class InversionConfig:
         if not 0.0 <= self.flip <= 1.0:
             raise ValueError(f"flip is a probability, got {self.flip}")
 
-    def resolved(self, denoiser: Denoiser) -> "InversionConfig":
+    def resolved(self, denoiser: Denoiser) -> InversionConfig:
         if self.steps is not None:
             return self
         return replace(self, steps=400 if denoiser.name == "tiny" else 3000)
@@ -228,7 +229,7 @@ class LearnedEmbedding:
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "LearnedEmbedding":
+    def load(cls, path: str | os.PathLike) -> LearnedEmbedding:
         """Read a file written by :meth:`save` (not installed anywhere yet: see install_embedding);
         version 1 files (one tensor named "embedding") still load."""
         tensors, meta = read_safetensors(path, FILE_FORMAT, (FILE_VERSION, "1"), "textual-inversion embedding")
@@ -385,7 +386,7 @@ class TextualInversion:
         self.losses.append(float(loss.detach()))
         return self.losses[-1]
 
-    def run(self, steps: int | None = None, *, callbacks: Sequence[Callable[["TextualInversion", float], object]] = (),
+    def run(self, steps: int | None = None, *, callbacks: Sequence[Callable[[TextualInversion, float], object]] = (),
             progress: bool = True) -> LearnedEmbedding:
         """Run ``steps`` more steps (default: until config.steps), then :meth:`finish`.
 

@@ -268,7 +268,7 @@ class KeyframeSet:
     concepts: list[Concept]
     weights: np.ndarray
     folder: Path
-    config: "object" = None  # DeformConfig; None: the denoiser's defaults
+    config: object = None  # DeformConfig; None: the denoiser's defaults
     denoiser: str = "tiny"
     device: str = "cpu"  # where each keyframe runs ("cuda" on GPU workers)
 
@@ -335,7 +335,7 @@ class KeyframeSet:
             for i in self.pending()
         ]
 
-    def run(self, executor: Executor | None = None, *, threads: int | None = None, progress: bool = True) -> "KeyframeSet":
+    def run(self, executor: Executor | None = None, *, threads: int | None = None, progress: bool = True) -> KeyframeSet:
         """Run every pending keyframe on ``executor`` (any concurrent.futures.Executor; a
         ``dask.distributed.Client`` is accepted too). Default: a local process pool of one worker
         per two cores. The manifest is updated as each keyframe finishes."""
@@ -400,7 +400,7 @@ class KeyframeSet:
         return BlendSpace(self.weights, self.vertices(), source=self.source.vertices)
 
     @classmethod
-    def open(cls, folder: str | os.PathLike, source: Mesh | str | None = None) -> "KeyframeSet":
+    def open(cls, folder: str | os.PathLike, source: Mesh | str | None = None) -> KeyframeSet:
         """Reopen a keyframe folder from its manifest (learned concepts from their recorded files)."""
         folder = Path(folder)
         path = folder / MANIFEST
@@ -446,7 +446,8 @@ def _default_path(weights: np.ndarray, frames_per_leg: int = 8) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------- exports
-def export_glb_morph(source: Mesh, keyframes: np.ndarray, path: str | os.PathLike, target_names: Sequence[str] | None = None) -> Path:
+def export_glb_morph(source: Mesh, keyframes: np.ndarray, path: str | os.PathLike,
+                     target_names: Sequence[str] | None = None) -> Path:
     """A GLB holding the source mesh (file layout: UVs and texture kept) with one morph target per
     keyframe (POSITION deltas), so Blender, three.js and game engines can play the blend space.
 

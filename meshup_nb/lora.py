@@ -54,7 +54,8 @@ __all__ = [
 FILE_FORMAT = "meshup_nb.lora"
 FILE_VERSION = "2"  # 2: diffusers' load_lora_weights layout; 1: "lora."-prefixed keys
 UNET_PREFIX = "unet."  # diffusers StableDiffusionLoraLoaderMixin.unet_name
-_CANDIDATE_TARGETS = ("to_q", "to_k", "to_v", "to_out.0", "add_k_proj", "add_v_proj")  # diffusers DreamBooth-LoRA (+ IF's added KV)
+# diffusers DreamBooth-LoRA (+ IF's added KV)
+_CANDIDATE_TARGETS = ("to_q", "to_k", "to_v", "to_out.0", "add_k_proj", "add_v_proj")
 
 
 @dataclass
@@ -90,11 +91,11 @@ class LoRAConfig:
             raise ValueError(f"prior_weight must be >= 0, got {self.prior_weight}")
 
     @classmethod
-    def source(cls, **overrides) -> "LoRAConfig":
+    def source(cls, **overrides) -> LoRAConfig:
         """The source LoRA of localisation: 150 iterations x 16 views (paper supplement)."""
         return cls(**{"iterations": 150, "views": 16, **overrides})
 
-    def resolved(self, denoiser: Denoiser) -> "LoRAConfig":
+    def resolved(self, denoiser: Denoiser) -> LoRAConfig:
         tiny = denoiser.name == "tiny"
         return replace(
             self,
@@ -169,7 +170,7 @@ class LoRAAdapter:
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "LoRAAdapter":
+    def load(cls, path: str | os.PathLike) -> LoRAAdapter:
         """Read a file written by :meth:`save` (attach it with :func:`attach_adapter`); version 1
         files ("lora."-prefixed keys, the embedding as a tensor) still load."""
         tensors, meta = read_safetensors(path, FILE_FORMAT, (FILE_VERSION, "1"), "LoRA adapter")

@@ -31,8 +31,10 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 import trimesh
-from trimesh.exchange import gltf as _gltf, obj as _obj, ply as _ply
 from scipy.sparse.csgraph import connected_components
+from trimesh.exchange import gltf as _gltf
+from trimesh.exchange import obj as _obj
+from trimesh.exchange import ply as _ply
 
 __all__ = [
     "FORMATS",
@@ -200,7 +202,7 @@ class Mesh:
         vertex_colors=None,
         repair: bool = True,
         name: str = "Mesh.from_arrays",
-    ) -> "Mesh":
+    ) -> Mesh:
         """Build a mesh from arrays in one layout (the "file" layout); repair as in :meth:`load`.
 
         vertices : (M,3) float, faces : (F,3) int, uv : (M,2) | None, vertex_colors : (M,3|4) | None.
@@ -213,7 +215,7 @@ class Mesh:
         return cls._assemble(V, F, uv, texture, colors, None, repair, name, None, frozenset())
 
     @classmethod
-    def load(cls, path, repair: bool = True) -> "Mesh":
+    def load(cls, path, repair: bool = True) -> Mesh:
         """Read OBJ, PLY, OFF, STL, GLB or GLTF. ``repair`` welds duplicates, drops degenerate and
         sliver faces and the vertices no face uses (see ``mesh.report``); validation errors are raised
         either way."""
@@ -253,7 +255,7 @@ class Mesh:
         return cls._assemble(V, F, uv, texture, colors, material, repair, where, where, files)
 
     @classmethod
-    def _assemble(cls, V, F, uv, texture, colors, material, repair, where, source, files) -> "Mesh":
+    def _assemble(cls, V, F, uv, texture, colors, material, repair, where, source, files) -> Mesh:
         used = np.zeros(len(V), dtype=bool)
         used[F.reshape(-1)] = True
         lo, hi, diag = _face_frame(V, F, where)
@@ -354,7 +356,7 @@ class Mesh:
             )
         return self.index_map[ids - np.searchsorted(dropped, ids)]
 
-    def normalized(self) -> tuple["Mesh", Normalization]:
+    def normalized(self) -> tuple[Mesh, Normalization]:
         """A copy in the unit box around the bounding-box centre (largest side 1, so coordinates lie in
         [-0.5, 0.5]) and the :class:`Normalization` that undoes it.
 

@@ -25,8 +25,14 @@ import torch.nn.functional as F
 
 from meshup_nb.config import check_fields
 from meshup_nb.geodesic import GeodesicMethod, SurfaceDistance
-from meshup_nb.render import (Cameras, Fragments, fine_enough_for_visibility, rasterize_vertex_field, splat_to_vertices,
-                              vertex_pixel_map)
+from meshup_nb.render import (
+    Cameras,
+    Fragments,
+    fine_enough_for_visibility,
+    rasterize_vertex_field,
+    splat_to_vertices,
+    vertex_pixel_map,
+)
 
 __all__ = ["ROIConfig", "ROIAccumulator", "CaptureTargets", "Localizer", "roi_from_attention_rows", "proximity_prior"]
 
@@ -109,7 +115,8 @@ class ROIAccumulator:
         self._check_concept(concept)
         prior = torch.as_tensor(prior, dtype=self.priors.dtype, device=self.priors.device)
         if prior.shape != self.priors.shape[1:]:
-            raise ValueError(f"ROI prior has shape {tuple(prior.shape)}, expected ({self.priors.shape[1]},): one value per vertex")
+            raise ValueError(f"ROI prior has shape {tuple(prior.shape)}, expected ({self.priors.shape[1]},): "
+                             "one value per vertex")
         self.priors[concept] = prior
 
     @property

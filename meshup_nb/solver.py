@@ -30,13 +30,13 @@ import functools
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from scipy.sparse.csgraph import reverse_cuthill_mckee
 import torch
+from scipy.sparse.csgraph import reverse_cuthill_mckee
 from torch.autograd.function import once_differentiable
 
 # the repair's own test of faces, so that a mesh repaired by meshup_nb.mesh always passes the check
 # here; the same component labelling as Mesh.components()
-from meshup_nb.mesh import MeshError, vertex_components, face_defects
+from meshup_nb.mesh import MeshError, face_defects, vertex_components
 
 __all__ = ["PoissonSolver"]
 
@@ -362,7 +362,7 @@ def _check_mesh(V: np.ndarray, F: np.ndarray) -> None:
         )
 
 
-def _raise_factorisation_failure(solver: "PoissonSolver", exc: Exception):
+def _raise_factorisation_failure(solver: PoissonSolver, exc: Exception):
     """Re-raise a failed factorisation as a ValueError naming the worst-shaped faces and their component."""
     V, F = solver.vertices, solver.faces
     a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]

@@ -40,9 +40,11 @@ def test_control_ids_out_of_range(tmp_path, capsys):
 def test_control_syntax_and_index(tmp_path, capsys):
     ids = tmp_path / "ids.txt"
     ids.write_text("0 1\n")
-    code, err = _run(["deform", "icosphere:1", "--concept", "a cube", "--control", str(ids), "--out", str(tmp_path / "o")], capsys)
+    code, err = _run(["deform", "icosphere:1", "--concept", "a cube", "--control", str(ids), "--out", str(tmp_path / "o")],
+                     capsys)
     assert code == 2 and "CONCEPT_INDEX:FILE" in err
-    code, err = _run(["deform", "icosphere:1", "--concept", "a cube", "--control", f"3:{ids}", "--out", str(tmp_path / "o")], capsys)
+    code, err = _run(["deform", "icosphere:1", "--concept", "a cube", "--control", f"3:{ids}", "--out",
+                      str(tmp_path / "o")], capsys)
     assert code == 2 and "out of range" in err
 
 

@@ -22,7 +22,8 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 from tiny_random import random_tiny_denoiser
 
 from meshup_nb.deform import DeformConfig, Deformer

@@ -3,9 +3,9 @@ T5 / CLIP adapters (added tokens), image preparation, and embedding files."""
 import numpy as np
 import pytest
 import torch
-from tiny_random import random_tiny_denoiser
 from guidance.guidance_components import if_denoiser, sd_denoiser
 from sd_pipeline import sd_pipeline
+from tiny_random import random_tiny_denoiser
 
 from meshup_nb.concepts import image_concept, load_concept, prepare_concepts
 from meshup_nb.deform import DeformConfig, Deformer

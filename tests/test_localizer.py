@@ -233,8 +233,8 @@ def test_two_d_mask_source_masks_a_run_from_its_first_step(sphere, random_denois
         call = BlendedScoreDistillation.__call__
 
         def spy(self, images, targets, weights, *, masks=None, **kw):
-            calls.append((masks, kw["capture_pixels"]))
-            return call(self, images, targets, weights, masks=masks, **kw)
+            calls.append((masks, kw["capture_pixels"]))  # noqa: B023 (called within this iteration)
+            return call(self, images, targets, weights, masks=masks, **kw)  # noqa: B023
 
         monkeypatch.setattr(BlendedScoreDistillation, "__call__", spy)
         d.run(progress=False)

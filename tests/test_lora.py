@@ -3,9 +3,9 @@ bit-for-bit unchanged, round-trip through files, and drive the Deformer (mesh co
 import numpy as np
 import pytest
 import torch
-from tiny_random import random_tiny_denoiser
 from guidance.guidance_components import if_denoiser, sd_denoiser
 from sd_pipeline import sd_pipeline
+from tiny_random import random_tiny_denoiser
 
 from meshup_nb.concepts import Concept, load_concept, mesh_concept
 from meshup_nb.deform import DeformConfig, Deformer
@@ -23,7 +23,6 @@ from meshup_nb.lora import (
     use_adapters,
 )
 from meshup_nb.mesh import Mesh, icosphere
-
 
 _tiny = random_tiny_denoiser
 

@@ -149,7 +149,8 @@ def test_the_proximity_prior_follows_the_surface_distance():
         np.testing.assert_allclose(proximity_prior(m.vertices, m.faces, top, 0.3, method=method),
                                    np.exp(-0.5 * (d / 0.3) ** 2))
     # edge paths overestimate the distance, so their prior falls off faster
-    assert proximity_prior(m.vertices, m.faces, top, 0.3).sum() > proximity_prior(m.vertices, m.faces, top, 0.3, method="edges").sum()
+    heat, edges = (proximity_prior(m.vertices, m.faces, top, 0.3, method=k).sum() for k in ("heat", "edges"))
+    assert heat > edges
 
 
 def test_binary_mask_edges_round_the_rasterised_mask():

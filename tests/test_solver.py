@@ -269,7 +269,8 @@ def test_fixed_outside_solve_holds_the_outside_and_joins_it(normalised_icosphere
     centres = V[F].mean(axis=1)
     keep = centres[:, 1] > 0.1
     generator = torch.Generator().manual_seed(0)
-    J = solver.identity_jacobians(torch.float64) + 0.3 * torch.randn(solver.n_faces, 3, 3, generator=generator, dtype=torch.float64)
+    noise = torch.randn(solver.n_faces, 3, 3, generator=generator, dtype=torch.float64)
+    J = solver.identity_jacobians(torch.float64) + 0.3 * noise
     out = solver.solve_fixed_outside(J, torch.as_tensor(keep)).numpy()
     inside = np.zeros(len(V), dtype=bool)
     inside[F[keep].reshape(-1)] = True

@@ -48,11 +48,11 @@ def run(quick: bool = False) -> dict:
     from meshup_nb.bench.shapes import surface_points
     from meshup_nb.concepts import Concept
     from meshup_nb.deform import DeformConfig, Deformer
-    from meshup_nb.registry import load_denoiser
     from meshup_nb.inversion import InversionConfig, invert_images
     from meshup_nb.lora import LoRAConfig, fit_mesh_lora, remove_adapters
     from meshup_nb.mesh import Mesh, icosphere
     from meshup_nb.models.tiny.shapes import shape_mesh
+    from meshup_nb.registry import load_denoiser
     from meshup_nb.render import RenderConfig, render, sample_cameras
 
     den = load_denoiser("tiny")

@@ -49,13 +49,12 @@ def blend_ratios(den, source, pair, iterations: int | None, refs, box_refs) -> d
 
 
 def run(quick: bool = False) -> dict:
+    from meshup_nb.bench.shapes import distances, surface_points, unit_box_distances, unit_box_references, word_references
     from meshup_nb.config import replace_path
     from meshup_nb.deform import DeformConfig, Deformer
-    from meshup_nb.registry import load_denoiser
     from meshup_nb.mesh import icosphere
+    from meshup_nb.registry import load_denoiser
     from meshup_nb.roi import ROIConfig
-    from meshup_nb.bench.shapes import (distances, surface_points, unit_box_distances, unit_box_references,
-                                        word_references)
 
     den = load_denoiser("tiny")
     refs = word_references(WORDS)  # every turn about the vertical axis: see bench.shapes

@@ -179,7 +179,7 @@ class ProcessorProbe:
         self.calls: list[tuple[str, object, tuple, tuple]] = []
         self._handles = []
 
-    def __enter__(self) -> "ProcessorProbe":
+    def __enter__(self) -> ProcessorProbe:
         modules = dict(self.unet.named_modules())
         for name in self.kinds:
             def hook(module, args, kwargs, output, name=name):
@@ -287,7 +287,6 @@ def check_localised(den) -> dict:
     every cross-attention layer, the captured rows splatted into the ROI map."""
     from meshup_nb.guidance import attention_layers
     from meshup_nb.render import sample_cameras
-
     from meshup_nb.roi import ROIConfig
 
     d = _deformer(den, control={0: list(range(0, 162, 4))}, roi=ROIConfig(warmup=0.0))

@@ -46,9 +46,8 @@ def _timed(fn, steps: int) -> dict:
 def _setting(den, concepts, weights, *, localised: bool, max_batch: int | None, steps: int) -> dict:
     from meshup_nb.bench.fullsize import source_mesh
     from meshup_nb.deform import DeformConfig, Deformer
-    from meshup_nb.render import sample_cameras
-
     from meshup_nb.guidance import GuidanceConfig
+    from meshup_nb.render import sample_cameras
     from meshup_nb.roi import ROIConfig
 
     config = DeformConfig(views=VIEWS, iterations=10**6, roi=ROIConfig(warmup=0.0),

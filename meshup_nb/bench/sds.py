@@ -174,7 +174,7 @@ def run(quick: bool = False) -> dict:
             raise RuntimeError(f"BSD gradient is zero for {n} targets; the benchmark would time nothing useful")
         worst = max(worst, float((g_batched - g_split).abs().max() / g_batched.abs().max()))
         t_batched, t_split = _time_pair(
-            [lambda: _step(batched, images, n), lambda: _step(per_branch, images, n)], repeats
+            [lambda n=n: _step(batched, images, n), lambda n=n: _step(per_branch, images, n)], repeats
         )
         result[str(n)] = {
             "batched_s": round(t_batched, 4),

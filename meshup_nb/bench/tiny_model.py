@@ -9,9 +9,10 @@ MESH_WORDS = ("cube", "cone", "capsule")
 
 
 def _mesh_sds_own_closest(denoiser, iterations: int) -> dict:
+    from meshup_nb.bench.shapes import distances as distances_to
+    from meshup_nb.bench.shapes import surface_points, word_references
     from meshup_nb.deform import DeformConfig, Deformer
     from meshup_nb.mesh import icosphere
-    from meshup_nb.bench.shapes import distances as distances_to, surface_points, word_references
 
     refs = word_references(MESH_WORDS)  # every turn about the vertical axis: see bench.shapes
     source = icosphere(3)  # 1280 faces
@@ -25,12 +26,10 @@ def _mesh_sds_own_closest(denoiser, iterations: int) -> dict:
 
 
 def run(quick: bool = False) -> dict:
+    from meshup_nb.models.tiny.evaluate import classify, ddim_sample, sds_free_images, train_classifier, word_renders
+    from meshup_nb.models.tiny.shapes import OBJECT_WORDS, shape_mesh
     from meshup_nb.registry import load_denoiser
-    from meshup_nb.models.tiny.evaluate import (
-        classify, ddim_sample, sds_free_images, train_classifier, word_renders)
-    from meshup_nb.models.tiny.shapes import OBJECT_WORDS
     from meshup_nb.render import RenderConfig, render, sample_cameras
-    from meshup_nb.models.tiny.shapes import shape_mesh
 
     t0 = time.perf_counter()
     den = load_denoiser("tiny")
@@ -54,7 +53,8 @@ def run(quick: bool = False) -> dict:
     prompts = [f"a {w}" for w in OBJECT_WORDS for _ in range(sds_per_word)]
     labels = torch.tensor([i for i in range(len(OBJECT_WORDS)) for _ in range(sds_per_word)])
     V, F = shape_mesh("sphere")
-    cams = sample_cameras(len(prompts), torch.tensor(V, dtype=torch.float32), den.camera_config(), generator=torch.Generator().manual_seed(5))
+    cams = sample_cameras(len(prompts), torch.tensor(V, dtype=torch.float32), den.camera_config(),
+                          generator=torch.Generator().manual_seed(5))
     with torch.no_grad():
         start = render(torch.tensor(V, dtype=torch.float32), torch.tensor(F), cams,
                        RenderConfig(raster_res=128, out_res=den.resolution)).images

@@ -69,7 +69,7 @@ class RowScaledAdapters:
         return output
 
     @contextmanager
-    def installed(self) -> Iterator["RowScaledAdapters"]:
+    def installed(self) -> Iterator[RowScaledAdapters]:
         handles = [m.register_forward_hook(self._hook) for m in self.layers]
         try:
             yield self

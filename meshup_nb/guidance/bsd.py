@@ -285,7 +285,8 @@ class BlendedScoreDistillation:
         linear = (x0.float() * grad).sum() / B
         loss = linear - linear.detach() + 0.5 * (grad**2).sum() / B
         return GuidanceOutput(
-            loss=loss, t=t if isinstance(t, int) else t.tolist(), grad_norm=float(grad.norm()), nonfinite=nonfinite, attention_rows=pred.attention_rows
+            loss=loss, t=t if isinstance(t, int) else t.tolist(), grad_norm=float(grad.norm()), nonfinite=nonfinite,
+            attention_rows=pred.attention_rows
         )
 
     # ---- branches -----------------------------------------------------------------------------

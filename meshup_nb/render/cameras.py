@@ -75,7 +75,7 @@ class Cameras:
     def __len__(self) -> int:
         return self.view.shape[0]
 
-    def __getitem__(self, index) -> "Cameras":
+    def __getitem__(self, index) -> Cameras:
         if isinstance(index, int):
             index = slice(index, index + 1 if index != -1 else None)
         return Cameras(self.view[index], self.proj[index], self.eye[index], self.fov_deg[index])
@@ -88,7 +88,7 @@ class Cameras:
     def dtype(self) -> torch.dtype:
         return self.view.dtype
 
-    def to(self, device=None, dtype=None) -> "Cameras":
+    def to(self, device=None, dtype=None) -> Cameras:
         return Cameras(self.view.to(device=device, dtype=dtype), self.proj.to(device=device, dtype=dtype),
                        self.eye.to(device=device, dtype=dtype), self.fov_deg.to(device=device, dtype=dtype))
 

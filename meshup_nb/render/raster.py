@@ -60,7 +60,7 @@ class Fragments:
         """(B,H,W) bool coverage."""
         return self.face_id >= 0
 
-    def select(self, views: torch.Tensor) -> "Fragments":
+    def select(self, views: torch.Tensor) -> Fragments:
         """The fragments of a subset of the views, in the given order. views : (B',) long indices."""
         views = torch.as_tensor(views, dtype=torch.long, device=self.face_id.device)
         B, H, W = self.face_id.shape

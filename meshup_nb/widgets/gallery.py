@@ -68,7 +68,7 @@ class KeyframeGallery:
         viewer.set_mesh(self.vertices[0], self.faces)
 
     @classmethod
-    def from_keyframes(cls, keyframes, viewer: Viewer, **kwargs) -> "KeyframeGallery":
+    def from_keyframes(cls, keyframes, viewer: Viewer, **kwargs) -> KeyframeGallery:
         """From a finished :class:`meshup_nb.keyframes.KeyframeSet`."""
         return cls(viewer, keyframes.vertices(), keyframes.weights, keyframes.source.faces,
                    [c.name for c in keyframes.concepts], **kwargs)
@@ -238,7 +238,7 @@ class BlendExplorer:
         self.show(self.weights)
 
     @classmethod
-    def from_keyframes(cls, keyframes, viewer: Viewer, **kwargs) -> "BlendExplorer":
+    def from_keyframes(cls, keyframes, viewer: Viewer, **kwargs) -> BlendExplorer:
         """From a finished :class:`meshup_nb.keyframes.KeyframeSet` (exports go to its folder)."""
         kwargs.setdefault("out_dir", keyframes.folder / "export")
         return cls(viewer, keyframes.blend_space(), [c.name for c in keyframes.concepts], keyframes.source.faces,

@@ -14,10 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from meshup_nb.concepts import read_control_file, read_vertex_ids, write_vertex_ids  # the files the CLI reads
 from meshup_nb.geodesic import SurfaceDistance
 from meshup_nb.widgets.viewer import PickingUnavailableError, Viewer
-
-from meshup_nb.concepts import read_control_file, read_vertex_ids, write_vertex_ids  # the files the CLI reads
 
 __all__ = ["CONCEPT_COLORS", "ControlPicker", "read_vertex_ids", "write_vertex_ids"]
 

@@ -300,7 +300,8 @@ def test_blend_only_layers_compute_the_stock_processor_bit_for_bit(make, images)
     with torch.no_grad():
         stock = unet(x, T, encoder_hidden_states=emb).sample
         control = AttentionControl(n_images=B, weights={0: 0.3, 1: 0.5})
-        segments = [Segment(r, j, 0, B, i * B) for i, (r, j) in enumerate([("target", 0), ("target", 1), ("blend", -1), ("plain", -1)])]
+        segments = [Segment(r, j, 0, B, i * B)
+                for i, (r, j) in enumerate([("target", 0), ("target", 1), ("blend", -1), ("plain", -1)])]
         with controlled_attention(unet, control):
             assert all(type(p).__name__ == "ControlledAttnProcessor" for p in unet.attn_processors.values())
             outside_call = unet(x, T, encoder_hidden_states=emb).sample
@@ -357,7 +358,8 @@ def test_masked_and_captured_rows_match_explicit_attention(make, layer, sample, 
     control = AttentionControl(n_images=B, masks={0: mask}, capture_pixels=pixels, capture_branch=("target", 0),
                                attention_slice=slicing)
     processor = ControlledAttnProcessor(control, layer, kind, joint)
-    segments = [Segment(r, j, 0, B, i * B) for i, (r, j) in enumerate([("target", 0), ("target", 1), ("blend", -1), ("plain", -1)])]
+    segments = [Segment(r, j, 0, B, i * B)
+                for i, (r, j) in enumerate([("target", 0), ("target", 1), ("blend", -1), ("plain", -1)])]
     phi = {}
     handle = attn.to_out[0].register_forward_pre_hook(lambda m, a: phi.__setitem__("got", a[0]))
     try:

@@ -189,7 +189,8 @@ def test_load_sd_directory_round_trip(tmp_path):
     torch.testing.assert_close(den.encode(["a cat"]), CLIPTextEncoder(clip, tok)(["a cat" + SUFFIX]), rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("name, model_id", [("if-xl", "DeepFloyd/IF-I-XL-v1.0"), ("sd-1.5", "stable-diffusion-v1-5/stable-diffusion-v1-5")])
+@pytest.mark.parametrize("name, model_id", [("if-xl", "DeepFloyd/IF-I-XL-v1.0"),
+                                            ("sd-1.5", "stable-diffusion-v1-5/stable-diffusion-v1-5")])
 def test_missing_weights_error_names_the_model_and_the_ways_out(name, model_id, tmp_path):
     with pytest.raises(WeightsNotFoundError) as info:
         load_denoiser(name, cache_dir=tmp_path)

@@ -4,12 +4,18 @@ import pytest
 
 from meshup_nb.models.tiny.shapes import MODIFIER_WORDS, OBJECT_WORDS
 from meshup_nb.models.tiny.shapes import shape_mesh as body_mesh
-from meshup_nb.models.tiny.text import WordTokenizer, default_vocabulary as today_vocabulary
+from meshup_nb.models.tiny.text import SUFFIX, WordTokenizer
+from meshup_nb.models.tiny.text import default_vocabulary as today_vocabulary
 from meshup_nb.models.tiny2 import Tiny2Config, default_vocabulary
 from meshup_nb.models.tiny2.shapes import (
-    ATTACHMENT_PLACES, ATTACHMENT_WORDS, Shape2Spec, all_specs, attachment_axes, attachment_radius, shape_mesh)
+    ATTACHMENT_PLACES,
+    Shape2Spec,
+    all_specs,
+    attachment_axes,
+    attachment_radius,
+    shape_mesh,
+)
 from meshup_nb.models.tiny2.train import sample_captions, sample_spec
-from meshup_nb.models.tiny.text import SUFFIX
 
 
 def test_every_caption_is_distinct_and_reads_as_english():

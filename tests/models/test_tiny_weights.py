@@ -10,7 +10,8 @@ from meshup_nb.models.tiny import WEIGHTS_PATH, load_components
 from meshup_nb.models.tiny.evaluate import forward_slice
 
 # Regenerate after retraining: python -m meshup_nb.models.tiny.card --print-slice
-EXPECTED_SLICE = [-1.0203, 0.4054, -2.0221, -3.0179, -1.4661, -0.3325, -0.2886, 0.6873, 2.1337, 0.1845, -1.0614, -0.6721, 1.0962, 0.5053, -0.4058, 0.072, 0.1136, -1.6139]
+EXPECTED_SLICE = [-1.0203, 0.4054, -2.0221, -3.0179, -1.4661, -0.3325, -0.2886, 0.6873, 2.1337,
+                  0.1845, -1.0614, -0.6721, 1.0962, 0.5053, -0.4058, 0.072, 0.1136, -1.6139]
 
 
 @pytest.fixture(scope="module")

@@ -40,7 +40,9 @@ class TinyModelConfig:
     vocabulary: list[str] = field(default_factory=default_vocabulary)
     num_train_timesteps: int = 1000
     beta_schedule: str = "squaredcos_cap_v2"  # cosine schedule, as in the feasibility run here
-    guidance_scale: float = 10.0  # SDS guidance: free-image SDS reached the target at 7.5 and 20, saturated at 50-100 (measured here); 0.81 SDS image consistency (MODEL_CARD.md)
+    # SDS guidance: free-image SDS reached the target at 7.5 and 20, saturated at 50-100 (measured
+    # here); 0.81 SDS image consistency (MODEL_CARD.md)
+    guidance_scale: float = 10.0
     sample_guidance_scale: float = 1.25  # DDIM sampling guidance: best of bench tiny-model's sweep at 12.5k steps (MODEL_CARD.md)
     suffix: str = SUFFIX
     # The camera distribution the training renders were drawn from; the Deformer uses the same.
@@ -52,7 +54,7 @@ class TinyModelConfig:
     fov: tuple[float, float] = (45.0, 60.0)
 
     @classmethod
-    def load(cls, path: Path = CONFIG_PATH) -> "TinyModelConfig":
+    def load(cls, path: Path = CONFIG_PATH) -> TinyModelConfig:
         data = json.loads(Path(path).read_text())
         known = {k: v for k, v in data.items() if k in cls.__dataclass_fields__}
         for key in ("block_out_channels", "elevation", "azimuth", "distance", "fov"):

@@ -81,7 +81,8 @@ def write_card(metrics: dict, training: dict, config: TinyModelConfig) -> str:
         "|---|---|---|",
         f"| classifier_acc (augmented classifier on fresh renders) | {m.get('classifier_acc')} | >= 0.95 |",
         f"| sample_consistency (DDIM 50 steps, guidance {m.get('sample_guidance')}) | {m.get('sample_consistency')} | >= 0.9 |",
-        f"| sds_image_consistency (free 32 px image from a sphere render, SDS guidance {m.get('sds_guidance')}) | {m.get('sds_image_consistency')} | >= 0.95 |",
+        f"| sds_image_consistency (free 32 px image from a sphere render, SDS guidance {m.get('sds_guidance')}) "
+        f"| {m.get('sds_image_consistency')} | >= 0.95 |",
         f"| mesh_sds_own_closest ({', '.join(m.get('mesh_sds_words', []))}) | {m.get('mesh_sds_own_closest')} / 3 | 3 |",
         "",
         f"Sample consistency by guidance: {m.get('sample_consistency_by_guidance')}.",

@@ -95,7 +95,8 @@ def ddim_sample(denoiser, prompts: list[str], guidance: float, steps: int = 50, 
 
 def sds_free_images(denoiser, start: torch.Tensor, prompts: list[str], guidance: float, steps: int = 300,
                     lr: float = 0.02, seed: int = 0, progress: bool = False) -> torch.Tensor:
-    """Optimise free images (B,3,R,R), one prompt each, with SDS from ``start`` (Adam lr 0.02, t ~ U(0.02, 0.98) T, w = 1 - alpha_bar)."""
+    """Optimise free images (B,3,R,R), one prompt each, with SDS from ``start`` (Adam lr 0.02,
+    t ~ U(0.02, 0.98) T, w = 1 - alpha_bar)."""
     from tqdm.auto import tqdm
 
     bsd = BlendedScoreDistillation(denoiser, GuidanceConfig(guidance_scale=guidance))

@@ -16,8 +16,8 @@ from pathlib import Path
 import torch
 
 from meshup_nb.models.tiny import TinyModelConfig, alphas_cumprod
-from meshup_nb.models.tiny.text import PAD, N_RESERVED, SUFFIX, TinyTextEncoder, WordTokenizer, _FILLER
 from meshup_nb.models.tiny.shapes import MODIFIER_WORDS, OBJECT_WORDS
+from meshup_nb.models.tiny.text import _FILLER, N_RESERVED, PAD, SUFFIX, TinyTextEncoder, WordTokenizer
 from meshup_nb.models.tiny2.shapes import ATTACHMENT_WORDS, PLACE_WORDS
 
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -67,7 +67,7 @@ class Tiny2Config:
         return self.resolution // 2 ** (len(self.vae_block_out_channels) - 1)
 
     @classmethod
-    def from_dict(cls, data: dict) -> "Tiny2Config":
+    def from_dict(cls, data: dict) -> Tiny2Config:
         known = {k: v for k, v in data.items() if k in cls.__dataclass_fields__}
         for key, value in known.items():
             if isinstance(value, list) and key != "vocabulary":
@@ -75,7 +75,7 @@ class Tiny2Config:
         return cls(**known)
 
     @classmethod
-    def load(cls, path: Path) -> "Tiny2Config":
+    def load(cls, path: Path) -> Tiny2Config:
         return cls.from_dict(json.loads(Path(path).read_text()))
 
     def to_dict(self) -> dict:

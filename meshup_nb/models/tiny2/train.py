@@ -19,9 +19,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from meshup_nb.fileio import atomic_path
 from meshup_nb.models.tiny import alphas_cumprod
 from meshup_nb.models.tiny.text import SUFFIX
-from meshup_nb.fileio import atomic_path
 from meshup_nb.models.tiny.train import render_shape_views
 from meshup_nb.models.tiny2 import PACKAGE_DIR, Tiny2Config, build_text_encoder, build_unet, build_vae
 from meshup_nb.models.tiny2.shapes import ATTACHMENT_PLACES, ATTACHMENT_WORDS, Shape2Spec, all_specs, shape_mesh
