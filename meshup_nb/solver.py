@@ -38,7 +38,7 @@ from torch.autograd.function import once_differentiable
 # here; the same component labelling as Mesh.components()
 from meshup_nb.mesh import MeshError, face_defects, vertex_components
 
-__all__ = ["PoissonSolver"]
+__all__ = ["PoissonSolver", "factorise", "pick_backend"]
 
 _BACKENDS = ("auto", "splu", "cholmod")
 
@@ -120,9 +120,9 @@ class PoissonSolver:
             ),
             shape=(3 * len(self._free), 9 * self.n_faces),
         )
-        self.backend = _pick_backend(backend)
+        self.backend = pick_backend(backend)
         try:
-            self._solve_free = _factorise(self._L_free, self.backend)
+            self._solve_free = factorise(self._L_free, self.backend)
         except Exception as exc:
             # CHOLMOD: CholmodNotPositiveDefiniteError; SuperLU: RuntimeError "Factor is exactly singular"
             if not (isinstance(exc, RuntimeError) or type(exc).__module__.startswith("sksparse")):
@@ -193,7 +193,7 @@ class PoissonSolver:
             L_free_rows = self._L[free]
             rhs = b[free] - L_free_rows[:, fixed] @ self.vertices[fixed]
             L_ff = L_free_rows[:, free].tocsc()
-            V[free] = _factorise(L_ff, self.backend)(rhs)
+            V[free] = factorise(L_ff, self.backend)(rhs)
         V[fixed] = self.vertices[fixed]
         if not np.isfinite(V).all():
             _raise_non_finite("forward", "J", "faces", J)
@@ -389,7 +389,9 @@ def _hat_gradients(V: np.ndarray, F: np.ndarray):
     return grads, double_areas, n
 
 
-def _pick_backend(backend: str) -> str:
+def pick_backend(backend: str) -> str:
+    """The factorisation backend to use for ``backend``: itself, or for "auto" "cholmod" when
+    scikit-sparse imports and "splu" otherwise."""
     if backend not in _BACKENDS:
         raise ValueError(f"PoissonSolver: backend must be one of {_BACKENDS}, got {backend!r}")
     if backend == "splu":
@@ -406,7 +408,7 @@ def _pick_backend(backend: str) -> str:
     return "cholmod"
 
 
-def _factorise(L: sp.csc_matrix, backend: str):
+def factorise(L: sp.csc_matrix, backend: str):
     """A function b (n,k) -> L^{-1} b with the factor computed once here."""
     if backend == "cholmod":
         from sksparse.cholmod import cholesky

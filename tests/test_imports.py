@@ -31,8 +31,7 @@ LAYERS = [
 TOOLING = ("meshup_nb.models.tiny.train", "meshup_nb.models.tiny.card", "meshup_nb.models.tiny.evaluate")
 # meshup_nb.guidance.load_denoiser: the old import path, resolved on first use (guidance/__init__.py)
 UPWARD_ALLOWED = {("meshup_nb.guidance", "meshup_nb.registry")}
-# the solver benchmark times the solver's private factorisation and backend choice
-PRIVATE_ALLOWED = {("meshup_nb.bench.solver", "meshup_nb.solver")}
+PRIVATE_ALLOWED = set()
 # the second-generation model, still in training (not on the runtime path), reuses the first one's
 # tooling internals until it replaces it
 PRIVATE_ALLOWED |= {("meshup_nb.models.tiny2", "meshup_nb.models.tiny.text"),

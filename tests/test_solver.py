@@ -315,7 +315,7 @@ def test_a_failed_factorisation_names_the_faces_and_the_fix(normalised_icosphere
     def singular(L, backend):
         raise RuntimeError("Factor is exactly singular")
 
-    monkeypatch.setattr(solver_module, "_factorise", singular)
+    monkeypatch.setattr(solver_module, "factorise", singular)
     V, F = _with_sliver_component(normalised_icosphere.vertices, normalised_icosphere.faces, 2e-5)
     with pytest.raises(ValueError, match=rf"factorisation of the Poisson system failed \(RuntimeError: Factor is "
                                          rf"exactly singular\)\. The worst-shaped faces are \[{len(F) - 1}, .*component\(s\) "

@@ -24,7 +24,7 @@ import torch
 import trimesh
 
 from meshup_nb.mesh import Mesh
-from meshup_nb.solver import PoissonSolver, _factorise, _pick_backend
+from meshup_nb.solver import PoissonSolver, factorise, pick_backend
 
 # (label, builder): tori give exact face counts 2*a*b, icospheres 20*4**k
 _FULL = [
@@ -39,7 +39,7 @@ _QUICK = [("torus 50x20", lambda: trimesh.creation.torus(1.0, 0.4, major_section
 def run(quick: bool = False) -> dict:
     """``meshes``: PoissonSolver's default backend ("auto"); ``by_backend``: every installed one."""
     repeats = 5 if quick else 15
-    default = _pick_backend("auto")
+    default = pick_backend("auto")
     # one fresh process per backend: otherwise the second reuses pages the first freed and its
     # resident-memory growth (peak_mb) reads near zero
     by_backend = {}
@@ -62,7 +62,7 @@ def _measure_backend(backend: str, repeats: int, quick: bool) -> list:
 
 
 def _installed_backends() -> list:
-    return ["splu"] if _pick_backend("auto") == "splu" else ["splu", "cholmod"]
+    return ["splu"] if pick_backend("auto") == "splu" else ["splu", "cholmod"]
 
 
 def _unit_box(tm):
@@ -84,7 +84,7 @@ def _measure(label: str, build, repeats: int, backend: str) -> dict:
     _fwd_bwd(solver, J, weights)
     peak_mb = memory.peak_mb()
 
-    factor_s = _median(lambda: _factorise(solver._L_free, solver.backend), 3)
+    factor_s = _median(lambda: factorise(solver._L_free, solver.backend), 3)
     fwd_bwd_s = _median(lambda: _fwd_bwd(solver, J, weights), repeats)
 
     naive = copy.copy(solver)
