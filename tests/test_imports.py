@@ -31,13 +31,7 @@ LAYERS = [
 TOOLING = ("meshup_nb.models.tiny.train", "meshup_nb.models.tiny.card", "meshup_nb.models.tiny.evaluate")
 # meshup_nb.guidance.load_denoiser: the old import path, resolved on first use (guidance/__init__.py)
 UPWARD_ALLOWED = {("meshup_nb.guidance", "meshup_nb.registry")}
-PRIVATE_ALLOWED = set()
-# the second-generation model, still in training (not on the runtime path), reuses the first one's
-# tooling internals until it replaces it
-PRIVATE_ALLOWED |= {("meshup_nb.models.tiny2", "meshup_nb.models.tiny.text"),
-                    ("meshup_nb.models.tiny2.shapes", "meshup_nb.models.tiny.shapes"),
-                    ("meshup_nb.models.tiny2.evaluate", "meshup_nb.models.tiny.evaluate"),
-                    ("meshup_nb.models.tiny2.probe", "meshup_nb.models.tiny.card")}
+PRIVATE_ALLOWED: set[tuple[str, str]] = set()
 
 
 def _rank(module: str) -> int:

@@ -22,6 +22,17 @@ import time
 import numpy as np
 import torch
 
+from meshup_nb.bench.shapes import surface_points
+from meshup_nb.concepts import Concept
+from meshup_nb.deform import DeformConfig, Deformer
+from meshup_nb.inversion import InversionConfig, invert_images
+from meshup_nb.lora import LoRAConfig, fit_mesh_lora, remove_adapters
+from meshup_nb.mesh import Mesh, icosphere
+from meshup_nb.metrics import chamfer_distance
+from meshup_nb.models.tiny.shapes import shape_mesh
+from meshup_nb.registry import load_denoiser
+from meshup_nb.render import RenderConfig, render, sample_cameras
+
 IMAGE_WORD = "capsule"
 IMAGE_VIEWS = 4
 MESH_WEIGHTS = (0.3, 0.7, 1.0)
@@ -37,23 +48,12 @@ MESH_REG_WEIGHT = 3000.0
 
 
 def _relative(deformer, source, reference) -> float:
-    from meshup_nb.bench.shapes import surface_points
-    from meshup_nb.metrics import chamfer_distance
 
     start = chamfer_distance(surface_points(source.vertices, source.faces), reference)
     return chamfer_distance(surface_points(deformer.result_vertices(), source.faces), reference) / start
 
 
 def run(quick: bool = False) -> dict:
-    from meshup_nb.bench.shapes import surface_points
-    from meshup_nb.concepts import Concept
-    from meshup_nb.deform import DeformConfig, Deformer
-    from meshup_nb.inversion import InversionConfig, invert_images
-    from meshup_nb.lora import LoRAConfig, fit_mesh_lora, remove_adapters
-    from meshup_nb.mesh import Mesh, icosphere
-    from meshup_nb.models.tiny.shapes import shape_mesh
-    from meshup_nb.registry import load_denoiser
-    from meshup_nb.render import RenderConfig, render, sample_cameras
 
     den = load_denoiser("tiny")
     deform = DeformConfig(iterations=4 if quick else None)  # None: the bundled model's default

@@ -6,6 +6,13 @@ from pathlib import Path
 
 import numpy as np
 
+from meshup_nb.bench.shapes import distances, surface_points, unit_box_distances, unit_box_references, word_references
+from meshup_nb.config import replace_path
+from meshup_nb.deform import DeformConfig, Deformer
+from meshup_nb.mesh import icosphere
+from meshup_nb.registry import load_denoiser
+from meshup_nb.roi import ROIConfig
+
 WORDS = ("cube", "cone", "capsule")
 BLEND = ("cube", "cone")
 # a second pair, both round about the vertical axis: the cube is the hard word from a sphere
@@ -30,8 +37,6 @@ def blend_ratios(den, source, pair, iterations: int | None, refs, box_refs) -> d
     """Deform ``source`` towards the two words of ``pair`` at w_A in BLEND_WEIGHTS (``iterations``
     None: the denoiser's default); d(A)/d(B) per weight (turn-aligned, and unit-box under
     "unit_box"), and whether it falls as w_A rises."""
-    from meshup_nb.bench.shapes import distances, surface_points, unit_box_distances
-    from meshup_nb.deform import DeformConfig, Deformer
 
     a, b = pair
     ratios, box_ratios = [], []
@@ -49,12 +54,6 @@ def blend_ratios(den, source, pair, iterations: int | None, refs, box_refs) -> d
 
 
 def run(quick: bool = False) -> dict:
-    from meshup_nb.bench.shapes import distances, surface_points, unit_box_distances, unit_box_references, word_references
-    from meshup_nb.config import replace_path
-    from meshup_nb.deform import DeformConfig, Deformer
-    from meshup_nb.mesh import icosphere
-    from meshup_nb.registry import load_denoiser
-    from meshup_nb.roi import ROIConfig
 
     den = load_denoiser("tiny")
     refs = word_references(WORDS)  # every turn about the vertical axis: see bench.shapes

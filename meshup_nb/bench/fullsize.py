@@ -33,6 +33,22 @@ from importlib import resources
 
 import torch
 
+from meshup_nb.deform import DeformConfig, Deformer
+from meshup_nb.guidance import (
+    BlendedScoreDistillation,
+    CLIPTextEncoder,
+    ControlledAttnProcessor,
+    Denoiser,
+    T5TextEncoder,
+    attention_layers,
+)
+from meshup_nb.guidance.denoiser import PROMPT_SUFFIX
+from meshup_nb.inversion import InversionConfig, TextualInversion
+from meshup_nb.lora import LoRAConfig, fit_source_lora, remove_adapters
+from meshup_nb.mesh import icosphere
+from meshup_nb.render import RenderConfig, render, sample_cameras
+from meshup_nb.roi import ROIConfig
+
 CHECKS = ("bsd", "localised", "inversion", "lora")
 WORDS = ["<pad>", "</s>", "<unk>", "<s>", "a", "dog", "cat", "sphere", ",", "3d", "rendering"]
 
@@ -102,7 +118,6 @@ def _tokenizer(bos: bool, max_length: int = 77):
 
 def random_text_encoder(kind: str, width: int):
     """The library's T5 / CLIP wrapper around a random token embedding of ``width`` (no layers)."""
-    from meshup_nb.guidance import CLIPTextEncoder, T5TextEncoder
 
     if kind == "t5":
         from transformers import T5Config, T5EncoderModel
@@ -132,8 +147,6 @@ def build_denoiser(model: str, *, quick: bool = False, dtype: torch.dtype = torc
         raise ValueError(f"unknown model {model!r}; choose one of {sorted(MODELS)}")
     from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel
 
-    from meshup_nb.guidance import Denoiser
-    from meshup_nb.guidance.denoiser import PROMPT_SUFFIX
 
     spec = MODELS[model]
     torch.manual_seed(seed)
@@ -172,7 +185,6 @@ class ProcessorProbe:
     (layer, processor object, input shape, output shape)."""
 
     def __init__(self, unet):
-        from meshup_nb.guidance import attention_layers
 
         self.unet = unet
         self.kinds = attention_layers(unet)
@@ -197,7 +209,6 @@ class ProcessorProbe:
         """Every layer ran, outputs keep the input shape, batches are ``rows``, token grids are
         downsamplings of ``side``. controlled : None, "blend" (every layer under a
         ControlledAttnProcessor) or "local" (self layers capture, cross layers mask)."""
-        from meshup_nb.guidance import ControlledAttnProcessor
 
         seen = {c[0] for c in self.calls}
         _require(seen == set(self.kinds), f"attention layers that never ran: {sorted(set(self.kinds) - seen)}")
@@ -244,7 +255,6 @@ def _finite_nonzero(t: torch.Tensor | None, what: str) -> float:
 
 # ---- the checks --------------------------------------------------------------------------------
 def source_mesh(subdivisions: int = 2):
-    from meshup_nb.mesh import icosphere
 
     return icosphere(subdivisions)  # 2: 320 faces, enough to cover the view
 
@@ -264,7 +274,6 @@ class _RecordingGuidance:
 
 
 def _deformer(den, control=None, **config):
-    from meshup_nb.deform import DeformConfig, Deformer
 
     # one pass of one view per step: the IF/SD default of 2 accumulated passes would update V_R twice
     cfg = DeformConfig(views=1, grad_accum=1, iterations=1, raster_res=den.resolution, **config)
@@ -285,9 +294,6 @@ def check_bsd(den) -> dict:
 def check_localised(den) -> dict:
     """One step of a localised two-target run: capture at every self-attention layer, masks on
     every cross-attention layer, the captured rows splatted into the ROI map."""
-    from meshup_nb.guidance import attention_layers
-    from meshup_nb.render import sample_cameras
-    from meshup_nb.roi import ROIConfig
 
     d = _deformer(den, control={0: list(range(0, 162, 4))}, roi=ROIConfig(warmup=0.0))
     # seed V_R with one map so that this very step already masks the cross-attention
@@ -321,7 +327,6 @@ def check_localised(den) -> dict:
 
 
 def _renders(den, n: int = 1):
-    from meshup_nb.render import RenderConfig, render, sample_cameras
 
     mesh = source_mesh()
     V, F = torch.as_tensor(mesh.vertices, dtype=torch.float32), torch.as_tensor(mesh.faces)
@@ -332,7 +337,6 @@ def _renders(den, n: int = 1):
 
 def check_inversion(den) -> dict:
     """One textual-inversion step on one render."""
-    from meshup_nb.inversion import InversionConfig, TextualInversion
 
     before = den.unet.attn_processors
     inv = TextualInversion(den, _renders(den), config=InversionConfig(steps=1, batch_size=1))
@@ -351,7 +355,6 @@ def check_lora(den) -> dict:
     """One DreamBooth-LoRA step on one render of the source; the UNet comes back unchanged."""
     from peft.tuners.tuners_utils import BaseTunerLayer
 
-    from meshup_nb.lora import LoRAConfig, fit_source_lora, remove_adapters
 
     before = den.unet.attn_processors
     n_params = sum(p.numel() for p in den.unet.parameters())
@@ -378,7 +381,6 @@ def measure_activations(model: str, images: int, localised: bool, quick: bool = 
     ``images`` views, fp32 on the CPU, in this process: the UNet's activation memory at 4*images rows.
     localised : masks on target 0 and 32 captured pixels, so every layer computes its probabilities.
     sliced : attention slicing as ``load_denoiser(attention_slicing=True)`` sets it."""
-    from meshup_nb.guidance import BlendedScoreDistillation
 
     den = build_denoiser(model, quick=quick)
     if sliced:

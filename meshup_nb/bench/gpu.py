@@ -20,6 +20,13 @@ import time
 
 import torch
 
+from meshup_nb.bench.fullsize import build_denoiser, parameter_count, source_mesh
+from meshup_nb.deform import DeformConfig, Deformer
+from meshup_nb.guidance import GuidanceConfig
+from meshup_nb.render import RenderConfig, render, sample_cameras
+from meshup_nb.roi import ROIConfig
+from meshup_nb.solver import PoissonSolver
+
 VIEWS = 16  # paper: 16 views per iteration
 STEPS = 3  # timed steps per setting, after one warm-up step
 MAX_BATCH = 16  # images per UNet call in the max_batch settings: one branch of 16 views
@@ -44,11 +51,6 @@ def _timed(fn, steps: int) -> dict:
 
 
 def _setting(den, concepts, weights, *, localised: bool, max_batch: int | None, steps: int) -> dict:
-    from meshup_nb.bench.fullsize import source_mesh
-    from meshup_nb.deform import DeformConfig, Deformer
-    from meshup_nb.guidance import GuidanceConfig
-    from meshup_nb.render import sample_cameras
-    from meshup_nb.roi import ROIConfig
 
     config = DeformConfig(views=VIEWS, iterations=10**6, roi=ROIConfig(warmup=0.0),
                           guidance=GuidanceConfig(max_batch=max_batch))
@@ -69,7 +71,6 @@ def _setting(den, concepts, weights, *, localised: bool, max_batch: int | None, 
 
 
 def _guidance(model: str, steps: int) -> dict:
-    from meshup_nb.bench.fullsize import build_denoiser, parameter_count
 
     torch.cuda.reset_peak_memory_stats()
     den = build_denoiser(model, dtype=torch.float16, device=DEVICE)
@@ -89,8 +90,6 @@ def _guidance(model: str, steps: int) -> dict:
 
 
 def _renderers(steps: int) -> dict:
-    from meshup_nb.bench.fullsize import source_mesh
-    from meshup_nb.render import RenderConfig, render, sample_cameras
 
     mesh = source_mesh(5)  # 20480 faces: the paper's meshes have 10k-30k
     V = torch.as_tensor(mesh.vertices, dtype=torch.float32, device=DEVICE).requires_grad_(True)
@@ -117,8 +116,6 @@ def _renderers(steps: int) -> dict:
 
 
 def _poisson(steps: int) -> dict:
-    from meshup_nb.bench.fullsize import source_mesh
-    from meshup_nb.solver import PoissonSolver
 
     mesh = source_mesh(5)
     solver = PoissonSolver(mesh.vertices, mesh.faces)

@@ -8,9 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
+from meshup_nb.deform import DeformConfig
+from meshup_nb.keyframes import BlendSpace, KeyframeSet, simplex_grid
+from meshup_nb.mesh import icosphere
+
 
 def _interp_seconds(n_vertices: int = 30_000, repeats: int = 200) -> float:
-    from meshup_nb.keyframes import BlendSpace, simplex_grid
 
     rng = np.random.default_rng(0)
     weights = simplex_grid(3, 1)
@@ -29,9 +32,6 @@ def _interp_seconds(n_vertices: int = 30_000, repeats: int = 200) -> float:
 
 
 def _grid_seconds(executor_factory, folder: Path, iterations: int) -> float:
-    from meshup_nb.deform import DeformConfig
-    from meshup_nb.keyframes import KeyframeSet
-    from meshup_nb.mesh import icosphere
 
     weights = np.array([[1.0, 0.0], [0.0, 1.0], [0.5, 0.5], [0.25, 0.75]])
     ks = KeyframeSet(icosphere(3), ["a cube", "a cone"], weights, folder,

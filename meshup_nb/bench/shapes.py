@@ -11,6 +11,16 @@ from __future__ import annotations
 
 import numpy as np
 
+from meshup_nb.metrics import (
+    chamfer_distance,
+    normalize_points,
+    normalize_to_unit_box,
+    sample_surface,
+    yaw_aligned_chamfer,
+    yaw_aligned_references,
+)
+from meshup_nb.models.tiny.shapes import shape_mesh
+
 SAMPLES = 4000
 TURNS = 36  # every 10 degrees
 
@@ -18,22 +28,18 @@ TURNS = 36  # every 10 degrees
 def surface_points(V: np.ndarray, F: np.ndarray, seed: int = 2) -> np.ndarray:
     """(SAMPLES,3) points on the mesh (fixed seed), centred and scaled by ``normalize_points``
     (RMS radius 0.5), a normalisation that does not change when the shape turns."""
-    from meshup_nb.metrics import normalize_points, sample_surface
 
     return normalize_points(sample_surface(V, F, SAMPLES, seed=seed))
 
 
 def word_references(words) -> dict[str, list[np.ndarray]]:
     """word -> its reference shape's point sets, one per turn about the vertical axis."""
-    from meshup_nb.metrics import yaw_aligned_references
-    from meshup_nb.models.tiny.shapes import shape_mesh
 
     return {w: yaw_aligned_references(surface_points(*shape_mesh(w), seed=1), angles=TURNS) for w in words}
 
 
 def distances(points: np.ndarray, references: dict[str, list[np.ndarray]]) -> dict[str, float]:
     """word -> Chamfer distance from ``points`` to the nearest turn of that word's reference."""
-    from meshup_nb.metrics import yaw_aligned_chamfer
 
     return {w: yaw_aligned_chamfer(points, refs) for w, refs in references.items()}
 
@@ -41,8 +47,6 @@ def distances(points: np.ndarray, references: dict[str, list[np.ndarray]]) -> di
 def unit_box_references(words) -> dict[str, np.ndarray]:
     """word -> reference points in the unit box, axis-aligned: the metric of earlier benchmark
     runs, still reported beside the turn-aligned one for comparison."""
-    from meshup_nb.metrics import normalize_to_unit_box, sample_surface
-    from meshup_nb.models.tiny.shapes import shape_mesh
 
     out = {}
     for w in words:
@@ -53,7 +57,6 @@ def unit_box_references(words) -> dict[str, np.ndarray]:
 
 def unit_box_distances(V: np.ndarray, F: np.ndarray, references: dict[str, np.ndarray]) -> dict[str, float]:
     """word -> Chamfer distance from the mesh (V,F), normalised to the unit box, to each reference."""
-    from meshup_nb.metrics import chamfer_distance, normalize_to_unit_box, sample_surface
 
     P = sample_surface(normalize_to_unit_box(V), F, SAMPLES, seed=2)
     return {w: chamfer_distance(P, R) for w, R in references.items()}

@@ -5,14 +5,20 @@ import time
 
 import torch
 
+from meshup_nb.bench.shapes import distances as distances_to
+from meshup_nb.bench.shapes import surface_points, word_references
+from meshup_nb.deform import DeformConfig, Deformer
+from meshup_nb.mesh import icosphere
+from meshup_nb.models.tiny.evaluate import classify, ddim_sample, sds_free_images, train_classifier, word_renders
+from meshup_nb.models.tiny.shapes import OBJECT_WORDS, shape_mesh
+from meshup_nb.models.tiny2.evaluate import attention_locality
+from meshup_nb.registry import load_denoiser
+from meshup_nb.render import RenderConfig, render, sample_cameras
+
 MESH_WORDS = ("cube", "cone", "capsule")
 
 
 def _mesh_sds_own_closest(denoiser, iterations: int) -> dict:
-    from meshup_nb.bench.shapes import distances as distances_to
-    from meshup_nb.bench.shapes import surface_points, word_references
-    from meshup_nb.deform import DeformConfig, Deformer
-    from meshup_nb.mesh import icosphere
 
     refs = word_references(MESH_WORDS)  # every turn about the vertical axis: see bench.shapes
     source = icosphere(3)  # 1280 faces
@@ -26,10 +32,6 @@ def _mesh_sds_own_closest(denoiser, iterations: int) -> dict:
 
 
 def run(quick: bool = False) -> dict:
-    from meshup_nb.models.tiny.evaluate import classify, ddim_sample, sds_free_images, train_classifier, word_renders
-    from meshup_nb.models.tiny.shapes import OBJECT_WORDS, shape_mesh
-    from meshup_nb.registry import load_denoiser
-    from meshup_nb.render import RenderConfig, render, sample_cameras
 
     t0 = time.perf_counter()
     den = load_denoiser("tiny")
@@ -64,7 +66,6 @@ def run(quick: bool = False) -> dict:
 
     mesh = _mesh_sds_own_closest(den, 5 if quick else 300)
     # issue 18: how local self-attention is on renders of the sphere the deformations start from
-    from meshup_nb.models.tiny2.evaluate import attention_locality
 
     locality = attention_locality(den, timesteps=(500,) if quick else (200, 500, 800), n_views=2 if quick else 8)
     return dict(

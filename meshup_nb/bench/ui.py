@@ -23,11 +23,14 @@ import time
 
 import numpy as np
 
+from meshup_nb.keyframes import BlendSpace, simplex_grid
+from meshup_nb.mesh import Mesh
+from meshup_nb.widgets import BlendExplorer, PyVistaViewer, ROIOverlay
+
 
 def _torus(major: int, minor: int):
     import trimesh
 
-    from meshup_nb.mesh import Mesh
 
     tm = trimesh.creation.torus(major_radius=1.0, minor_radius=0.35, major_sections=major, minor_sections=minor)
     return Mesh.from_arrays(tm.vertices, tm.faces, name=f"torus({major}x{minor})")
@@ -46,8 +49,6 @@ def _median_time(fn, values, warmup: int = 3) -> float:
 
 def run(quick: bool = False) -> dict:
     os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
-    from meshup_nb.keyframes import BlendSpace, simplex_grid
-    from meshup_nb.widgets import BlendExplorer, PyVistaViewer, ROIOverlay
 
     repeats = 12 if quick else 60
     mesh = _torus(200, 150)  # 30,000 vertices, 60,000 faces

@@ -20,7 +20,7 @@ from meshup_nb.registry import load_denoiser
 from meshup_nb.render import RenderConfig, render, sample_cameras
 
 
-def _grid(images: torch.Tensor, rows: int, scale: int = 3) -> Image.Image:
+def image_grid(images: torch.Tensor, rows: int, scale: int = 3) -> Image.Image:
     B, _, H, W = images.shape
     cols = B // rows
     g = images[: rows * cols].clamp(0, 1).view(rows, cols, 3, H, W).permute(0, 3, 1, 4, 2).reshape(rows * H, cols * W, 3)
@@ -30,9 +30,9 @@ def _grid(images: torch.Tensor, rows: int, scale: int = 3) -> Image.Image:
 
 def make_figures(denoiser, sample_guidance: float, sds_guidance: float, per_word: int = 6) -> None:
     prompts = [f"a {w}" for w in OBJECT_WORDS for _ in range(per_word)]
-    _grid(ddim_sample(denoiser, prompts, sample_guidance, seed=1), len(OBJECT_WORDS)).save(PACKAGE_DIR / "samples.png")
+    image_grid(ddim_sample(denoiser, prompts, sample_guidance, seed=1), len(OBJECT_WORDS)).save(PACKAGE_DIR / "samples.png")
     mods = [f"a {m} {w}" for w in ("cube", "cone", "star") for m in MODIFIER_WORDS]
-    _grid(ddim_sample(denoiser, mods, sample_guidance, seed=2), 3).save(PACKAGE_DIR / "samples_modifiers.png")
+    image_grid(ddim_sample(denoiser, mods, sample_guidance, seed=2), 3).save(PACKAGE_DIR / "samples_modifiers.png")
     V, F = shape_mesh("sphere")
     Vt = torch.tensor(V, dtype=torch.float32)
     cams = sample_cameras(len(OBJECT_WORDS) * 2, Vt, denoiser.camera_config(), generator=torch.Generator().manual_seed(3))
@@ -40,7 +40,7 @@ def make_figures(denoiser, sample_guidance: float, sds_guidance: float, per_word
         start = render(Vt, torch.tensor(F), cams, RenderConfig(raster_res=128, out_res=denoiser.resolution)).images
     sds_prompts = [f"a {w}" for w in OBJECT_WORDS for _ in range(2)]
     out = sds_free_images(denoiser, start, sds_prompts, sds_guidance, steps=300)
-    _grid(torch.cat([start.view(len(OBJECT_WORDS), 2, 3, 32, 32), out.view(len(OBJECT_WORDS), 2, 3, 32, 32)], 1)
+    image_grid(torch.cat([start.view(len(OBJECT_WORDS), 2, 3, 32, 32), out.view(len(OBJECT_WORDS), 2, 3, 32, 32)], 1)
           .view(-1, 3, 32, 32), len(OBJECT_WORDS)).save(PACKAGE_DIR / "sds.png")
 
 

@@ -65,7 +65,7 @@ def _star_radius(d: np.ndarray) -> np.ndarray:
     return 0.55 + 0.45 * align ** 24
 
 
-def _base_radius(word: str, d: np.ndarray) -> np.ndarray:
+def base_radius(word: str, d: np.ndarray) -> np.ndarray:
     if word == "sphere":
         return np.ones(len(d))
     if word == "cube":
@@ -98,7 +98,7 @@ def _base_radius(word: str, d: np.ndarray) -> np.ndarray:
     raise ValueError(f"unknown shape word {word!r}; the shape world knows {', '.join(OBJECT_WORDS)}")
 
 
-def _apply_modifier(points: np.ndarray, modifier: str | None, strength: float) -> np.ndarray:
+def apply_modifier(points: np.ndarray, modifier: str | None, strength: float) -> np.ndarray:
     p = points.copy()
     if modifier is None:
         return p
@@ -119,7 +119,7 @@ def _apply_modifier(points: np.ndarray, modifier: str | None, strength: float) -
     return p
 
 
-def _unit_icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
+def unit_icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
     import trimesh
 
     sphere = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
@@ -151,11 +151,11 @@ def shape_mesh(
     jitter : optional (3,) per-axis scale factors (data augmentation), applied before the modifier.
     The result is normalised so its bounding box is centred at the origin with half-extent 1.
     """
-    d, faces = _unit_icosphere(subdivisions)
-    points = d * _base_radius(word, d)[:, None]
+    d, faces = unit_icosphere(subdivisions)
+    points = d * base_radius(word, d)[:, None]
     if jitter is not None:
         points = points * np.asarray(jitter, dtype=np.float64)[None, :]
-    points = _apply_modifier(points, modifier, strength)
+    points = apply_modifier(points, modifier, strength)
     lo, hi = points.min(axis=0), points.max(axis=0)
     points = (points - (lo + hi) / 2) / ((hi - lo).max() / 2)
     return points, faces

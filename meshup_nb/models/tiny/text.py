@@ -12,12 +12,12 @@ from meshup_nb.prompts import PROMPT_SUFFIX
 PAD = "<pad>"
 SUFFIX = PROMPT_SUFFIX  # the official MeshUp code appends this to every target prompt
 N_RESERVED = 16  # unused slots for textual inversion / DreamBooth tokens: <concept0> ... <concept15>
-_FILLER = ("a", "an", "3d", "rendering", ",")
+FILLER = ("a", "an", "3d", "rendering", ",")
 _WORD_PATTERN = r"<[a-z0-9_\-]+>|[a-z0-9]+|,"  # a <token>, a run of letters/digits, or a comma
 
 
 def default_vocabulary() -> list[str]:
-    return [PAD, *_FILLER, *OBJECT_WORDS, *MODIFIER_WORDS, *(f"<concept{i}>" for i in range(N_RESERVED))]
+    return [PAD, *FILLER, *OBJECT_WORDS, *MODIFIER_WORDS, *(f"<concept{i}>" for i in range(N_RESERVED))]
 
 
 def _fast_tokenizer(vocabulary: list[str], max_length: int):

@@ -17,7 +17,7 @@ import torch
 
 from meshup_nb.models.tiny import TinyModelConfig, alphas_cumprod
 from meshup_nb.models.tiny.shapes import MODIFIER_WORDS, OBJECT_WORDS
-from meshup_nb.models.tiny.text import _FILLER, N_RESERVED, PAD, SUFFIX, TinyTextEncoder, WordTokenizer
+from meshup_nb.models.tiny.text import FILLER, N_RESERVED, PAD, SUFFIX, TinyTextEncoder, WordTokenizer
 from meshup_nb.models.tiny2.shapes import ATTACHMENT_WORDS, PLACE_WORDS
 
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -28,7 +28,7 @@ PHRASE_WORDS = ("with", "on", "the")
 def default_vocabulary() -> list[str]:
     """Today's vocabulary (same order, same reserved tokens) followed by the attachment words, so
     every caption of today's model tokenises to the same ids."""
-    today = [PAD, *_FILLER, *OBJECT_WORDS, *MODIFIER_WORDS, *(f"<concept{i}>" for i in range(N_RESERVED))]
+    today = [PAD, *FILLER, *OBJECT_WORDS, *MODIFIER_WORDS, *(f"<concept{i}>" for i in range(N_RESERVED))]
     return today + [*PHRASE_WORDS, *ATTACHMENT_WORDS, *PLACE_WORDS]
 
 

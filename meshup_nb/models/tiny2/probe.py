@@ -62,10 +62,10 @@ def measure(denoiser, clf, *, sds_per_word: int, sds_steps: int, sample_guidance
 
 
 def _save(images: torch.Tensor, path: Path, cols: int) -> None:
-    from meshup_nb.models.tiny.card import _grid
+    from meshup_nb.models.tiny.card import image_grid
 
     rows = len(images) // cols
-    _grid(images[: rows * cols], rows).save(path)
+    image_grid(images[: rows * cols], rows).save(path)
 
 
 def main(argv: list[str] | None = None) -> dict:

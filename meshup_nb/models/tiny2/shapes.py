@@ -15,9 +15,9 @@ import numpy as np
 from meshup_nb.models.tiny.shapes import (
     MODIFIER_WORDS,
     OBJECT_WORDS,
-    _apply_modifier,
-    _base_radius,
-    _unit_icosphere,
+    apply_modifier,
+    base_radius,
+    unit_icosphere,
 )
 
 ATTACHMENT_WORDS = ("spike", "bump", "horns")
@@ -129,8 +129,8 @@ def shape_mesh(
     jitters the attachment's direction and size (data augmentation). The result is normalised so
     its bounding box is centred at the origin with half-extent 1.
     """
-    d, faces = _unit_icosphere(subdivisions)
-    r = _base_radius(spec.word, d)
+    d, faces = unit_icosphere(subdivisions)
+    r = base_radius(spec.word, d)
     if spec.attachment is not None:
         axes = attachment_axes(spec.attachment, spec.place, rng)
         scale = rng.uniform(0.85, 1.15) if rng is not None else 1.0
@@ -138,7 +138,7 @@ def shape_mesh(
     points = d * r[:, None]
     if jitter is not None:
         points = points * np.asarray(jitter, dtype=np.float64)[None, :]
-    points = _apply_modifier(points, spec.modifier, strength)
+    points = apply_modifier(points, spec.modifier, strength)
     lo, hi = points.min(axis=0), points.max(axis=0)
     points = (points - (lo + hi) / 2) / ((hi - lo).max() / 2)
     return points, faces
