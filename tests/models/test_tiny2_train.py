@@ -96,3 +96,24 @@ def test_ddim_samples_are_decoded_to_images(straight):
     samples = ddim_sample(den, ["a cube", "a sphere with horns"], guidance=2.0, steps=3)
     assert samples.shape == (2, 3, 32, 32)
     assert samples.min() >= 0 and samples.max() <= 1
+
+
+def test_a_new_unet_starts_on_another_runs_autoencoder(straight, tmp_path):
+    wider = small_config()
+    wider.unet_block_out_channels = (16, 32, 48)
+    new = main(["--out", str(tmp_path / "new"), "--from-autoencoder", str(straight.out), "--steps", "2"] + COMMON,
+               config=wider)
+    assert new.stage == "unet" and new.step == 2 and new.vae_step == straight.vae_step
+    assert _same(new.vae, straight.vae)
+    assert torch.equal(new.latents, straight.latents)
+    assert new.config.scaling_factor == straight.config.scaling_factor
+    assert new.unet.config.block_out_channels == (16, 32, 48)
+    # the new run resumes from its own checkpoint, architecture included
+    resumed = main(["--out", str(tmp_path / "new"), "--resume", "--steps", "3"])
+    assert resumed.step == 3 and resumed.unet.config.block_out_channels == (16, 32, 48)
+
+
+def test_another_runs_autoencoder_must_match_the_data(straight, tmp_path):
+    with pytest.raises(ValueError, match="another data set"):
+        main(["--out", str(tmp_path), "--from-autoencoder", str(straight.out), "--steps", "1",
+              *[v if v != "6" else "8" for v in COMMON]], config=small_config())

@@ -42,7 +42,7 @@ class Tiny2Config:
     latent_channels: int = 4  # issue 18 (as Stable Diffusion)
     vae_norm_num_groups: int = 16
     scaling_factor: float = 1.0  # set after the autoencoder is trained: 1 / std of the latents
-    unet_block_out_channels: tuple[int, ...] = (64, 128, 256)  # issue 18 cost probe: 1.03x today's UNet
+    unet_block_out_channels: tuple[int, ...] = (64, 128, 192)  # 10.99M parameters: fits the 30 MB budget in fp16
     cross_attention_dim: int = 64  # today's text width
     attention_head_dim: int = 8  # diffusers reads this as the number of heads (as today's model)
     norm_num_groups: int = 8

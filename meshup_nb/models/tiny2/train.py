@@ -9,9 +9,11 @@ every ``--ckpt-every`` steps; ``--resume`` continues from it exactly (same batch
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -174,6 +176,40 @@ class Trainer:
             self._load(state)
             print(f"resumed from {self.ckpt_path}: stage {self.stage}, vae step {self.vae_step}, "
                   f"unet step {self.step}", flush=True)
+        elif getattr(args, "from_autoencoder", None):
+            self._adopt_autoencoder(Path(args.from_autoencoder))
+
+    def _adopt_autoencoder(self, run: Path) -> None:
+        """Start the UNet stage on another run's trained autoencoder and latents, so a new UNet
+        architecture does not pay the autoencoder's training and encoding again."""
+        source = run / "checkpoint.pt"
+        state = torch.load(source, map_location="cpu", weights_only=False, mmap=True)
+        if state.get("stage") != "unet":
+            raise ValueError(f"--from-autoencoder {run}: that run is at stage {state.get('stage')!r}; "
+                             f"its autoencoder is not frozen yet, so train it past --vae-steps first")
+        theirs = Tiny2Config.from_dict(state["config"])
+        for key in ("resolution", "vae_block_out_channels", "vae_layers_per_block", "latent_channels",
+                    "vae_norm_num_groups"):
+            if getattr(theirs, key) != getattr(self.config, key):
+                raise ValueError(f"--from-autoencoder {run}: its {key} is {getattr(theirs, key)}, this run's "
+                                 f"{getattr(self.config, key)}; the autoencoders must match")
+        if (state["args"]["seed"], state["args"]["meshes"], state["args"]["views_per_mesh"]) != (
+                self.args.seed, self.args.meshes, self.args.views_per_mesh):
+            raise ValueError(f"--from-autoencoder {run}: its latents encode another data set; use the same "
+                             f"--seed, --meshes and --views-per-mesh")
+        self.vae.load_state_dict(state["vae"])
+        self.config.scaling_factor = theirs.scaling_factor
+        self.vae.register_to_config(scaling_factor=theirs.scaling_factor)
+        self.vae.eval().requires_grad_(False)
+        self.latents = torch.load(run / "latents.pt", weights_only=True)
+        shutil.copyfile(run / "latents.pt", self.out / "latents.pt")
+        self.stage, self.vae_step = "unet", state["vae_step"]
+        for key in ("vae", "latents"):
+            self.elapsed[key] = state["elapsed"][key]
+        self.losses["vae"] = list(state["losses"]["vae"])
+        print(f"adopted the autoencoder of {source} (vae step {self.vae_step}, scaling factor "
+              f"{theirs.scaling_factor:.4f})", flush=True)
+        self.checkpoint()
 
     # ---- state ----------------------------------------------------------------------------------
     def _load(self, s: dict) -> None:
@@ -336,6 +372,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true",
                    help="continue DIR/checkpoint.pt; settings not given come from the checkpoint")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--from-autoencoder", default=None, metavar="RUN_DIR",
+                   help="start the UNet stage on RUN_DIR's frozen autoencoder and latents (same data settings)")
+    p.add_argument("--unet-channels", default=None,
+                   help="UNet block channels for a new run, comma-separated (default: Tiny2Config's)")
     help_text = dict(meshes="random shapes rendered for the data set", steps="total UNet steps",
                      attachment_drop="share of attachments left out of the caption")
     for key, value in DEFAULTS.items():
@@ -376,6 +416,9 @@ def main(argv: list[str] | None = None, config: Tiny2Config | None = None) -> Tr
             p.error(f"--{name.replace('_', '-')} {value}: must be a probability in [0, 1]")
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.unet_channels and not (args.resume and ckpt.is_file()):
+        channels = tuple(int(c) for c in args.unet_channels.split(","))
+        config = dataclasses.replace(config or Tiny2Config(), unet_block_out_channels=channels)
     trainer = Trainer(args, config)
     trainer.run()
     return trainer
