@@ -98,8 +98,7 @@ def load_state(deformer, state: dict) -> None:
         deformer.J.copy_(state["J"].to(deformer.J))
     deformer.step_count = int(state["step"])
     deformer.history = list(state["history"])
-    with torch.no_grad():
-        deformer._vertices = deformer.solver.solve(deformer.J.detach()).cpu().numpy()
+    deformer._vertices = None  # solved on demand from the restored J
 
 
 def _verify_zip(path: Path) -> None:

@@ -44,6 +44,25 @@ from meshup_nb.solver import PoissonSolver
 __all__ = ["DeformConfig", "Deformer", "CheckpointError", "denoiser_defaults"]
 
 
+# Where a step's seconds go (``history[i]["phases"]``): the forward solve, rendering, the ROI's
+# capture targets, masks and accumulation, the guidance call (model input preparation and the UNet
+# branches), the backward pass (through the renderer and the solve into J), and the rest (Adam,
+# the regulariser).
+PHASES = ("solve", "render", "roi", "unet", "backward", "other")
+
+
+class _PhaseClock:
+    """Adds the seconds since the last lap to ``phases[name]``."""
+
+    def __init__(self, phases: dict[str, float]):
+        self.phases, self.last = phases, time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.phases[name] += now - self.last
+        self.last = now
+
+
 @contextlib.contextmanager
 def _deferred_sigint():
     """While active (main thread only), the first SIGINT only sets a flag the run loop checks at the
@@ -129,7 +148,7 @@ class Deformer:
         self.checkpoint_path = Path(checkpoint) if checkpoint is not None else None
         self.interrupted = False
         self._stop = False
-        self._vertices = self.mesh.vertices.astype(np.float32)
+        self._vertices: np.ndarray | None = self.mesh.vertices.astype(np.float32)  # None: solve on demand
 
     # ------------------------------------------------------------------------------- set-up
     def _guidance_config(self) -> GuidanceConfig:
@@ -164,6 +183,10 @@ class Deformer:
     @property
     def vertices(self) -> np.ndarray:
         """(N,3) float32 current positions in the normalised (unit box) space."""
+        if self._vertices is None:
+            # solved when asked, not after every step: the next step's forward solve is the only
+            # one the optimisation needs
+            self._vertices = self.solve().cpu().numpy()
         return self._vertices
 
     def roi_map(self, concept: int = 0) -> np.ndarray:
@@ -193,19 +216,21 @@ class Deformer:
         t0 = time.perf_counter()
         c = self.config
         self.optimizer.zero_grad(set_to_none=True)
-        passes = [self._accumulate_pass(c.grad_accum) for _ in range(c.grad_accum)]
+        phases = dict.fromkeys(PHASES, 0.0)
+        passes = [self._accumulate_pass(c.grad_accum, phases) for _ in range(c.grad_accum)]
         reg = self.regularizer()
         (c.reg_weight * reg).backward()  # alpha L_I (reg_norm)
         self.optimizer.step()
 
         self.step_count += 1
-        with torch.no_grad():
-            self._vertices = self.solver.solve(self.J.detach()).cpu().numpy()
+        self._vertices = None
         sds = sum(p["sds"] for p in passes) / len(passes)
         ts = [p["t"] for p in passes]
+        seconds = time.perf_counter() - t0
+        phases["other"] = max(0.0, seconds - sum(phases.values()))
         record = dict(step=self.step_count, loss=sds + c.reg_weight * reg.item(), sds=sds, reg=reg.item(),
                       t=ts[0] if len(ts) == 1 else ts, grad_norm=max(p["grad_norm"] for p in passes),
-                      masked=passes[0]["masked"], seconds=time.perf_counter() - t0)
+                      masked=passes[0]["masked"], seconds=seconds, phases=phases)
         self.history.append(record)
         return record
 
@@ -217,13 +242,16 @@ class Deformer:
             return (diff**2).mean()
         return torch.linalg.matrix_norm(diff).sum()  # Frobenius per face; its gradient at J_i = I is 0
 
-    def _accumulate_pass(self, n_passes: int) -> dict:
+    def _accumulate_pass(self, n_passes: int, phases: dict[str, float]) -> dict:
         """Render ``views`` fresh views, back-propagate their SDS loss / n_passes into J.grad, and
-        accumulate the ROI; returns this pass's diagnostics."""
+        accumulate the ROI; returns this pass's diagnostics and adds its seconds to ``phases``."""
         c = self.config
+        clock = _PhaseClock(phases)
         V = self.solver.solve(self.J)  # Poisson: the vertices of the current Jacobians
+        clock.lap("solve")
         cameras = self._sample_views(V)
         out = render(V, self.faces, cameras, self._render_config)
+        clock.lap("render")
         Vd = V.detach()
         capture = self.localizer.capture_targets(Vd, cameras, out.fragments)  # control vertices -> pixels (P)
         rows = None
@@ -237,14 +265,18 @@ class Deformer:
             source_maps = self._source_maps(out.images)  # for the paper's inverse-mask term
         masks = self.localizer.attention_masks(self.step_count, c.iterations, Vd, cameras, out.fragments,
                                                rows=rows, capture=capture, source_maps=source_maps)  # R'_m
+        clock.lap("roi")
         g = self._distill(out.images, None if rows is not None else capture, masks)  # BSD (SDS: one target at w=1)
         if rows is None:
             rows = g.attention_rows
             if capture is not None and self.source_lora is not None:
                 rows = self._source_rows(out.images, g.t, capture)
+        clock.lap("unet")
         (g.loss / n_passes).backward()
+        clock.lap("backward")
         if capture is not None and rows:
             self.localizer.accumulate(rows, capture, Vd, cameras, out.fragments)  # V_R += P^-1(R_m)
+        clock.lap("roi")
         return dict(sds=g.loss.item(), t=g.t, grad_norm=g.grad_norm, masked=masks is not None)
 
     def _sample_views(self, V: torch.Tensor):
@@ -406,7 +438,7 @@ class Deformer:
     # ----------------------------------------------------------------------------- output (export.py)
     def preview(self, n_views: int = 8, resolution: int = 128, vertices: np.ndarray | None = None) -> np.ndarray:
         """(res, n_views*res, 3) uint8: a horizontal strip of ring renders of the current (or given) vertices."""
-        return export_io.preview_strip(self._vertices if vertices is None else vertices, self.mesh.faces,
+        return export_io.preview_strip(self.vertices if vertices is None else vertices, self.mesh.faces,
                                     n_views=n_views, resolution=resolution)
 
     def export(self, out_dir: str | os.PathLike, *, name: str = "deformed") -> dict:

@@ -45,6 +45,19 @@ def test_step_records_losses_and_moves_vertices(sphere, random_denoiser):
     assert d.history[-1]["reg"] > 0
 
 
+def test_vertices_follow_the_jacobians_after_every_step_and_phases_add_up(sphere, random_denoiser):
+    d = Deformer(sphere, ["a cube", "a cone"], [0.5, 0.5], control={0: [0, 1, 2]}, denoiser=random_denoiser,
+                 config=_config(roi__warmup=0.0))
+    for _ in range(2):
+        record = d.step()
+        # solved on demand: exactly the solve of the J the optimiser left
+        np.testing.assert_array_equal(d.vertices, d.solver.solve(d.J.detach()).numpy())
+        assert set(record["phases"]) == {"solve", "render", "roi", "unet", "backward", "other"}
+        assert all(v >= 0 for v in record["phases"].values())
+        assert sum(record["phases"].values()) == pytest.approx(record["seconds"], rel=1e-6)
+        assert record["phases"]["unet"] > 0 and record["phases"]["roi"] > 0
+
+
 def test_single_target_below_one_uses_modified_cfg(sphere, random_denoiser):
     assert Deformer(sphere, ["a cube"], [0.4], denoiser=random_denoiser, config=_config()).guidance.config.cfg == "modified"
     assert Deformer(sphere, ["a cube"], [1.0], denoiser=random_denoiser, config=_config()).guidance.config.cfg == "standard"
