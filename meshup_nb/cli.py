@@ -427,7 +427,11 @@ def _cmd_keyframes(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from meshup_nb.bench import run_benchmark
 
-    result = run_benchmark(args.name, quick=args.quick)
+    only = [part for part in (args.only or "").split(",") if part]
+    try:
+        result = run_benchmark(args.name, quick=args.quick, only=only or None)
+    except ValueError as exc:
+        raise CLIError(str(exc)) from exc
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0
 
@@ -499,6 +503,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("name", help="solver | render | sds | tiny-model | deform | concepts | keyframes | ui | fullsize | gpu")
     bench.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     bench.add_argument("--quick", action="store_true", help="smaller sizes, for smoke tests")
+    bench.add_argument("--only", default=None, metavar="SECTION,...",
+                       help="run only these sections (bench deform: single, blend, local, resume, step_breakdown, "
+                            "demo, scaling)")
     bench.set_defaults(func=_cmd_bench)
     return parser
 

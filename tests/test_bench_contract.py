@@ -11,8 +11,8 @@ import sys
 import pytest
 
 
-def _bench(name: str) -> dict:
-    out = subprocess.run([sys.executable, "-m", "meshup_nb.cli", "bench", name, "--quick", "--json"],
+def _bench(name: str, *extra: str) -> dict:
+    out = subprocess.run([sys.executable, "-m", "meshup_nb.cli", "bench", name, "--quick", "--json", *extra],
                          capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -36,3 +36,22 @@ def test_deform_bench_keys():
     assert _finite_list(blend["ratios"], 5) and isinstance(blend["monotone"], bool)
     assert _finite_list(blend["unit_box"]["ratios"], 5) and _finite_list(r["blend_round"]["ratios"], 5)
     assert math.isfinite(r["local"]) and r["resume"] == pytest.approx(0.0, abs=1e-5)
+    for kind in ("plain", "localised"):
+        for n in ("1", "2", "3"):
+            row = r["step_breakdown"][kind][n]
+            assert set(row) == {"solve", "render", "roi", "unet", "backward", "other", "total"}
+            assert sum(v for k, v in row.items() if k != "total") == pytest.approx(row["total"], abs=1e-3)
+    ratios = r["extra_target_ratio"]
+    assert ratios["2/1"] > 0 and ratios["3/2"] > 0 and ratios["localised"]["2/1"] > 0
+    assert r["demo_s"] > 0
+    rows = r["scaling"]["rows"]
+    assert [row["faces"] for row in rows] == sorted(row["faces"] for row in rows) and len(rows) == 2
+    assert all(row["step_s"] > 0 and row["setup_s"] > 0 and row["peak_rss_mb"] > 0 for row in rows)
+
+
+def test_bench_sections_run_alone_and_unknown_ones_are_named():
+    r = _bench("deform", "--only", "resume")
+    assert set(r) == {"resume"}
+    bad = subprocess.run([sys.executable, "-m", "meshup_nb.cli", "bench", "deform", "--only", "nope", "--quick"],
+                         capture_output=True, text=True)
+    assert bad.returncode != 0 and "no section nope" in bad.stderr

@@ -6,6 +6,7 @@ Benchmarks measure; tests assert behaviour (no timing thresholds in tests).
 from __future__ import annotations
 
 import importlib
+import inspect
 
 # name on the command line -> module under meshup_nb.bench
 BENCHMARKS = {
@@ -22,7 +23,8 @@ BENCHMARKS = {
 }
 
 
-def run_benchmark(name: str, quick: bool = False) -> dict:
+def run_benchmark(name: str, quick: bool = False, only: list[str] | None = None) -> dict:
+    """The figures of benchmark ``name``; ``only`` names sections, for benchmarks that have them."""
     if name not in BENCHMARKS:
         raise SystemExit(f"unknown benchmark {name!r}; choose one of: {', '.join(BENCHMARKS)}")
     try:
@@ -31,4 +33,8 @@ def run_benchmark(name: str, quick: bool = False) -> dict:
         if exc.name == f"meshup_nb.bench.{BENCHMARKS[name]}":
             raise SystemExit(f"benchmark {name!r} is not implemented yet") from exc
         raise
+    if only:
+        if "only" not in inspect.signature(module.run).parameters:
+            raise SystemExit(f"benchmark {name!r} has no sections; run it without --only")
+        return module.run(quick=quick, only=only)
     return module.run(quick=quick)

@@ -1,7 +1,13 @@
 """`meshup-nb bench deform`: MeshUp end to end on the bundled model (CPU)."""
 from __future__ import annotations
 
+import json
+import resource
+import subprocess
+import sys
 import tempfile
+import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -53,24 +59,22 @@ def blend_ratios(den, source, pair, iterations: int | None, refs, box_refs) -> d
             "unit_box": {"ratios": [round(r, 4) for r in box_ratios], "monotone": _falling(box_ratios)}}
 
 
-def run(quick: bool = False) -> dict:
+SECTIONS = ("single", "blend", "local", "resume", "step_breakdown", "demo", "scaling")
+BREAKDOWN_TARGETS = ("a cube", "a cone", "a capsule")
+# icosphere levels 3..7: 1280, 5120, 20480, 81920 and 327680 faces
+SCALING_LEVELS = (3, 4, 5, 6, 7)
 
-    den = load_denoiser("tiny")
+
+def single_targets(den, quick: bool) -> dict:
+    """Each word alone from a ~5k-face icosphere at the model's default iterations."""
     refs = word_references(WORDS)  # every turn about the vertical axis: see bench.shapes
-    iters = 4 if quick else None  # None: the bundled model's default iterations
-    # None: the bundled model's default, as a user's blend gets; at 150 the pure cube (w_A = 1) is
-    # not there yet (ratios 0.2189 at w_A 0.7, 0.2697 at 1)
-    blend_iters = 4 if quick else None
-    local_iters = 4 if quick else 150
-
-    # single targets on a ~5k-face icosphere
     source = icosphere(2 if quick else 4)
     start = distances(surface_points(source.vertices, source.faces), refs)
     box_refs = unit_box_references(WORDS)
     box_start = unit_box_distances(source.vertices, source.faces, box_refs)
     rel, own, step_s, box_rel, box_own = [], 0, [], [], 0
     for w in WORDS:
-        d = Deformer(source, [f"a {w}"], [1.0], denoiser=den, config=DeformConfig(iterations=iters))
+        d = Deformer(source, [f"a {w}"], [1.0], denoiser=den, config=DeformConfig(iterations=4 if quick else None))
         d.run(progress=False)
         dist = distances(surface_points(d.result_vertices(), source.faces), refs)
         rel.append(dist[w] / start[w])
@@ -79,49 +83,139 @@ def run(quick: bool = False) -> dict:
         box_rel.append(box[w] / box_start[w])
         box_own += int(min(box, key=box.get) == w)
         step_s.append(float(np.median([h["seconds"] for h in d.history])))
-        single_iterations = d.config.iterations
+    return {"rel_chamfer": [round(r, 4) for r in rel], "own_closest": own, "n": len(WORDS),
+            "words": list(WORDS), "step_s": round(float(np.median(step_s)), 4), "faces": source.n_faces,
+            "iterations": d.config.iterations,
+            "unit_box": {"rel_chamfer": [round(r, 4) for r in box_rel], "own_closest": box_own}}
 
-    # two-concept blends: d(A)/d(B) should fall as w_A rises
+
+def _top_cap(mesh) -> np.ndarray:
+    return np.flatnonzero(mesh.vertices[:, 1] > 0.7)
+
+
+def localised(den, quick: bool) -> dict:
+    """A single target with the top cap as its control vertices: leakage outside the 3D mask."""
     small = icosphere(2 if quick else 3)
-    blend = blend_ratios(den, small, BLEND, blend_iters, refs, box_refs)
-    blend_round = blend_ratios(den, small, BLEND_ROUND, blend_iters, refs, box_refs)
-
-    # localised single target: control vertices on the top cap
-    top = np.flatnonzero(small.vertices[:, 1] > 0.7)
+    top = _top_cap(small)
     d = Deformer(small, [f"a {WORDS[0]}"], [1.0], control={0: top}, denoiser=den,
-                 config=DeformConfig(iterations=local_iters))
+                 config=DeformConfig(iterations=4 if quick else 150))
     d.run(progress=False)
     inside = d.roi.vertex_mask(0).numpy()
     local = _outside_over_inside(d, inside)
     d.config = replace_path(d.config, "roi.masked_solve_outside", "identity")  # the paper's J = I, for comparison
-    local_identity = _outside_over_inside(d, inside)
+    return {"local": round(local, 4), "local_mask_vertices": int(inside.sum()), "local_control_vertices": len(top),
+            "local_vertices": small.n_vertices, "local_control_in_mask": round(float(inside[top].mean()), 4),
+            "local_identity_outside": round(_outside_over_inside(d, inside), 4)}
 
-    # interrupted at the half and resumed == uninterrupted
+
+def interrupted_and_resumed(den, quick: bool) -> float:
+    """Max vertex difference between a run interrupted at the half and resumed, and an uninterrupted one."""
+    small = icosphere(2 if quick else 3)
+    top = _top_cap(small)
     n = 4 if quick else 40
+    config = DeformConfig(iterations=n, roi=ROIConfig(warmup=0.25))
     with tempfile.TemporaryDirectory() as tmp:
         ck = Path(tmp) / "ck.pt"
-        full = Deformer(small, ["a cone", "a cube"], [0.6, 0.4], control={0: top}, denoiser=den,
-                        config=DeformConfig(iterations=n, roi=ROIConfig(warmup=0.25)))
+        full = Deformer(small, ["a cone", "a cube"], [0.6, 0.4], control={0: top}, denoiser=den, config=config)
         full.run(progress=False)
-        half = Deformer(small, ["a cone", "a cube"], [0.6, 0.4], control={0: top}, denoiser=den,
-                        config=DeformConfig(iterations=n, roi=ROIConfig(warmup=0.25)), checkpoint=ck)
+        half = Deformer(small, ["a cone", "a cube"], [0.6, 0.4], control={0: top}, denoiser=den, config=config,
+                        checkpoint=ck)
         half.run(n // 2, progress=False)
         resumed = Deformer.resume(ck, source=small, denoiser=den)
         resumed.run(progress=False)
-        resume = float(np.abs(resumed.vertices - full.vertices).max())
+        return float(np.abs(resumed.vertices - full.vertices).max())
 
-    return {
-        "single": {"rel_chamfer": [round(r, 4) for r in rel], "own_closest": own, "n": len(WORDS),
-                   "words": list(WORDS), "step_s": round(float(np.median(step_s)), 4), "faces": source.n_faces,
-                   "iterations": single_iterations,
-                   "unit_box": {"rel_chamfer": [round(r, 4) for r in box_rel], "own_closest": box_own}},
-        "blend": blend,
-        "blend_round": blend_round,
-        "local": round(local, 4),
-        "local_mask_vertices": int(inside.sum()),
-        "local_control_vertices": len(top),
-        "local_vertices": small.n_vertices,
-        "local_control_in_mask": round(float(inside[top].mean()), 4),
-        "local_identity_outside": round(local_identity, 4),
-        "resume": resume,
-    }
+
+def step_breakdown(den, quick: bool) -> dict:
+    """Seconds per step by phase (Deformer.history's ``phases``) for 1, 2 and 3 targets at equal
+    weights, plain and with the top cap as the first concept's control vertices, on a 1280-face
+    icosphere at the model's default views; and the step-time ratios of 2 targets over 1 and 3 over 2.
+    One target at weight 1 is plain SDS (two UNet branches); N targets blend with N + 2."""
+    source = icosphere(2 if quick else 3)
+    warm, measured = (1, 1) if quick else (2, 8)
+    out = {}
+    for kind in ("plain", "localised"):
+        rows = {}
+        for n in (1, 2, 3):
+            control = {0: _top_cap(source)} if kind == "localised" else None
+            d = Deformer(source, list(BREAKDOWN_TARGETS[:n]), [1.0 / n] * n, control=control, denoiser=den,
+                         config=DeformConfig(iterations=100, roi=ROIConfig(warmup=0.0)))
+            for _ in range(warm):
+                d.step()
+            records = [d.step() for _ in range(measured)]
+            row = {k: round(float(np.mean([r["phases"][k] for r in records])), 4) for k in records[0]["phases"]}
+            row["total"] = round(float(np.mean([r["seconds"] for r in records])), 4)
+            rows[str(n)] = row
+        out[kind] = rows
+    ratios = {kind: {"2/1": round(rows["2"]["total"] / rows["1"]["total"], 3),
+                     "3/2": round(rows["3"]["total"] / rows["2"]["total"], 3)} for kind, rows in out.items()}
+    return {"step_breakdown": dict(out, faces=source.n_faces, views=d.config.views, steps=measured),
+            "extra_target_ratio": dict(ratios["plain"], localised=ratios["localised"])}
+
+
+def demo_seconds(quick: bool) -> float:
+    """Wall seconds of ``meshup-nb demo`` (both runs, model loading included) in a fresh process."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "meshup_nb.cli", "demo", "--out", tmp, "--no-progress"] + (["--quick"] if quick else [])
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True)
+        return round(time.perf_counter() - t0, 1)
+
+
+def _scaling_child(level: int, steps: int) -> dict:
+    """One size of ``scaling``, in its own process so its peak RSS is its own."""
+    den = load_denoiser("tiny")
+    source = icosphere(level)
+    t0 = time.perf_counter()
+    d = Deformer(source, ["a cube"], [1.0], denoiser=den, config=DeformConfig(iterations=100))
+    setup = time.perf_counter() - t0
+    first = d.step()["seconds"]  # lazily built state (pixel maps, caches) lands here
+    records = [d.step() for _ in range(steps)]
+    phases = {k: round(float(np.mean([r["phases"][k] for r in records])), 4) for k in records[0]["phases"]}
+    return {"faces": source.n_faces, "vertices": source.n_vertices, "setup_s": round(setup, 3),
+            "first_step_s": round(first, 3), "step_s": round(float(np.mean([r["seconds"] for r in records])), 4),
+            "phases": phases, "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
+
+
+def scaling(quick: bool) -> dict:
+    """s/step, set-up seconds and peak RSS of a single target with 8 views from ~1k to ~300k faces,
+    each size in a fresh process."""
+    levels, steps = ((1, 2), 1) if quick else (SCALING_LEVELS, 4)
+    rows = []
+    for level in levels:
+        code = ("import json; from meshup_nb.bench.deform import _scaling_child; "
+                f"print(json.dumps(_scaling_child({level}, {steps})))")
+        done = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
+        rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
+    return {"rows": rows, "steps": steps}
+
+
+def run(quick: bool = False, only: Sequence[str] | None = None) -> dict:
+    """Every section, or those named in ``only`` (see SECTIONS)."""
+    chosen = list(SECTIONS) if not only else list(only)
+    unknown = sorted(set(chosen) - set(SECTIONS))
+    if unknown:
+        raise ValueError(f"bench deform has no section {', '.join(unknown)}; choose from {', '.join(SECTIONS)}")
+    den = load_denoiser("tiny")
+    out = {}
+    if "single" in chosen:
+        out["single"] = single_targets(den, quick)
+    if "blend" in chosen:
+        # two-concept blends at the model's default iterations, as a user's blend gets: d(A)/d(B)
+        # should fall as w_A rises (at 150 the pure cube is not there yet)
+        small = icosphere(2 if quick else 3)
+        refs, box_refs = word_references(WORDS), unit_box_references(WORDS)
+        iters = 4 if quick else None
+        out["blend"] = blend_ratios(den, small, BLEND, iters, refs, box_refs)
+        out["blend_round"] = blend_ratios(den, small, BLEND_ROUND, iters, refs, box_refs)
+    if "local" in chosen:
+        out.update(localised(den, quick))
+    if "resume" in chosen:
+        out["resume"] = interrupted_and_resumed(den, quick)
+    if "step_breakdown" in chosen:
+        out.update(step_breakdown(den, quick))
+    if "demo" in chosen:
+        out["demo_s"] = demo_seconds(quick)
+    if "scaling" in chosen:
+        out["scaling"] = scaling(quick)
+    return out
