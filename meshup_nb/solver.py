@@ -120,6 +120,8 @@ class PoissonSolver:
             ),
             shape=(3 * len(self._free), 9 * self.n_faces),
         )
+        # the backward's product in row-major form: scipy's CSC mat-vec (a CSR's .T) is ~2.5x slower
+        self._rhs_op_T = self._rhs_op.T.tocsr()
         self.backend = pick_backend(backend)
         try:
             self._solve_free = factorise(self._L_free, self.backend)
@@ -263,7 +265,7 @@ class PoissonSolver:
             g[self._in_component] -= (self._average @ g)[self._comp_ids]
         Y = self._solve_free(g[self._free])
         Y = Y.reshape(-1, B, 3).transpose(0, 2, 1).reshape(-1, B)
-        return (self._rhs_op.T @ Y).T
+        return (self._rhs_op_T @ Y).T
 
     def _cached(self, cache: dict, array: np.ndarray, like: torch.Tensor) -> torch.Tensor:
         key = (like.dtype, like.device)
@@ -284,7 +286,7 @@ class _PoissonSolve(torch.autograd.Function):
         B = J.shape[0]
         Jn = np.ascontiguousarray(J.detach().cpu().numpy(), dtype=np.float64).reshape(B, 9 * solver.n_faces)
         V = solver._forward(Jn)
-        if not np.isfinite(V).all():  # NaN/inf anywhere in J reaches V through the solve
+        if not np.isfinite(V.sum()):  # NaN/inf anywhere in J reaches V through the solve (and the sum)
             _raise_non_finite("forward", "J", "faces", J)
         ctx.solver = solver
         return _to_torch(V.reshape(solver.n_vertices, B, 3).transpose(1, 0, 2), J)
@@ -296,7 +298,7 @@ class _PoissonSolve(torch.autograd.Function):
         B = grad_V.shape[0]
         g = grad_V.detach().cpu().numpy().transpose(1, 0, 2).reshape(solver.n_vertices, 3 * B)
         g = np.asarray(g, dtype=np.float64)  # read only below: a view of grad_V is fine
-        if not np.isfinite(g).all():
+        if not np.isfinite(g.sum()):  # one reduction, no (N,3) mask; the sum of finite g stays finite
             _raise_non_finite("backward", "the incoming gradient dL/dV", "vertices", grad_V)
         grad_J = solver._backward(g).reshape(B, solver.n_faces, 3, 3)
         return _to_torch(grad_J, grad_V), None
