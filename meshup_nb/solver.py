@@ -410,15 +410,21 @@ def pick_backend(backend: str) -> str:
     return "cholmod"
 
 
+SUPERNODAL_FROM = 80_000  # unknowns (free vertices): between the 41k and 164k measured in factorise
+
+
 def factorise(L: sp.csc_matrix, backend: str):
     """A function b (n,k) -> L^{-1} b with the factor computed once here."""
     if backend == "cholmod":
         from sksparse.cholmod import cholesky
 
-        # simplicial: the optimisation loop is solve-bound, and for these surface Laplacians
-        # CHOLMOD's supernodal solve is the slower one. Measured at 20k / 80k faces (icosphere, one
-        # thread), 3-RHS solve: simplicial 0.85 / 4.9 ms, supernodal 2.4 / 18 ms, SuperLU 1.8 / 15 ms.
-        return cholesky(L, mode="simplicial", ordering_method=_cholmod_ordering())
+        # The optimisation loop is solve-bound. Up to ~80k faces CHOLMOD's simplicial solve is the
+        # faster one for these surface Laplacians; above, the supernodal factor wins both the set-up and
+        # the solve. Measured (icosphere, METIS, one thread), 3-RHS solve: 20k / 80k faces simplicial
+        # 0.85 / 4.9 ms, supernodal 2.4 / 18 ms (SuperLU 1.8 / 15 ms); 327k faces (164k unknowns)
+        # simplicial 13.3 s factorisation and 174 ms, supernodal 3.2 s and 128 ms (shared machine).
+        mode = "supernodal" if L.shape[0] > SUPERNODAL_FROM else "simplicial"
+        return cholesky(L, mode=mode, ordering_method=_cholmod_ordering())
     return _splu_spd(L).solve
 
 

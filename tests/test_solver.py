@@ -330,3 +330,18 @@ def test_stray_vertex_does_not_change_the_degeneracy_check(normalised_icosphere)
     assert len(solver.isolated) == 1
     out = solver.solve(solver.identity_jacobians(torch.float64)).numpy()
     np.testing.assert_allclose(out[:-1], V, atol=1e-9)
+
+
+def test_large_meshes_get_cholmods_supernodal_factor_with_the_same_solution(normalised_icosphere, monkeypatch):
+    cholmod = pytest.importorskip("sksparse.cholmod")  # the optional [cholmod] extra
+    import meshup_nb.solver as solver_module
+
+    V, F = normalised_icosphere.vertices, normalised_icosphere.faces
+    J = torch.eye(3, dtype=torch.float64) + 0.1 * torch.randn(len(F), 3, 3, dtype=torch.float64)
+    modes, cholesky = [], cholmod.cholesky
+    monkeypatch.setattr(cholmod, "cholesky", lambda L, mode, **kw: modes.append(mode) or cholesky(L, mode=mode, **kw))
+    simplicial = PoissonSolver(V, F, backend="cholmod")
+    monkeypatch.setattr(solver_module, "SUPERNODAL_FROM", 10)  # this small mesh counts as large
+    supernodal = PoissonSolver(V, F, backend="cholmod")
+    assert modes == ["simplicial", "supernodal"]
+    assert (supernodal.solve(J) - simplicial.solve(J)).abs().max() <= 1e-10
