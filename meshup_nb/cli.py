@@ -288,13 +288,15 @@ def _build_deformer(args, out: Path):
                        f"per concept")
     control = _parse_control(args.control, len(args.concepts), source, args.control_numbering)
     try:
-        denoiser = load_denoiser(model)
+        device, dtype = _device_and_dtype(args)
+        denoiser = load_denoiser(model, device=device, dtype=dtype)
     except (ValueError, FileNotFoundError) as exc:
         raise CLIError(str(exc)) from exc
     source_lora = _source_lora(args, denoiser, out, source)
     if args.resume and checkpoint.is_file():
         try:
-            deformer = Deformer.resume(checkpoint, source=source, denoiser=denoiser, source_lora=source_lora)
+            deformer = Deformer.resume(checkpoint, source=source, denoiser=denoiser, source_lora=source_lora,
+                                       device=device)
         except CheckpointError as exc:
             raise CLIError(str(exc)) from exc
         asked = [c if kind == "text" else f"{kind} concept {_named(c, '--' + kind + '-concept')[0]!r}"
@@ -312,9 +314,17 @@ def _build_deformer(args, out: Path):
     concepts = _concepts_from_args(args, denoiser, out, source)
     try:
         return Deformer(source, concepts, weights, control=control, denoiser=denoiser, config=config,
-                        checkpoint=checkpoint, source_lora=source_lora)
+                        checkpoint=checkpoint, source_lora=source_lora, device=device)
     except (ValueError, FileNotFoundError) as exc:
         raise CLIError(str(exc)) from exc
+
+
+def _device_and_dtype(args: argparse.Namespace):
+    """(torch.device, torch.dtype) of --device / --dtype ("auto": see registry.resolve_dtype)."""
+    from meshup_nb.registry import resolve_device, resolve_dtype
+
+    device = resolve_device(args.device)
+    return device, resolve_dtype(args.dtype, device)
 
 
 def _cmd_deform(args: argparse.Namespace) -> int:
@@ -357,9 +367,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     source = icosphere(level)
     runs = [("single", ["a cube"], [1.0]), ("blend", ["a cube", "a cone"], [0.5, 0.5])]
     summary = []
+    try:
+        device, dtype = _device_and_dtype(args)
+    except ValueError as exc:
+        raise CLIError(str(exc)) from exc
+    from meshup_nb.registry import load_denoiser
+
+    denoiser = load_denoiser("tiny", device=device, dtype=dtype)
     for name, concepts, weights in runs:
         deformer = Deformer(source, concepts, weights, config=DeformConfig(iterations=iters, seed=args.seed),
-                            checkpoint=out / name / "checkpoint.pt")
+                            denoiser=denoiser, checkpoint=out / name / "checkpoint.pt", device=device)
         print(deformer)
         deformer.run(progress=not args.no_progress)
         paths = deformer.export(out / name)
@@ -390,10 +407,12 @@ def _cmd_keyframes(args: argparse.Namespace) -> int:
     config = _config_from_args(args)
     model = MODEL_ALIASES.get(args.model, args.model)
     try:
-        denoiser = load_denoiser(model)
+        device, dtype = _device_and_dtype(args)
+        denoiser = load_denoiser(model, device=device, dtype=dtype)
         for concept in args.concept:
             denoiser.encode([concept])  # an unknown word fails here, before the folder and manifest exist
-        keyframes = KeyframeSet(source, args.concept, weights, out, config=config, denoiser=model)
+        keyframes = KeyframeSet(source, args.concept, weights, out, config=config, denoiser=model, device=str(device),
+                                dtype=str(dtype).removeprefix("torch."))
         keyframes.manifest()
     except ValueError as exc:
         raise CLIError(str(exc)) from exc
@@ -464,6 +483,10 @@ def build_parser() -> argparse.ArgumentParser:
                              "file's own order, as Blender and MeshLab number it; default) or 'geometry' "
                              "(meshup_nb's welded vertices). Files saved by the notebook picker state theirs")
     deform.add_argument("--iters", type=int, default=None, help="iterations (default: the model's)")
+    deform.add_argument("--device", default="auto", help="auto (CUDA when available) | cpu | cuda | cuda:N")
+    deform.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16", "float16"),
+                    help="the model's weights: auto = float16 on a GPU, bfloat16 on CPUs that compute it natively "
+                         "(AVX512-BF16/AMX), else float32")
     deform.add_argument("--seed", type=int, default=0)
     deform.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
                         help="any DeformConfig setting by its dotted path, e.g. views=16, guidance.guidance_scale=20, "
@@ -478,6 +501,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="meshup_demo")
     demo.add_argument("--quick", action="store_true", help="a few steps only (smoke test)")
     demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--device", default="auto", help="auto (CUDA when available) | cpu | cuda | cuda:N")
+    demo.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16", "float16"),
+                    help="the model's weights: auto = float16 on a GPU, bfloat16 on CPUs that compute it natively "
+                         "(AVX512-BF16/AMX), else float32")
     demo.add_argument("--overwrite", action="store_true")
     demo.add_argument("--no-progress", action="store_true")
     demo.set_defaults(func=_cmd_demo)
@@ -488,6 +515,10 @@ def build_parser() -> argparse.ArgumentParser:
     kf.add_argument("--grid", type=int, default=2, help="divisions per simplex edge (2: corners + midpoints)")
     kf.add_argument("--model", default="tiny")
     kf.add_argument("--iters", type=int, default=None)
+    kf.add_argument("--device", default="auto", help="auto (CUDA when available) | cpu | cuda | cuda:N")
+    kf.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16", "float16"),
+                    help="the model's weights: auto = float16 on a GPU, bfloat16 on CPUs that compute it natively "
+                         "(AVX512-BF16/AMX), else float32")
     kf.add_argument("--seed", type=int, default=0)
     kf.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
                     help="any DeformConfig setting by its dotted path (see deform --help)")

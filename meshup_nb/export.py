@@ -111,8 +111,8 @@ def metrics(deformer) -> dict:
 
 def describe(deformer, folder: str | os.PathLike | None = None) -> dict:
     """config.json: the source, its size, the concepts (``Concept.to_dict``: learned artifacts by
-    file and fingerprint, saved into ``folder`` when they have no file yet), weights, denoiser, CFG
-    used and config tree."""
+    file and fingerprint, saved into ``folder`` when they have no file yet), weights, denoiser (with
+    the dtype and device it ran in), CFG used and config tree."""
     d = deformer
     return dict(
         source=d.source.source,
@@ -121,6 +121,8 @@ def describe(deformer, folder: str | os.PathLike | None = None) -> dict:
         concepts=[c.to_dict(folder) for c in d.concepts],
         weights=d.weights,
         denoiser=d.denoiser.name,
+        dtype=str(d.denoiser.dtype).removeprefix("torch."),
+        device=str(d.denoiser.device),
         cfg=d.guidance.config.cfg,
         config=d.config.to_dict(),
     )

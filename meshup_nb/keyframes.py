@@ -26,6 +26,7 @@ from meshup_nb.export import render_preview
 from meshup_nb.fileio import atomic_path, atomic_write_text
 from meshup_nb.guidance.bsd import validate_weights
 from meshup_nb.mesh import Mesh
+from meshup_nb.registry import load_denoiser, resolve_dtype
 from meshup_nb.render import ring_cameras
 
 __all__ = ["simplex_grid", "BlendSpace", "KeyframeSet", "export_glb_morph", "read_manifest", "render_morph_animation"]
@@ -229,20 +230,22 @@ def run_keyframe(job: dict) -> dict:
     """Run one keyframe (in any process or on any Dask worker) and write it atomically.
 
     job : dict(source=Mesh, concepts=[...], weights=[...], config=dict, denoiser=str, device=str,
-    folder=str, index=int, threads=int|None). Resumes from the keyframe's own checkpoint.
+    dtype=str, folder=str, index=int, threads=int|None). Resumes from the keyframe's own checkpoint.
     """
     import torch
 
     if job.get("threads"):
         torch.set_num_threads(int(job["threads"]))
+    denoiser = load_denoiser(job["denoiser"], device=job["device"],
+                             dtype=resolve_dtype(job.get("dtype", "float32"), job["device"]))
     folder = Path(job["folder"])
     ckpt = folder / f"keyframe_{job['index']:03d}.ckpt.pt"
     t0 = time.perf_counter()
     if ckpt.is_file():
-        deformer = Deformer.resume(ckpt, source=job["source"], denoiser=job["denoiser"], device=job["device"])
+        deformer = Deformer.resume(ckpt, source=job["source"], denoiser=denoiser, device=job["device"])
     else:
         concepts = [Concept.from_dict(c, folder=folder) for c in job["concepts"]]  # learned artifacts by file
-        deformer = Deformer(job["source"], concepts, job["weights"], denoiser=job["denoiser"],
+        deformer = Deformer(job["source"], concepts, job["weights"], denoiser=denoiser,
                             config=DeformConfig.from_dict(job["config"]), checkpoint=ckpt, device=job["device"])
     deformer.run(progress=False)
     if deformer.interrupted:
@@ -271,6 +274,7 @@ class KeyframeSet:
     config: object = None  # DeformConfig; None: the denoiser's defaults
     denoiser: str = "tiny"
     device: str = "cpu"  # where each keyframe runs ("cuda" on GPU workers)
+    dtype: str = "float32"  # the model's weights in each worker: registry.resolve_dtype ("auto" per worker)
 
     def __post_init__(self) -> None:
         if not isinstance(self.source, Mesh):
@@ -331,7 +335,8 @@ class KeyframeSet:
         concepts = manifest["concepts"]
         return [
             dict(source=self.source, concepts=concepts, weights=self.weights[i].tolist(), config=self.config.to_dict(),
-                 denoiser=self.denoiser, device=self.device, folder=str(self.folder), index=i, threads=threads)
+                 denoiser=self.denoiser, device=self.device, dtype=self.dtype, folder=str(self.folder), index=i,
+                 threads=threads)
             for i in self.pending()
         ]
 

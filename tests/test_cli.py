@@ -212,3 +212,34 @@ def test_the_pickers_saved_file_drives_the_cli_on_a_seamed_mesh(tmp_path, seamed
 
     picker.load(write_vertex_ids(tmp_path / "blender.json", [23], numbering="file"))
     assert picker.ids(0).tolist() == [int(mesh.index_map[23])]
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_dtype_reaches_the_model_and_is_recorded(tmp_path, dtype):
+    import json
+
+    out = tmp_path / dtype
+    assert cli.main(["deform", "icosphere:1", "--concept", "a cube", "--iters", "2", "--dtype", dtype, "--device", "cpu",
+                     "--out", str(out), "--no-progress"]) == 0
+    recorded = json.loads((out / "config.json").read_text())
+    assert recorded["dtype"] == dtype and recorded["device"] == "cpu"
+
+
+def test_auto_dtype_and_device_and_named_errors(monkeypatch, tmp_path, capsys):
+    import torch
+
+    from meshup_nb import registry
+
+    monkeypatch.setattr(registry, "native_bfloat16", lambda: False)
+    assert registry.resolve_dtype("auto", "cpu") == torch.float32
+    monkeypatch.setattr(registry, "native_bfloat16", lambda: True)
+    assert registry.resolve_dtype("auto", "cpu") == torch.bfloat16
+    assert registry.resolve_dtype("auto", "cuda") == torch.float16
+    assert registry.resolve_dtype(torch.float64) == torch.float64
+    with pytest.raises(ValueError, match="'float8' is not one of auto"):
+        registry.resolve_dtype("float8")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert registry.resolve_device("auto") == torch.device("cpu")
+    code, err = _run(["deform", "icosphere:1", "--concept", "a cube", "--device", "gpu0", "--out", str(tmp_path / "o")],
+                     capsys)
+    assert code == 2 and "device 'gpu0'" in err and "cuda:N" in err
