@@ -41,6 +41,9 @@ def test_deform_bench_keys():
             row = r["step_breakdown"][kind][n]
             assert set(row) == {"solve", "render", "roi", "unet", "backward", "other", "total"}
             assert sum(v for k, v in row.items() if k != "total") == pytest.approx(row["total"], abs=1e-3)
+    assert math.isfinite(r["blend"]["min_step"]) and math.isfinite(r["local_attention_only"])
+    assert 0 <= r["local_attention_only_mask_fraction"] <= 1 and 0 <= r["local_attention_only_iou"] <= 1
+    assert 0 <= r["local_iou"] <= 1
     ratios = r["extra_target_ratio"]
     assert ratios["2/1"] > 0 and ratios["3/2"] > 0 and ratios["localised"]["2/1"] > 0
     assert r["demo_s"] > 0
@@ -55,3 +58,12 @@ def test_bench_sections_run_alone_and_unknown_ones_are_named():
     bad = subprocess.run([sys.executable, "-m", "meshup_nb.cli", "bench", "deform", "--only", "nope", "--quick"],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "no section nope" in bad.stderr
+
+
+def test_blend_min_step_is_the_smallest_fall_over_the_whole_fall():
+    from meshup_nb.bench.deform import _min_step
+
+    assert _min_step([2.0, 1.5, 1.0, 0.5, 0.0]) == pytest.approx(0.25)
+    assert _min_step([2.0, 1.9, 0.1, 0.05, 0.0]) == pytest.approx(0.025)
+    assert _min_step([1.0, 1.2, 0.0]) == pytest.approx(-0.2)  # a rise shows as a negative step
+    assert _min_step([1.0, 1.0]) == 0.0

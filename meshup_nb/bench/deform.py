@@ -39,6 +39,15 @@ def _falling(values) -> bool:
     return bool(all(b < a for a, b in zip(values, values[1:])))
 
 
+def _min_step(values) -> float:
+    """The smallest fall between neighbouring values as a fraction of the whole fall (negative when
+    some step rises; 0 when nothing falls)."""
+    whole = values[0] - values[-1]
+    if whole <= 0:
+        return 0.0
+    return float(min(a - b for a, b in zip(values, values[1:])) / whole)
+
+
 def blend_ratios(den, source, pair, iterations: int | None, refs, box_refs) -> dict:
     """Deform ``source`` towards the two words of ``pair`` at w_A in BLEND_WEIGHTS (``iterations``
     None: the denoiser's default); d(A)/d(B) per weight (turn-aligned, and unit-box under
@@ -54,7 +63,8 @@ def blend_ratios(den, source, pair, iterations: int | None, refs, box_refs) -> d
         box = unit_box_distances(d.result_vertices(), source.faces, box_refs)
         ratios.append(dist[a] / dist[b])
         box_ratios.append(box[a] / box[b])
-    return {"ratios": [round(r, 4) for r in ratios], "monotone": _falling(ratios), "w_a": list(BLEND_WEIGHTS),
+    return {"ratios": [round(r, 4) for r in ratios], "monotone": _falling(ratios),
+            "min_step": round(_min_step(ratios), 4), "w_a": list(BLEND_WEIGHTS),
             "words": list(pair), "faces": source.n_faces, "iterations": d.config.iterations,
             "unit_box": {"ratios": [round(r, 4) for r in box_ratios], "monotone": _falling(box_ratios)}}
 
@@ -93,19 +103,40 @@ def _top_cap(mesh) -> np.ndarray:
     return np.flatnonzero(mesh.vertices[:, 1] > 0.7)
 
 
-def localised(den, quick: bool) -> dict:
-    """A single target with the top cap as its control vertices: leakage outside the 3D mask."""
-    small = icosphere(2 if quick else 3)
-    top = _top_cap(small)
-    d = Deformer(small, [f"a {WORDS[0]}"], [1.0], control={0: top}, denoiser=den,
-                 config=DeformConfig(iterations=4 if quick else 150))
+def _localised_run(den, mesh, control: np.ndarray, iterations: int, proximity: float | None) -> dict:
+    """One localised single-target run: leakage (outside / inside displacement of the final solve),
+    the 3D mask's share of the vertices and its IoU with the control region."""
+    d = Deformer(mesh, [f"a {WORDS[0]}"], [1.0], control={0: control}, denoiser=den,
+                 config=DeformConfig(iterations=iterations, roi=ROIConfig(proximity=proximity)))
     d.run(progress=False)
     inside = d.roi.vertex_mask(0).numpy()
-    local = _outside_over_inside(d, inside)
+    region = np.zeros(mesh.n_vertices, dtype=bool)
+    region[control] = True
+    out = {"leakage": _outside_over_inside(d, inside), "mask_vertices": int(inside.sum()),
+           "mask_fraction": float(inside.mean()), "iou": float((inside & region).sum() / max((inside | region).sum(), 1)),
+           "control_in_mask": float(inside[control].mean())}
     d.config = replace_path(d.config, "roi.masked_solve_outside", "identity")  # the paper's J = I, for comparison
-    return {"local": round(local, 4), "local_mask_vertices": int(inside.sum()), "local_control_vertices": len(top),
-            "local_vertices": small.n_vertices, "local_control_in_mask": round(float(inside[top].mean()), 4),
-            "local_identity_outside": round(_outside_over_inside(d, inside), 4)}
+    out["identity_leakage"] = _outside_over_inside(d, inside)
+    return out
+
+
+def localised(den, quick: bool) -> dict:
+    """A single target with the top cap (~15% of the vertices) as its control vertices, with the
+    model's default ROI and with the paper's pure-attention ROI (roi.proximity=0, no geodesic prior)."""
+    small = icosphere(2 if quick else 3)
+    top = _top_cap(small)
+    iterations = 4 if quick else 150
+    default = _localised_run(den, small, top, iterations, None)
+    attention = _localised_run(den, small, top, iterations, 0.0)
+    return {"local": round(default["leakage"], 4), "local_mask_vertices": default["mask_vertices"],
+            "local_control_vertices": len(top), "local_vertices": small.n_vertices,
+            "local_control_in_mask": round(default["control_in_mask"], 4),
+            "local_identity_outside": round(default["identity_leakage"], 4),
+            "local_mask_fraction": round(default["mask_fraction"], 4), "local_iou": round(default["iou"], 4),
+            "local_attention_only": round(attention["leakage"], 4),
+            "local_attention_only_mask_fraction": round(attention["mask_fraction"], 4),
+            "local_attention_only_iou": round(attention["iou"], 4),
+            "local_attention_only_control_in_mask": round(attention["control_in_mask"], 4)}
 
 
 def interrupted_and_resumed(den, quick: bool) -> float:
