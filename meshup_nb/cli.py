@@ -427,7 +427,12 @@ def _cmd_keyframes(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from meshup_nb.bench import run_benchmark
 
-    result = run_benchmark(args.name, quick=args.quick)
+    options = {}
+    if args.model is not None:
+        options["model"] = MODEL_ALIASES.get(args.model, args.model)
+    if args.report is not None:
+        options["report"] = args.report
+    result = run_benchmark(args.name, quick=args.quick, **options)
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0
 
@@ -496,9 +501,11 @@ def build_parser() -> argparse.ArgumentParser:
     kf.set_defaults(func=_cmd_keyframes)
 
     bench = sub.add_parser("bench", help="run a benchmark and print its figures")
-    bench.add_argument("name", help="solver | render | sds | tiny-model | deform | concepts | keyframes | ui | fullsize | gpu")
+    bench.add_argument("name", help="solver | render | sds | tiny-model | deform | concepts | keyframes | ui | fullsize | gpu | paper")
     bench.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     bench.add_argument("--quick", action="store_true", help="smaller sizes, for smoke tests")
+    bench.add_argument("--model", default=None, help="paper only: tiny | if | sd | a model id or diffusers folder (default: tiny)")
+    bench.add_argument("--report", default=None, metavar="DIR", help="paper only: write DIR/EVALUATION.md and its pictures")
     bench.set_defaults(func=_cmd_bench)
     return parser
 

@@ -1,6 +1,7 @@
 """Benchmarks behind `meshup-nb bench NAME --json`.
 
 Each benchmark module defines ``run(quick: bool) -> dict``; the dict is printed as one JSON line.
+``paper`` also takes ``model`` and ``report`` (`--model`, `--report DIR`).
 Benchmarks measure; tests assert behaviour (no timing thresholds in tests).
 """
 from __future__ import annotations
@@ -19,16 +20,22 @@ BENCHMARKS = {
     "ui": "ui",
     "fullsize": "fullsize",
     "gpu": "gpu",
+    "paper": "paper",
 }
+OPTIONS = {"paper": ("model", "report")}  # benchmarks that take more than --quick
 
 
-def run_benchmark(name: str, quick: bool = False) -> dict:
+def run_benchmark(name: str, quick: bool = False, **options) -> dict:
     if name not in BENCHMARKS:
         raise SystemExit(f"unknown benchmark {name!r}; choose one of: {', '.join(BENCHMARKS)}")
+    extra = sorted(set(options) - set(OPTIONS.get(name, ())))
+    if extra:
+        raise SystemExit(f"benchmark {name!r} takes no {', '.join('--' + e for e in extra)}; "
+                         f"only {', '.join(OPTIONS)} take{'s' if len(OPTIONS) == 1 else ''} them")
     try:
         module = importlib.import_module(f"meshup_nb.bench.{BENCHMARKS[name]}")
     except ModuleNotFoundError as exc:
         if exc.name == f"meshup_nb.bench.{BENCHMARKS[name]}":
             raise SystemExit(f"benchmark {name!r} is not implemented yet") from exc
         raise
-    return module.run(quick=quick)
+    return module.run(quick=quick, **options)

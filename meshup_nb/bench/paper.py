@@ -1,0 +1,470 @@
+"""`meshup-nb bench paper`: the paper's evidence reproduced on one model (default: the bundled one).
+
+Experiments (paper sections named; the result keys of ``run``):
+
+r_precision
+    Table 3's analogue: an icosphere and a second, non-spherical source (a shape-world cube) are
+    deformed towards object words one at a time; each result is classified from several renders
+    by a shape classifier that never guided or tuned anything (``held_out_classifier``), and R@1
+    is the fraction whose most probable word is the prompt's.
+weight_guessing
+    Table 2's analogue: two targets blended at the paper's four weight pairs (0.2/0.8 ... 0.8/0.2);
+    the four results are ranked by p(A) / (p(A) + p(B)), and a result counts as guessed right when
+    its rank is its weight's rank (``rank_match_fraction``).
+interpolation_baseline
+    The shape interpolation baseline (supplement): BSD at w = 0.3 / 0.5 / 0.7 against vertex
+    interpolation of the two single-target results (``BlendSpace.naive``), scored by ``target_mass``.
+modified_cfg
+    The modified-CFG ablation (supplement): self-blending sweeps with the standard and the
+    modified CFG; mean displacement per weight and its Spearman correlation with the weight.
+roi_ablation
+    The 3D ROI ablation (supplement): two localised targets, cross-attention masked by the 3D map
+    (``roi.mask_source="3d"``) or by each view's own 2D map ("2d"); leakage and mask fraction.
+localisation
+    Localised control: leakage of single- and two-target localised runs with and without the
+    geodesic proximity prior.
+
+Every run uses the model's default iterations and settings, except where an experiment names the
+one it changes. ``run(report=DIR)`` also writes DIR/EVALUATION.md and its picture grids.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from meshup_nb.bench.concepts import MESH_REG_WEIGHT
+from meshup_nb.config import replace_path
+from meshup_nb.deform import DeformConfig, Deformer
+from meshup_nb.deform_config import resolve_config
+from meshup_nb.export import preview_strip
+from meshup_nb.fileio import atomic_path, atomic_write_text
+from meshup_nb.keyframes import BlendSpace
+from meshup_nb.mesh import Mesh, icosphere
+from meshup_nb.models.tiny import PACKAGE_DIR, TinyModelConfig
+from meshup_nb.models.tiny.evaluate import ShapeClassifier, classify, train_classifier
+from meshup_nb.models.tiny.shapes import OBJECT_WORDS, shape_mesh
+from meshup_nb.models.tiny.train import render_shape_views
+from meshup_nb.registry import load_denoiser
+from meshup_nb.render import RenderConfig, render, sample_cameras
+
+__all__ = ["PaperSettings", "ClassifierSettings", "held_out_classifier", "word_probabilities", "r_at_1",
+           "rank_match_fraction", "spearman", "target_mass", "leakage", "mean_displacement", "run"]
+
+CACHE_DIR = Path(os.environ.get("MESHUP_NB_CACHE", Path.home() / ".cache" / "meshup_nb")) / "paper_classifier"
+
+# The paper's numbers the report sets beside ours.
+PAPER_R_PRECISION = {"CLIP B/14@336px": 0.8, "CLIP B/16": 0.8, "CLIP B/32": 0.9}  # Table 3, MeshUp
+PAPER_R_PRECISION_TEXTDEFORMER = {"CLIP B/14@336px": 0.7, "CLIP B/16": 0.8, "CLIP B/32": 0.8}  # Table 3
+# Table 2: share of 21 users who guessed the weights of a Siberian cat / hippo blend, by w_cat
+PAPER_WEIGHT_GUESSING = {0.8: 0.857, 0.6: 0.667, 0.4: 0.857, 0.2: 0.905}
+
+
+@dataclass(frozen=True)
+class ClassifierSettings:
+    """The held-out shape classifier: trained only here, on renders of the reference shapes."""
+
+    meshes_per_word: int = 48  # 48 x 8 = 384 renders a word: 3072 in all, rendered in ~15 s here
+    views: int = 8  # renders per mesh, from the shape world's camera distribution
+    steps: int = 1500  # as bench tiny-model's classifier (its accuracy plateaus there)
+    # seeds no tuning classifier uses: bench tiny-model and tiny2.evaluate train with torch seed 0 on
+    # renders of every caption (modifiers included) drawn with seeds 101 / 202
+    seed: int = 7
+    data_seed: int = 4242
+    test_seed: int = 4343  # held-out renders for the accuracy the report states
+    subdivisions: int = 3  # 1280 faces: as the deformed icospheres
+
+
+@dataclass(frozen=True)
+class PaperSettings:
+    """Counts of the full run; the defaults fit the issue's minimums (see ``estimate`` in the output)."""
+
+    iterations: int | None = None  # None: the model's default (issue)
+    subdivisions: int = 3  # icosphere source, 1280 faces: the size bench deform's blends use
+    words: tuple[str, ...] = OBJECT_WORDS  # Table 3: every object word from the icosphere
+    second_source: str = "cube"  # a shape-world mesh that is not a sphere
+    # from the cube: a round, an axial, a pointed and a spiky word (4 of 7, to fit the hour)
+    second_words: tuple[str, ...] = ("sphere", "cylinder", "cone", "star")
+    pairs: tuple[tuple[str, str], ...] = (("cube", "cone"), ("capsule", "cone"))  # bench deform's two blend pairs
+    guess_weights: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8)  # paper, Table 2 (w_A; w_B = 1 - w_A)
+    seeds: tuple[int, ...] = (0, 1)  # issue: 2 seeds
+    interp_pair: tuple[str, str] = ("cube", "cone")
+    interp_weights: tuple[float, ...] = (0.3, 0.5, 0.7)  # issue
+    self_blend_word: str = "cone"
+    self_blend_weights: tuple[float, ...] = (0.0, 0.05, 0.1, 0.15, 0.3, 0.5, 0.7, 1.0)  # issue (paper's figure: 0-100%)
+    local_pair: tuple[str, str] = ("cone", "cube")  # top cap -> cone, bottom cap -> cube
+    proximity_on: float = 0.15  # the bundled model's default geodesic prior (deform_config.denoiser_defaults)
+    classifier_views: int = 12  # renders a result is classified from (probabilities averaged)
+    classifier: ClassifierSettings = field(default_factory=ClassifierSettings)
+
+
+QUICK = PaperSettings(iterations=2, subdivisions=2, words=("cube", "cone"), second_words=("sphere",),
+                      pairs=(("cube", "cone"),), seeds=(0,), self_blend_weights=(0.0, 0.5, 1.0), classifier_views=4,
+                      classifier=ClassifierSettings(meshes_per_word=2, views=4, steps=20, subdivisions=2))
+
+
+# ------------------------------------------------------------------------------------ metrics
+def r_at_1(probabilities: np.ndarray, labels: np.ndarray) -> float:
+    """Fraction of rows whose most probable class is the label. probabilities : (R,C); labels : (R,) int."""
+    P, y = np.asarray(probabilities), np.asarray(labels)
+    if P.ndim != 2 or y.shape != (P.shape[0],):
+        raise ValueError(f"need probabilities (R,C) and labels (R,), got {P.shape} and {y.shape}")
+    return float((P.argmax(1) == y).mean())
+
+
+def _ranks(values) -> np.ndarray:
+    """(n,) average ranks from 1 (ties share the mean of their ranks)."""
+    v = np.asarray(values, dtype=np.float64)
+    order = np.argsort(v, kind="stable")
+    ranks = np.empty(len(v))
+    ranks[order] = np.arange(1, len(v) + 1)
+    for x in np.unique(v):
+        tie = v == x
+        ranks[tie] = ranks[tie].mean()
+    return ranks
+
+
+def rank_match_fraction(scores, weights) -> float:
+    """Fraction of results whose rank by ``scores`` is their rank by ``weights`` (Table 2's
+    "guessed right", with the classifier as the guesser). Tied scores share a rank, which never
+    matches a distinct weight's rank: a tie is no guess."""
+    s, w = np.asarray(scores, dtype=np.float64), np.asarray(weights, dtype=np.float64)
+    if s.shape != w.shape or s.ndim != 1:
+        raise ValueError(f"need scores and weights of the same (n,) shape, got {s.shape} and {w.shape}")
+    if len(np.unique(w)) != len(w):
+        raise ValueError(f"weights {w.tolist()} repeat a value: their ranks are not defined")
+    return float((_ranks(s) == _ranks(w)).mean())
+
+
+def spearman(x, y) -> float | None:
+    """Spearman's rank correlation (Pearson's of average ranks); None where either side is constant."""
+    rx, ry = _ranks(x), _ranks(y)
+    if len(rx) != len(ry) or len(rx) < 2:
+        raise ValueError(f"need two sequences of the same length >= 2, got {len(rx)} and {len(ry)}")
+    rx, ry = rx - rx.mean(), ry - ry.mean()
+    denom = float(np.sqrt((rx * rx).sum() * (ry * ry).sum()))
+    return None if denom == 0 else float((rx * ry).sum() / denom)
+
+
+def target_mass(p_a, p_b) -> float:
+    """Mean over the blend weights of p(A) + p(B): how much of the classifier's belief the two
+    targets hold in the in-between results. The paper's claim (supplement, "Shape Interpolation
+    Baseline": interpolation lets no new features emerge, BSD does) predicts BSD's blends read as
+    the targets more than vertex averages of the two single-target results, which drift towards
+    shapes that are neither."""
+    a, b = np.asarray(p_a, dtype=np.float64), np.asarray(p_b, dtype=np.float64)
+    if a.shape != b.shape or a.size == 0:
+        raise ValueError(f"need p_a and p_b of the same non-empty shape, got {a.shape} and {b.shape}")
+    return float((a + b).mean())
+
+
+def leakage(final: np.ndarray, source: np.ndarray, inside: np.ndarray) -> float:
+    """Mean displacement outside the mask over that inside. final, source : (N,3); inside : (N,) bool.
+
+    The outside's mean offset is removed first: the Poisson solve pins the centroid, not each part,
+    so a shape that grows on one side shifts as a whole without deforming there."""
+    inside = np.asarray(inside, dtype=bool)
+    if inside.all() or not inside.any():
+        return float("nan")  # no outside or no inside: leakage is undefined
+    offset = (final[~inside] - source[~inside]).mean(0)
+    disp = np.linalg.norm(final - source - offset, axis=1)
+    return float(disp[~inside].mean() / max(disp[inside].mean(), 1e-12))
+
+
+def mean_displacement(final: np.ndarray, source: np.ndarray) -> float:
+    """Mean vertex displacement |V - V0| (in the Deformer's normalised space: longest side 1)."""
+    return float(np.linalg.norm(np.asarray(final) - np.asarray(source), axis=1).mean())
+
+
+# --------------------------------------------------------------------------------- classifier
+def _renders_of(V: np.ndarray, F: np.ndarray, n: int, generator: torch.Generator) -> torch.Tensor:
+    return render_shape_views(V, F, n, TinyModelConfig(), generator)
+
+
+def _reference_renders(settings: ClassifierSettings, seed: int, meshes: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Renders of every object word's reference shape with random proportions and turns."""
+    rng, g = np.random.default_rng(seed), torch.Generator().manual_seed(seed)
+    images, labels = [], []
+    for k, word in enumerate(OBJECT_WORDS):
+        for _ in range(meshes):
+            V, Fc = shape_mesh(word, subdivisions=settings.subdivisions, jitter=rng.uniform(0.85, 1.15, size=3))
+            a = rng.uniform(0, 2 * np.pi)
+            rot = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+            images.append(_renders_of(V @ rot.T, Fc, settings.views, g))
+            labels += [k] * settings.views
+    return torch.cat(images).clamp(0, 1), torch.tensor(labels)
+
+
+def held_out_classifier(settings: ClassifierSettings = ClassifierSettings(), cache_dir: Path | None = CACHE_DIR,
+                        progress: bool = False) -> tuple[ShapeClassifier, float]:
+    """(classifier, accuracy on fresh renders): trained on renders of the bare reference shapes with
+    its own seeds (ClassifierSettings), cached under ``cache_dir`` by a fingerprint of the shape
+    world, the classifier's code and the settings (None: no cache)."""
+    key = hashlib.sha256((PACKAGE_DIR / "shapes.py").read_bytes() + (PACKAGE_DIR / "evaluate.py").read_bytes()
+                         + json.dumps(dataclasses.asdict(settings), sort_keys=True).encode()).hexdigest()[:16]
+    path = None if cache_dir is None else Path(cache_dir) / f"classifier_{key}.pt"
+    if path is not None and path.is_file():
+        saved = torch.load(path, weights_only=True)
+        model = ShapeClassifier()
+        model.load_state_dict(saved["state"])
+        return model.eval(), float(saved["accuracy"])
+    x, y = _reference_renders(settings, settings.data_seed, settings.meshes_per_word)
+    model = train_classifier(x, y, steps=settings.steps, seed=settings.seed, progress=progress)
+    tx, ty = _reference_renders(settings, settings.test_seed, max(1, settings.meshes_per_word // 4))
+    accuracy = float((classify(model, tx) == ty).float().mean())
+    if path is not None:
+        with atomic_path(path) as tmp:
+            torch.save({"state": model.state_dict(), "accuracy": accuracy}, tmp)
+    return model, accuracy
+
+
+@torch.no_grad()
+def word_probabilities(model: ShapeClassifier, V: np.ndarray, F: np.ndarray, views: int, seed: int = 99) -> np.ndarray:
+    """(len(OBJECT_WORDS),) class probabilities of a mesh, averaged over ``views`` renders from the
+    shape world's camera distribution (the same cameras for every mesh: fixed seed)."""
+    images = _renders_of(np.asarray(V, dtype=np.float32), F, views, torch.Generator().manual_seed(seed))
+    return torch.softmax(model(images.clamp(0, 1)), dim=1).mean(0).numpy().astype(np.float64)
+
+
+# ------------------------------------------------------------------------------------ runs
+@dataclass
+class _Result:
+    V: np.ndarray  # (N,3) final vertices, normalised space
+    V0: np.ndarray  # (N,3) the normalised source
+    faces: np.ndarray
+    step_s: float
+    localised: bool
+    masks: dict  # localised concept -> (N,) bool 3D mask
+    V_unmasked: np.ndarray  # (N,3) without the final masked solve (= V where none applies)
+
+
+class _Runner:
+    """Deformations by (source, prompts, weights, seed, control, config overrides), each run once."""
+
+    def __init__(self, denoiser, settings: PaperSettings, device, progress: bool):
+        self.den, self.settings, self.device, self.progress = denoiser, settings, device, progress
+        self.sources = {"icosphere": icosphere(settings.subdivisions)}
+        V, F = shape_mesh(settings.second_source, subdivisions=settings.subdivisions)
+        self.sources[settings.second_source] = Mesh.from_arrays(V, F, name=settings.second_source)
+        self.results: dict = {}
+        self.iterations = None
+
+    def __call__(self, source: str, words, weights, seed: int = 0, control: dict | None = None,
+                 overrides: tuple = ()) -> _Result:
+        ctrl = None if control is None else {k: tuple(int(i) for i in v) for k, v in control.items()}
+        key = (source, tuple(words), tuple(float(w) for w in weights), seed,
+               None if ctrl is None else tuple(sorted(ctrl.items())), overrides)
+        if key in self.results:
+            return self.results[key]
+        config = DeformConfig(iterations=self.settings.iterations, seed=seed)
+        for path, value in overrides:
+            config = replace_path(config, path, value)
+        d = Deformer(self.sources[source], [f"a {w}" for w in words], list(weights), control=ctrl,
+                     denoiser=self.den, config=config, device=self.device)
+        d.run(progress=self.progress)
+        self.iterations = d.config.iterations
+        masks = {ci: d.roi.vertex_mask(ci).cpu().numpy() for ci in d.localized}
+        result = _Result(V=d.result_vertices(source_units=False), V0=d.mesh.vertices.copy(), faces=d.mesh.faces,
+                         step_s=float(np.median([h["seconds"] for h in d.history])), localised=bool(d.localized),
+                         masks=masks, V_unmasked=d.solve(final=False).double().cpu().numpy())
+        self.results[key] = result
+        return result
+
+
+def _r(x, n=4):
+    return None if x is None or (isinstance(x, float) and not np.isfinite(x)) else round(float(x), n)
+
+
+def _caps(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Control vertices of the top and the bottom cap of the unit icosphere (|y| > 0.7, as bench deform)."""
+    return np.flatnonzero(vertices[:, 1] > 0.7), np.flatnonzero(vertices[:, 1] < -0.7)
+
+
+# ------------------------------------------------------------------------------ experiments
+def _r_precision(runs: _Runner, probs, s: PaperSettings, figures: dict) -> dict:
+    out, all_p, all_y = {}, [], []
+    rows = []
+    for source, words in (("icosphere", s.words), (s.second_source, s.second_words)):
+        per_word, own, P = {}, {}, []
+        cells = []
+        for w in words:
+            p = probs(runs(source, [w], [1.0]))
+            P.append(p)
+            per_word[w] = int(OBJECT_WORDS[int(p.argmax())] == w)
+            own[w] = _r(p[OBJECT_WORDS.index(w)])
+            cells.append((f"{w}: {OBJECT_WORDS[int(p.argmax())]}", runs(source, [w], [1.0])))
+        y = np.array([OBJECT_WORDS.index(w) for w in words])
+        out[source] = {"per_word": per_word, "p_own": own, "r_at_1": _r(r_at_1(np.array(P), y)),
+                       "predicted": {w: OBJECT_WORDS[int(p.argmax())] for w, p in zip(words, P)}}
+        all_p += P
+        all_y += list(y)
+        rows.append((f"from {source}", cells))
+    out["overall"] = _r(r_at_1(np.array(all_p), np.array(all_y)))
+    out["vocabulary"] = list(OBJECT_WORDS)
+    out["n"] = len(all_y)
+    figures["r_precision"] = rows
+    return out
+
+
+def _weight_guessing(runs: _Runner, probs, s: PaperSettings, figures: dict) -> dict:
+    per_pair, per_weight, scores, rows = {}, {w: [] for w in s.guess_weights}, {}, []
+    for a, b in s.pairs:
+        name, fracs, pair_scores = f"{a}/{b}", [], []
+        ia, ib = OBJECT_WORDS.index(a), OBJECT_WORDS.index(b)
+        for seed in s.seeds:
+            sc, cells = [], []
+            for wa in s.guess_weights:
+                res = runs("icosphere", [a, b], [wa, round(1 - wa, 6)], seed=seed)
+                p = probs(res)
+                sc.append(p[ia] / max(p[ia] + p[ib], 1e-12))
+                cells.append((f"{a} {wa:.1f}: s={sc[-1]:.2f}", res))
+            ranks_ok = _ranks(sc) == _ranks(s.guess_weights)
+            for wa, ok in zip(s.guess_weights, ranks_ok):
+                per_weight[wa].append(float(ok))
+            fracs.append(rank_match_fraction(sc, s.guess_weights))
+            pair_scores.append([_r(v) for v in sc])
+            rows.append((f"{name} seed {seed}", cells))
+        per_pair[name] = _r(float(np.mean(fracs)))
+        scores[name] = pair_scores
+    overall = float(np.mean([v for vs in per_weight.values() for v in vs]))
+    figures["weight_guessing"] = rows
+    return {"pairs": [list(p) for p in s.pairs], "weights": [[w, round(1 - w, 6)] for w in s.guess_weights],
+            "seeds": list(s.seeds), "per_pair": per_pair,
+            "per_weight": {f"{w:.1f}/{1 - w:.1f}": _r(float(np.mean(v))) for w, v in per_weight.items()},
+            "overall": _r(overall), "scores": scores,
+            "score": "p(A) / (p(A) + p(B)), classifier probabilities averaged over the renders"}
+
+
+def _interpolation(runs: _Runner, probs, s: PaperSettings, figures: dict) -> dict:
+    a, b = s.interp_pair
+    ia, ib = OBJECT_WORDS.index(a), OBJECT_WORDS.index(b)
+    ra, rb = runs("icosphere", [a], [1.0]), runs("icosphere", [b], [1.0])
+    space = BlendSpace(np.eye(2), np.stack([ra.V, rb.V]), source=ra.V0)
+    bsd, naive = {"p_a": [], "p_b": []}, {"p_a": [], "p_b": []}
+    row_bsd, row_naive = [(f"{a} 1.0", ra)], [(f"{a} 1.0", ra)]
+    for wa in sorted(s.interp_weights, reverse=True):
+        res = runs("icosphere", [a, b], [wa, round(1 - wa, 6)])
+        V = space.naive([wa, 1 - wa]).astype(np.float64)
+        interp = dataclasses.replace(res, V=V)
+        for store, r in ((bsd, res), (naive, interp)):
+            p = probs(r)
+            store["p_a"].append(_r(p[ia]))
+            store["p_b"].append(_r(p[ib]))
+        row_bsd.append((f"{a} {wa:.1f}", res))
+        row_naive.append((f"{a} {wa:.1f}", interp))
+    row_bsd.append((f"{b} 1.0", rb))
+    row_naive.append((f"{b} 1.0", rb))
+    order = sorted(s.interp_weights, reverse=True)
+    mass = {"bsd": _r(target_mass(bsd["p_a"], bsd["p_b"])), "interpolation": _r(target_mass(naive["p_a"], naive["p_b"]))}
+    figures["interpolation_baseline"] = [("vertex interpolation", row_naive), ("BSD", row_bsd)]
+    return {"pair": [a, b], "w_a": order, "bsd": bsd, "interpolation": naive, "target_mass": mass,
+            "scalar": "target_mass",
+            "definition": "mean over w_a of p(A) + p(B) (held-out classifier); higher: the blends read as the targets",
+            "bsd_beats_interpolation": bool(mass["bsd"] > mass["interpolation"])}
+
+
+def _modified_cfg(runs: _Runner, probs, s: PaperSettings, reg_weight, figures: dict) -> dict:
+    out = {"word": s.self_blend_word, "weights": list(s.self_blend_weights), "reg_weight": reg_weight}
+    iw = OBJECT_WORDS.index(s.self_blend_word)
+    rows = []
+    for mode in ("standard", "modified"):
+        overrides = (("guidance.cfg", mode),) + ((("reg_weight", reg_weight),) if reg_weight is not None else ())
+        disp, pw, cells = [], [], []
+        for w in s.self_blend_weights:
+            res = runs("icosphere", [s.self_blend_word], [w], overrides=overrides)
+            disp.append(mean_displacement(res.V, res.V0))
+            pw.append(_r(probs(res)[iw]))
+            cells.append((f"{w:.0%}", res))
+        out[mode] = {"displacement": [_r(v, 5) for v in disp], "spearman": _r(spearman(s.self_blend_weights, disp)),
+                     "p_word": pw}
+        rows.append((f"{mode} CFG", cells))
+    figures["modified_cfg"] = rows
+    return out
+
+
+def _local_metrics(res: _Result) -> dict:
+    inside = np.zeros(len(res.V), dtype=bool)
+    for m in res.masks.values():
+        inside |= m
+    return {"leakage": _r(leakage(res.V, res.V0, inside)), "mask_fraction": _r(float(inside.mean())),
+            "leakage_before_masked_solve": _r(leakage(res.V_unmasked, res.V0, inside))}
+
+
+def _localisation(runs: _Runner, s: PaperSettings, default_proximity: float, figures: dict) -> tuple[dict, dict]:
+    top, bottom = _caps(runs.sources["icosphere"].vertices)
+    a, b = s.local_pair
+    loc, rows = {"proximity": s.proximity_on, "single": {}, "two": {}, "prompts": [a, b],
+                 "control": {"single": f"{a} at the top cap ({len(top)} vertices)",
+                             "two": f"{a} at the top cap, {b} at the bottom cap ({len(bottom)}), 0.5 / 0.5"}}, []
+    for name, prox in (("with_proximity", s.proximity_on), ("without_proximity", 0.0)):
+        ov = (("roi.proximity", prox),)
+        single = runs("icosphere", [a], [1.0], control={0: top}, overrides=ov)
+        two = runs("icosphere", [a, b], [0.5, 0.5], control={0: top, 1: bottom}, overrides=ov)
+        loc["single"][name] = {**_local_metrics(single), "control_in_mask": _r(float(single.masks[0][top].mean()))}
+        loc["two"][name] = _local_metrics(two)
+        rows.append((f"single, {name.replace('_', ' ')}", [("result", single)]))
+        rows.append((f"two, {name.replace('_', ' ')}", [("result", two)]))
+    figures["localisation"] = rows
+    roi, rows = {"prompts": [a, b], "weights": [0.5, 0.5], "proximity": default_proximity}, []
+    for source in ("2d", "3d"):  # the paper's figure: 2D maps on top, the 3D map below
+        # the model's own prior: on the bundled model the 3D run is localisation's two-target run
+        ov = (("roi.proximity", default_proximity),) + ((("roi.mask_source", "2d"),) if source == "2d" else ())
+        res = runs("icosphere", [a, b], [0.5, 0.5], control={0: top, 1: bottom}, overrides=ov)
+        m = _local_metrics(res)
+        roi[source] = {"leakage": m["leakage"], "mask_fraction": m["mask_fraction"]}
+        rows.append((f"{source.upper()} ROI masks", [("result", res)]))
+    figures["roi_ablation"] = rows
+    return roi, loc
+
+
+# -------------------------------------------------------------------------------------- run
+def run(quick: bool = False, model: str | None = None, report: str | os.PathLike | None = None) -> dict:
+    """All experiments on ``model`` (None: the bundled model, "tiny"); ``report``: write
+    EVALUATION.md and the picture grids into that folder."""
+    t0 = time.perf_counter()
+    s = QUICK if quick else PaperSettings()
+    device = "cuda" if torch.cuda.is_available() and model not in (None, "tiny") else "cpu"
+    dtype = torch.float16 if device == "cuda" else torch.float32
+    den = load_denoiser(model or "tiny", device=device, dtype=dtype)
+    clf, clf_accuracy = held_out_classifier(s.classifier, progress=not quick)
+    runs = _Runner(den, s, device, progress=not quick)
+
+    def probs(res: _Result) -> np.ndarray:
+        return word_probabilities(clf, res.V, res.faces, s.classifier_views)
+
+    defaults = resolve_config(DeformConfig(iterations=s.iterations), den)
+    # self-blending moves the mesh by weight only where the regulariser binds (bench concepts):
+    # the bundled model's measured value there; other models keep their own default
+    reg_weight = MESH_REG_WEIGHT if den.name == "tiny" else None
+    figures: dict = {}
+    out = {"r_precision": _r_precision(runs, probs, s, figures),
+           "weight_guessing": _weight_guessing(runs, probs, s, figures),
+           "interpolation_baseline": _interpolation(runs, probs, s, figures),
+           "modified_cfg": _modified_cfg(runs, probs, s, reg_weight, figures)}
+    out["roi_ablation"], out["localisation"] = _localisation(runs, s, float(defaults.roi.proximity), figures)
+    step_global = [r.step_s for r in runs.results.values() if not r.localised]
+    step_local = [r.step_s for r in runs.results.values() if r.localised]
+    out["settings"] = {
+        "model": den.name, "device": device, "quick": quick, "iterations": defaults.iterations,
+        "views": defaults.views, "grad_accum": defaults.grad_accum, "guidance_scale": defaults.guidance.guidance_scale,
+        "source_faces": runs.sources["icosphere"].n_faces, "second_source": s.second_source,
+        "classifier": {**dataclasses.asdict(s.classifier), "accuracy": _r(clf_accuracy),
+                       "renders_per_result": s.classifier_views},
+        "counts": {"runs": len(runs.results), "global_runs": len(step_global), "localised_runs": len(step_local),
+                   "words": list(s.words), "second_words": list(s.second_words), "pairs": [list(p) for p in s.pairs],
+                   "seeds": list(s.seeds)},
+        "step_s": {"global": _r(float(np.median(step_global))), "localised": _r(float(np.median(step_local)))},
+    }
+    out["seconds"] = round(time.perf_counter() - t0, 1)
+    if report is not None:
+        from meshup_nb.bench.paper_report import write_report
+
+        write_report(out, figures, Path(report))
+    return out
