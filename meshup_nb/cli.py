@@ -501,10 +501,12 @@ def build_parser() -> argparse.ArgumentParser:
     kf.set_defaults(func=_cmd_keyframes)
 
     bench = sub.add_parser("bench", help="run a benchmark and print its figures")
-    bench.add_argument("name", help="solver | render | sds | tiny-model | deform | concepts | keyframes | ui | fullsize | gpu | paper")
+    bench.add_argument("name", help="solver | render | sds | tiny-model | deform | concepts | keyframes | ui | fullsize | "
+                                    "gpu | paper")
     bench.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     bench.add_argument("--quick", action="store_true", help="smaller sizes, for smoke tests")
-    bench.add_argument("--model", default=None, help="paper only: tiny | if | sd | a model id or diffusers folder (default: tiny)")
+    bench.add_argument("--model", default=None,
+                       help="paper only: tiny | if | sd | a model id or diffusers folder (default: tiny)")
     bench.add_argument("--report", default=None, metavar="DIR", help="paper only: write DIR/EVALUATION.md and its pictures")
     bench.set_defaults(func=_cmd_bench)
     return parser

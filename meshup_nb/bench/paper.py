@@ -44,8 +44,7 @@ from meshup_nb.bench.concepts import MESH_REG_WEIGHT
 from meshup_nb.config import replace_path
 from meshup_nb.deform import DeformConfig, Deformer
 from meshup_nb.deform_config import resolve_config
-from meshup_nb.export import preview_strip
-from meshup_nb.fileio import atomic_path, atomic_write_text
+from meshup_nb.fileio import atomic_path
 from meshup_nb.keyframes import BlendSpace
 from meshup_nb.mesh import Mesh, icosphere
 from meshup_nb.models.tiny import PACKAGE_DIR, TinyModelConfig
@@ -53,7 +52,6 @@ from meshup_nb.models.tiny.evaluate import ShapeClassifier, classify, train_clas
 from meshup_nb.models.tiny.shapes import OBJECT_WORDS, shape_mesh
 from meshup_nb.models.tiny.train import render_shape_views
 from meshup_nb.registry import load_denoiser
-from meshup_nb.render import RenderConfig, render, sample_cameras
 
 __all__ = ["PaperSettings", "ClassifierSettings", "held_out_classifier", "word_probabilities", "r_at_1",
            "rank_match_fraction", "spearman", "target_mass", "leakage", "mean_displacement", "run"]
@@ -254,7 +252,6 @@ class _Runner:
         V, F = shape_mesh(settings.second_source, subdivisions=settings.subdivisions)
         self.sources[settings.second_source] = Mesh.from_arrays(V, F, name=settings.second_source)
         self.results: dict = {}
-        self.iterations = None
 
     def __call__(self, source: str, words, weights, seed: int = 0, control: dict | None = None,
                  overrides: tuple = ()) -> _Result:
@@ -269,7 +266,6 @@ class _Runner:
         d = Deformer(self.sources[source], [f"a {w}" for w in words], list(weights), control=ctrl,
                      denoiser=self.den, config=config, device=self.device)
         d.run(progress=self.progress)
-        self.iterations = d.config.iterations
         masks = {ci: d.roi.vertex_mask(ci).cpu().numpy() for ci in d.localized}
         result = _Result(V=d.result_vertices(source_units=False), V0=d.mesh.vertices.copy(), faces=d.mesh.faces,
                          step_s=float(np.median([h["seconds"] for h in d.history])), localised=bool(d.localized),

@@ -129,10 +129,14 @@ def _modified_cfg(r: dict) -> list[str]:
     sm, ss = mc["modified"]["spearman"], mc["standard"]["spearman"]
     met = sm is not None and sm >= 0.95 and (ss is None or sm > ss)
     small = [i for i, w in enumerate(mc["weights"]) if 0 < w <= 0.15]
+
+    def small_mean(mode):
+        return float(np.mean([mc[mode]["displacement"][i] for i in small])) if small else None
+
     lines += [f"Spearman of displacement with weight: modified {_fmt(sm)}, standard {_fmt(ss)} (issue target: "
               f"modified >= 0.95 and above standard: {'met' if met else 'not met'}). At weights up to 15% the "
-              f"standard CFG moves the mesh {_fmt(float(np.mean([mc['standard']['displacement'][i] for i in small])) if small else None)}"
-              f" on average, the modified {_fmt(float(np.mean([mc['modified']['displacement'][i] for i in small])) if small else None)}; "
+              f"standard CFG moves the mesh {_fmt(small_mean('standard'))} on average, the modified "
+              f"{_fmt(small_mean('modified'))}; "
               "the paper reports (in a figure) irregular, biased results at these weights without the modified "
               f"CFG and a smooth rise with it{'' if met else ', which this run does not reproduce'}.", "",
               "![modified CFG](paper_modified_cfg.png)", ""]

@@ -1,0 +1,135 @@
+"""`meshup-nb bench paper`: its metric helpers on inputs with known answers, the held-out
+classifier's cache, and a --quick smoke run of the JSON keys and the report's files."""
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from meshup_nb.bench import run_benchmark
+from meshup_nb.bench.paper import (
+    ClassifierSettings,
+    held_out_classifier,
+    leakage,
+    mean_displacement,
+    r_at_1,
+    rank_match_fraction,
+    spearman,
+    target_mass,
+)
+
+
+def test_r_at_1_counts_rows_whose_top_class_is_the_label():
+    P = np.array([[0.9, 0.1, 0.0], [0.2, 0.5, 0.3], [0.6, 0.3, 0.1], [0.1, 0.1, 0.8]])
+    assert r_at_1(P, np.array([0, 1, 1, 2])) == pytest.approx(0.75)
+    assert r_at_1(P, np.array([1, 0, 2, 0])) == 0.0
+    with pytest.raises(ValueError, match="labels"):
+        r_at_1(P, np.array([0, 1]))
+
+
+def test_rank_match_fraction():
+    w = [0.2, 0.4, 0.6, 0.8]
+    assert rank_match_fraction([0.1, 0.2, 0.5, 0.9], w) == 1.0
+    assert rank_match_fraction([0.1, 0.5, 0.2, 0.9], w) == 0.5  # middle two swapped
+    assert rank_match_fraction([0.9, 0.5, 0.2, 0.1], w) == 0.0  # reversed
+    assert rank_match_fraction([0.3, 0.3, 0.3, 0.3], w) == 0.0  # all tied: no guess
+    assert rank_match_fraction([0.1, 0.3, 0.3, 0.9], w) == 0.5  # a tie costs both tied results
+    with pytest.raises(ValueError, match="repeat"):
+        rank_match_fraction([0.1, 0.2], [0.5, 0.5])
+
+
+def test_spearman_known_values():
+    assert spearman([1, 2, 3, 4], [1, 4, 9, 16]) == pytest.approx(1.0)  # monotone, not linear
+    assert spearman([1, 2, 3, 4], [5, 3, 2, 0]) == pytest.approx(-1.0)
+    # d = (1, -1, 1, -1, 0): rho = 1 - 6 * 4 / (5 * 24) = 0.8
+    assert spearman([1, 2, 3, 4, 5], [2, 1, 4, 3, 5]) == pytest.approx(0.8)
+    assert spearman([0, 0.1, 0.5], [0.2, 0.2, 0.2]) is None  # constant displacement: undefined
+    rng = np.random.default_rng(0)
+    x, y = rng.integers(0, 5, 30), rng.integers(0, 5, 30)  # with ties: average ranks, as scipy
+    from scipy.stats import spearmanr
+
+    assert spearman(x, y) == pytest.approx(spearmanr(x, y).statistic)
+
+
+def test_target_mass_is_the_mean_of_both_probabilities():
+    assert target_mass([0.5, 0.2, 0.1], [0.3, 0.6, 0.1]) == pytest.approx((0.8 + 0.8 + 0.2) / 3)
+    with pytest.raises(ValueError):
+        target_mass([0.5], [0.2, 0.3])
+
+
+def test_leakage_and_displacement():
+    rng = np.random.default_rng(1)
+    V0 = rng.normal(size=(40, 3))
+    inside = np.zeros(40, dtype=bool)
+    inside[:10] = True
+    move = np.zeros_like(V0)
+    move[inside] = [0.0, 1.0, 0.0]
+    move[10:25] = [0.1, 0.0, 0.0]
+    move[25:] = [-0.1, 0.0, 0.0]
+    assert leakage(V0 + move, V0, inside) == pytest.approx(0.1)
+    # a shift of the whole shape is no leakage
+    assert leakage(V0 + move + [0.3, -0.2, 0.5], V0, inside) == pytest.approx(0.1)
+    assert math.isnan(leakage(V0 + move, V0, np.ones(40, dtype=bool)))
+    assert mean_displacement(V0 + move, V0) == pytest.approx((10 * 1.0 + 30 * 0.1) / 40)
+
+
+def test_held_out_classifier_is_cached_by_its_settings(tmp_path):
+    s = ClassifierSettings(meshes_per_word=1, views=2, steps=3, subdivisions=1)
+    a, acc = held_out_classifier(s, cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("classifier_*.pt"))) == 1 and 0.0 <= acc <= 1.0
+    b, acc_b = held_out_classifier(s, cache_dir=tmp_path)
+    x = torch.rand(2, 3, 32, 32)
+    with torch.no_grad():
+        assert torch.equal(a(x), b(x)) and acc_b == acc
+    held_out_classifier(ClassifierSettings(meshes_per_word=1, views=2, steps=3, subdivisions=1, seed=8), cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("classifier_*.pt"))) == 2  # another seed, another classifier
+
+
+def test_only_paper_takes_model_and_report():
+    with pytest.raises(SystemExit, match="--report"):
+        run_benchmark("solver", quick=True, report="somewhere")
+
+
+@pytest.mark.slow
+def test_paper_bench_quick_keys_and_report(tmp_path):
+    env = {**os.environ, "MESHUP_NB_CACHE": str(tmp_path / "cache")}
+    report = tmp_path / "report"
+    out = subprocess.run([sys.executable, "-m", "meshup_nb.cli", "bench", "paper", "--quick", "--json", "--report",
+                          str(report)], capture_output=True, text=True, check=True, env=env)
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert set(r) == {"r_precision", "weight_guessing", "interpolation_baseline", "modified_cfg", "roi_ablation",
+                      "localisation", "settings", "seconds"}
+    rp = r["r_precision"]
+    assert set(rp["icosphere"]["per_word"]) == {"cube", "cone"} and set(rp["cube"]["per_word"]) == {"sphere"}
+    assert 0.0 <= rp["overall"] <= 1.0 and rp["n"] == 3
+    wg = r["weight_guessing"]
+    assert set(wg["per_weight"]) == {"0.2/0.8", "0.4/0.6", "0.6/0.4", "0.8/0.2"} and 0.0 <= wg["overall"] <= 1.0
+    ib = r["interpolation_baseline"]
+    for method in ("bsd", "interpolation"):
+        assert len(ib[method]["p_a"]) == len(ib[method]["p_b"]) == 3
+    assert ib["scalar"] == "target_mass" and set(ib["target_mass"]) == {"bsd", "interpolation"}
+    assert ib["definition"] and isinstance(ib["bsd_beats_interpolation"], bool)
+    mc = r["modified_cfg"]
+    assert mc["weights"] == [0.0, 0.5, 1.0]
+    # the modified CFG gives exactly zero gradient at weight 0 (paper supplement): the mesh stays put
+    assert mc["modified"]["displacement"][0] == 0.0 and mc["standard"]["displacement"][0] > 0.0
+    for mode in ("standard", "modified"):
+        assert len(mc[mode]["displacement"]) == 3 and "spearman" in mc[mode]
+    for source in ("2d", "3d"):
+        assert math.isfinite(r["roi_ablation"][source]["leakage"]) and 0 < r["roi_ablation"][source]["mask_fraction"] < 1
+    for kind in ("single", "two"):
+        for prior in ("with_proximity", "without_proximity"):
+            assert math.isfinite(r["localisation"][kind][prior]["leakage"])
+    assert r["seconds"] > 0 and r["settings"]["quick"] is True and r["settings"]["model"] == "tiny"
+    text = (report / "EVALUATION.md").read_text()
+    assert "Smoke settings" in text
+    for name in ("r_precision", "weight_guessing", "interpolation_baseline", "modified_cfg", "roi_ablation", "localisation"):
+        png = report / f"paper_{name}.png"
+        assert f"({png.name})" in text
+        with Image.open(png) as img:
+            assert img.format == "PNG" and img.width > 200
