@@ -25,7 +25,17 @@ localisation
     geodesic proximity prior.
 
 Every run uses the model's default iterations and settings, except where an experiment names the
-one it changes. ``run(report=DIR)`` also writes DIR/EVALUATION.md and its picture grids.
+one it changes. ``run(report=DIR)`` also writes DIR/EVALUATION.md and its picture grids:
+``meshup-nb bench paper --json --report docs/`` writes docs/EVALUATION.md (rerun it when the
+bundled model changes; ``--quick`` reports are smoke runs and say so).
+
+Counts (PaperSettings): the issue's minimums, 47 global and 5 localised deformations at the
+model's default iterations (bundled model: 450), icosphere of 1280 faces; the second source
+covers 4 of its 7 other words. Measured here on the bundled model, 2 cores shared with other jobs:
+0.31 s a step for one target and 0.92 s for two localised targets on a lightly loaded machine,
+0.49-0.66 s for one target under a load of 6; that is 2.4 h to 4.5 h for the full run, not the
+hour the issue hoped for (the minimum counts at the default iterations cannot be cut further).
+The held-out classifier trains once in ~6.5 min under that load and is cached.
 """
 from __future__ import annotations
 
@@ -437,8 +447,8 @@ def run(quick: bool = False, model: str | None = None, report: str | os.PathLike
 
     defaults = resolve_config(DeformConfig(iterations=s.iterations), den)
     # self-blending moves the mesh by weight only where the regulariser binds (bench concepts):
-    # the bundled model's measured value there; other models keep their own default
-    reg_weight = MESH_REG_WEIGHT if den.name == "tiny" else None
+    # the bundled models get the value measured there; IF/SD keep their own default (the paper's)
+    reg_weight = MESH_REG_WEIGHT if den.name.startswith("tiny") else None
     figures: dict = {}
     out = {"r_precision": _r_precision(runs, probs, s, figures),
            "weight_guessing": _weight_guessing(runs, probs, s, figures),
