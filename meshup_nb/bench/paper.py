@@ -415,8 +415,9 @@ def _localisation(runs: _Runner, s: PaperSettings, default_proximity: float, fig
         two = runs("icosphere", [a, b], [0.5, 0.5], control={0: top, 1: bottom}, overrides=ov)
         loc["single"][name] = {**_local_metrics(single), "control_in_mask": _r(float(single.masks[0][top].mean()))}
         loc["two"][name] = _local_metrics(two)
-        rows.append((f"single, {name.replace('_', ' ')}", [("result", single)]))
-        rows.append((f"two, {name.replace('_', ' ')}", [("result", two)]))
+        for kind, res in (("single", single), ("two", two)):
+            m = loc[kind][name]
+            rows.append((f"{kind}, {name.replace('_', ' ')}", [(f"leakage {m['leakage']}, mask {m['mask_fraction']}", res)]))
     figures["localisation"] = rows
     roi, rows = {"prompts": [a, b], "weights": [0.5, 0.5], "proximity": default_proximity}, []
     for source in ("2d", "3d"):  # the paper's figure: 2D maps on top, the 3D map below
@@ -425,7 +426,7 @@ def _localisation(runs: _Runner, s: PaperSettings, default_proximity: float, fig
         res = runs("icosphere", [a, b], [0.5, 0.5], control={0: top, 1: bottom}, overrides=ov)
         m = _local_metrics(res)
         roi[source] = {"leakage": m["leakage"], "mask_fraction": m["mask_fraction"]}
-        rows.append((f"{source.upper()} ROI masks", [("result", res)]))
+        rows.append((f"{source.upper()} ROI masks", [(f"leakage {m['leakage']}, mask {m['mask_fraction']}", res)]))
     figures["roi_ablation"] = rows
     return roi, loc
 

@@ -44,7 +44,7 @@ def picture_grid(rows) -> Image.Image:
 
 
 def _fmt(v) -> str:
-    return "n/a" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
+    return "n/a" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
 
 
 def _table(header, rows) -> list[str]:
@@ -166,7 +166,8 @@ def _roi(r: dict) -> list[str]:
     lines += _table(["targets", "prior", "leakage", "leakage before the masked solve", "mask fraction", "control in mask"], rows)
     two = lo["two"]
     lines += [f"Two targets: leakage {two['with_proximity']['leakage']} with the prior, {two['without_proximity']['leakage']} "
-              "without. A single target's final solve holds the outside, so its leakage is near 0 by construction; "
+              "without. A single target's final solve holds the faces outside the mask at the source, so its leakage is "
+              "small by construction; "
               "the leakage before that solve and the mask fraction show what the ROI alone does. The paper "
               "shows localisation in figures only.", "", "![localisation](paper_localisation.png)", ""]
     return lines
