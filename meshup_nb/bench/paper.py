@@ -79,9 +79,9 @@ PAPER_WEIGHT_GUESSING = {0.8: 0.857, 0.6: 0.667, 0.4: 0.857, 0.2: 0.905}
 class ClassifierSettings:
     """The held-out shape classifier: trained only here, on renders of the reference shapes."""
 
-    meshes_per_word: int = 48  # 48 x 8 = 384 renders a word: 3072 in all, rendered in ~15 s here
+    meshes_per_word: int = 48  # 48 x 8 = 384 renders a word: 3072 in all, rendered in ~20 s here
     views: int = 8  # renders per mesh, from the shape world's camera distribution
-    steps: int = 1500  # as bench tiny-model's classifier (its accuracy plateaus there)
+    steps: int = 1500  # as bench tiny-model's classifier; accuracy 1.0 on fresh reference renders here
     # seeds no tuning classifier uses: bench tiny-model and tiny2.evaluate train with torch seed 0 on
     # renders of every caption (modifiers included) drawn with seeds 101 / 202
     seed: int = 7
@@ -92,13 +92,13 @@ class ClassifierSettings:
 
 @dataclass(frozen=True)
 class PaperSettings:
-    """Counts of the full run; the defaults fit the issue's minimums (see ``estimate`` in the output)."""
+    """Counts of the full run: the issue's minimums (run counts and step times: module docstring, ``settings``)."""
 
     iterations: int | None = None  # None: the model's default (issue)
     subdivisions: int = 3  # icosphere source, 1280 faces: the size bench deform's blends use
     words: tuple[str, ...] = OBJECT_WORDS  # Table 3: every object word from the icosphere
     second_source: str = "cube"  # a shape-world mesh that is not a sphere
-    # from the cube: a round, an axial, a pointed and a spiky word (4 of 7, to fit the hour)
+    # from the cube: a round, an axial, a pointed and a spiky word (4 of its 7 others: fewer runs)
     second_words: tuple[str, ...] = ("sphere", "cylinder", "cone", "star")
     pairs: tuple[tuple[str, str], ...] = (("cube", "cone"), ("capsule", "cone"))  # bench deform's two blend pairs
     guess_weights: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8)  # paper, Table 2 (w_A; w_B = 1 - w_A)
@@ -471,7 +471,7 @@ def run(quick: bool = False, model: str | None = None, report: str | os.PathLike
     }
     out["seconds"] = round(time.perf_counter() - t0, 1)
     if report is not None:
-        from meshup_nb.bench.paper_report import write_report
+        from meshup_nb.bench.paper_report import write_report  # here: it imports this module's constants
 
         write_report(out, figures, Path(report))
     return out
