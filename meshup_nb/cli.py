@@ -446,9 +446,15 @@ def _cmd_keyframes(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from meshup_nb.bench import run_benchmark
 
-    only = [part for part in (args.only or "").split(",") if part]
+    options = {}
+    if args.only is not None:
+        options["only"] = [part for part in args.only.split(",") if part]
+    if args.model is not None:
+        options["model"] = MODEL_ALIASES.get(args.model, args.model)
+    if args.report is not None:
+        options["report"] = args.report
     try:
-        result = run_benchmark(args.name, quick=args.quick, only=only or None)
+        result = run_benchmark(args.name, quick=args.quick, **options)
     except ValueError as exc:
         raise CLIError(str(exc)) from exc
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
@@ -531,12 +537,16 @@ def build_parser() -> argparse.ArgumentParser:
     kf.set_defaults(func=_cmd_keyframes)
 
     bench = sub.add_parser("bench", help="run a benchmark and print its figures")
-    bench.add_argument("name", help="solver | render | sds | tiny-model | deform | concepts | keyframes | ui | fullsize | gpu")
+    bench.add_argument("name", help="solver | render | sds | tiny-model | deform | concepts | keyframes | ui | fullsize | "
+                                    "gpu | paper")
     bench.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     bench.add_argument("--quick", action="store_true", help="smaller sizes, for smoke tests")
     bench.add_argument("--only", default=None, metavar="SECTION,...",
-                       help="run only these sections (bench deform: single, blend, local, resume, step_breakdown, "
-                            "demo, scaling)")
+                       help="deform only: run these sections (single, blend, local, resume, step_breakdown, demo, "
+                            "scaling)")
+    bench.add_argument("--model", default=None,
+                       help="paper only: tiny | if | sd | a model id or diffusers folder (default: tiny)")
+    bench.add_argument("--report", default=None, metavar="DIR", help="paper only: write DIR/EVALUATION.md and its pictures")
     bench.set_defaults(func=_cmd_bench)
     return parser
 

@@ -1,12 +1,12 @@
 """Benchmarks behind `meshup-nb bench NAME --json`.
 
 Each benchmark module defines ``run(quick: bool) -> dict``; the dict is printed as one JSON line.
+``paper`` also takes ``model`` and ``report`` (`--model`, `--report DIR`).
 Benchmarks measure; tests assert behaviour (no timing thresholds in tests).
 """
 from __future__ import annotations
 
 import importlib
-import inspect
 
 # name on the command line -> module under meshup_nb.bench
 BENCHMARKS = {
@@ -20,21 +20,24 @@ BENCHMARKS = {
     "ui": "ui",
     "fullsize": "fullsize",
     "gpu": "gpu",
+    "paper": "paper",
 }
+OPTIONS = {"paper": ("model", "report"), "deform": ("only",)}  # benchmarks that take more than --quick
 
 
-def run_benchmark(name: str, quick: bool = False, only: list[str] | None = None) -> dict:
-    """The figures of benchmark ``name``; ``only`` names sections, for benchmarks that have them."""
+def run_benchmark(name: str, quick: bool = False, **options) -> dict:
+    """The figures of benchmark ``name``; ``options`` are those OPTIONS lists for it (--only: sections)."""
     if name not in BENCHMARKS:
         raise SystemExit(f"unknown benchmark {name!r}; choose one of: {', '.join(BENCHMARKS)}")
+    extra = sorted(set(options) - set(OPTIONS.get(name, ())))
+    if extra:
+        takes = "; ".join(f"{bench}: {', '.join('--' + o for o in opts)}" for bench, opts in OPTIONS.items())
+        raise SystemExit(f"benchmark {name!r} takes no {', '.join('--' + e for e in extra)} (options by benchmark: "
+                         f"{takes})")
     try:
         module = importlib.import_module(f"meshup_nb.bench.{BENCHMARKS[name]}")
     except ModuleNotFoundError as exc:
         if exc.name == f"meshup_nb.bench.{BENCHMARKS[name]}":
             raise SystemExit(f"benchmark {name!r} is not implemented yet") from exc
         raise
-    if only:
-        if "only" not in inspect.signature(module.run).parameters:
-            raise SystemExit(f"benchmark {name!r} has no sections; run it without --only")
-        return module.run(quick=quick, only=only)
-    return module.run(quick=quick)
+    return module.run(quick=quick, **options)
