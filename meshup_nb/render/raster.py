@@ -36,20 +36,47 @@ class Fragments:
 
     face_id : (B,H,W) long, -1 on background.
     pix : (K,) long flat index into B*H*W of the covered pixels; pix_face : (K,) long their face;
-    pix_bary : (K,3) perspective-correct barycentrics (differentiable w.r.t. the vertices);
-    pix_depth : (K,) view-space depth (distance along the optical axis, differentiable).
     clip : (B,N,4) clip-space vertices (differentiable);  faces : (F,3) long, the faces rasterised.
+    pix_bary : (K,3) perspective-correct barycentrics (differentiable w.r.t. the vertices);
+    pix_depth : (K,) view-space depth (distance along the optical axis, differentiable); both are
+    computed from ``clip`` on first use, so a caller that needs only their values
+    (``detached_bary_depth``) never records them for autograd.
     ``bary`` (B,H,W,3) and ``depth`` (B,H,W) are the dense versions (0 on background).
     """
 
     face_id: torch.Tensor
     pix: torch.Tensor
     pix_face: torch.Tensor
-    pix_bary: torch.Tensor
-    pix_depth: torch.Tensor
     clip: torch.Tensor
     faces: torch.Tensor
-    _dense: dict = field(default_factory=dict, repr=False)
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def pix_bary(self) -> torch.Tensor:
+        return self._differentiable()[0]
+
+    @property
+    def pix_depth(self) -> torch.Tensor:
+        return self._differentiable()[1]
+
+    def _differentiable(self):
+        if "grad" not in self._cache:
+            if not (self.clip.requires_grad and torch.is_grad_enabled()):  # nothing to record
+                return self.detached_bary_depth()
+            H, W = self.face_id.shape[1:]
+            self._cache["grad"] = _barycentrics(self.clip, self.faces, self.pix, self.pix_face, H, W)
+        return self._cache["grad"]
+
+    def detached_bary_depth(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(K,3) barycentrics and (K,) depth, the values of pix_bary / pix_depth without autograd."""
+        if "nograd" not in self._cache:
+            if "grad" in self._cache:
+                self._cache["nograd"] = tuple(t.detach() for t in self._cache["grad"])
+            else:
+                H, W = self.face_id.shape[1:]
+                with torch.no_grad():
+                    self._cache["nograd"] = _barycentrics(self.clip, self.faces, self.pix, self.pix_face, H, W)
+        return self._cache["nograd"]
 
     @property
     def resolution(self) -> tuple[int, int]:
@@ -70,16 +97,19 @@ class Fragments:
         keep = new_index[b] >= 0
         order = torch.argsort(new_index[b[keep]], stable=True)  # view-major, like the rasteriser's
         pix = (new_index[b[keep]] * (H * W) + self.pix[keep] % (H * W))[order]
-        return Fragments(face_id=self.face_id[views], pix=pix, pix_face=self.pix_face[keep][order],
-                         pix_bary=self.pix_bary[keep][order], pix_depth=self.pix_depth[keep][order],
-                         clip=self.clip[views], faces=self.faces)
+        sub = Fragments(face_id=self.face_id[views], pix=pix, pix_face=self.pix_face[keep][order],
+                        clip=self.clip[views], faces=self.faces)
+        for name, values in self._cache.items():  # per-pixel rows: the same pixels, same order
+            if name in ("grad", "nograd"):
+                sub._cache[name] = tuple(v[keep][order] for v in values)
+        return sub
 
     def _scatter(self, values: torch.Tensor, name: str) -> torch.Tensor:
-        if name not in self._dense:
+        if name not in self._cache:
             B, H, W = self.face_id.shape
             out = values.new_zeros((B * H * W,) + values.shape[1:])
-            self._dense[name] = out.index_put((self.pix,), values).reshape((B, H, W) + values.shape[1:])
-        return self._dense[name]
+            self._cache[name] = out.index_put((self.pix,), values).reshape((B, H, W) + values.shape[1:])
+        return self._cache[name]
 
     @property
     def bary(self) -> torch.Tensor:
@@ -94,15 +124,19 @@ class Fragments:
 
         attr : (N,C) or (B,N,C). Returns (K,C).
         """
+        return self.interpolate_with(self.pix_bary, attr)
+
+    def interpolate_with(self, bary: torch.Tensor, attr: torch.Tensor) -> torch.Tensor:
+        """``interpolate`` with given (K,3) barycentrics (e.g. ``detached_bary_depth()[0]``)."""
         tri = self.faces[self.pix_face]  # (K,3)
         if attr.ndim == 3:  # per-view attributes: rows b * N + vertex of the flattened table
             b = torch.div(self.pix, self.face_id.shape[1] * self.face_id.shape[2], rounding_mode="floor")
             tri = tri + (b * attr.shape[1])[:, None]
             attr = attr.reshape(-1, attr.shape[-1])
         # corner by corner: index_select's backward is an index_add, cheaper than scattering (K,3,C)
-        out = self.pix_bary[:, 0:1] * attr.index_select(0, tri[:, 0])
+        out = bary[:, 0:1] * attr.index_select(0, tri[:, 0])
         for k in (1, 2):
-            out = out + self.pix_bary[:, k:k + 1] * attr.index_select(0, tri[:, k])
+            out = out + bary[:, k:k + 1] * attr.index_select(0, tri[:, k])
         return out
 
 
@@ -350,8 +384,7 @@ def _barycentrics(clip: torch.Tensor, F: torch.Tensor, pix: torch.Tensor, pix_fa
 
 def _raster_torch(clip, F, H, W, cull_backfaces) -> Fragments:
     face_id, pix, pix_face = _visibility(clip, F, H, W, cull_backfaces)
-    bary, depth = _barycentrics(clip, F, pix, pix_face, H, W)
-    return Fragments(face_id, pix, pix_face, bary, depth, clip, F)
+    return Fragments(face_id, pix, pix_face, clip, F)
 
 
 def _raster_nvdiffrast(clip, F, H, W, cull_backfaces) -> Fragments:
@@ -377,8 +410,7 @@ def _raster_nvdiffrast(clip, F, H, W, cull_backfaces) -> Fragments:
         flat = tid.reshape(-1)
         pix = torch.nonzero(flat >= 0).squeeze(1)
         pix_face = flat[pix]
-    bary, depth = _barycentrics(clip, F, pix, pix_face, H, W)
-    return Fragments(tid, pix, pix_face, bary, depth, clip, F)
+    return Fragments(tid, pix, pix_face, clip, F)
 
 
 _NV_CONTEXTS: dict = {}

@@ -111,16 +111,31 @@ def render(V: torch.Tensor, F: torch.Tensor, cameras: Cameras, config: RenderCon
 
 
 def _shade(V, F, cameras, frags, config, colors, face_colors):
+    """(K,4) colour and coverage of the covered pixels."""
     HW = frags.face_id.shape[1] * frags.face_id.shape[2]
     b = torch.div(frags.pix, HW, rounding_mode="floor")
     f = frags.pix_face
-    pos = frags.interpolate(V)
-    if config.normals == "face":
+    if config.normals == "face" and colors is None and _lights_on_pixel_rays(cameras, V):
+        # The headlight sits at the centre of projection and every shaded point on the ray through
+        # its pixel centre, so the light direction eye - pos is that ray's for any V: its derivative
+        # is exactly zero, and only the face normal carries gradient. The light is read off the
+        # detached position (the same values as the general formula below), the normal is
+        # gathered per pixel with index_select (backward: one index_add into (F,3)).
+        with torch.no_grad():
+            pos = frags.interpolate_with(frags.detached_bary_depth()[0], V.detach())
+            eye = cameras.eye.to(dtype=V.dtype, device=V.device).index_select(0, b)
+            light = Fn.normalize(eye - pos, dim=-1, eps=1e-20)
         fn = face_normals(V, F)
-        n = fn[f] if fn.ndim == 2 else fn[b, f]
+        rows = f if fn.ndim == 2 else b * F.shape[0] + f
+        n = fn.reshape(-1, 3).index_select(0, rows)
     else:
-        n = Fn.normalize(frags.interpolate(vertex_normals(V, F)), dim=-1, eps=1e-20)
-    light = Fn.normalize(cameras.eye.to(dtype=V.dtype, device=V.device)[b] - pos, dim=-1, eps=1e-20)
+        pos = frags.interpolate(V)
+        if config.normals == "face":
+            fn = face_normals(V, F)
+            n = fn[f] if fn.ndim == 2 else fn[b, f]
+        else:
+            n = Fn.normalize(frags.interpolate(vertex_normals(V, F)), dim=-1, eps=1e-20)
+        light = Fn.normalize(cameras.eye.to(dtype=V.dtype, device=V.device)[b] - pos, dim=-1, eps=1e-20)
     cos = (n * light).sum(-1, keepdim=True)
     cos = cos.abs() if config.two_sided else cos.clamp(min=0)
     shade = config.ambient + config.diffuse * cos
@@ -132,6 +147,22 @@ def _shade(V, F, cameras, frags, config, colors, face_colors):
     else:
         albedo = torch.full_like(shade, config.grey)
     return torch.cat([(albedo * shade).expand(-1, 3), torch.ones_like(shade)], dim=1)
+
+
+def _lights_on_pixel_rays(cameras: Cameras, V: torch.Tensor) -> bool:
+    """Whether every camera's ``eye`` is its centre of projection (clip x = y = w = 0 there), so
+    that the ray through any pixel centre passes through the headlight."""
+    full = cameras.full.to(dtype=torch.float64, device=V.device)
+    eye = torch.cat([cameras.eye.to(dtype=torch.float64, device=V.device),
+                     torch.ones(len(cameras), 1, dtype=torch.float64, device=V.device)], 1)
+    c = torch.einsum("bij,bj->bi", full, eye)[:, [0, 1, 3]]
+    scale = full[:, [0, 1, 3]].abs().sum(-1) * eye.abs().amax(-1, keepdim=True)
+    return bool((c.abs() <= _CENTRE_TOL * scale).all())
+
+
+# relative slack of the centre-of-projection test: float32 cameras put the eye at clip w ~ 1e-7
+# of the matrix scale; an eye 1e-4 off the centre tilts the light's ray by as little
+_CENTRE_TOL = 1e-4
 
 
 def _downsample(img: torch.Tensor, out_res: int) -> torch.Tensor:
