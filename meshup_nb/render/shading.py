@@ -187,6 +187,7 @@ class _Topology:
         self.edge_other = self.adj[once]
         self.edge_v0 = F[once]
         self.edge_v1 = F.roll(-1, dims=1)[once]
+        self.has_boundary = bool((self.edge_other < 0).any())
 
 
 _TOPOLOGY: dict = {}
@@ -208,11 +209,13 @@ def _near_silhouettes(x, y, facing, topo: _Topology, H: int, W: int) -> torch.Te
     The pixels an edge's bounding box touches are marked, then the marks grow by one pixel."""
     B, N = x.shape
     other = topo.edge_other
-    sil = (other < 0)[None, :] | (facing[:, topo.edge_face] != facing[:, other.clamp(min=0)])  # (B,E)
+    sil = facing.index_select(1, topo.edge_face) != facing.index_select(1, other.clamp(min=0))  # (B,E)
+    if topo.has_boundary:
+        sil |= (other < 0)[None, :]
     b, e = torch.nonzero(sil, as_tuple=True)
     xf, yf = x.reshape(-1), y.reshape(-1)
-    v0, v1 = b * N + topo.edge_v0[e], b * N + topo.edge_v1[e]
-    x0, x1, y0, y1 = xf[v0], xf[v1], yf[v0], yf[v1]
+    v0, v1 = b * N + topo.edge_v0.index_select(0, e), b * N + topo.edge_v1.index_select(0, e)
+    x0, x1, y0, y1 = xf.index_select(0, v0), xf.index_select(0, v1), yf.index_select(0, v0), yf.index_select(0, v1)
     j0 = torch.floor(torch.minimum(x0, x1).clamp(-1.0, W + 1.0)).clamp_(min=0).to(torch.int64)
     j1 = torch.floor(torch.maximum(x0, x1).clamp(-1.0, W + 1.0)).clamp_(max=W - 1).to(torch.int64)
     i0 = torch.floor(torch.minimum(y0, y1).clamp(-1.0, H + 1.0)).clamp_(min=0).to(torch.int64)
@@ -221,13 +224,20 @@ def _near_silhouettes(x, y, facing, topo: _Topology, H: int, W: int) -> torch.Te
     cnt = nx * (i1 - i0 + 1).clamp_(min=0)
     M = int(cnt.sum())
     owner = torch.repeat_interleave(torch.arange(cnt.numel(), device=x.device), cnt, output_size=M)
-    local = torch.arange(M, device=x.device) - (torch.cumsum(cnt, 0) - cnt)[owner]
-    nxo = nx[owner]
+    first = (b * H + i0) * W + j0  # the box's top-left pixel
+    local = torch.arange(M, device=x.device) - (torch.cumsum(cnt, 0) - cnt).index_select(0, owner)
+    nxo = nx.index_select(0, owner)
     dy = torch.div(local, nxo, rounding_mode="floor")
-    pix = (b[owner] * H + i0[owner] + dy) * W + j0[owner] + (local - dy * nxo)
-    mark = torch.zeros(B * H * W, dtype=x.dtype, device=x.device)
-    mark[pix] = 1.0
-    return Fn.max_pool2d(mark.reshape(B, 1, H, W), 3, stride=1, padding=1)[:, 0] > 0
+    pix = first.index_select(0, owner) + local + dy * (W - nxo)  # row dy, column local - dy * nxo
+    mark = torch.zeros(B * H * W, dtype=torch.bool, device=x.device).index_fill_(0, pix, True).reshape(B, H, W)
+    # grow by one pixel (a 3x3 max filter) with shifted ORs: several times cheaper than max_pool2d
+    grown = mark.clone()
+    grown[:, :, 1:] |= mark[:, :, :-1]
+    grown[:, :, :-1] |= mark[:, :, 1:]
+    out = grown.clone()
+    out[:, 1:] |= grown[:, :-1]
+    out[:, :-1] |= grown[:, 1:]
+    return out
 
 
 _MAX_WALK = 8  # faces crossed between two pixel centres; measured here: enough at 56k faces, 128^2
@@ -253,32 +263,32 @@ def antialias(img: torch.Tensor, frags: Fragments, clip: torch.Tensor, F: torch.
     targets, deltas = [], []
     with torch.no_grad():
         topo = _topology(F)
-        adj = topo.adj
         x, y, _, _ = screen_coords(clip.detach(), H, W)  # (B,N)
         nF = F.shape[0]
         X, Y = corner_table([x, y], F)  # 3 corners of (B*F,) each
         facing = (((X[1] - X[0]) * (Y[2] - Y[0]) - (X[2] - X[0]) * (Y[1] - Y[0])) < 0).reshape(B, nF)
-        corners = torch.stack(X + Y)  # (6, B*F): [x0 x1 x2 y0 y1 y2], the table the walk reads
+        corners = torch.stack(X + Y, 1)  # (B*F, 6): [x0 x1 x2 y0 y1 y2], rows the walk gathers
         near = _near_silhouettes(x, y, facing, topo, H, W).reshape(-1)
         depth = torch.full((B * H * W,), float("inf"), dtype=img.dtype, device=dev)
-        depth.index_put_((frags.pix,), frags.pix_depth.detach())
+        depth.index_put_((frags.pix,), frags.detached_bary_depth()[1].to(img.dtype))
         fid_flat = frags.face_id.reshape(-1)
         cand = torch.nonzero(near).squeeze(1)
-        cand_row = torch.div(cand, W, rounding_mode="floor")
-        cand_col = cand - cand_row * W
-        cand_row = cand_row - torch.div(cand_row, H, rounding_mode="floor") * H
+        cand_b = torch.div(cand, H * W, rounding_mode="floor")
+        cand_row = torch.div(cand - cand_b * (H * W), W, rounding_mode="floor")
+        cand_col = cand - cand_b * (H * W) - cand_row * W
+        cand_table = torch.stack([cand, cand_b, cand_row, cand_col], 1)  # (C,4), subsets gathered by row
+    xg = yg = None
     for axis in (0, 1):  # 0: neighbour to the right, 1: neighbour below
         with torch.no_grad():
             step = 1 if axis == 0 else W
-            pa = cand[(cand_col < W - 1) if axis == 0 else (cand_row < H - 1)]
+            rows = cand_table[(cand_col < W - 1) if axis == 0 else (cand_row < H - 1)]
+            pa = rows[:, 0]
             pb = pa + step
-            keep = torch.nonzero(near[pb] & (fid_flat[pa] != fid_flat[pb])).squeeze(1)
-            pa, pb = pa[keep], pb[keep]
-            bb = torch.div(pa, H * W, rounding_mode="floor")
-            rem = pa - bb * (H * W)
-            ii = torch.div(rem, W, rounding_mode="floor")
-            jj = rem - ii * W
-            a_front = depth[pa] < depth[pb]
+            fa, fb = fid_flat.index_select(0, pa), fid_flat.index_select(0, pb)
+            keep = torch.nonzero(near.index_select(0, pb) & (fa != fb)).squeeze(1)
+            rows, pb, fa, fb = rows.index_select(0, keep), pb.index_select(0, keep), fa[keep], fb[keep]
+            pa, bb, ii, jj = rows.unbind(1)
+            a_front = depth.index_select(0, pa) < depth.index_select(0, pb)
             front = torch.where(a_front, pa, pb)
             other = torch.where(a_front, pb, pa)
             sign = torch.where(a_front, 1.0, -1.0).to(img.dtype)  # front -> other along the axis
@@ -289,14 +299,22 @@ def antialias(img: torch.Tensor, frags: Fragments, clip: torch.Tensor, F: torch.
             else:
                 uc = ii.to(img.dtype) + 0.5 + torch.where(a_front, 0.0, 1.0).to(img.dtype)
                 vc = jj.to(img.dtype) + 0.5
-            hit_pair, hit_face, hit_edge = _walk(bb, fid_flat[front], fid_flat[other], uc, vc, sign,
-                                                 corners, axis, adj, facing)
+            hit_pair, hit_face, hit_edge = _walk(bb, torch.where(a_front, fa, fb), torch.where(a_front, fb, fa),
+                                                 uc, vc, sign, corners, axis, topo.adj, facing)
         if hit_pair.numel() == 0:
             continue
-        # differentiable crossing of the silhouette edge found, from the clip-space vertices
-        bh = bb[hit_pair]
-        ends = F[hit_face[:, None], torch.stack([hit_edge, (hit_edge + 1) % 3], 1)]  # (P,2)
-        ex, ey, _, _ = screen_coords(clip[bh[:, None], ends], H, W)  # (P,2)
+        # differentiable crossing of the silhouette edge found, from the clip-space vertices: screen
+        # coordinates of all vertices once, then gathered (backward: index_add into (B*N,))
+        if xg is None:
+            xg, yg, _, _ = screen_coords(clip, H, W)
+            xg, yg = xg.reshape(-1), yg.reshape(-1)
+        with torch.no_grad():
+            bh = bb.index_select(0, hit_pair) * clip.shape[1]
+            flat_f = F.reshape(-1)
+            end0 = bh + flat_f.index_select(0, hit_face * 3 + hit_edge)
+            end1 = bh + flat_f.index_select(0, hit_face * 3 + (hit_edge + 1) % 3)
+        ex = torch.stack([xg.index_select(0, end0), xg.index_select(0, end1)], 1)  # (P,2)
+        ey = torch.stack([yg.index_select(0, end0), yg.index_select(0, end1)], 1)
         eu, ev = (ex, ey) if axis == 0 else (ey, ex)
         with torch.no_grad():
             # the pass most perpendicular to the edge handles it
@@ -304,13 +322,14 @@ def antialias(img: torch.Tensor, frags: Fragments, clip: torch.Tensor, F: torch.
             mine = torch.nonzero((dv >= du) if axis == 0 else (dv > du)).squeeze(1)
         if mine.numel() == 0:
             continue
-        eu, ev, hp = eu[mine], ev[mine], hit_pair[mine]
+        eu, ev, hp = eu.index_select(0, mine), ev.index_select(0, mine), hit_pair.index_select(0, mine)
         u_cross = eu[:, 0] + (vc[hp] - ev[:, 0]) * (eu[:, 1] - eu[:, 0]) / (ev[:, 1] - ev[:, 0])
         s = (u_cross - uc[hp]) * sign[hp]
-        fpix, opix = front[hp], other[hp]
+        fpix, opix = front.index_select(0, hp), other.index_select(0, hp)
         alpha = (s - 0.5)[:, None]
         targets.append(torch.where(alpha.detach()[:, 0] > 0, opix, fpix))
-        deltas.append(alpha * (img[fpix] - img[opix]))  # both passes blend the un-antialiased colours
+        # both passes blend the un-antialiased colours
+        deltas.append(alpha * (img.index_select(0, fpix) - img.index_select(0, opix)))
     if not targets:
         return img
     return img.index_add(0, torch.cat(targets), torch.cat(deltas))
@@ -321,38 +340,39 @@ def _walk(bb, start, goal, uc, vc, sign, corners, axis, adj, facing):
     silhouette edge crossed before the other pixel centre (s <= 1). Returns the indices of the pairs
     that found one, with that face and edge (k: from vertex k to vertex k+1).
 
-    corners : (6,B*F) screen [x0 x1 x2 y0 y1 y2] per face; axis 0 walks along x, 1 along y;
+    corners : (B*F,6) screen [x0 x1 x2 y0 y1 y2] per face; axis 0 walks along x, 1 along y;
     facing : (B,F) bool."""
     nF = facing.shape[1]
     facing = facing.reshape(-1)
     adj_flat = adj.reshape(-1)
     ucol, vcol = (slice(0, 3), slice(3, 6)) if axis == 0 else (slice(3, 6), slice(0, 3))
-    idx = torch.arange(start.numel(), device=start.device)
-    base = bb * nF
+    # the walking pairs' state, compacted as pairs stop: index, view offset, goal face | v, u, sign
+    ints = torch.stack([torch.arange(start.numel(), device=start.device), bb * nF, goal], 1)
+    reals = torch.stack([vc, uc, sign], 1)
     cur = start
     found_p, found_f, found_e = [], [], []
     for _ in range(_MAX_WALK):
-        if idx.numel() == 0:
+        if cur.numel() == 0:
             break
-        bs = base[idx]
-        uv = corners.index_select(1, bs + cur)  # (6,P)
-        u, v = uv[ucol], uv[vcol]  # (3,P): corner k, edge k runs from corner k to k+1
-        u1, v1 = u.roll(-1, dims=0), v.roll(-1, dims=0)
-        c = vc[idx]
+        bs = ints[:, 1]
+        uv = corners.index_select(0, bs + cur)  # (P,6)
+        u, v = uv[:, ucol], uv[:, vcol]  # (P,3): corner k, edge k runs from corner k to k+1
+        u1, v1 = u.roll(-1, dims=1), v.roll(-1, dims=1)
+        c = reals[:, 0:1]
         cross = (v - c) * (v1 - c) < 0
-        t = u + (c - v) * (u1 - u) / torch.where(cross, v1 - v, torch.ones_like(v)) - uc[idx]
-        s = torch.where(cross, t * sign[idx], torch.full_like(t, -float("inf")))
-        s_exit, e = s.max(0)
-        nbr = adj_flat[cur * 3 + e]
-        sil = (nbr < 0) | (facing[bs + nbr.clamp(min=0)] != facing[bs + cur])
+        t = u + (c - v) * (u1 - u) / torch.where(cross, v1 - v, torch.ones_like(v)) - reals[:, 1:2]
+        s = torch.where(cross, t * reals[:, 2:3], torch.full_like(t, -float("inf")))
+        s_exit, e = s.max(1)
+        nbr = adj_flat.index_select(0, cur * 3 + e)
+        sil = (nbr < 0) | (facing.index_select(0, bs + nbr.clamp(min=0)) != facing.index_select(0, bs + cur))
         alive = torch.isfinite(s_exit) & (s_exit <= 1.0)  # else the other centre lies inside `cur`
         done = alive & sil
         if bool(done.any()):
-            found_p.append(idx[done])
+            found_p.append(ints[:, 0][done])
             found_f.append(cur[done])
             found_e.append(e[done])
-        go = torch.nonzero(alive & ~sil & (nbr != goal[idx])).squeeze(1)
-        idx, cur = idx[go], nbr[go]
+        go = torch.nonzero(alive & ~sil & (nbr != ints[:, 2])).squeeze(1)
+        ints, reals, cur = ints.index_select(0, go), reals.index_select(0, go), nbr.index_select(0, go)
     if not found_p:
         empty = torch.zeros(0, dtype=torch.int64, device=start.device)
         return empty, empty, empty
