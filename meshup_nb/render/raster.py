@@ -237,9 +237,26 @@ def corner_table(values: list[torch.Tensor], F: torch.Tensor) -> list[list[torch
     return [[v.index_select(1, F[:, k]).reshape(-1) for k in range(3)] for v in values]
 
 
+# Views are independent, so they are rasterised a few at a time: with about this many view-faces
+# per chunk the per-face arrays stay in the CPU cache; measured here (20k faces, 16 views, 128^2,
+# one thread): 20% less CPU time than all views at once, and one view at a time lost it again.
+_CHUNK_VIEW_FACES = 65536
+
+
 @torch.no_grad()
 def _visibility(clip: torch.Tensor, F: torch.Tensor, H: int, W: int, cull_backfaces: bool):
     """Z-buffer resolve. Returns (face_id (B,H,W) long, pix (K,) long, pix_face (K,) long)."""
+    B = clip.shape[0]
+    per = max(1, _CHUNK_VIEW_FACES // max(1, F.shape[0]))
+    if B <= per:
+        return _visibility_views(clip, F, H, W, cull_backfaces)
+    parts = [_visibility_views(clip[i:i + per], F, H, W, cull_backfaces) for i in range(0, B, per)]
+    pix = torch.cat([p[1] + i * per * H * W for i, p in enumerate(parts)])
+    return torch.cat([p[0] for p in parts]), pix, torch.cat([p[2] for p in parts])
+
+
+def _visibility_views(clip: torch.Tensor, F: torch.Tensor, H: int, W: int, cull_backfaces: bool):
+    """``_visibility`` of a batch of views at once."""
     B = clip.shape[0]
     nF = F.shape[0]
     dev = clip.device
@@ -271,12 +288,17 @@ def _visibility(clip: torch.Tensor, F: torch.Tensor, H: int, W: int, cull_backfa
     group = lut.to(torch.uint8).index_select(0, count.to(torch.int64).clamp_(max=top))
     order = torch.argsort(group, stable=True)
     ends = torch.cumsum(torch.bincount(group, minlength=len(_CAPACITIES) + 2), 0).tolist()
-    rows = torch.stack([X[0], e1x, e2x, Y[0], e1y, e2y, Z[0], Z[1] - Z[0], Z[2] - Z[0], j0, i0, nx, count])
+    # Plane equations of every view-face at once (elementwise), then each group's rows gathered
+    first = torch.arange(B, dtype=torch.float64, device=dev)[:, None] * (H * W)
+    first = (first + (i0.double() * W + j0.double()).reshape(B, nF)).reshape(-1)  # top-left pixel, exact
+    table = _planes(X[0], e1x, e2x, Y[0], e1y, e2y, Z[0], Z[1] - Z[0], Z[2] - Z[0], j0, i0, nx, count)
     pix_hits, key_hits = [], []
     for g, cap in enumerate(_CAPACITIES + (None,), start=1):
-        sel = order[ends[g - 1] : ends[g]]  # flat (view, face) ids of this group
+        sel = order[ends[g - 1]:ends[g]]  # flat (view, face) ids of this group
         if sel.numel():
-            p, k = _test_group(_planes(rows.index_select(1, sel)), sel, cap, nF, H, W)
+            coef = table.index_select(1, sel)
+            face = sel - torch.div(sel, nF, rounding_mode="floor") * nF
+            p, k = _test_group(coef, first.index_select(0, sel).to(torch.int64), face, cap, W)
             pix_hits.append(p)
             key_hits.append(k)
     if not pix_hits:
@@ -286,48 +308,53 @@ def _visibility(clip: torch.Tensor, F: torch.Tensor, H: int, W: int, cull_backfa
     face_id.scatter_reduce_(0, pix_all, torch.cat(key_hits), reduce="amin", include_self=True)
     covered = face_id != _NO_KEY
     pix = torch.nonzero(covered).squeeze(1)
-    pix_face = face_id[pix] & 0xFFFFFFFF
+    pix_face = face_id.index_select(0, pix) & 0xFFFFFFFF
     face_id = torch.full_like(face_id, -1).index_put_((pix,), pix_face)
     return face_id.reshape(B, H, W), pix, pix_face
 
 
-def _planes(rows: torch.Tensor) -> torch.Tensor:
-    """(13,S) corner-0 position, edges, depths and bounding boxes -> (13,S) plane equations of
-    l1, l2 and NDC z, relative to each face's bounding-box corner pixel centre, plus nx, j0, i0, count."""
-    x0, dx1, dx2, y0, dy1, dy2, z0, dz1, dz2, j0, i0, nx, cnt = rows
+def _planes(x0, dx1, dx2, y0, dy1, dy2, z0, dz1, dz2, j0, i0, nx, cnt) -> torch.Tensor:
+    """Per-face corner-0 position, edges, depths and bounding boxes (each (S,)) -> (11,S): the
+    plane equations of l1, l2 and NDC z relative to the face's bounding-box corner pixel centre
+    (value there, x slope, y slope, for each), then nx and the count of pixel centres."""
     inv_a = 1.0 / (dx1 * dy2 - dx2 * dy1)
     l1x, l1y = dy2 * inv_a, -dx2 * inv_a
     l2x, l2y = -dy1 * inv_a, dx1 * inv_a
     zx, zy = dz1 * l1x + dz2 * l2x, dz1 * l1y + dz2 * l2y
     ox, oy = j0 + 0.5 - x0, i0 + 0.5 - y0
     return torch.stack([l1x * ox + l1y * oy, l1x, l1y, l2x * ox + l2y * oy, l2x, l2y,
-                        z0 + zx * ox + zy * oy, zx, zy, nx, j0, i0, cnt])
+                        z0 + zx * ox + zy * oy, zx, zy, nx, cnt])
 
 
-def _test_group(coef, flat, cap, nF, H, W):
+def _test_group(coef, first, face, cap, W):
     """Inside test of a group of faces over their bounding-box pixel centres.
 
-    coef : (13,S) per-face planes and counts (see _planes); flat : (S,) b*F+f;
+    coef : (11,S) per-face planes and counts (see _planes); first : (S,) long flat index of each
+    face's top-left candidate pixel; face : (S,) long face ids; W : image width;
     cap : fixed candidates per face, or None for the remaining large faces (enumerated exactly).
     Returns flat pixel indices and z-buffer keys of the (face, pixel) pairs that pass.
     """
     if cap is not None:
-        k = torch.arange(cap, dtype=coef.dtype, device=coef.device)[None, :]  # (1,C)
-        c = coef.unsqueeze(2)  # (12,S,1) broadcast against (S,C)
+        # (C,S) grids, faces along the last axis: broadcasting a (S,1) column against a short
+        # last axis ran 4x slower here (no vectorised inner loop)
+        k = torch.arange(cap, dtype=coef.dtype, device=coef.device)[:, None]  # (C,1)
+        c = coef[:, None, :]  # (11,1,S)
         dy = torch.floor((k + 0.5) / c[9])
         dx = k - dy * c[9]
         l1 = c[0] + c[1] * dx + c[2] * dy
         l2 = c[3] + c[4] * dx + c[5] * dy
         zz = c[6] + c[7] * dx + c[8] * dy
-        inside = (k < c[12]) & (l1 >= -_INSIDE_EPS) & (l2 >= -_INSIDE_EPS) & (l1 + l2 <= 1.0 + _INSIDE_EPS)
+        inside = (k < c[10]) & (l1 >= -_INSIDE_EPS) & (l2 >= -_INSIDE_EPS) & (l1 + l2 <= 1.0 + _INSIDE_EPS)
         inside &= (zz >= -1.0) & (zz <= 1.0)
-        fi, ki = torch.nonzero(inside, as_tuple=True)
-        dxh, dyh, zh = dx[fi, ki], dy[fi, ki], zz[fi, ki]
+        ki, fi = torch.nonzero(inside, as_tuple=True)
+        hit = ki * coef.shape[1] + fi
+        offset = (dy * W + dx).reshape(-1).index_select(0, hit)  # small integers, exact
+        zh = zz.reshape(-1).index_select(0, hit)
     else:
-        cnt = coef[12].to(torch.int64)
+        cnt = coef[10].to(torch.int64)
         M = int(cnt.sum())
         owner = torch.repeat_interleave(torch.arange(cnt.numel(), device=coef.device), cnt, output_size=M)
-        local = torch.arange(M, device=coef.device) - (torch.cumsum(cnt, 0) - cnt)[owner]
+        local = torch.arange(M, device=coef.device) - (torch.cumsum(cnt, 0) - cnt).index_select(0, owner)
         c = coef.index_select(1, owner)
         nxo = c[9].to(torch.int64)
         dyi = torch.div(local, nxo, rounding_mode="floor")
@@ -339,15 +366,12 @@ def _test_group(coef, flat, cap, nF, H, W):
         inside = (l1 >= -_INSIDE_EPS) & (l2 >= -_INSIDE_EPS) & (l1 + l2 <= 1.0 + _INSIDE_EPS)
         inside &= (zz >= -1.0) & (zz <= 1.0)
         hit = torch.nonzero(inside).squeeze(1)
-        fi = owner[hit]
-        dxh, dyh, zh = dx[hit], dy[hit], zz[hit]
-    f = flat[fi]
-    b = torch.div(f, nF, rounding_mode="floor")
-    col = (coef[10][fi] + dxh).to(torch.int64)
-    row = (coef[11][fi] + dyh).to(torch.int64)
-    pix = (b * H + row) * W + col
+        fi = owner.index_select(0, hit)
+        offset = (dy * W + dx).index_select(0, hit)
+        zh = zz.index_select(0, hit)
+    pix = first.index_select(0, fi) + offset.to(torch.int64)
     q = ((zh.double() + 1.0) * (0.5 * _DEPTH_LEVELS)).to(torch.int64)
-    return pix, (q << 32) | (f - b * nF)
+    return pix, (q << 32) | face.index_select(0, fi)
 
 
 def _barycentrics(clip: torch.Tensor, F: torch.Tensor, pix: torch.Tensor, pix_face: torch.Tensor,

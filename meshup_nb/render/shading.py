@@ -101,7 +101,7 @@ def render(V: torch.Tensor, F: torch.Tensor, cameras: Cameras, config: RenderCon
     bg = torch.as_tensor(config.background, dtype=dt, device=V.device).expand(3)
     rgba = _shade(V, F, cameras, frags, config, colors, face_colors)  # (K,4)
     base = torch.cat([bg, bg.new_zeros(1)]).expand(B * H * W, 4)
-    img = base.index_put((frags.pix,), rgba)
+    img = base.index_copy(0, frags.pix, rgba)  # backward: an index_select, not advanced indexing
     if config.antialias:
         # several neighbours can blend into one sliver pixel; keep colours and coverage in [0, 1]
         img = antialias(img, frags, clip, F).clamp(0.0, 1.0)
@@ -260,7 +260,7 @@ def antialias(img: torch.Tensor, frags: Fragments, clip: torch.Tensor, F: torch.
     B, H, W = frags.face_id.shape
     dev = img.device
     F = F.to(device=dev, dtype=torch.int64)
-    targets, deltas = [], []
+    targets, ends, alphas = [], [], []
     with torch.no_grad():
         topo = _topology(F)
         x, y, _, _ = screen_coords(clip.detach(), H, W)  # (B,N)
@@ -328,11 +328,15 @@ def antialias(img: torch.Tensor, frags: Fragments, clip: torch.Tensor, F: torch.
         fpix, opix = front.index_select(0, hp), other.index_select(0, hp)
         alpha = (s - 0.5)[:, None]
         targets.append(torch.where(alpha.detach()[:, 0] > 0, opix, fpix))
-        # both passes blend the un-antialiased colours
-        deltas.append(alpha * (img.index_select(0, fpix) - img.index_select(0, opix)))
+        ends.append(torch.stack([fpix, opix]))
+        alphas.append(alpha)
     if not targets:
         return img
-    return img.index_add(0, torch.cat(targets), torch.cat(deltas))
+    # both passes blend the un-antialiased colours, gathered in one go: each gather from the dense
+    # image costs a dense zero-filled gradient buffer in backward
+    ends = torch.cat(ends, 1)
+    colours = img.index_select(0, ends.reshape(-1)).reshape(2, ends.shape[1], img.shape[1])
+    return img.index_add(0, torch.cat(targets), torch.cat(alphas) * (colours[0] - colours[1]))
 
 
 def _walk(bb, start, goal, uc, vc, sign, corners, axis, adj, facing):
