@@ -63,8 +63,7 @@ class Fragments:
         if "grad" not in self._cache:
             if not (self.clip.requires_grad and torch.is_grad_enabled()):  # nothing to record
                 return self.detached_bary_depth()
-            H, W = self.face_id.shape[1:]
-            self._cache["grad"] = _barycentrics(self.clip, self.faces, self.pix, self.pix_face, H, W)
+            self._cache["grad"] = self._barycentrics()
         return self._cache["grad"]
 
     def detached_bary_depth(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -73,10 +72,26 @@ class Fragments:
             if "grad" in self._cache:
                 self._cache["nograd"] = tuple(t.detach() for t in self._cache["grad"])
             else:
-                H, W = self.face_id.shape[1:]
                 with torch.no_grad():
-                    self._cache["nograd"] = _barycentrics(self.clip, self.faces, self.pix, self.pix_face, H, W)
+                    self._cache["nograd"] = self._barycentrics()
         return self._cache["nograd"]
+
+    def _barycentrics(self):
+        H, W = self.face_id.shape[1:]
+        return _barycentrics(self.clip, self.pixel_corners(), self.pixel_views(), self.pix, H, W)
+
+    def pixel_views(self) -> torch.Tensor:
+        """(K,) long: the view of each covered pixel."""
+        if "views" not in self._cache:
+            self._cache["views"] = torch.div(self.pix, self.face_id.shape[1] * self.face_id.shape[2],
+                                             rounding_mode="floor")
+        return self._cache["views"]
+
+    def pixel_corners(self) -> torch.Tensor:
+        """(K,3) long: the vertices of each covered pixel's face."""
+        if "corners" not in self._cache:
+            self._cache["corners"] = self.faces.index_select(0, self.pix_face)
+        return self._cache["corners"]
 
     @property
     def resolution(self) -> tuple[int, int]:
@@ -102,6 +117,8 @@ class Fragments:
         for name, values in self._cache.items():  # per-pixel rows: the same pixels, same order
             if name in ("grad", "nograd"):
                 sub._cache[name] = tuple(v[keep][order] for v in values)
+            elif name == "corners":
+                sub._cache[name] = values[keep][order]
         return sub
 
     def _scatter(self, values: torch.Tensor, name: str) -> torch.Tensor:
@@ -128,10 +145,9 @@ class Fragments:
 
     def interpolate_with(self, bary: torch.Tensor, attr: torch.Tensor) -> torch.Tensor:
         """``interpolate`` with given (K,3) barycentrics (e.g. ``detached_bary_depth()[0]``)."""
-        tri = self.faces[self.pix_face]  # (K,3)
+        tri = self.pixel_corners()  # (K,3)
         if attr.ndim == 3:  # per-view attributes: rows b * N + vertex of the flattened table
-            b = torch.div(self.pix, self.face_id.shape[1] * self.face_id.shape[2], rounding_mode="floor")
-            tri = tri + (b * attr.shape[1])[:, None]
+            tri = tri + (self.pixel_views() * attr.shape[1])[:, None]
             attr = attr.reshape(-1, attr.shape[-1])
         # corner by corner: index_select's backward is an index_add, cheaper than scattering (K,3,C)
         out = bary[:, 0:1] * attr.index_select(0, tri[:, 0])
@@ -374,23 +390,18 @@ def _test_group(coef, first, face, cap, W):
     return pix, (q << 32) | face.index_select(0, fi)
 
 
-def _barycentrics(clip: torch.Tensor, F: torch.Tensor, pix: torch.Tensor, pix_face: torch.Tensor,
-                  H: int, W: int):
-    """Differentiable perspective-correct barycentrics and depth of the covered pixels."""
-    b = torch.div(pix, H * W, rounding_mode="floor")
+def _barycentrics(clip: torch.Tensor, tri: torch.Tensor, b: torch.Tensor, pix: torch.Tensor, H: int, W: int):
+    """Differentiable perspective-correct barycentrics and depth of the covered pixels.
+    tri : (K,3) their face's vertices; b : (K,) their view; pix : (K,) flat pixel index."""
     rem = pix - b * (H * W)
     row = torch.div(rem, W, rounding_mode="floor")
     col = rem - row * W
-    tri = F[pix_face]  # (K,3)
-    # screen coordinates per vertex first, then per corner: the backward is then an index_add into
-    # (B*N,) instead of zero-filled (K,3,4) buffers for every component sliced out of clip
+    # screen coordinates per vertex first, then gathered by corner as rows of one (B*N,3) table
+    # with index_select: the backward is one index_add into it, no zero-filled (K,...) buffers
     xv, yv, _, wv = screen_coords(clip, H, W)  # (B,N)
-    xv, yv, wv = xv.reshape(-1), yv.reshape(-1), wv.reshape(-1)
+    table = torch.stack([xv, yv, wv], -1).reshape(-1, 3)
     base = b * clip.shape[1]
-    corners = [base + tri[:, k] for k in range(3)]  # each (K,): plain vectors, no (K,3) slicing
-    x = [xv[c] for c in corners]
-    y = [yv[c] for c in corners]
-    w = [wv[c] for c in corners]
+    x, y, w = zip(*(table.index_select(0, base + tri[:, k]).unbind(1) for k in range(3)))
     sx = col.to(xv.dtype) + 0.5
     sy = row.to(xv.dtype) + 0.5
     # screen-space barycentrics from edge functions, then perspective correction with 1/w

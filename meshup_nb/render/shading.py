@@ -112,22 +112,25 @@ def render(V: torch.Tensor, F: torch.Tensor, cameras: Cameras, config: RenderCon
 
 def _shade(V, F, cameras, frags, config, colors, face_colors):
     """(K,4) colour and coverage of the covered pixels."""
-    HW = frags.face_id.shape[1] * frags.face_id.shape[2]
-    b = torch.div(frags.pix, HW, rounding_mode="floor")
+    b = frags.pixel_views()
     f = frags.pix_face
     if config.normals == "face" and colors is None and _lights_on_pixel_rays(cameras, V):
         # The headlight sits at the centre of projection and every shaded point on the ray through
         # its pixel centre, so the light direction eye - pos is that ray's for any V: its derivative
         # is exactly zero, and only the face normal carries gradient. The light is read off the
-        # detached position (the same values as the general formula below), the normal is
-        # gathered per pixel with index_select (backward: one index_add into (F,3)).
+        # detached position (the formula below, to rounding), the normal is gathered per pixel
+        # with index_select (backward: one index_add into (F,3)). Vectors are (3,K), components
+        # first, so that every op runs along the long, contiguous axis.
         with torch.no_grad():
-            pos = frags.interpolate_with(frags.detached_bary_depth()[0], V.detach())
-            eye = cameras.eye.to(dtype=V.dtype, device=V.device).index_select(0, b)
-            light = Fn.normalize(eye - pos, dim=-1, eps=1e-20)
+            pos = frags.interpolate_with(frags.detached_bary_depth()[0], V.detach()).t()
+            eye = cameras.eye.to(dtype=V.dtype, device=V.device).t().index_select(1, b)
+            d = eye - pos
+            # Fn.normalize's formula, summed row by row (reductions over the short axis are slow)
+            light = d / torch.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).clamp_min(1e-20)
         fn = face_normals(V, F)
         rows = f if fn.ndim == 2 else b * F.shape[0] + f
-        n = fn.reshape(-1, 3).index_select(0, rows)
+        n = fn.reshape(-1, 3).t().contiguous().index_select(1, rows)
+        cos = (n[0] * light[0] + n[1] * light[1] + n[2] * light[2])[:, None]
     else:
         pos = frags.interpolate(V)
         if config.normals == "face":
@@ -136,7 +139,7 @@ def _shade(V, F, cameras, frags, config, colors, face_colors):
         else:
             n = Fn.normalize(frags.interpolate(vertex_normals(V, F)), dim=-1, eps=1e-20)
         light = Fn.normalize(cameras.eye.to(dtype=V.dtype, device=V.device)[b] - pos, dim=-1, eps=1e-20)
-    cos = (n * light).sum(-1, keepdim=True)
+        cos = (n * light).sum(-1, keepdim=True)
     cos = cos.abs() if config.two_sided else cos.clamp(min=0)
     shade = config.ambient + config.diffuse * cos
     if colors is not None:
