@@ -270,7 +270,7 @@ def antialias(img: torch.Tensor, frags: Fragments, clip: torch.Tensor, F: torch.
         nF = F.shape[0]
         X, Y = corner_table([x, y], F)  # 3 corners of (B*F,) each
         facing = (((X[1] - X[0]) * (Y[2] - Y[0]) - (X[2] - X[0]) * (Y[1] - Y[0])) < 0).reshape(B, nF)
-        corners = torch.stack(X + Y, 1)  # (B*F, 6): [x0 x1 x2 y0 y1 y2], rows the walk gathers
+        corners = torch.stack(X + Y)  # (6, B*F): [x0 x1 x2 y0 y1 y2], the table the walk reads
         near = _near_silhouettes(x, y, facing, topo, H, W).reshape(-1)
         depth = torch.full((B * H * W,), float("inf"), dtype=img.dtype, device=dev)
         depth.index_put_((frags.pix,), frags.detached_bary_depth()[1].to(img.dtype))
@@ -347,39 +347,42 @@ def _walk(bb, start, goal, uc, vc, sign, corners, axis, adj, facing):
     silhouette edge crossed before the other pixel centre (s <= 1). Returns the indices of the pairs
     that found one, with that face and edge (k: from vertex k to vertex k+1).
 
-    corners : (B*F,6) screen [x0 x1 x2 y0 y1 y2] per face; axis 0 walks along x, 1 along y;
-    facing : (B,F) bool."""
+    corners : (6,B*F) screen [x0 x1 x2 y0 y1 y2] per face; axis 0 walks along x, 1 along y;
+    facing : (B,F) bool. Every quantity is a contiguous (P,) vector (see raster._barycentrics)."""
     nF = facing.shape[1]
     facing = facing.reshape(-1)
     adj_flat = adj.reshape(-1)
-    ucol, vcol = (slice(0, 3), slice(3, 6)) if axis == 0 else (slice(3, 6), slice(0, 3))
+    uo, vo = (0, 3) if axis == 0 else (3, 0)
     # the walking pairs' state, compacted as pairs stop: index, view offset, goal face | v, u, sign
-    ints = torch.stack([torch.arange(start.numel(), device=start.device), bb * nF, goal], 1)
-    reals = torch.stack([vc, uc, sign], 1)
+    ints = torch.stack([torch.arange(start.numel(), device=start.device), bb * nF, goal])
+    reals = torch.stack([vc, uc, sign])
     cur = start
     found_p, found_f, found_e = [], [], []
     for _ in range(_MAX_WALK):
         if cur.numel() == 0:
             break
-        bs = ints[:, 1]
-        uv = corners.index_select(0, bs + cur)  # (P,6)
-        u, v = uv[:, ucol], uv[:, vcol]  # (P,3): corner k, edge k runs from corner k to k+1
-        u1, v1 = u.roll(-1, dims=1), v.roll(-1, dims=1)
-        c = reals[:, 0:1]
-        cross = (v - c) * (v1 - c) < 0
-        t = u + (c - v) * (u1 - u) / torch.where(cross, v1 - v, torch.ones_like(v)) - reals[:, 1:2]
-        s = torch.where(cross, t * reals[:, 2:3], torch.full_like(t, -float("inf")))
-        s_exit, e = s.max(1)
+        bs = ints[1]
+        uv = corners.index_select(1, bs + cur)  # (6,P)
+        c, u0, sg = reals[0], reals[1], reals[2]
+        s = []
+        for k in range(3):  # edge k runs from corner k to corner k+1
+            ua, va, ub, vb = uv[uo + k], uv[vo + k], uv[uo + (k + 1) % 3], uv[vo + (k + 1) % 3]
+            cross = (va - c) * (vb - c) < 0
+            t = ua + (c - va) * (ub - ua) / torch.where(cross, vb - va, torch.ones_like(va)) - u0
+            s.append(torch.where(cross, t * sg, torch.full_like(t, -float("inf"))))
+        # the largest crossing, the first edge on ties (torch.max's rule)
+        s_exit = torch.maximum(torch.maximum(s[0], s[1]), s[2])
+        e = torch.where(s[0] == s_exit, 0, torch.where(s[1] == s_exit, 1, 2))
         nbr = adj_flat.index_select(0, cur * 3 + e)
         sil = (nbr < 0) | (facing.index_select(0, bs + nbr.clamp(min=0)) != facing.index_select(0, bs + cur))
         alive = torch.isfinite(s_exit) & (s_exit <= 1.0)  # else the other centre lies inside `cur`
         done = alive & sil
         if bool(done.any()):
-            found_p.append(ints[:, 0][done])
+            found_p.append(ints[0][done])
             found_f.append(cur[done])
             found_e.append(e[done])
-        go = torch.nonzero(alive & ~sil & (nbr != ints[:, 2])).squeeze(1)
-        ints, reals, cur = ints.index_select(0, go), reals.index_select(0, go), nbr.index_select(0, go)
+        go = torch.nonzero(alive & ~sil & (nbr != ints[2])).squeeze(1)
+        ints, reals, cur = ints.index_select(1, go), reals.index_select(1, go), nbr.index_select(0, go)
     if not found_p:
         empty = torch.zeros(0, dtype=torch.int64, device=start.device)
         return empty, empty, empty
