@@ -308,12 +308,13 @@ def _visibility_views(clip: torch.Tensor, F: torch.Tensor, H: int, W: int, cull_
     first = torch.arange(B, dtype=torch.float64, device=dev)[:, None] * (H * W)
     first = (first + (i0.double() * W + j0.double()).reshape(B, nF)).reshape(-1)  # top-left pixel, exact
     table = _planes(X[0], e1x, e2x, Y[0], e1y, e2y, Z[0], Z[1] - Z[0], Z[2] - Z[0], j0, i0, nx, count)
+    face_of = torch.arange(nF, device=dev).repeat(B)  # gathered below: cheaper than sel % nF
     pix_hits, key_hits = [], []
     for g, cap in enumerate(_CAPACITIES + (None,), start=1):
         sel = order[ends[g - 1]:ends[g]]  # flat (view, face) ids of this group
         if sel.numel():
             coef = table.index_select(1, sel)
-            face = sel - torch.div(sel, nF, rounding_mode="floor") * nF
+            face = face_of.index_select(0, sel)
             p, k = _test_group(coef, first.index_select(0, sel).to(torch.int64), face, cap, W)
             pix_hits.append(p)
             key_hits.append(k)

@@ -104,9 +104,8 @@ def render(V: torch.Tensor, F: torch.Tensor, cameras: Cameras, config: RenderCon
     img = base.index_copy(0, frags.pix, rgba)  # backward: an index_select, not advanced indexing
     if config.antialias:
         # several neighbours can blend into one sliver pixel; keep colours and coverage in [0, 1]
-        img = antialias(img, frags, clip, F).clamp(0.0, 1.0)
-    img = img.reshape(B, H, W, 4).permute(0, 3, 1, 2)
-    img = _downsample(img, config.out_res)
+        img = antialias(img, frags, clip, F, covered=rgba).clamp(0.0, 1.0)
+    img = _downsample(img.reshape(B, H, W, 4), config.out_res).permute(0, 3, 1, 2)
     return RenderOutput(img[:, :3], img[:, 3:], frags)
 
 
@@ -169,12 +168,28 @@ _CENTRE_TOL = 1e-4
 
 
 def _downsample(img: torch.Tensor, out_res: int) -> torch.Tensor:
-    H, W = img.shape[-2:]
+    """(B,H,W,C) -> (B,out_res,out_res,C) area average (bilinear with antialiasing when the sizes
+    are not multiples)."""
+    B, H, W, C = img.shape
     if (H, W) == (out_res, out_res):
         return img
     if H % out_res == 0 and W % out_res == 0:
-        return Fn.avg_pool2d(img, (H // out_res, W // out_res))  # exact area average
-    return Fn.interpolate(img, size=(out_res, out_res), mode="bilinear", antialias=True, align_corners=False)
+        # exact area average in the (B,H,W,C) layout the image is built in, as sums of slices
+        # (rows first, whole contiguous rows at a time): measured here (16 views, 128^2 -> 64^2,
+        # forward + backward) 1.1x faster than avg_pool2d (channels_last) and 3x than a mean
+        fh, fw = H // out_res, W // out_res
+        rows = img.reshape(B * out_res, fh, W * C)
+        acc = rows[:, 0]
+        for i in range(1, fh):
+            acc = acc + rows[:, i]
+        cols = acc.reshape(B * out_res, out_res, fw, C)
+        acc = cols[:, :, 0]
+        for j in range(1, fw):
+            acc = acc + cols[:, :, j]
+        return (acc * (1.0 / (fh * fw))).reshape(B, out_res, out_res, C)
+    out = Fn.interpolate(img.permute(0, 3, 1, 2), size=(out_res, out_res), mode="bilinear", antialias=True,
+                         align_corners=False)
+    return out.permute(0, 2, 3, 1)
 
 
 class _Topology:
@@ -246,8 +261,13 @@ def _near_silhouettes(x, y, facing, topo: _Topology, H: int, W: int) -> torch.Te
 _MAX_WALK = 8  # faces crossed between two pixel centres; measured here: enough at 56k faces, 128^2
 
 
-def antialias(img: torch.Tensor, frags: Fragments, clip: torch.Tensor, F: torch.Tensor) -> torch.Tensor:
+def antialias(img: torch.Tensor, frags: Fragments, clip: torch.Tensor, F: torch.Tensor, *,
+              covered: torch.Tensor | None = None) -> torch.Tensor:
     """Analytic silhouette antialiasing of a flat (B*H*W, C) image (nvdiffrast-style).
+
+    covered : optional (K,C), the rows of img at ``frags.pix`` (what img was composed from): the
+    blended colours are then read from it where a pixel is covered, so that backward fills a
+    (K,C) gradient buffer instead of a dense (B*H*W,C) one; the result is the same.
 
     For every horizontally or vertically adjacent pixel pair that sees different faces, take the
     front one (smaller depth; background is infinitely far) and walk from its face along the segment
@@ -337,8 +357,17 @@ def antialias(img: torch.Tensor, frags: Fragments, clip: torch.Tensor, F: torch.
         return img
     # both passes blend the un-antialiased colours, gathered in one go: each gather from the dense
     # image costs a dense zero-filled gradient buffer in backward
-    ends = torch.cat(ends, 1)
-    colours = img.index_select(0, ends.reshape(-1)).reshape(2, ends.shape[1], img.shape[1])
+    ends = torch.cat(ends, 1).reshape(-1)
+    if covered is None:
+        colours = img.index_select(0, ends)
+    else:
+        with torch.no_grad():
+            row_of = torch.full((B * H * W,), -1, dtype=torch.int64, device=dev)
+            row_of.index_copy_(0, frags.pix, torch.arange(frags.pix.numel(), device=dev))
+            row = row_of.index_select(0, ends)
+            on = (row >= 0)[:, None]
+        colours = torch.where(on, covered.index_select(0, row.clamp(min=0)), img.detach().index_select(0, ends))
+    colours = colours.reshape(2, -1, img.shape[1])
     return img.index_add(0, torch.cat(targets), torch.cat(alphas) * (colours[0] - colours[1]))
 
 
