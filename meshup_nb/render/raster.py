@@ -261,14 +261,17 @@ _CHUNK_VIEW_FACES = 65536
 
 @torch.no_grad()
 def _visibility(clip: torch.Tensor, F: torch.Tensor, H: int, W: int, cull_backfaces: bool):
-    """Z-buffer resolve. Returns (face_id (B,H,W) long, pix (K,) long, pix_face (K,) long)."""
+    """Z-buffer resolve. Returns face_id (B,H,W) long, pix (K,) long, pix_face (K,) long and the
+    screen corners of every view-face, (6,B*F) [x0 x1 x2 y0 y1 y2], with facing (B,F) bool
+    (counter-clockwise in NDC), which the antialias pass reads too."""
     B = clip.shape[0]
     per = max(1, _CHUNK_VIEW_FACES // max(1, F.shape[0]))
     if B <= per:
         return _visibility_views(clip, F, H, W, cull_backfaces)
     parts = [_visibility_views(clip[i:i + per], F, H, W, cull_backfaces) for i in range(0, B, per)]
     pix = torch.cat([p[1] + i * per * H * W for i, p in enumerate(parts)])
-    return torch.cat([p[0] for p in parts]), pix, torch.cat([p[2] for p in parts])
+    return (torch.cat([p[0] for p in parts]), pix, torch.cat([p[2] for p in parts]),
+            torch.cat([p[3] for p in parts], 1), torch.cat([p[4] for p in parts]))
 
 
 def _visibility_views(clip: torch.Tensor, F: torch.Tensor, H: int, W: int, cull_backfaces: bool):
@@ -320,14 +323,14 @@ def _visibility_views(clip: torch.Tensor, F: torch.Tensor, H: int, W: int, cull_
             key_hits.append(k)
     if not pix_hits:
         empty = torch.zeros(0, dtype=torch.int64, device=dev)
-        return face_id.fill_(-1).reshape(B, H, W), empty, empty
+        return face_id.fill_(-1).reshape(B, H, W), empty, empty, torch.stack(X + Y), (area < 0).reshape(B, nF)
     pix_all = torch.cat(pix_hits)
     face_id.scatter_reduce_(0, pix_all, torch.cat(key_hits), reduce="amin", include_self=True)
     covered = face_id != _NO_KEY
     pix = torch.nonzero(covered).squeeze(1)
     pix_face = face_id.index_select(0, pix) & 0xFFFFFFFF
     face_id = torch.full_like(face_id, -1).index_put_((pix,), pix_face)
-    return face_id.reshape(B, H, W), pix, pix_face
+    return face_id.reshape(B, H, W), pix, pix_face, torch.stack(X + Y), (area < 0).reshape(B, nF)
 
 
 def _planes(x0, dx1, dx2, y0, dy1, dy2, z0, dz1, dz2, j0, i0, nx, cnt) -> torch.Tensor:
@@ -419,8 +422,10 @@ def _barycentrics(clip: torch.Tensor, tri: torch.Tensor, b: torch.Tensor, pix: t
 
 
 def _raster_torch(clip, F, H, W, cull_backfaces) -> Fragments:
-    face_id, pix, pix_face = _visibility(clip, F, H, W, cull_backfaces)
-    return Fragments(face_id, pix, pix_face, clip, F)
+    face_id, pix, pix_face, corners, facing = _visibility(clip, F, H, W, cull_backfaces)
+    frags = Fragments(face_id, pix, pix_face, clip, F)
+    frags._cache["screen"] = (corners, facing)
+    return frags
 
 
 def _raster_nvdiffrast(clip, F, H, W, cull_backfaces) -> Fragments:

@@ -288,9 +288,12 @@ def antialias(img: torch.Tensor, frags: Fragments, clip: torch.Tensor, F: torch.
         topo = _topology(F)
         x, y, _, _ = screen_coords(clip.detach(), H, W)  # (B,N)
         nF = F.shape[0]
-        X, Y = corner_table([x, y], F)  # 3 corners of (B*F,) each
-        facing = (((X[1] - X[0]) * (Y[2] - Y[0]) - (X[2] - X[0]) * (Y[1] - Y[0])) < 0).reshape(B, nF)
-        corners = torch.stack(X + Y)  # (6, B*F): [x0 x1 x2 y0 y1 y2], the table the walk reads
+        if "screen" in frags._cache and clip is frags.clip and frags.faces is F:
+            corners, facing = frags._cache["screen"]  # the torch rasteriser's, the same formula
+        else:
+            X, Y = corner_table([x, y], F)  # 3 corners of (B*F,) each
+            facing = (((X[1] - X[0]) * (Y[2] - Y[0]) - (X[2] - X[0]) * (Y[1] - Y[0])) < 0).reshape(B, nF)
+            corners = torch.stack(X + Y)  # (6, B*F): [x0 x1 x2 y0 y1 y2], the table the walk reads
         near = _near_silhouettes(x, y, facing, topo, H, W).reshape(-1)
         depth = torch.full((B * H * W,), float("inf"), dtype=img.dtype, device=dev)
         depth.index_put_((frags.pix,), frags.detached_bary_depth()[1].to(img.dtype))
