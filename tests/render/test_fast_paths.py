@@ -50,8 +50,8 @@ def test_render_matches_the_renderer_before_the_fast_paths(name):
     # same pixels, same faces, same silhouette crossings: the images agree to rounding
     assert torch.allclose(out.images, t["images"], rtol=0, atol=1e-12)
     assert torch.allclose(out.mask, t["mask"], rtol=0, atol=1e-12)
-    # the headlight's direction no longer carries a (mathematically zero) derivative: the
-    # gradients agree to rounding amplified by grazing pixels
+    # the headlight's direction no longer carries a derivative; it is zero when the eye is the
+    # centre of projection, and these float32 cameras cast to float64 put it ~1e-7 off
     scale = t["grad"].abs().max()
     assert scale > 1.0
     assert (grad - t["grad"]).abs().max() <= 1e-8 * scale
