@@ -103,9 +103,9 @@ def render(V: torch.Tensor, F: torch.Tensor, cameras: Cameras, config: RenderCon
     base = torch.cat([bg, bg.new_zeros(1)]).expand(B * H * W, 4)
     img = base.index_copy(0, frags.pix, rgba)  # backward: an index_select, not advanced indexing
     if config.antialias:
-        # several neighbours can blend into one sliver pixel; keep colours and coverage in [0, 1]
-        img = antialias(img, frags, clip, F, covered=rgba).clamp(0.0, 1.0)
-    img = _downsample(img.reshape(B, H, W, 4), config.out_res).permute(0, 3, 1, 2)
+        img = antialias(img, frags, clip, F, covered=rgba)
+    # several neighbours can blend into one sliver pixel: keep colours and coverage in [0, 1]
+    img = _downsample(img.reshape(B, H, W, 4), config.out_res, clamp=config.antialias).permute(0, 3, 1, 2)
     return RenderOutput(img[:, :3], img[:, 3:], frags)
 
 
@@ -167,29 +167,59 @@ def _lights_on_pixel_rays(cameras: Cameras, V: torch.Tensor) -> bool:
 _CENTRE_TOL = 1e-4
 
 
-def _downsample(img: torch.Tensor, out_res: int) -> torch.Tensor:
+def _downsample(img: torch.Tensor, out_res: int, clamp: bool = False) -> torch.Tensor:
     """(B,H,W,C) -> (B,out_res,out_res,C) area average (bilinear with antialiasing when the sizes
-    are not multiples)."""
+    are not multiples), of ``img.clamp(0, 1)`` when ``clamp``."""
     B, H, W, C = img.shape
-    if (H, W) == (out_res, out_res):
-        return img
     if H % out_res == 0 and W % out_res == 0:
-        # exact area average in the (B,H,W,C) layout the image is built in, as sums of slices
-        # (rows first, whole contiguous rows at a time): measured here (16 views, 128^2 -> 64^2,
-        # forward + backward) 1.1x faster than avg_pool2d (channels_last) and 3x than a mean
-        fh, fw = H // out_res, W // out_res
-        rows = img.reshape(B * out_res, fh, W * C)
-        acc = rows[:, 0]
-        for i in range(1, fh):
-            acc = acc + rows[:, i]
-        cols = acc.reshape(B * out_res, out_res, fw, C)
-        acc = cols[:, :, 0]
-        for j in range(1, fw):
-            acc = acc + cols[:, :, j]
-        return (acc * (1.0 / (fh * fw))).reshape(B, out_res, out_res, C)
+        return _ClampedAreaMean.apply(img, H // out_res, W // out_res, clamp)
+    img = img.clamp(0.0, 1.0) if clamp else img
     out = Fn.interpolate(img.permute(0, 3, 1, 2), size=(out_res, out_res), mode="bilinear", antialias=True,
                          align_corners=False)
     return out.permute(0, 2, 3, 1)
+
+
+class _ClampedAreaMean(torch.autograd.Function):
+    """Mean over (fh, fw) pixel blocks of a (B,H,W,C) image, optionally clamped to [0, 1] first.
+
+    Forward sums slices (whole contiguous rows first) in the layout the image is built in; the
+    backward spreads each output gradient over its block, masked where the clamp was active (the
+    gradient of torch.clamp: passed where 0 <= x <= 1), in one dense pass. Autograd through
+    clamp, avg_pool2d (channels_last) or slice sums made several dense (B,H,W,C) buffers here."""
+
+    @staticmethod
+    def forward(ctx, img, fh: int, fw: int, clamp: bool):
+        B, H, W, C = img.shape
+        h, w = H // fh, W // fw
+        mask = None
+        if clamp:
+            if ctx.needs_input_grad[0]:
+                mask = (img >= 0.0) & (img <= 1.0)
+            img = img.clamp(0.0, 1.0)
+        ctx.save_for_backward(mask)
+        ctx.blocks = (fh, fw)
+        if (fh, fw) == (1, 1):
+            return img.clone() if not clamp else img
+        rows = img.reshape(B * h, fh, W * C)
+        acc = rows[:, 0]
+        for i in range(1, fh):
+            acc = acc + rows[:, i]
+        cols = acc.reshape(B * h, w, fw, C)
+        acc = cols[:, :, 0]
+        for j in range(1, fw):
+            acc = acc + cols[:, :, j]
+        return (acc * (1.0 / (fh * fw))).reshape(B, h, w, C)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (mask,) = ctx.saved_tensors
+        fh, fw = ctx.blocks
+        B, h, w, C = grad.shape
+        g = (grad * (1.0 / (fh * fw))).reshape(B, h, 1, w, 1, C).expand(B, h, fh, w, fw, C)
+        g = g.reshape(B, h * fh, w * fw, C)
+        if mask is not None:
+            g = torch.where(mask, g, torch.zeros((), dtype=g.dtype, device=g.device))
+        return g, None, None, None
 
 
 class _Topology:

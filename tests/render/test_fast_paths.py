@@ -141,13 +141,23 @@ def test_antialias_reading_covered_rows_equals_the_dense_gather(bumpy_sphere):
     assert torch.allclose(dense_grad, rows_grad, rtol=0, atol=1e-14)
 
 
-@pytest.mark.parametrize("size, out", [(32, 16), (48, 12), (30, 20)])
-def test_downsample_is_the_area_average(size, out):
-    img = torch.rand(2, size, size, 4, generator=torch.Generator().manual_seed(3), dtype=D)
-    got = shading_mod._downsample(img, out)
-    nchw = img.permute(0, 3, 1, 2)
+@pytest.mark.parametrize("size, out", [(32, 16), (48, 12), (30, 20), (16, 16)])
+@pytest.mark.parametrize("clamp", [False, True])
+def test_downsample_is_the_clamped_area_average_with_its_gradient(size, out, clamp):
+    g = torch.Generator().manual_seed(3)
+    img = (torch.rand(2, size, size, 4, generator=g, dtype=D) * 1.4 - 0.2)  # some values outside [0, 1]
+    img[0, 0, :3] = torch.tensor([0.0, 1.0, 0.5], dtype=D)[:, None]  # on the clamp's bounds
+    weight = torch.rand(2, out, out, 4, generator=g, dtype=D)
+    a, b = img.clone().requires_grad_(True), img.clone().requires_grad_(True)
+    got = shading_mod._downsample(a, out, clamp=clamp)
+    nchw = (b.clamp(0.0, 1.0) if clamp else b).permute(0, 3, 1, 2)
     if size % out == 0:
         want = Fn.avg_pool2d(nchw, size // out)
     else:
         want = Fn.interpolate(nchw, size=(out, out), mode="bilinear", antialias=True, align_corners=False)
-    assert torch.allclose(got, want.permute(0, 2, 3, 1), rtol=0, atol=1e-14)
+    want = want.permute(0, 2, 3, 1)
+    assert torch.allclose(got, want, rtol=0, atol=1e-14)
+    (got * weight).sum().backward()
+    (want * weight).sum().backward()
+    assert torch.allclose(a.grad, b.grad, rtol=0, atol=1e-14)
+    assert (a.grad == 0).any() == clamp
