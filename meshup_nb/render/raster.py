@@ -311,7 +311,7 @@ def _visibility_views(clip: torch.Tensor, F: torch.Tensor, H: int, W: int, cull_
     first = torch.arange(B, dtype=torch.float64, device=dev)[:, None] * (H * W)
     first = (first + (i0.double() * W + j0.double()).reshape(B, nF)).reshape(-1)  # top-left pixel, exact
     table = _planes(X[0], e1x, e2x, Y[0], e1y, e2y, Z[0], Z[1] - Z[0], Z[2] - Z[0], j0, i0, nx, count)
-    face_of = torch.arange(nF, device=dev).repeat(B)  # gathered below: cheaper than sel % nF
+    face_of = _face_ids(nF, B, dev)  # gathered below: cheaper than sel % nF
     pix_hits, key_hits = [], []
     for g, cap in enumerate(_CAPACITIES + (None,), start=1):
         sel = order[ends[g - 1]:ends[g]]  # flat (view, face) ids of this group
@@ -331,6 +331,20 @@ def _visibility_views(clip: torch.Tensor, F: torch.Tensor, H: int, W: int, cull_
     pix_face = face_id.index_select(0, pix) & 0xFFFFFFFF
     face_id = torch.full_like(face_id, -1).index_put_((pix,), pix_face)
     return face_id.reshape(B, H, W), pix, pix_face, torch.stack(X + Y), (area < 0).reshape(B, nF)
+
+
+_FACE_IDS: dict = {}
+
+
+def _face_ids(nF: int, B: int, device) -> torch.Tensor:
+    """(B*nF,) long: the face id of each flat view-face index (cached: the same few shapes recur)."""
+    key = (nF, B, str(device))
+    ids = _FACE_IDS.get(key)
+    if ids is None:
+        if len(_FACE_IDS) > 8:
+            _FACE_IDS.clear()
+        ids = _FACE_IDS[key] = torch.arange(nF, device=device).repeat(B)
+    return ids
 
 
 def _planes(x0, dx1, dx2, y0, dy1, dy2, z0, dz1, dz2, j0, i0, nx, cnt) -> torch.Tensor:
