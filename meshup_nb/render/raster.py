@@ -88,9 +88,9 @@ class Fragments:
         return self._cache["views"]
 
     def pixel_corners(self) -> torch.Tensor:
-        """(K,3) long: the vertices of each covered pixel's face."""
+        """(3,K) long: the vertices of each covered pixel's face, corner by corner."""
         if "corners" not in self._cache:
-            self._cache["corners"] = self.faces.index_select(0, self.pix_face)
+            self._cache["corners"] = self.faces.t().index_select(1, self.pix_face)
         return self._cache["corners"]
 
     @property
@@ -118,7 +118,7 @@ class Fragments:
             if name in ("grad", "nograd"):
                 sub._cache[name] = tuple(v[keep][order] for v in values)
             elif name == "corners":
-                sub._cache[name] = values[keep][order]
+                sub._cache[name] = values[:, keep][:, order]
         return sub
 
     def _scatter(self, values: torch.Tensor, name: str) -> torch.Tensor:
@@ -145,15 +145,17 @@ class Fragments:
 
     def interpolate_with(self, bary: torch.Tensor, attr: torch.Tensor) -> torch.Tensor:
         """``interpolate`` with given (K,3) barycentrics (e.g. ``detached_bary_depth()[0]``)."""
-        tri = self.pixel_corners()  # (K,3)
+        tri = self.pixel_corners()  # (3,K)
         if attr.ndim == 3:  # per-view attributes: rows b * N + vertex of the flattened table
-            tri = tri + (self.pixel_views() * attr.shape[1])[:, None]
+            tri = tri + (self.pixel_views() * attr.shape[1])[None, :]
             attr = attr.reshape(-1, attr.shape[-1])
-        # corner by corner: index_select's backward is an index_add, cheaper than scattering (K,3,C)
-        out = bary[:, 0:1] * attr.index_select(0, tri[:, 0])
+        # channels first, (C,K): every product runs along the long, contiguous axis; corner by
+        # corner, index_select's backward is an index_add
+        table, rows = attr.t().contiguous(), bary.t()
+        out = rows[0] * table.index_select(1, tri[0])
         for k in (1, 2):
-            out = out + bary[:, k:k + 1] * attr.index_select(0, tri[:, k])
-        return out
+            out = out + rows[k] * table.index_select(1, tri[k])
+        return out.t()
 
 
 def project(V: torch.Tensor, cameras: Cameras) -> torch.Tensor:
@@ -410,16 +412,23 @@ def _test_group(coef, first, face, cap, W):
 
 def _barycentrics(clip: torch.Tensor, tri: torch.Tensor, b: torch.Tensor, pix: torch.Tensor, H: int, W: int):
     """Differentiable perspective-correct barycentrics and depth of the covered pixels.
-    tri : (K,3) their face's vertices; b : (K,) their view; pix : (K,) flat pixel index."""
+    tri : (3,K) their face's vertices, corner by corner; b : (K,) their view; pix : (K,) flat
+    pixel index. Returns barycentrics (K,3) (the transpose of a contiguous (3,K)) and depth (K,).
+
+    Every quantity is a contiguous (K,) vector: on the CPU, elementwise ops on columns sliced out
+    of (K,3) tables ran several times slower here (strided, not vectorised)."""
     rem = pix - b * (H * W)
     row = torch.div(rem, W, rounding_mode="floor")
     col = rem - row * W
-    # screen coordinates per vertex first, then gathered by corner as rows of one (B*N,3) table
-    # with index_select: the backward is one index_add into it, no zero-filled (K,...) buffers
+    # screen coordinates per vertex first, then gathered per corner with index_select: the
+    # backward is an index_add into (B*N,), no zero-filled (K,...) buffers
     xv, yv, _, wv = screen_coords(clip, H, W)  # (B,N)
-    table = torch.stack([xv, yv, wv], -1).reshape(-1, 3)
+    xv, yv, wv = xv.reshape(-1), yv.reshape(-1), wv.reshape(-1)
     base = b * clip.shape[1]
-    x, y, w = zip(*(table.index_select(0, base + tri[:, k]).unbind(1) for k in range(3)))
+    corners = [base + tri[k] for k in range(3)]
+    x = [xv.index_select(0, c) for c in corners]
+    y = [yv.index_select(0, c) for c in corners]
+    w = [wv.index_select(0, c) for c in corners]
     sx = col.to(xv.dtype) + 0.5
     sy = row.to(xv.dtype) + 0.5
     # screen-space barycentrics from edge functions, then perspective correction with 1/w
@@ -430,7 +439,7 @@ def _barycentrics(clip: torch.Tensor, tri: torch.Tensor, b: torch.Tensor, pix: t
     e2 = dx[0] * dy[1] - dx[1] * dy[0]
     l0, l1, l2 = e0 / w[0], e1 / w[1], e2 / w[2]
     inv = 1.0 / (l0 + l1 + l2)
-    bary = torch.stack([l0 * inv, l1 * inv, l2 * inv], dim=1)
+    bary = torch.stack([l0 * inv, l1 * inv, l2 * inv]).t()
     depth = (e0 + e1 + e2) * inv  # sum_i bary_i w_i
     return bary, depth
 
