@@ -36,20 +36,62 @@ class Fragments:
 
     face_id : (B,H,W) long, -1 on background.
     pix : (K,) long flat index into B*H*W of the covered pixels; pix_face : (K,) long their face;
-    pix_bary : (K,3) perspective-correct barycentrics (differentiable w.r.t. the vertices);
-    pix_depth : (K,) view-space depth (distance along the optical axis, differentiable).
     clip : (B,N,4) clip-space vertices (differentiable);  faces : (F,3) long, the faces rasterised.
+    pix_bary : (K,3) perspective-correct barycentrics (differentiable w.r.t. the vertices);
+    pix_depth : (K,) view-space depth (distance along the optical axis, differentiable); both are
+    computed from ``clip`` on first use, so a caller that needs only their values
+    (``detached_bary_depth``) never records them for autograd.
     ``bary`` (B,H,W,3) and ``depth`` (B,H,W) are the dense versions (0 on background).
     """
 
     face_id: torch.Tensor
     pix: torch.Tensor
     pix_face: torch.Tensor
-    pix_bary: torch.Tensor
-    pix_depth: torch.Tensor
     clip: torch.Tensor
     faces: torch.Tensor
-    _dense: dict = field(default_factory=dict, repr=False)
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def pix_bary(self) -> torch.Tensor:
+        return self._differentiable()[0]
+
+    @property
+    def pix_depth(self) -> torch.Tensor:
+        return self._differentiable()[1]
+
+    def _differentiable(self):
+        if "grad" not in self._cache:
+            if not (self.clip.requires_grad and torch.is_grad_enabled()):  # nothing to record
+                return self.detached_bary_depth()
+            self._cache["grad"] = self._barycentrics()
+        return self._cache["grad"]
+
+    def detached_bary_depth(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(K,3) barycentrics and (K,) depth, the values of pix_bary / pix_depth without autograd."""
+        if "nograd" not in self._cache:
+            if "grad" in self._cache:
+                self._cache["nograd"] = tuple(t.detach() for t in self._cache["grad"])
+            else:
+                with torch.no_grad():
+                    self._cache["nograd"] = self._barycentrics()
+        return self._cache["nograd"]
+
+    def _barycentrics(self):
+        H, W = self.face_id.shape[1:]
+        return _barycentrics(self.clip, self.pixel_corners(), self.pixel_views(), self.pix, H, W)
+
+    def pixel_views(self) -> torch.Tensor:
+        """(K,) long: the view of each covered pixel."""
+        if "views" not in self._cache:
+            self._cache["views"] = torch.div(self.pix, self.face_id.shape[1] * self.face_id.shape[2],
+                                             rounding_mode="floor")
+        return self._cache["views"]
+
+    def pixel_corners(self) -> torch.Tensor:
+        """(3,K) long: the vertices of each covered pixel's face, corner by corner."""
+        if "corners" not in self._cache:
+            self._cache["corners"] = self.faces.t().index_select(1, self.pix_face)
+        return self._cache["corners"]
 
     @property
     def resolution(self) -> tuple[int, int]:
@@ -70,16 +112,21 @@ class Fragments:
         keep = new_index[b] >= 0
         order = torch.argsort(new_index[b[keep]], stable=True)  # view-major, like the rasteriser's
         pix = (new_index[b[keep]] * (H * W) + self.pix[keep] % (H * W))[order]
-        return Fragments(face_id=self.face_id[views], pix=pix, pix_face=self.pix_face[keep][order],
-                         pix_bary=self.pix_bary[keep][order], pix_depth=self.pix_depth[keep][order],
-                         clip=self.clip[views], faces=self.faces)
+        sub = Fragments(face_id=self.face_id[views], pix=pix, pix_face=self.pix_face[keep][order],
+                        clip=self.clip[views], faces=self.faces)
+        for name, values in self._cache.items():  # per-pixel rows: the same pixels, same order
+            if name in ("grad", "nograd"):
+                sub._cache[name] = tuple(v[keep][order] for v in values)
+            elif name == "corners":
+                sub._cache[name] = values[:, keep][:, order]
+        return sub
 
     def _scatter(self, values: torch.Tensor, name: str) -> torch.Tensor:
-        if name not in self._dense:
+        if name not in self._cache:
             B, H, W = self.face_id.shape
             out = values.new_zeros((B * H * W,) + values.shape[1:])
-            self._dense[name] = out.index_put((self.pix,), values).reshape((B, H, W) + values.shape[1:])
-        return self._dense[name]
+            self._cache[name] = out.index_put((self.pix,), values).reshape((B, H, W) + values.shape[1:])
+        return self._cache[name]
 
     @property
     def bary(self) -> torch.Tensor:
@@ -94,16 +141,21 @@ class Fragments:
 
         attr : (N,C) or (B,N,C). Returns (K,C).
         """
-        tri = self.faces[self.pix_face]  # (K,3)
+        return self.interpolate_with(self.pix_bary, attr)
+
+    def interpolate_with(self, bary: torch.Tensor, attr: torch.Tensor) -> torch.Tensor:
+        """``interpolate`` with given (K,3) barycentrics (e.g. ``detached_bary_depth()[0]``)."""
+        tri = self.pixel_corners()  # (3,K)
         if attr.ndim == 3:  # per-view attributes: rows b * N + vertex of the flattened table
-            b = torch.div(self.pix, self.face_id.shape[1] * self.face_id.shape[2], rounding_mode="floor")
-            tri = tri + (b * attr.shape[1])[:, None]
+            tri = tri + (self.pixel_views() * attr.shape[1])[None, :]
             attr = attr.reshape(-1, attr.shape[-1])
-        # corner by corner: index_select's backward is an index_add, cheaper than scattering (K,3,C)
-        out = self.pix_bary[:, 0:1] * attr.index_select(0, tri[:, 0])
+        # channels first, (C,K): every product runs along the long, contiguous axis; corner by
+        # corner, index_select's backward is an index_add
+        table, rows = attr.t().contiguous(), bary.t()
+        out = rows[0] * table.index_select(1, tri[0])
         for k in (1, 2):
-            out = out + self.pix_bary[:, k:k + 1] * attr.index_select(0, tri[:, k])
-        return out
+            out = out + rows[k] * table.index_select(1, tri[k])
+        return out.t()
 
 
 def project(V: torch.Tensor, cameras: Cameras) -> torch.Tensor:
@@ -203,9 +255,29 @@ def corner_table(values: list[torch.Tensor], F: torch.Tensor) -> list[list[torch
     return [[v.index_select(1, F[:, k]).reshape(-1) for k in range(3)] for v in values]
 
 
+# Views are independent, so they are rasterised a few at a time: with about this many view-faces
+# per chunk the per-face arrays stay in the CPU cache; measured here (20k faces, 16 views, 128^2,
+# one thread): 20% less CPU time than all views at once, and one view at a time lost it again.
+_CHUNK_VIEW_FACES = 65536
+
+
 @torch.no_grad()
 def _visibility(clip: torch.Tensor, F: torch.Tensor, H: int, W: int, cull_backfaces: bool):
-    """Z-buffer resolve. Returns (face_id (B,H,W) long, pix (K,) long, pix_face (K,) long)."""
+    """Z-buffer resolve. Returns face_id (B,H,W) long, pix (K,) long, pix_face (K,) long and the
+    screen corners of every view-face, (6,B*F) [x0 x1 x2 y0 y1 y2], with facing (B,F) bool
+    (counter-clockwise in NDC), which the antialias pass reads too."""
+    B = clip.shape[0]
+    per = max(1, _CHUNK_VIEW_FACES // max(1, F.shape[0]))
+    if B <= per:
+        return _visibility_views(clip, F, H, W, cull_backfaces)
+    parts = [_visibility_views(clip[i:i + per], F, H, W, cull_backfaces) for i in range(0, B, per)]
+    pix = torch.cat([p[1] + i * per * H * W for i, p in enumerate(parts)])
+    return (torch.cat([p[0] for p in parts]), pix, torch.cat([p[2] for p in parts]),
+            torch.cat([p[3] for p in parts], 1), torch.cat([p[4] for p in parts]))
+
+
+def _visibility_views(clip: torch.Tensor, F: torch.Tensor, H: int, W: int, cull_backfaces: bool):
+    """``_visibility`` of a batch of views at once."""
     B = clip.shape[0]
     nF = F.shape[0]
     dev = clip.device
@@ -237,63 +309,88 @@ def _visibility(clip: torch.Tensor, F: torch.Tensor, H: int, W: int, cull_backfa
     group = lut.to(torch.uint8).index_select(0, count.to(torch.int64).clamp_(max=top))
     order = torch.argsort(group, stable=True)
     ends = torch.cumsum(torch.bincount(group, minlength=len(_CAPACITIES) + 2), 0).tolist()
-    rows = torch.stack([X[0], e1x, e2x, Y[0], e1y, e2y, Z[0], Z[1] - Z[0], Z[2] - Z[0], j0, i0, nx, count])
+    # Plane equations of every view-face at once (elementwise), then each group's rows gathered
+    first = torch.arange(B, dtype=torch.float64, device=dev)[:, None] * (H * W)
+    first = (first + (i0.double() * W + j0.double()).reshape(B, nF)).reshape(-1)  # top-left pixel, exact
+    table = _planes(X[0], e1x, e2x, Y[0], e1y, e2y, Z[0], Z[1] - Z[0], Z[2] - Z[0], j0, i0, nx, count)
+    face_of = _face_ids(nF, B, dev)  # gathered below: cheaper than sel % nF
     pix_hits, key_hits = [], []
     for g, cap in enumerate(_CAPACITIES + (None,), start=1):
-        sel = order[ends[g - 1] : ends[g]]  # flat (view, face) ids of this group
+        sel = order[ends[g - 1]:ends[g]]  # flat (view, face) ids of this group
         if sel.numel():
-            p, k = _test_group(_planes(rows.index_select(1, sel)), sel, cap, nF, H, W)
+            coef = table.index_select(1, sel)
+            face = face_of.index_select(0, sel)
+            p, k = _test_group(coef, first.index_select(0, sel).to(torch.int64), face, cap, W)
             pix_hits.append(p)
             key_hits.append(k)
     if not pix_hits:
         empty = torch.zeros(0, dtype=torch.int64, device=dev)
-        return face_id.fill_(-1).reshape(B, H, W), empty, empty
+        return face_id.fill_(-1).reshape(B, H, W), empty, empty, torch.stack(X + Y), (area < 0).reshape(B, nF)
     pix_all = torch.cat(pix_hits)
     face_id.scatter_reduce_(0, pix_all, torch.cat(key_hits), reduce="amin", include_self=True)
     covered = face_id != _NO_KEY
     pix = torch.nonzero(covered).squeeze(1)
-    pix_face = face_id[pix] & 0xFFFFFFFF
+    pix_face = face_id.index_select(0, pix) & 0xFFFFFFFF
     face_id = torch.full_like(face_id, -1).index_put_((pix,), pix_face)
-    return face_id.reshape(B, H, W), pix, pix_face
+    return face_id.reshape(B, H, W), pix, pix_face, torch.stack(X + Y), (area < 0).reshape(B, nF)
 
 
-def _planes(rows: torch.Tensor) -> torch.Tensor:
-    """(13,S) corner-0 position, edges, depths and bounding boxes -> (13,S) plane equations of
-    l1, l2 and NDC z, relative to each face's bounding-box corner pixel centre, plus nx, j0, i0, count."""
-    x0, dx1, dx2, y0, dy1, dy2, z0, dz1, dz2, j0, i0, nx, cnt = rows
+_FACE_IDS: dict = {}
+
+
+def _face_ids(nF: int, B: int, device) -> torch.Tensor:
+    """(B*nF,) long: the face id of each flat view-face index (cached: the same few shapes recur)."""
+    key = (nF, B, str(device))
+    ids = _FACE_IDS.get(key)
+    if ids is None:
+        if len(_FACE_IDS) > 8:
+            _FACE_IDS.clear()
+        ids = _FACE_IDS[key] = torch.arange(nF, device=device).repeat(B)
+    return ids
+
+
+def _planes(x0, dx1, dx2, y0, dy1, dy2, z0, dz1, dz2, j0, i0, nx, cnt) -> torch.Tensor:
+    """Per-face corner-0 position, edges, depths and bounding boxes (each (S,)) -> (11,S): the
+    plane equations of l1, l2 and NDC z relative to the face's bounding-box corner pixel centre
+    (value there, x slope, y slope, for each), then nx and the count of pixel centres."""
     inv_a = 1.0 / (dx1 * dy2 - dx2 * dy1)
     l1x, l1y = dy2 * inv_a, -dx2 * inv_a
     l2x, l2y = -dy1 * inv_a, dx1 * inv_a
     zx, zy = dz1 * l1x + dz2 * l2x, dz1 * l1y + dz2 * l2y
     ox, oy = j0 + 0.5 - x0, i0 + 0.5 - y0
     return torch.stack([l1x * ox + l1y * oy, l1x, l1y, l2x * ox + l2y * oy, l2x, l2y,
-                        z0 + zx * ox + zy * oy, zx, zy, nx, j0, i0, cnt])
+                        z0 + zx * ox + zy * oy, zx, zy, nx, cnt])
 
 
-def _test_group(coef, flat, cap, nF, H, W):
+def _test_group(coef, first, face, cap, W):
     """Inside test of a group of faces over their bounding-box pixel centres.
 
-    coef : (13,S) per-face planes and counts (see _planes); flat : (S,) b*F+f;
+    coef : (11,S) per-face planes and counts (see _planes); first : (S,) long flat index of each
+    face's top-left candidate pixel; face : (S,) long face ids; W : image width;
     cap : fixed candidates per face, or None for the remaining large faces (enumerated exactly).
     Returns flat pixel indices and z-buffer keys of the (face, pixel) pairs that pass.
     """
     if cap is not None:
-        k = torch.arange(cap, dtype=coef.dtype, device=coef.device)[None, :]  # (1,C)
-        c = coef.unsqueeze(2)  # (12,S,1) broadcast against (S,C)
+        # (C,S) grids, faces along the last axis: broadcasting a (S,1) column against a short
+        # last axis ran 4x slower here (no vectorised inner loop)
+        k = torch.arange(cap, dtype=coef.dtype, device=coef.device)[:, None]  # (C,1)
+        c = coef[:, None, :]  # (11,1,S)
         dy = torch.floor((k + 0.5) / c[9])
         dx = k - dy * c[9]
         l1 = c[0] + c[1] * dx + c[2] * dy
         l2 = c[3] + c[4] * dx + c[5] * dy
         zz = c[6] + c[7] * dx + c[8] * dy
-        inside = (k < c[12]) & (l1 >= -_INSIDE_EPS) & (l2 >= -_INSIDE_EPS) & (l1 + l2 <= 1.0 + _INSIDE_EPS)
+        inside = (k < c[10]) & (l1 >= -_INSIDE_EPS) & (l2 >= -_INSIDE_EPS) & (l1 + l2 <= 1.0 + _INSIDE_EPS)
         inside &= (zz >= -1.0) & (zz <= 1.0)
-        fi, ki = torch.nonzero(inside, as_tuple=True)
-        dxh, dyh, zh = dx[fi, ki], dy[fi, ki], zz[fi, ki]
+        ki, fi = torch.nonzero(inside, as_tuple=True)
+        hit = ki * coef.shape[1] + fi
+        offset = (dy * W + dx).reshape(-1).index_select(0, hit)  # small integers, exact
+        zh = zz.reshape(-1).index_select(0, hit)
     else:
-        cnt = coef[12].to(torch.int64)
+        cnt = coef[10].to(torch.int64)
         M = int(cnt.sum())
         owner = torch.repeat_interleave(torch.arange(cnt.numel(), device=coef.device), cnt, output_size=M)
-        local = torch.arange(M, device=coef.device) - (torch.cumsum(cnt, 0) - cnt)[owner]
+        local = torch.arange(M, device=coef.device) - (torch.cumsum(cnt, 0) - cnt).index_select(0, owner)
         c = coef.index_select(1, owner)
         nxo = c[9].to(torch.int64)
         dyi = torch.div(local, nxo, rounding_mode="floor")
@@ -305,34 +402,33 @@ def _test_group(coef, flat, cap, nF, H, W):
         inside = (l1 >= -_INSIDE_EPS) & (l2 >= -_INSIDE_EPS) & (l1 + l2 <= 1.0 + _INSIDE_EPS)
         inside &= (zz >= -1.0) & (zz <= 1.0)
         hit = torch.nonzero(inside).squeeze(1)
-        fi = owner[hit]
-        dxh, dyh, zh = dx[hit], dy[hit], zz[hit]
-    f = flat[fi]
-    b = torch.div(f, nF, rounding_mode="floor")
-    col = (coef[10][fi] + dxh).to(torch.int64)
-    row = (coef[11][fi] + dyh).to(torch.int64)
-    pix = (b * H + row) * W + col
+        fi = owner.index_select(0, hit)
+        offset = (dy * W + dx).index_select(0, hit)
+        zh = zz.index_select(0, hit)
+    pix = first.index_select(0, fi) + offset.to(torch.int64)
     q = ((zh.double() + 1.0) * (0.5 * _DEPTH_LEVELS)).to(torch.int64)
-    return pix, (q << 32) | (f - b * nF)
+    return pix, (q << 32) | face.index_select(0, fi)
 
 
-def _barycentrics(clip: torch.Tensor, F: torch.Tensor, pix: torch.Tensor, pix_face: torch.Tensor,
-                  H: int, W: int):
-    """Differentiable perspective-correct barycentrics and depth of the covered pixels."""
-    b = torch.div(pix, H * W, rounding_mode="floor")
+def _barycentrics(clip: torch.Tensor, tri: torch.Tensor, b: torch.Tensor, pix: torch.Tensor, H: int, W: int):
+    """Differentiable perspective-correct barycentrics and depth of the covered pixels.
+    tri : (3,K) their face's vertices, corner by corner; b : (K,) their view; pix : (K,) flat
+    pixel index. Returns barycentrics (K,3) (the transpose of a contiguous (3,K)) and depth (K,).
+
+    Every quantity is a contiguous (K,) vector: on the CPU, elementwise ops on columns sliced out
+    of (K,3) tables ran several times slower here (strided, not vectorised)."""
     rem = pix - b * (H * W)
     row = torch.div(rem, W, rounding_mode="floor")
     col = rem - row * W
-    tri = F[pix_face]  # (K,3)
-    # screen coordinates per vertex first, then per corner: the backward is then an index_add into
-    # (B*N,) instead of zero-filled (K,3,4) buffers for every component sliced out of clip
+    # screen coordinates per vertex first, then gathered per corner with index_select: the
+    # backward is an index_add into (B*N,), no zero-filled (K,...) buffers
     xv, yv, _, wv = screen_coords(clip, H, W)  # (B,N)
     xv, yv, wv = xv.reshape(-1), yv.reshape(-1), wv.reshape(-1)
     base = b * clip.shape[1]
-    corners = [base + tri[:, k] for k in range(3)]  # each (K,): plain vectors, no (K,3) slicing
-    x = [xv[c] for c in corners]
-    y = [yv[c] for c in corners]
-    w = [wv[c] for c in corners]
+    corners = [base + tri[k] for k in range(3)]
+    x = [xv.index_select(0, c) for c in corners]
+    y = [yv.index_select(0, c) for c in corners]
+    w = [wv.index_select(0, c) for c in corners]
     sx = col.to(xv.dtype) + 0.5
     sy = row.to(xv.dtype) + 0.5
     # screen-space barycentrics from edge functions, then perspective correction with 1/w
@@ -343,15 +439,16 @@ def _barycentrics(clip: torch.Tensor, F: torch.Tensor, pix: torch.Tensor, pix_fa
     e2 = dx[0] * dy[1] - dx[1] * dy[0]
     l0, l1, l2 = e0 / w[0], e1 / w[1], e2 / w[2]
     inv = 1.0 / (l0 + l1 + l2)
-    bary = torch.stack([l0 * inv, l1 * inv, l2 * inv], dim=1)
+    bary = torch.stack([l0 * inv, l1 * inv, l2 * inv]).t()
     depth = (e0 + e1 + e2) * inv  # sum_i bary_i w_i
     return bary, depth
 
 
 def _raster_torch(clip, F, H, W, cull_backfaces) -> Fragments:
-    face_id, pix, pix_face = _visibility(clip, F, H, W, cull_backfaces)
-    bary, depth = _barycentrics(clip, F, pix, pix_face, H, W)
-    return Fragments(face_id, pix, pix_face, bary, depth, clip, F)
+    face_id, pix, pix_face, corners, facing = _visibility(clip, F, H, W, cull_backfaces)
+    frags = Fragments(face_id, pix, pix_face, clip, F)
+    frags._cache["screen"] = (corners, facing)
+    return frags
 
 
 def _raster_nvdiffrast(clip, F, H, W, cull_backfaces) -> Fragments:
@@ -377,8 +474,7 @@ def _raster_nvdiffrast(clip, F, H, W, cull_backfaces) -> Fragments:
         flat = tid.reshape(-1)
         pix = torch.nonzero(flat >= 0).squeeze(1)
         pix_face = flat[pix]
-    bary, depth = _barycentrics(clip, F, pix, pix_face, H, W)
-    return Fragments(tid, pix, pix_face, bary, depth, clip, F)
+    return Fragments(tid, pix, pix_face, clip, F)
 
 
 _NV_CONTEXTS: dict = {}
