@@ -14,6 +14,15 @@ roi_refresh_s : ROIOverlay.update with a new ROI map -> overlay scalars written 
     full frame after the pause.
 Medians over repeats after warm-up; each repeat writes different values, and the results are
 checked against the library's own output before any time is trusted.
+
+slider_to_frame_s : the same scene in the real page: JupyterLab in headless chromium, the blend
+    sliders beside the trame 'server' view (VTK renders in the kernel, JPEG frames stream to the
+    page). From the keydown event on a slider's handle (timestamp taken in the page) to the first
+    frame whose pixels differ from the one shown before, loaded into the view's <img> (timestamp
+    taken in the view's frame; both on the browser's shared clock). Median over isolated moves;
+    ``slider_to_settled_frame_s`` is the time to the full-quality frame after the pause, and
+    ``frame_widths`` the pushed image widths (preview, settled) of the last move. Skipped (None,
+    with the reason) where no browser can run, and in --quick runs.
 """
 from __future__ import annotations
 
@@ -47,17 +56,27 @@ def _median_time(fn, values, warmup: int = 3) -> float:
     return float(np.median(times))
 
 
-def run(quick: bool = False) -> dict:
+def blend_scene() -> tuple[Mesh, BlendSpace]:
+    """The bench's scene: a 30,000-vertex (60,000-face) torus and a blend space of 6 keyframes
+    over three concepts (each keyframe a random linear map of the torus)."""
+    mesh = _torus(200, 150)
+    V0 = mesh.vertices.astype(np.float32)
+    W = simplex_grid(3, 2)
+    rng = np.random.default_rng(0)
+    Vk = np.stack([V0 * (1 + 0.3 * w @ rng.uniform(-1, 1, (3, 3))) for w in W]).astype(np.float32)
+    return mesh, BlendSpace(W, Vk, source=V0)
+
+
+def run(quick: bool = False, browser: bool | None = None) -> dict:
+    """browser : measure slider_to_frame_s in chromium (default: not in quick runs)."""
     os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
 
     repeats = 12 if quick else 60
-    mesh = _torus(200, 150)  # 30,000 vertices, 60,000 faces
-    V0 = mesh.vertices.astype(np.float32)
+    mesh, space = blend_scene()
+    V0 = space.source.astype(np.float32)
     n = len(V0)
-    W = simplex_grid(3, 2)  # 6 keyframes over three concepts
-    rng = np.random.default_rng(0)
-    Vk = np.stack([V0 * (1 + 0.3 * w @ rng.uniform(-1, 1, (3, 3))) for w in W]).astype(np.float32)
-    space = BlendSpace(W, Vk, source=V0)
+    W = space.weights
+    rng = np.random.default_rng(1)
     viewer = PyVistaViewer(backend="offscreen", window_size=(512, 512))
     viewer.set_mesh(V0, mesh.faces)
     viewer.screenshot()  # first render: context, buffers
@@ -134,6 +153,8 @@ def run(quick: bool = False) -> dict:
     if not np.array_equal(viewer.scalars, (rois[-1] >= 0.8).astype(float)):
         raise RuntimeError("ROI bench: the mask overlay does not match the threshold")
     viewer.close()
+    browser = not quick if browser is None else browser
+    frames = slider_to_frame(moves=9) if browser else dict(slider_to_frame_s=None, slider_to_frame_note="skipped in --quick")
     return dict(
         slider_to_viewer_s=round(slider_s, 5),
         pad_to_viewer_s=round(pad_s, 5),
@@ -143,10 +164,123 @@ def run(quick: bool = False) -> dict:
         slider_to_full_render_s=round(slider_full_render_s, 5),
         settle_render_s=round(settle_render_s, 5),
         preview_faces=viewer.preview_faces,
+        **frames,
         roi_refresh_render_s=round(roi_render_s, 5),
         vertices=n,
         faces=int(mesh.n_faces),
         keyframes=len(W),
         repeats=repeats,
         measured="state update: positions/scalars in the off-screen VTK viewer; *_render_s adds one render",
+    )
+
+
+# ------------------------------------------------------------------------- in the browser
+PAGE_CELL = """\
+import ipywidgets
+from meshup_nb.bench.ui import blend_scene
+from meshup_nb.widgets import BlendExplorer, PyVistaViewer
+
+mesh, space = blend_scene()
+viewer = PyVistaViewer(backend="server", window_size=(512, 512))
+explorer = BlendExplorer(viewer, space, ["a", "b", "c"], mesh.faces, control="sliders")
+ipywidgets.HBox([viewer.widget(), explorer.widget])
+"""
+
+# In the view's frame: log every image the remote view loads (time on the shared clock, width,
+# a hash of its pixels drawn at 64 px), so a frame that shows nothing new is not counted.
+FRAME_LOG = """() => {
+  if (window.__frames) return window.__frames.length;
+  const c = document.createElement('canvas'); c.width = 64; c.height = 64;
+  const ctx = c.getContext('2d', { willReadFrequently: true });
+  window.__sig = (img) => {
+    ctx.drawImage(img, 0, 0, 64, 64);
+    const d = ctx.getImageData(0, 0, 64, 64).data;
+    let h = 0;
+    for (let i = 0; i < d.length; i += 4) h = (Math.imul(h, 31) + d[i] + 7 * d[i + 1] + 13 * d[i + 2]) >>> 0;
+    return h;
+  };
+  window.__frames = [];
+  document.addEventListener('load', (e) => {
+    if (e.target.tagName !== 'IMG') return;
+    const t = performance.timeOrigin + performance.now();
+    window.__frames.push({ t, w: e.target.naturalWidth, h: window.__sig(e.target) });
+  }, true);
+  const img = document.querySelector('img');
+  if (img && img.complete && img.naturalWidth) window.__frames.push({ t: 0, w: img.naturalWidth, h: window.__sig(img) });
+  return window.__frames.length;
+}"""
+INPUT_LOG = """() => { window.__inputs = [];
+  document.addEventListener('keydown', (e) => window.__inputs.push(performance.timeOrigin + e.timeStamp), true); }"""
+
+
+def _view_frame(page):
+    for frame in page.frames:
+        if "index.html" in frame.url and frame is not page.main_frame:
+            return frame
+    raise RuntimeError(f"no trame view frame in the page; frames: {[f.url for f in page.frames]}")
+
+
+def drive_slider(page, moves: int, *, settle_wait_s: float = 1.5) -> list[dict]:
+    """Move the first blend slider ``moves`` times with the keyboard (PageUp/PageDown in turn),
+    each an isolated move followed by a pause; per move returns dict(first_s, first_width,
+    settled_s, settled_width, frames): the first changed frame and the last frame after the pause,
+    in seconds after the keydown event."""
+    frame = _view_frame(page)
+    frame.wait_for_function(FRAME_LOG, timeout=60_000)  # returns the count: waits for a first image
+    page.evaluate(INPUT_LOG)
+    handle = page.locator(".widget-slider .noUi-handle").first
+    handle.focus()
+    handle.press("PageDown")  # warm-up: the first drag builds the preview mesh (about a second here)
+    page.wait_for_timeout(int(2 * settle_wait_s * 1000))
+    out = []
+    for i in range(moves):
+        before = frame.evaluate("() => window.__frames.length ? window.__frames[window.__frames.length - 1].h : null")
+        handle.press("PageUp" if i % 2 == 0 else "PageDown")
+        page.wait_for_timeout(int(settle_wait_s * 1000))
+        t0 = page.evaluate("() => window.__inputs[window.__inputs.length - 1]")
+        frames = frame.evaluate("(t0) => window.__frames.filter(f => f.t >= t0)", t0)
+        changed = [f for f in frames if f["h"] != before]
+        if not changed:
+            raise RuntimeError(f"slider move {i}: no changed frame reached the page within {settle_wait_s} s "
+                               f"({len(frames)} frames loaded)")
+        first, last = changed[0], frames[-1]
+        settled = next(f for f in frames if f["h"] == last["h"])  # when the final picture first arrived
+        out.append(dict(first_s=(first["t"] - t0) / 1000, first_width=first["w"], settled_s=(settled["t"] - t0) / 1000,
+                        settled_width=last["w"], frames=[(round(f["t"] - t0), f["w"], f["h"] % 1000) for f in frames]))
+    return out
+
+
+def slider_to_frame(moves: int = 9, *, kernel_path: str | None = None, workdir: str | None = None) -> dict:
+    """slider_to_frame_s and the settled figures in JupyterLab + chromium (see the module
+    docstring). kernel_path : the folder the kernel imports meshup_nb from (default: this copy)."""
+    import json
+    import tempfile
+    from pathlib import Path
+
+    from meshup_nb.bench.jupyterlab import browser_missing, chromium_page, jupyterlab, run_all_cells
+
+    missing = browser_missing()
+    if missing is not None:
+        return dict(slider_to_frame_s=None, slider_to_frame_note=f"no browser: {missing}")
+    kernel_path = kernel_path or str(Path(__file__).resolve().parents[2])
+    with tempfile.TemporaryDirectory(prefix="meshup_nb_ui_bench_") as tmp:
+        work = Path(workdir or tmp)
+        notebook = work / "slider_frames.ipynb"
+        work.mkdir(parents=True, exist_ok=True)
+        notebook.write_text(json.dumps(dict(
+            nbformat=4, nbformat_minor=5, cells=[dict(cell_type="code", id="bench", metadata={}, execution_count=None,
+                                                      outputs=[], source=PAGE_CELL)],
+            metadata=dict(kernelspec=dict(display_name="Python 3", language="python", name="python3"),
+                          language_info=dict(name="python")))))
+        env = dict(PYTHONPATH=os.pathsep.join(filter(None, [kernel_path, os.environ.get("PYTHONPATH")])))
+        with jupyterlab([notebook], work, env=env) as url, chromium_page(work / "profile") as page:
+            errors = run_all_cells(page, url, notebook.name)
+            if errors:
+                raise RuntimeError(f"the bench page's cell failed: {errors}")
+            results = drive_slider(page, moves)
+    return dict(
+        slider_to_frame_s=round(float(np.median([r["first_s"] for r in results])), 5),
+        slider_to_settled_frame_s=round(float(np.median([r["settled_s"] for r in results])), 5),
+        frame_widths=[results[-1]["first_width"], results[-1]["settled_width"]],
+        frame_moves=len(results),
     )

@@ -193,7 +193,8 @@ class PyVistaViewer:
     """
 
     def __init__(self, *, backend: str | None = None, window_size: tuple[int, int] = (512, 512),
-                 background: str = "white", color: str = "lightgrey", preview_faces: int = 6000):
+                 background: str = "white", color: str = "lightgrey", preview_faces: int = 6000,
+                 preview_ratio: float = 0.5, preview_quality: int = 60):
         backend = default_backend() if backend is None else backend
         if backend not in BACKENDS:
             raise ValueError(f"unknown viewer backend {backend!r}; use one of {', '.join(BACKENDS)}")
@@ -209,9 +210,20 @@ class PyVistaViewer:
         self._plotter.set_background(background)
         self._poly = None
         self._V = self._display_index = self._texture = None
-        # a drag on a mesh with more faces than this draws a vertex-clustered stand-in until settle()
-        # (llvmpipe's frame time here grows with the face count, not the pixels: see bench ui)
+        # A drag on a mesh with more faces than this draws a cheap frame until settle(): a
+        # vertex-clustered stand-in, no multisampling (pyvista's default MSAA x4 is most of a
+        # software-rendered frame: 170 ms -> 32 ms for 60k faces at 512 px on llvmpipe, measured
+        # here), and in a trame view an image pushed at preview_ratio of the view's size and
+        # JPEG quality preview_quality (the browser scales it up; trame's remote view documents
+        # 60 as an interactive quality).
+        if not 0.1 <= preview_ratio <= 1.0:
+            raise ValueError(f"preview_ratio must be in [0.1, 1] (a scale of the view's size), got {preview_ratio}")
+        if not 1 <= preview_quality <= 100:
+            raise ValueError(f"preview_quality must be a JPEG quality in [1, 100], got {preview_quality}")
         self.preview_faces = int(preview_faces)
+        self.preview_ratio = float(preview_ratio)
+        self.preview_quality = int(preview_quality)
+        self._full_samples = self._plotter.ren_win.GetMultiSamples()
         self._proxy: tuple[np.ndarray, object] | None = None
         self._previewing = False
         self._faces = None
@@ -277,6 +289,8 @@ class PyVistaViewer:
         self._contour = None
         self._poly, self._faces, self._V, self._display_index = poly, F, V.copy(), display_index
         self._hide("preview")
+        if self._previewing:
+            self._set_drag_quality(False)
         self._proxy, self._previewing = None, False
         self._texture = None if texture is None else pv.Texture(np.asarray(texture)[::-1].copy())
         self._mesh_actor = self._plotter.add_mesh(
@@ -351,7 +365,34 @@ class PyVistaViewer:
             actor.visibility = True
         self._mesh_actor.visibility = False
         self._hide("contour")
+        if not self._previewing:
+            self._set_drag_quality(True)
         self._previewing = True
+
+    def _set_drag_quality(self, drag: bool) -> None:
+        """Multisampling off and (trame views) smaller, lower-quality pushed images while dragging;
+        the full settings back on settle."""
+        self._plotter.ren_win.SetMultiSamples(0 if drag else self._full_samples)
+        helper = self._trame_helper()
+        if helper is not None:
+            ratio, quality = (self.preview_ratio, self.preview_quality) if drag else (1.0, 100)
+            helper.set_image_quality(self._plotter.ren_win, quality, ratio)
+
+    def _trame_helper(self):
+        """trame-vtk's helper for the server pushing this view's images (None: no trame view)."""
+        if self._trame_viewer is None:
+            return None
+        from trame_vtk.modules import vtk as trame_vtk_module
+
+        return trame_vtk_module.get_helper(self._trame_viewer.server)
+
+    @property
+    def render_quality(self) -> dict:
+        """What the next frame is drawn with: ``faces`` drawn, ``multisamples`` and, in a trame
+        view, the pushed image's ``image_ratio`` (of the view's size); lower while a drag previews."""
+        actor = self._plotter.actors.get("preview") if self._previewing else self._mesh_actor
+        return dict(faces=int(actor.mapper.dataset.n_cells), multisamples=int(self._plotter.ren_win.GetMultiSamples()),
+                    image_ratio=self.preview_ratio if self._previewing and self._trame_viewer is not None else 1.0)
 
     def settle(self) -> bool:
         if not self._previewing:
@@ -359,6 +400,7 @@ class PyVistaViewer:
         self._hide("preview")
         self._mesh_actor.visibility = True
         self._previewing = False
+        self._set_drag_quality(False)
         if self._contour is not None:
             self._draw_contour(*self._contour)
         return True
