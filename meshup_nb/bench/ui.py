@@ -220,7 +220,7 @@ def _view_frame(page):
     raise RuntimeError(f"no trame view frame in the page; frames: {[f.url for f in page.frames]}")
 
 
-def drive_slider(page, moves: int, *, settle_wait_s: float = 1.5) -> list[dict]:
+def drive_slider(page, moves: int, *, settle_wait_s: float = 3.0) -> list[dict]:
     """Move the first blend slider ``moves`` times with the keyboard (PageUp/PageDown in turn),
     each an isolated move followed by a pause; per move returns dict(first_s, first_width,
     settled_s, settled_width, frames): the first changed frame and the last frame after the pause,

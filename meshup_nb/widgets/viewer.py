@@ -198,6 +198,10 @@ class PyVistaViewer:
         backend = default_backend() if backend is None else backend
         if backend not in BACKENDS:
             raise ValueError(f"unknown viewer backend {backend!r}; use one of {', '.join(BACKENDS)}")
+        if not 0.1 <= preview_ratio <= 1.0:
+            raise ValueError(f"preview_ratio must be in [0.1, 1] (a scale of the view's size), got {preview_ratio}")
+        if not 1 <= preview_quality <= 100:
+            raise ValueError(f"preview_quality must be a JPEG quality in [1, 100], got {preview_quality}")
         # EGL needs no display; set before VTK creates its first window (it also silences VTK's X-display warning)
         os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
         import pyvista as pv
@@ -216,10 +220,6 @@ class PyVistaViewer:
         # here), and in a trame view an image pushed at preview_ratio of the view's size and
         # JPEG quality preview_quality (the browser scales it up; trame's remote view documents
         # 60 as an interactive quality).
-        if not 0.1 <= preview_ratio <= 1.0:
-            raise ValueError(f"preview_ratio must be in [0.1, 1] (a scale of the view's size), got {preview_ratio}")
-        if not 1 <= preview_quality <= 100:
-            raise ValueError(f"preview_quality must be a JPEG quality in [1, 100], got {preview_quality}")
         self.preview_faces = int(preview_faces)
         self.preview_ratio = float(preview_ratio)
         self.preview_quality = int(preview_quality)
@@ -235,6 +235,7 @@ class PyVistaViewer:
         self._picking_on = False
         self._widget = None
         self._trame_viewer = None
+        self._delivery_tuned = False
         self._image = None
 
     # ------------------------------------------------------------------ scene
@@ -573,10 +574,29 @@ class PyVistaViewer:
 
     def refresh(self) -> None:
         if self._trame_viewer is not None:
-            self._plotter.render()
+            # no render here: the push renders the window itself (VTK's web application renders
+            # before it encodes), and a second full render doubled the settled frame's delay
+            self._prompt_image_delivery()
             self._trame_viewer.update()
         elif self._image is not None:
             self._image.value = self.png()
+
+    def _prompt_image_delivery(self) -> None:
+        """Send each frame as soon as it is encoded. VTK's web application encodes JPEGs on a
+        worker thread and answers a push with the newest finished image (usually the previous
+        frame); trame-vtk's image publisher then pushes again only after
+        ``delta_stale_time_before_render`` (0.5 s in trame-vtk 2.11), which put the settled frame
+        about 0.9 s after a slider move in the browser here. 20 ms polls instead (it backs off
+        with each retry and gives up after ten)."""
+        protocol = self._trame_viewer.server.protocol  # None until the page has connected
+        if protocol is None or self._delivery_tuned:
+            return
+        from trame_vtk.modules.vtk.protocols import vtkWebPublishImageDelivery
+
+        for link in protocol.getLinkProtocols():
+            if isinstance(link, vtkWebPublishImageDelivery):
+                link.delta_stale_time_before_render = 0.02
+                self._delivery_tuned = True
 
     def widget(self):
         """The notebook widget: pyvista's trame view (interactive backends) or an image (static)."""

@@ -207,3 +207,47 @@ def test_a_preview_draws_a_coarse_stand_in_until_settle(unit_sphere):
         np.testing.assert_array_equal(v.screenshot(), full)
     finally:
         v.close()
+
+
+def test_a_drag_draws_a_cheaper_frame_and_settling_restores_the_full_quality_frame(unit_sphere):
+    v = PyVistaViewer(backend="offscreen", window_size=(96, 96), preview_faces=100)
+    still = PyVistaViewer(backend="offscreen", window_size=(96, 96), preview_faces=100)
+    try:
+        v.set_mesh(unit_sphere.vertices, unit_sphere.faces)
+        still.set_mesh(unit_sphere.vertices, unit_sphere.faces)
+        full = v.render_quality
+        assert full["faces"] == len(unit_sphere.faces) and full["multisamples"] > 0 and full["image_ratio"] == 1.0
+        moved = unit_sphere.vertices * [1.0, 0.6, 1.0]
+        for scale in (0.9, 0.8, 0.7):  # a drag: several preview moves
+            v.set_positions(unit_sphere.vertices * [1.0, scale, 1.0], preview=True)
+            drag = v.render_quality
+            assert drag["faces"] <= 100 and drag["multisamples"] == 0
+        v.set_positions(moved, preview=True)
+        v.screenshot()
+        assert v.settle()
+        assert v.render_quality == full  # the mesh, multisampling as before the drag
+        still.set_positions(moved)  # the same positions without a drag
+        np.testing.assert_array_equal(v.screenshot(), still.screenshot())
+    finally:
+        v.close()
+        still.close()
+
+
+def test_a_new_mesh_during_a_drag_gets_the_full_quality_back(unit_sphere):
+    v = PyVistaViewer(backend="offscreen", window_size=(64, 64), preview_faces=100)
+    try:
+        v.set_mesh(unit_sphere.vertices, unit_sphere.faces)
+        samples = v.render_quality["multisamples"]
+        v.set_positions(unit_sphere.vertices * 0.9, preview=True)
+        assert v.previewing and v.render_quality["multisamples"] == 0
+        v.set_mesh(unit_sphere.vertices, unit_sphere.faces)
+        assert not v.previewing and v.render_quality["multisamples"] == samples
+    finally:
+        v.close()
+
+
+def test_preview_settings_out_of_range_are_refused():
+    with pytest.raises(ValueError, match="preview_ratio"):
+        PyVistaViewer(backend="offscreen", preview_ratio=0.0)
+    with pytest.raises(ValueError, match="preview_quality"):
+        PyVistaViewer(backend="offscreen", preview_quality=101)
