@@ -27,6 +27,7 @@ slider_to_frame_s : the same scene in the real page: JupyterLab in headless chro
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import time
 
@@ -222,9 +223,9 @@ def _view_frame(page):
 
 def drive_slider(page, moves: int, *, settle_wait_s: float = 3.0) -> list[dict]:
     """Move the first blend slider ``moves`` times with the keyboard (PageUp/PageDown in turn),
-    each an isolated move followed by a pause; per move returns dict(first_s, first_width,
-    settled_s, settled_width, frames): the first changed frame and the last frame after the pause,
-    in seconds after the keydown event."""
+    each an isolated move followed by a pause. Per move: first_s, first_width (the first frame
+    whose pixels changed), settled_s, settled_width, settled_hash (the last frame after the pause,
+    timed from when its picture first arrived), frames [(ms, width)]; times after the keydown."""
     frame = _view_frame(page)
     frame.wait_for_function(FRAME_LOG, timeout=60_000)  # returns the count: waits for a first image
     page.evaluate(INPUT_LOG)
@@ -246,38 +247,51 @@ def drive_slider(page, moves: int, *, settle_wait_s: float = 3.0) -> list[dict]:
         first, last = changed[0], frames[-1]
         settled = next(f for f in frames if f["h"] == last["h"])  # when the final picture first arrived
         out.append(dict(first_s=(first["t"] - t0) / 1000, first_width=first["w"], settled_s=(settled["t"] - t0) / 1000,
-                        settled_width=last["w"], frames=[(round(f["t"] - t0), f["w"], f["h"] % 1000) for f in frames]))
+                        settled_width=last["w"], settled_hash=last["h"],
+                        frames=[(round(f["t"] - t0), f["w"]) for f in frames]))
     return out
 
 
-def slider_to_frame(moves: int = 9, *, kernel_path: str | None = None, workdir: str | None = None) -> dict:
-    """slider_to_frame_s and the settled figures in JupyterLab + chromium (see the module
-    docstring). kernel_path : the folder the kernel imports meshup_nb from (default: this copy)."""
+@contextlib.contextmanager
+def slider_page(workdir: str | os.PathLike, *, kernel_path: str | None = None):
+    """The bench page, open and run: JupyterLab in chromium showing :data:`PAGE_CELL` (the blend
+    sliders beside the trame view of :func:`blend_scene`). Yields the Playwright page.
+    kernel_path : the folder the kernel imports meshup_nb from (default: this copy)."""
     import json
-    import tempfile
     from pathlib import Path
 
-    from meshup_nb.bench.jupyterlab import browser_missing, chromium_page, jupyterlab, run_all_cells
+    from meshup_nb.bench.jupyterlab import chromium_page, jupyterlab, run_all_cells
+
+    work = Path(workdir)
+    work.mkdir(parents=True, exist_ok=True)
+    notebook = work / "slider_frames.ipynb"
+    notebook.write_text(json.dumps(dict(
+        nbformat=4, nbformat_minor=5,
+        cells=[dict(cell_type="code", id="bench", metadata={}, execution_count=None, outputs=[], source=PAGE_CELL)],
+        metadata=dict(kernelspec=dict(display_name="Python 3", language="python", name="python3"),
+                      language_info=dict(name="python")))))
+    kernel_path = kernel_path or str(Path(__file__).resolve().parents[2])
+    env = dict(PYTHONPATH=os.pathsep.join(filter(None, [kernel_path, os.environ.get("PYTHONPATH")])))
+    with jupyterlab([notebook], work, env=env) as url, chromium_page(work / "profile") as page:
+        errors = run_all_cells(page, url, notebook.name)
+        if errors:
+            raise RuntimeError(f"the bench page's cell failed: {errors}")
+        yield page
+
+
+def slider_to_frame(moves: int = 9, *, kernel_path: str | None = None) -> dict:
+    """slider_to_frame_s and the settled figures in JupyterLab + chromium (see the module
+    docstring); None with the reason where no browser can run here."""
+    import tempfile
+
+    from meshup_nb.bench.jupyterlab import browser_missing
 
     missing = browser_missing()
     if missing is not None:
         return dict(slider_to_frame_s=None, slider_to_frame_note=f"no browser: {missing}")
-    kernel_path = kernel_path or str(Path(__file__).resolve().parents[2])
-    with tempfile.TemporaryDirectory(prefix="meshup_nb_ui_bench_") as tmp:
-        work = Path(workdir or tmp)
-        notebook = work / "slider_frames.ipynb"
-        work.mkdir(parents=True, exist_ok=True)
-        notebook.write_text(json.dumps(dict(
-            nbformat=4, nbformat_minor=5, cells=[dict(cell_type="code", id="bench", metadata={}, execution_count=None,
-                                                      outputs=[], source=PAGE_CELL)],
-            metadata=dict(kernelspec=dict(display_name="Python 3", language="python", name="python3"),
-                          language_info=dict(name="python")))))
-        env = dict(PYTHONPATH=os.pathsep.join(filter(None, [kernel_path, os.environ.get("PYTHONPATH")])))
-        with jupyterlab([notebook], work, env=env) as url, chromium_page(work / "profile") as page:
-            errors = run_all_cells(page, url, notebook.name)
-            if errors:
-                raise RuntimeError(f"the bench page's cell failed: {errors}")
-            results = drive_slider(page, moves)
+    with tempfile.TemporaryDirectory(prefix="meshup_nb_ui_bench_") as tmp, \
+            slider_page(tmp, kernel_path=kernel_path) as page:
+        results = drive_slider(page, moves)
     return dict(
         slider_to_frame_s=round(float(np.median([r["first_s"] for r in results])), 5),
         slider_to_settled_frame_s=round(float(np.median([r["settled_s"] for r in results])), 5),
