@@ -18,6 +18,7 @@ Backends (``PyVistaViewer(backend=...)``, default :func:`default_backend`):
 """
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import io
 import os
@@ -235,7 +236,7 @@ class PyVistaViewer:
         self._picking_on = False
         self._widget = None
         self._trame_viewer = None
-        self._delivery_tuned = False
+        self._push_generation = 0
         self._image = None
 
     # ------------------------------------------------------------------ scene
@@ -576,27 +577,42 @@ class PyVistaViewer:
         if self._trame_viewer is not None:
             # no render here: the push renders the window itself (VTK's web application renders
             # before it encodes), and a second full render doubled the settled frame's delay
-            self._prompt_image_delivery()
-            self._trame_viewer.update()
+            self._push_frame()
         elif self._image is not None:
             self._image.value = self.png()
 
-    def _prompt_image_delivery(self) -> None:
-        """Send each frame as soon as it is encoded. VTK's web application encodes JPEGs on a
-        worker thread and answers a push with the newest finished image (usually the previous
-        frame); trame-vtk's image publisher then pushes again only after
-        ``delta_stale_time_before_render`` (0.5 s in trame-vtk 2.11), which put the settled frame
-        about 0.9 s after a slider move in the browser here. 20 ms polls instead (it backs off
-        with each retry and gives up after ten)."""
+    def _push_frame(self) -> None:
+        """Push the current frame to the trame view, and keep pushing until the new picture is
+        out. VTK's web application encodes JPEGs on a worker thread and answers a push with the
+        newest finished image (usually the previous frame); trame-vtk's image publisher retries
+        once, 0.5 s later (trame-vtk 2.11), which put the settled frame about 0.9 s after a
+        slider move in the browser here. Polling every 5 ms on the kernel's event loop sends
+        the new picture as soon as it is encoded."""
+        self._trame_viewer.update()
         protocol = self._trame_viewer.server.protocol  # None until the page has connected
-        if protocol is None or self._delivery_tuned:
+        if protocol is None:
+            return
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:  # no event loop (scripts): trame's own retry delivers it
             return
         from trame_vtk.modules.vtk.protocols import vtkWebPublishImageDelivery
 
-        for link in protocol.getLinkProtocols():
-            if isinstance(link, vtkWebPublishImageDelivery):
-                link.delta_stale_time_before_render = 0.02
-                self._delivery_tuned = True
+        publisher = next((p for p in protocol.getLinkProtocols() if isinstance(p, vtkWebPublishImageDelivery)), None)
+        if publisher is None:
+            return
+        view_id = self._trame_helper().id(self._plotter.ren_win)
+        self._push_generation += 1
+        generation = self._push_generation
+
+        def poll(tries: int) -> None:
+            # a newer push takes over; the publisher marks an up-to-date answer with last_stale_time 0
+            if generation != self._push_generation or not publisher.last_stale_time.get(view_id) or tries >= 400:
+                return
+            publisher.push_render(view_id)
+            loop.call_later(0.005, poll, tries + 1)
+
+        loop.call_later(0.005, poll, 0)
 
     def widget(self):
         """The notebook widget: pyvista's trame view (interactive backends) or an image (static)."""
