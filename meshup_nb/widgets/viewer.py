@@ -191,6 +191,10 @@ class PyVistaViewer:
 
     backend : one of BACKENDS (default: :func:`default_backend`).
     window_size : (width, height) in pixels.
+    preview_faces, preview_ratio, preview_quality : the cheaper frame a drag draws until
+        :meth:`settle` (``set_positions(..., preview=True)`` on a mesh of more than preview_faces
+        faces): a stand-in of at most preview_faces faces, no multisampling, and in a trame view
+        an image of preview_ratio x the view's size at JPEG quality preview_quality.
     """
 
     def __init__(self, *, backend: str | None = None, window_size: tuple[int, int] = (512, 512),
@@ -216,9 +220,9 @@ class PyVistaViewer:
         self._poly = None
         self._V = self._display_index = self._texture = None
         # A drag on a mesh with more faces than this draws a cheap frame until settle(): a
-        # vertex-clustered stand-in, no multisampling (pyvista's default MSAA x4 is most of a
-        # software-rendered frame: 170 ms -> 32 ms for 60k faces at 512 px on llvmpipe, measured
-        # here), and in a trame view an image pushed at preview_ratio of the view's size and
+        # vertex-clustered stand-in, no multisampling (the 4 samples a pyvista window gets here are
+        # most of a software-rendered frame: 170 ms -> 32 ms for 60k faces at 512 px on llvmpipe,
+        # measured here), and in a trame view an image pushed at preview_ratio of the view's size and
         # JPEG quality preview_quality (the browser scales it up; trame's remote view documents
         # 60 as an interactive quality).
         self.preview_faces = int(preview_faces)
