@@ -27,6 +27,7 @@ dependencies:
       - pygltflib>=1.16
       # notebooks (pyproject's [viz] extra)
       - pyvista[jupyter]>=0.49
+      - trame-vtk>=2.11
       - ipywidgets>=8.0
       - anywidget>=0.9
       - ipython>=8.0
