@@ -18,6 +18,7 @@ Backends (``PyVistaViewer(backend=...)``, default :func:`default_backend`):
 """
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import io
 import os
@@ -190,13 +191,22 @@ class PyVistaViewer:
 
     backend : one of BACKENDS (default: :func:`default_backend`).
     window_size : (width, height) in pixels.
+    preview_faces, preview_ratio, preview_quality : the cheaper frame a drag draws until
+        :meth:`settle` (``set_positions(..., preview=True)`` on a mesh of more than preview_faces
+        faces): a stand-in of at most preview_faces faces, no multisampling, and in a trame view
+        an image of preview_ratio x the view's size at JPEG quality preview_quality.
     """
 
     def __init__(self, *, backend: str | None = None, window_size: tuple[int, int] = (512, 512),
-                 background: str = "white", color: str = "lightgrey", preview_faces: int = 6000):
+                 background: str = "white", color: str = "lightgrey", preview_faces: int = 6000,
+                 preview_ratio: float = 0.5, preview_quality: int = 60):
         backend = default_backend() if backend is None else backend
         if backend not in BACKENDS:
             raise ValueError(f"unknown viewer backend {backend!r}; use one of {', '.join(BACKENDS)}")
+        if not 0.1 <= preview_ratio <= 1.0:
+            raise ValueError(f"preview_ratio must be in [0.1, 1] (a scale of the view's size), got {preview_ratio}")
+        if not 1 <= preview_quality <= 100:
+            raise ValueError(f"preview_quality must be a JPEG quality in [1, 100], got {preview_quality}")
         # EGL needs no display; set before VTK creates its first window (it also silences VTK's X-display warning)
         os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
         import pyvista as pv
@@ -209,9 +219,16 @@ class PyVistaViewer:
         self._plotter.set_background(background)
         self._poly = None
         self._V = self._display_index = self._texture = None
-        # a drag on a mesh with more faces than this draws a vertex-clustered stand-in until settle()
-        # (llvmpipe's frame time here grows with the face count, not the pixels: see bench ui)
+        # A drag on a mesh with more faces than this draws a cheap frame until settle(): a
+        # vertex-clustered stand-in, no multisampling (the 4 samples a pyvista window gets here are
+        # most of a software-rendered frame: 170 ms -> 32 ms for 60k faces at 512 px on llvmpipe,
+        # measured here), and in a trame view an image pushed at preview_ratio of the view's size and
+        # JPEG quality preview_quality (the browser scales it up; trame's remote view documents
+        # 60 as an interactive quality).
         self.preview_faces = int(preview_faces)
+        self.preview_ratio = float(preview_ratio)
+        self.preview_quality = int(preview_quality)
+        self._full_samples = self._plotter.ren_win.GetMultiSamples()
         self._proxy: tuple[np.ndarray, object] | None = None
         self._previewing = False
         self._faces = None
@@ -223,6 +240,7 @@ class PyVistaViewer:
         self._picking_on = False
         self._widget = None
         self._trame_viewer = None
+        self._push_generation = 0
         self._image = None
 
     # ------------------------------------------------------------------ scene
@@ -277,6 +295,8 @@ class PyVistaViewer:
         self._contour = None
         self._poly, self._faces, self._V, self._display_index = poly, F, V.copy(), display_index
         self._hide("preview")
+        if self._previewing:
+            self._set_drag_quality(False)
         self._proxy, self._previewing = None, False
         self._texture = None if texture is None else pv.Texture(np.asarray(texture)[::-1].copy())
         self._mesh_actor = self._plotter.add_mesh(
@@ -351,7 +371,34 @@ class PyVistaViewer:
             actor.visibility = True
         self._mesh_actor.visibility = False
         self._hide("contour")
+        if not self._previewing:
+            self._set_drag_quality(True)
         self._previewing = True
+
+    def _set_drag_quality(self, drag: bool) -> None:
+        """Multisampling off and (trame views) smaller, lower-quality pushed images while dragging;
+        the full settings back on settle."""
+        self._plotter.ren_win.SetMultiSamples(0 if drag else self._full_samples)
+        helper = self._trame_helper()
+        if helper is not None:
+            ratio, quality = (self.preview_ratio, self.preview_quality) if drag else (1.0, 100)
+            helper.set_image_quality(self._plotter.ren_win, quality, ratio)
+
+    def _trame_helper(self):
+        """trame-vtk's helper for the server pushing this view's images (None: no trame view)."""
+        if self._trame_viewer is None:
+            return None
+        from trame_vtk.modules import vtk as trame_vtk_module
+
+        return trame_vtk_module.get_helper(self._trame_viewer.server)
+
+    @property
+    def render_quality(self) -> dict:
+        """What the next frame is drawn with: ``faces`` drawn, ``multisamples`` and, in a trame
+        view, the pushed image's ``image_ratio`` (of the view's size); lower while a drag previews."""
+        actor = self._plotter.actors.get("preview") if self._previewing else self._mesh_actor
+        return dict(faces=int(actor.mapper.dataset.n_cells), multisamples=int(self._plotter.ren_win.GetMultiSamples()),
+                    image_ratio=self.preview_ratio if self._previewing and self._trame_viewer is not None else 1.0)
 
     def settle(self) -> bool:
         if not self._previewing:
@@ -359,6 +406,7 @@ class PyVistaViewer:
         self._hide("preview")
         self._mesh_actor.visibility = True
         self._previewing = False
+        self._set_drag_quality(False)
         if self._contour is not None:
             self._draw_contour(*self._contour)
         return True
@@ -531,10 +579,44 @@ class PyVistaViewer:
 
     def refresh(self) -> None:
         if self._trame_viewer is not None:
-            self._plotter.render()
-            self._trame_viewer.update()
+            # no render here: the push renders the window itself (VTK's web application renders
+            # before it encodes), and a second full render doubled the settled frame's delay
+            self._push_frame()
         elif self._image is not None:
             self._image.value = self.png()
+
+    def _push_frame(self) -> None:
+        """Push the current frame to the trame view, and keep pushing until the new picture is
+        out. VTK's web application encodes JPEGs on a worker thread and answers a push with the
+        newest finished image (usually the previous frame); trame-vtk's image publisher retries
+        once, 0.5 s later (trame-vtk 2.11), which put the settled frame about 0.9 s after a
+        slider move in the browser here. Polling every 5 ms on the kernel's event loop sends
+        the new picture as soon as it is encoded."""
+        self._trame_viewer.update()
+        protocol = self._trame_viewer.server.protocol  # None until the page has connected
+        if protocol is None:
+            return
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:  # no event loop (scripts): trame's own retry delivers it
+            return
+        from trame_vtk.modules.vtk.protocols import vtkWebPublishImageDelivery
+
+        publisher = next((p for p in protocol.getLinkProtocols() if isinstance(p, vtkWebPublishImageDelivery)), None)
+        if publisher is None:
+            return
+        view_id = self._trame_helper().id(self._plotter.ren_win)
+        self._push_generation += 1
+        generation = self._push_generation
+
+        def poll(tries: int) -> None:
+            # a newer push takes over; the publisher marks an up-to-date answer with last_stale_time 0
+            if generation != self._push_generation or not publisher.last_stale_time.get(view_id) or tries >= 400:
+                return
+            publisher.push_render(view_id)
+            loop.call_later(0.005, poll, tries + 1)
+
+        loop.call_later(0.005, poll, 0)
 
     def widget(self):
         """The notebook widget: pyvista's trame view (interactive backends) or an image (static)."""
