@@ -15,6 +15,8 @@ downsampling). Times are medians of ``repeats`` interleaved rounds after a warm-
 every contender once, so all see the same background load). torch runs with one intra-op thread
 while measuring (restored afterwards): on this shared 2-core machine two threads oversubscribe the
 cores under load and were measured 3-10x slower, so the figure would time the neighbours.
+VTK's software rasteriser (Mesa llvmpipe) uses every core unless ``LP_NUM_THREADS`` says otherwise;
+``vtk_threads`` records which. On an idle 2-core machine ``LP_NUM_THREADS=1`` puts both on one core.
 """
 from __future__ import annotations
 
@@ -54,6 +56,7 @@ def _run(quick: bool) -> dict:
         else:
             result["faces_56k"] = r
     result["torch_threads"] = torch.get_num_threads()
+    result["vtk_threads"] = os.environ.get("LP_NUM_THREADS", "all cores")
     result["repeats"] = repeats
     result["quick"] = quick
     return result
