@@ -117,3 +117,36 @@ def test_another_runs_autoencoder_must_match_the_data(straight, tmp_path):
     with pytest.raises(ValueError, match="another data set"):
         main(["--out", str(tmp_path), "--from-autoencoder", str(straight.out), "--steps", "1",
               *[v if v != "6" else "8" for v in COMMON]], config=small_config())
+
+
+def test_exported_weights_load_as_the_checkpoints_denoiser_in_float16_storage(straight, tmp_path):
+    from meshup_nb.models.tiny2 import export_weights, load_exported_denoiser
+
+    paths = export_weights(straight.ckpt_path, tmp_path)
+    assert {p.name for p in paths.values()} == {"tiny2.safetensors", "config.json", "training.json"}
+    shipped = load_exported_denoiser(tmp_path)
+    reference = load_checkpoint_denoiser(straight.ckpt_path)
+    assert shipped.latent and shipped.step == reference.step == 3
+    assert shipped.vae.config.scaling_factor == pytest.approx(reference.vae.config.scaling_factor)
+    images = torch.rand(2, 3, 32, 32, generator=torch.Generator().manual_seed(0))
+    x0, x0_ref = shipped.prepare(images), reference.prepare(images)
+    torch.testing.assert_close(x0, x0_ref, rtol=0, atol=2e-2)  # float16 storage
+    emb = shipped.encode(["a cube"]).expand(2, -1, -1)
+    eps = shipped.predict_noise(x0_ref, 500, emb)
+    eps_ref = reference.predict_noise(x0_ref, 500, reference.encode(["a cube"]).expand(2, -1, -1))
+    assert (eps - eps_ref).norm() / eps_ref.norm() < 1e-2
+    half = load_exported_denoiser(tmp_path, dtype=torch.bfloat16)
+    assert half.dtype == torch.bfloat16 and half.vae.dtype == torch.bfloat16
+    assert torch.isfinite(half.prepare(images)).all()
+
+
+def test_exported_weights_errors_name_the_file(straight, tmp_path):
+    from meshup_nb.models.tiny2 import export_weights, load_exported_denoiser
+
+    with pytest.raises(FileNotFoundError, match="tiny2 weights"):
+        load_exported_denoiser(tmp_path)
+    export_weights(straight.ckpt_path, tmp_path)
+    weights = tmp_path / "tiny2.safetensors"
+    weights.write_bytes(weights.read_bytes()[:1000])
+    with pytest.raises(ValueError, match="truncated"):
+        load_exported_denoiser(tmp_path)

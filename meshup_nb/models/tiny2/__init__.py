@@ -21,6 +21,11 @@ from meshup_nb.models.tiny.text import FILLER, N_RESERVED, PAD, SUFFIX, TinyText
 from meshup_nb.models.tiny2.shapes import ATTACHMENT_WORDS, PLACE_WORDS
 
 PACKAGE_DIR = Path(__file__).resolve().parent
+WEIGHTS_NAME = "tiny2.safetensors"
+CONFIG_NAME = "config.json"
+TRAINING_NAME = "training.json"
+WEIGHTS_FORMAT, WEIGHTS_VERSION = "meshup_nb.tiny2", "1"
+PARTS = ("vae", "unet", "text_encoder")
 # words of the attachment phrases: "with a spike on top", "with a bump on the side", "with horns"
 PHRASE_WORDS = ("with", "on", "the")
 
@@ -155,6 +160,60 @@ def make_denoiser(vae, unet, text_encoder, config: Tiny2Config, device: str | to
     )
 
 
+def export_weights(checkpoint: str | Path, folder: str | Path, ema: bool = True) -> dict[str, Path]:
+    """Write a training checkpoint's model as the package ships it: ``folder``/tiny2.safetensors
+    (every part in float16, EMA weights unless ``ema=False``), config.json and training.json (steps,
+    seconds, recent loss). Returns {"weights", "config", "training": path}."""
+    from safetensors.torch import save_file
+
+    from meshup_nb.fileio import atomic_path, atomic_write_text
+
+    state = torch.load(Path(checkpoint), map_location="cpu", weights_only=False)
+    if state.get("stage") != "unet":
+        raise ValueError(f"{checkpoint} is at stage {state.get('stage')!r}: there is no trained UNet to export yet")
+    prefix = "ema_" if ema else ""
+    sources = {"vae": state["vae"], "unet": state[prefix + "unet"], "text_encoder": state[prefix + "text"]}
+    tensors = {f"{part}.{k}": v.to(torch.float16).contiguous() for part, sd in sources.items() for k, v in sd.items()
+               if v.is_floating_point()}
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = {"weights": folder / WEIGHTS_NAME, "config": folder / CONFIG_NAME, "training": folder / TRAINING_NAME}
+    with atomic_path(paths["weights"]) as tmp:
+        save_file(tensors, str(tmp), metadata={"format": WEIGHTS_FORMAT, "version": WEIGHTS_VERSION,
+                                               "step": str(state["step"]), "ema": str(ema)})
+    atomic_write_text(paths["config"], json.dumps(state["config"], indent=2) + "\n")
+    recent = state["losses"]["unet"][-200:]
+    training = dict(steps=int(state["step"]), vae_steps=int(state["vae_step"]), ema=ema,
+                    seconds={k: round(v, 1) for k, v in state["elapsed"].items()},
+                    loss_recent=round(sum(recent) / len(recent), 5) if recent else None,
+                    settings={k: v for k, v in state["args"].items() if k not in ("out", "resume", "threads")})
+    atomic_write_text(paths["training"], json.dumps(training, indent=2) + "\n")
+    return paths
+
+
+def load_exported_denoiser(folder: str | Path = PACKAGE_DIR, device: str | torch.device = "cpu",
+                           dtype: torch.dtype = torch.float32):
+    """The latent Denoiser of weights written by :func:`export_weights` (the package's own by
+    default), with its parts in ``dtype``. FileNotFoundError / ValueError name a missing, corrupt
+    or mismatching file."""
+    from meshup_nb.fileio import read_safetensors
+
+    folder = Path(folder)
+    tensors, meta = read_safetensors(folder / WEIGHTS_NAME, WEIGHTS_FORMAT, WEIGHTS_VERSION, "tiny2 weights")
+    config = Tiny2Config.load(folder / CONFIG_NAME)
+    parts = {"vae": build_vae(config), "unet": build_unet(config), "text_encoder": build_text_encoder(config)}
+    for part, module in parts.items():
+        mine = {k[len(part) + 1:]: v.float() for k, v in tensors.items() if k.startswith(part + ".")}
+        missing, unexpected = module.load_state_dict(mine, strict=False)
+        if [k for k in missing if module.state_dict()[k].is_floating_point()] or unexpected:
+            raise ValueError(f"{folder / WEIGHTS_NAME} does not match its config.json's {part}: {len(missing)} missing "
+                             f"(e.g. {missing[:3]}), {len(unexpected)} unexpected keys (e.g. {unexpected[:3]})")
+        module.to(dtype=dtype)
+    den = make_denoiser(parts["vae"], parts["unet"], parts["text_encoder"], config, device)
+    den.step = int(meta.get("step", 0))
+    return den
+
+
 def load_checkpoint_denoiser(path: str | Path, device: str | torch.device = "cpu", ema: bool = True):
     """The Denoiser of a training checkpoint written by ``python -m meshup_nb.models.tiny2.train``
     (EMA weights unless ``ema=False``). Raises ValueError when the checkpoint has no trained UNet yet."""
@@ -183,4 +242,6 @@ __all__ = [
     "build_text_encoder",
     "make_denoiser",
     "load_checkpoint_denoiser",
+    "export_weights",
+    "load_exported_denoiser",
 ]
