@@ -393,8 +393,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_keyframes(args: argparse.Namespace) -> int:
     from meshup_nb.keyframes import KeyframeSet, simplex_grid
 
-    if len(args.concept) < 2:
-        raise CLIError("a blend space needs at least two --concept")
+    if len(args.concepts) < 2:
+        raise CLIError("a blend space needs at least two concepts (--concept, --image-concept, --mesh-concept)")
     if args.grid < 1:
         raise CLIError(f"--grid must be >= 1 (divisions of each simplex edge), got {args.grid}")
     from meshup_nb.fileio import locked_folder
@@ -403,22 +403,36 @@ def _cmd_keyframes(args: argparse.Namespace) -> int:
     out = Path(args.out)
     check_output(out, args.overwrite, resume=True)
     source = _load_source(args.source)
-    weights = simplex_grid(len(args.concept), args.grid)
+    weights = simplex_grid(len(args.concepts), args.grid)
     config = _config_from_args(args)
     model = MODEL_ALIASES.get(args.model, args.model)
     try:
         device, dtype = _device_and_dtype(args)
         denoiser = load_denoiser(model, device=device, dtype=dtype)
-        for concept in args.concept:
-            denoiser.encode([concept])  # an unknown word fails here, before the folder and manifest exist
-        keyframes = KeyframeSet(source, args.concept, weights, out, config=config, denoiser=model, device=str(device),
-                                dtype=str(dtype).removeprefix("torch."))
-        keyframes.manifest()
+        for kind, concept in args.concepts:
+            if kind == "text":
+                denoiser.encode([concept])  # an unknown word fails here, before the folder and manifest exist
     except ValueError as exc:
         raise CLIError(str(exc)) from exc
-    del denoiser
+
+    def keyframe_set() -> KeyframeSet:
+        # learned concepts are cached in --out/concepts; the manifest records them by file
+        concepts = _concepts_from_args(args, denoiser, out, source)
+        try:
+            keyframes = KeyframeSet(source, concepts, weights, out, config=config, denoiser=model, device=str(device),
+                                    dtype=str(dtype).removeprefix("torch."))
+            keyframes.manifest()
+        except ValueError as exc:
+            raise CLIError(str(exc)) from exc
+        return keyframes
+
+    learned = any(kind != "text" for kind, _ in args.concepts)
+    keyframes = None if learned else keyframe_set()
     with locked_folder(out):
         prepare_output(out, args.overwrite, resume=True)
+        if keyframes is None:
+            keyframes = keyframe_set()
+        denoiser = None  # each keyframe loads the model in its own worker
         print(f"{len(weights)} keyframes, {len(keyframes.pending())} to run, in {out}")
         executor = None
         if args.scheduler:
@@ -517,7 +531,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     kf = sub.add_parser("keyframes", help="run a grid of keyframes over the blend simplex and export it")
     kf.add_argument("source", help="mesh file or icosphere[:LEVEL]")
-    kf.add_argument("--concept", action="append", default=[], help="a concept prompt; two or more")
+    kf.add_argument("--concept", dest="concepts", action=_ConceptAction, const="text", default=[],
+                    help="a concept prompt; two or more concepts in all")
+    kf.add_argument("--image-concept", dest="concepts", action=_ConceptAction, const="image",
+                    metavar="NAME=DIR_OR_FILES", help="an image concept (textual inversion), cached in --out/concepts")
+    kf.add_argument("--mesh-concept", dest="concepts", action=_ConceptAction, const="mesh", metavar="NAME=MESH",
+                    help="a mesh concept (DreamBooth-LoRA on its renders), cached in --out/concepts")
+    kf.add_argument("--learn-steps", type=int, default=None,
+                    help="steps of textual inversion / LoRA iterations for learned concepts (default: the model's)")
     kf.add_argument("--grid", type=int, default=2, help="divisions per simplex edge (2: corners + midpoints)")
     kf.add_argument("--model", default="tiny")
     kf.add_argument("--iters", type=int, default=None)

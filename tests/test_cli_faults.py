@@ -284,3 +284,21 @@ def test_keyframes_ctrl_c_to_the_process_group_is_one_line_and_resumes(tmp_path)
                            capture_output=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr
     assert f"{2 - len(done)} to run" in rerun.stdout
+
+
+@pytest.mark.slow
+def test_keyframes_take_an_image_concept_learned_once_and_recorded_by_file(tmp_path, capsys):
+    images = _square_images(tmp_path / "imgs")
+    args = ["keyframes", "icosphere:1", "--image-concept", f"square={images}", "--concept", "a cube", "--grid", "1",
+            "--learn-steps", "1", "--iters", "1", "--threads", "1", "--dtype", "float32", *TINY,
+            "--out", str(tmp_path / "kf")]
+    assert main(args) == 0
+    assert "concept square: learning it" in capsys.readouterr().out
+    manifest = json.loads((tmp_path / "kf" / "manifest.json").read_text())
+    square = manifest["concepts"][0]
+    assert square["kind"] == "image" and square["artifact"]["path"] == "concepts/square.safetensors"
+    assert [k["status"] for k in manifest["keyframes"]] == ["done", "done"]
+    # rerunning the finished grid reuses the learned concept and runs nothing
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "concept square: reusing" in out and "0 to run" in out
