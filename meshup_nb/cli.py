@@ -319,6 +319,10 @@ def _build_deformer(args, out: Path):
         raise CLIError(str(exc)) from exc
 
 
+def _precision(denoiser) -> str:
+    return f"{str(denoiser.dtype).removeprefix('torch.')} on {denoiser.device}"
+
+
 def _device_and_dtype(args: argparse.Namespace):
     """(torch.device, torch.dtype) of --device / --dtype ("auto": see registry.resolve_dtype)."""
     from meshup_nb.registry import resolve_device, resolve_dtype
@@ -344,7 +348,7 @@ def _cmd_deform(args: argparse.Namespace) -> int:
             check_not_source(output_paths(deformer, out).values(), deformer.source.source)
         except ValueError as exc:
             raise CLIError(str(exc)) from exc
-        print(deformer)
+        print(f"{deformer} on model {deformer.denoiser.name} ({_precision(deformer.denoiser)})")
         deformer.run(progress=not args.no_progress)
         if deformer.interrupted:
             print(f"interrupted at step {deformer.step_count}; rerun the same command with --resume to continue "
@@ -377,7 +381,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     for name, concepts, weights in runs:
         deformer = Deformer(source, concepts, weights, config=DeformConfig(iterations=iters, seed=args.seed),
                             denoiser=denoiser, checkpoint=out / name / "checkpoint.pt", device=device)
-        print(deformer)
+        print(f"{deformer} on model {deformer.denoiser.name} ({_precision(deformer.denoiser)})")
         deformer.run(progress=not args.no_progress)
         paths = deformer.export(out / name)
         summary.append((name, concepts, weights, paths))

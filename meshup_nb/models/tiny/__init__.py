@@ -152,7 +152,9 @@ def load_components(
     for module in (unet, text_encoder):
         module.to(device=device).eval().requires_grad_(False)
         if dtype != torch.float32:
-            module.to(dtype=dtype)
+            # torch's own cast: diffusers' ModelMixin.to warns about "modules to keep in float32"
+            # on every cast, and these models have none
+            torch.nn.Module.to(module, dtype=dtype)
     return dict(
         unet=unet,
         text_encoder=text_encoder,

@@ -208,7 +208,7 @@ def load_exported_denoiser(folder: str | Path = PACKAGE_DIR, device: str | torch
         if [k for k in missing if module.state_dict()[k].is_floating_point()] or unexpected:
             raise ValueError(f"{folder / WEIGHTS_NAME} does not match its config.json's {part}: {len(missing)} missing "
                              f"(e.g. {missing[:3]}), {len(unexpected)} unexpected keys (e.g. {unexpected[:3]})")
-        module.to(dtype=dtype)
+        torch.nn.Module.to(module, dtype=dtype)  # without diffusers' "keep in float32" warning (none here)
     den = make_denoiser(parts["vae"], parts["unet"], parts["text_encoder"], config, device)
     den.step = int(meta.get("step", 0))
     return den
