@@ -1,5 +1,5 @@
 """Measure a tiny2 training checkpoint beside today's bundled model:
-``python -m meshup_nb.models.tiny2.probe --checkpoint /work/runs/tiny2/checkpoint.pt --json``.
+``python -m meshup_nb.models.tiny2.probe --checkpoint runs/tiny2/checkpoint.pt --json``.
 
 Both models get the same figures, computed the same way: attention_locality (issue 18), free-image
 SDS consistency and DDIM sample consistency scored by today's shape classifier (64 px images are

@@ -28,7 +28,7 @@ from meshup_nb.models.tiny.train import render_shape_views
 from meshup_nb.models.tiny2 import PACKAGE_DIR, Tiny2Config, build_text_encoder, build_unet, build_vae
 from meshup_nb.models.tiny2.shapes import ATTACHMENT_PLACES, ATTACHMENT_WORDS, Shape2Spec, all_specs, shape_mesh
 
-DEFAULT_OUT = Path(os.environ.get("MESHUP_TINY2_OUT", "/work/runs/tiny2"))
+DEFAULT_OUT = Path(os.environ.get("MESHUP_TINY2_OUT", "runs/tiny2"))  # relative to the working folder
 BARE_SHARE = 0.4  # share of meshes with no attachment, so that "a cube" mostly means the bare body
 
 
