@@ -113,6 +113,15 @@ def test_a_new_unet_starts_on_another_runs_autoencoder(straight, tmp_path):
     assert resumed.step == 3 and resumed.unet.config.block_out_channels == (16, 32, 48)
 
 
+def test_unet_channels_and_heads_from_the_command_line(straight, tmp_path):
+    new = main(["--out", str(tmp_path), "--from-autoencoder", str(straight.out), "--steps", "1",
+                "--unet-channels", "16,32,48", "--unet-heads", "2,4,6"] + COMMON, config=small_config())
+    heads = {n: m.heads for n, m in new.unet.named_modules() if n.endswith("attn1")}
+    assert heads["down_blocks.0.attentions.0.transformer_blocks.0.attn1"] == 2
+    assert heads["mid_block.attentions.0.transformer_blocks.0.attn1"] == 6
+    assert new.config.attention_head_dim == (2, 4, 6) and new.config.unet_block_out_channels == (16, 32, 48)
+
+
 def test_another_runs_autoencoder_must_match_the_data(straight, tmp_path):
     with pytest.raises(ValueError, match="another data set"):
         main(["--out", str(tmp_path), "--from-autoencoder", str(straight.out), "--steps", "1",

@@ -49,7 +49,8 @@ class Tiny2Config:
     scaling_factor: float = 1.0  # set after the autoencoder is trained: 1 / std of the latents
     unet_block_out_channels: tuple[int, ...] = (64, 128, 192)  # 10.99M parameters: fits the 30 MB budget in fp16
     cross_attention_dim: int = 64  # today's text width
-    attention_head_dim: int = 8  # diffusers reads this as the number of heads (as today's model)
+    # diffusers reads this as the number of heads (as today's model), one int or one per level
+    attention_head_dim: int | tuple[int, ...] = 8
     norm_num_groups: int = 8
     text_layers: int = 2
     text_heads: int = 4

@@ -376,6 +376,8 @@ def parser() -> argparse.ArgumentParser:
                    help="start the UNet stage on RUN_DIR's frozen autoencoder and latents (same data settings)")
     p.add_argument("--unet-channels", default=None,
                    help="UNet block channels for a new run, comma-separated (default: Tiny2Config's)")
+    p.add_argument("--unet-heads", default=None,
+                   help="attention heads per UNet level for a new run, comma-separated (default: Tiny2Config's)")
     help_text = dict(meshes="random shapes rendered for the data set", steps="total UNet steps",
                      attachment_drop="share of attachments left out of the caption")
     for key, value in DEFAULTS.items():
@@ -416,9 +418,14 @@ def main(argv: list[str] | None = None, config: Tiny2Config | None = None) -> Tr
             p.error(f"--{name.replace('_', '-')} {value}: must be a probability in [0, 1]")
     if args.threads:
         torch.set_num_threads(args.threads)
-    if args.unet_channels and not (args.resume and ckpt.is_file()):
-        channels = tuple(int(c) for c in args.unet_channels.split(","))
-        config = dataclasses.replace(config or Tiny2Config(), unet_block_out_channels=channels)
+    if not (args.resume and ckpt.is_file()):
+        changes = {}
+        if args.unet_channels:
+            changes["unet_block_out_channels"] = tuple(int(c) for c in args.unet_channels.split(","))
+        if args.unet_heads:
+            changes["attention_head_dim"] = tuple(int(h) for h in args.unet_heads.split(","))
+        if changes:
+            config = dataclasses.replace(config or Tiny2Config(), **changes)
     trainer = Trainer(args, config)
     trainer.run()
     return trainer
