@@ -320,7 +320,9 @@ def _build_deformer(args, out: Path):
 
 
 def _precision(denoiser) -> str:
-    return f"{str(denoiser.dtype).removeprefix('torch.')} on {denoiser.device}"
+    from meshup_nb.registry import dtype_name
+
+    return f"{dtype_name(denoiser.dtype)} on {denoiser.device}"
 
 
 def _device_and_dtype(args: argparse.Namespace):
@@ -402,7 +404,7 @@ def _cmd_keyframes(args: argparse.Namespace) -> int:
     if args.grid < 1:
         raise CLIError(f"--grid must be >= 1 (divisions of each simplex edge), got {args.grid}")
     from meshup_nb.fileio import locked_folder
-    from meshup_nb.registry import load_denoiser
+    from meshup_nb.registry import dtype_name, load_denoiser
 
     out = Path(args.out)
     check_output(out, args.overwrite, resume=True)
@@ -424,7 +426,7 @@ def _cmd_keyframes(args: argparse.Namespace) -> int:
         concepts = _concepts_from_args(args, denoiser, out, source)
         try:
             keyframes = KeyframeSet(source, concepts, weights, out, config=config, denoiser=model, device=str(device),
-                                    dtype=str(dtype).removeprefix("torch."))
+                                    dtype=dtype_name(dtype))
             keyframes.manifest()
         except ValueError as exc:
             raise CLIError(str(exc)) from exc

@@ -15,6 +15,7 @@ import torch
 
 from meshup_nb.fileio import atomic_path, atomic_write_text
 from meshup_nb.mesh import Mesh
+from meshup_nb.registry import dtype_name
 from meshup_nb.render import Cameras, RenderConfig, render, ring_cameras
 
 __all__ = ["render_preview", "preview_strip", "export", "output_paths", "check_not_source", "metrics", "describe",
@@ -121,7 +122,7 @@ def describe(deformer, folder: str | os.PathLike | None = None) -> dict:
         concepts=[c.to_dict(folder) for c in d.concepts],
         weights=d.weights,
         denoiser=d.denoiser.name,
-        dtype=str(d.denoiser.dtype).removeprefix("torch."),
+        dtype=dtype_name(d.denoiser.dtype),
         device=str(d.denoiser.device),
         cfg=d.guidance.config.cfg,
         config=d.config.to_dict(),

@@ -15,7 +15,7 @@ import torch
 from meshup_nb.guidance.denoiser import MODEL_IDS, Denoiser, load_pretrained
 from meshup_nb.models import tiny
 
-__all__ = ["LOADERS", "register_loader", "load_denoiser", "model_names", "resolve_device", "resolve_dtype"]
+__all__ = ["LOADERS", "register_loader", "load_denoiser", "model_names", "resolve_device", "resolve_dtype", "dtype_name"]
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
@@ -85,6 +85,11 @@ def resolve_dtype(spec: str | torch.dtype, device: str | torch.device = "cpu") -
     if spec not in DTYPES:
         raise ValueError(f"dtype {spec!r} is not one of auto, {', '.join(DTYPES)}")
     return DTYPES[spec]
+
+
+def dtype_name(dtype: torch.dtype) -> str:
+    """``dtype`` as --dtype spells it ("bfloat16"), as config.json and manifests record it."""
+    return str(dtype).removeprefix("torch.")
 
 
 def model_names() -> list[str]:

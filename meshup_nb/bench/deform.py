@@ -157,6 +157,11 @@ def interrupted_and_resumed(den, quick: bool) -> float:
         return float(np.abs(resumed.vertices - full.vertices).max())
 
 
+def _mean_phases(records: list[dict]) -> dict[str, float]:
+    """Mean seconds per phase over Deformer.history records."""
+    return {k: round(float(np.mean([r["phases"][k] for r in records])), 4) for k in records[0]["phases"]}
+
+
 def step_breakdown(den, quick: bool) -> dict:
     """Seconds per step by phase (Deformer.history's ``phases``) for 1, 2 and 3 targets at equal
     weights, plain and with the top cap as the first concept's control vertices, on a 1280-face
@@ -174,8 +179,7 @@ def step_breakdown(den, quick: bool) -> dict:
             for _ in range(warm):
                 d.step()
             records = [d.step() for _ in range(measured)]
-            row = {k: round(float(np.mean([r["phases"][k] for r in records])), 4) for k in records[0]["phases"]}
-            row["total"] = round(float(np.mean([r["seconds"] for r in records])), 4)
+            row = dict(_mean_phases(records), total=round(float(np.mean([r["seconds"] for r in records])), 4))
             rows[str(n)] = row
         out[kind] = rows
     ratios = {kind: {"2/1": round(rows["2"]["total"] / rows["1"]["total"], 3),
@@ -202,7 +206,7 @@ def _scaling_child(level: int, steps: int) -> dict:
     setup = time.perf_counter() - t0
     first = d.step()["seconds"]  # lazily built state (pixel maps, caches) lands here
     records = [d.step() for _ in range(steps)]
-    phases = {k: round(float(np.mean([r["phases"][k] for r in records])), 4) for k in records[0]["phases"]}
+    phases = _mean_phases(records)
     return {"faces": source.n_faces, "vertices": source.n_vertices, "setup_s": round(setup, 3),
             "first_step_s": round(first, 3), "step_s": round(float(np.mean([r["seconds"] for r in records])), 4),
             "phases": phases, "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}

@@ -61,7 +61,7 @@ from meshup_nb.models.tiny import PACKAGE_DIR, TinyModelConfig
 from meshup_nb.models.tiny.evaluate import ShapeClassifier, classify, train_classifier
 from meshup_nb.models.tiny.shapes import OBJECT_WORDS, shape_mesh
 from meshup_nb.models.tiny.train import render_shape_views
-from meshup_nb.registry import load_denoiser, resolve_device, resolve_dtype
+from meshup_nb.registry import dtype_name, load_denoiser, resolve_device, resolve_dtype
 
 __all__ = ["PaperSettings", "ClassifierSettings", "held_out_classifier", "word_probabilities", "r_at_1",
            "rank_match_fraction", "spearman", "target_mass", "leakage", "mean_displacement", "run"]
@@ -460,7 +460,7 @@ def run(quick: bool = False, model: str | None = None, report: str | os.PathLike
     step_global = [r.step_s for r in runs.results.values() if not r.localised]
     step_local = [r.step_s for r in runs.results.values() if r.localised]
     out["settings"] = {
-        "model": den.name, "device": str(device), "dtype": str(dtype).removeprefix("torch."), "quick": quick,
+        "model": den.name, "device": str(device), "dtype": dtype_name(dtype), "quick": quick,
         "iterations": defaults.iterations,
         "views": defaults.views, "grad_accum": defaults.grad_accum, "guidance_scale": defaults.guidance.guidance_scale,
         "source_faces": runs.sources["icosphere"].n_faces, "second_source": s.second_source,

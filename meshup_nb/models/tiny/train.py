@@ -12,6 +12,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -108,15 +109,25 @@ def sample_captions(
     Each word has a bare spec and one per modifier, so the share of "a WORD" images that are bare is
     1 / (1 + len(MODIFIER_WORDS) * modifier_drop): 53% at 0.3, 87% at 0.05.
     """
-    specs = all_specs()
+    def describe(spec, rng: np.random.Generator) -> str:
+        modifier = spec.modifier if (spec.modifier and rng.random() >= modifier_drop) else None
+        return f"a {modifier} {spec.word}" if modifier else f"a {spec.word}"
+
+    return caption_batch(spec_ids, all_specs(), rng, dropout, describe)
+
+
+def caption_batch(spec_ids: np.ndarray, specs: list, rng: np.random.Generator, dropout: float,
+                  describe: Callable[[object, np.random.Generator], str]) -> list[str]:
+    """One caption per index into ``specs``: the null prompt (CFG) with probability ``dropout``,
+    else ``describe(spec, rng)`` (which draws what it leaves out from ``rng``), with the official
+    suffix half the time. The draws come in this order, so a seeded run captions exactly alike."""
     captions = []
     for s in spec_ids:
         spec = specs[int(s)]
         if rng.random() < dropout:
             captions.append("")
             continue
-        modifier = spec.modifier if (spec.modifier and rng.random() >= modifier_drop) else None
-        text = f"a {modifier} {spec.word}" if modifier else f"a {spec.word}"
+        text = describe(spec, rng)
         captions.append(text + SUFFIX if rng.random() < 0.5 else text)
     return captions
 

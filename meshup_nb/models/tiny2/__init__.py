@@ -205,8 +205,9 @@ def load_exported_denoiser(folder: str | Path = PACKAGE_DIR, device: str | torch
     parts = {"vae": build_vae(config), "unet": build_unet(config), "text_encoder": build_text_encoder(config)}
     for part, module in parts.items():
         mine = {k[len(part) + 1:]: v.float() for k, v in tensors.items() if k.startswith(part + ".")}
+        own = module.state_dict()
         missing, unexpected = module.load_state_dict(mine, strict=False)
-        if [k for k in missing if module.state_dict()[k].is_floating_point()] or unexpected:
+        if [k for k in missing if own[k].is_floating_point()] or unexpected:
             raise ValueError(f"{folder / WEIGHTS_NAME} does not match its config.json's {part}: {len(missing)} missing "
                              f"(e.g. {missing[:3]}), {len(unexpected)} unexpected keys (e.g. {unexpected[:3]})")
         torch.nn.Module.to(module, dtype=dtype)  # without diffusers' "keep in float32" warning (none here)

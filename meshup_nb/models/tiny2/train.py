@@ -23,8 +23,7 @@ import torch.nn.functional as F
 
 from meshup_nb.fileio import atomic_path
 from meshup_nb.models.tiny import alphas_cumprod
-from meshup_nb.models.tiny.text import SUFFIX
-from meshup_nb.models.tiny.train import render_shape_views
+from meshup_nb.models.tiny.train import caption_batch, render_shape_views
 from meshup_nb.models.tiny2 import PACKAGE_DIR, Tiny2Config, build_text_encoder, build_unet, build_vae
 from meshup_nb.models.tiny2.shapes import ATTACHMENT_PLACES, ATTACHMENT_WORDS, Shape2Spec, all_specs, shape_mesh
 
@@ -94,20 +93,14 @@ def sample_captions(spec_ids: np.ndarray, rng: np.random.Generator, dropout: flo
     """Training captions: `modifier_drop` of the modified bodies lose their modifier and
     `attachment_drop` of the attachments go unmentioned (a cube with a bump is still "a cube"), the
     official suffix is present half the time, and `dropout` of them are the null prompt (CFG)."""
-    specs = all_specs()
-    captions = []
-    for s in spec_ids:
-        spec = specs[int(s)]
-        if rng.random() < dropout:
-            captions.append("")
-            continue
+    def describe(spec: Shape2Spec, rng: np.random.Generator) -> str:
         modifier = spec.modifier if (spec.modifier and rng.random() >= modifier_drop) else None
         attachment, place = spec.attachment, spec.place
         if attachment is not None and rng.random() < attachment_drop:
             attachment, place = None, None
-        text = Shape2Spec(spec.word, modifier, attachment, place).caption()
-        captions.append(text + SUFFIX if rng.random() < 0.5 else text)
-    return captions
+        return Shape2Spec(spec.word, modifier, attachment, place).caption()
+
+    return caption_batch(spec_ids, all_specs(), rng, dropout, describe)
 
 
 # ------------------------------------------------------------------------------------ training
@@ -244,10 +237,16 @@ class Trainer:
                    scaling_factor=self.config.scaling_factor)
         (self.out / "progress.json").write_text(json.dumps(log, indent=2) + "\n")
 
-    def _log(self, what: str, step: int, total: int, losses: list[float], seconds: float) -> None:
+    def _finish_step(self, stage: str, step: int, total: int, loss: torch.Tensor, t0: float) -> None:
+        """Book a finished step of ``stage`` ("vae" | "unet"): its seconds since ``t0`` and loss, the
+        log line every ``log_every`` steps, and the checkpoint every ``ckpt_every`` and at the end."""
+        self.elapsed[stage] += time.perf_counter() - t0
+        self.losses[stage].append(loss.item())
         if step % self.args.log_every == 0 or step == total:
-            print(f"{what} step {step}/{total} loss {np.mean(losses[-self.args.log_every:]):.5f} "
-                  f"({seconds / max(1, step):.2f} s/step)", flush=True)
+            print(f"{stage} step {step}/{total} loss {np.mean(self.losses[stage][-self.args.log_every:]):.5f} "
+                  f"({self.elapsed[stage] / max(1, step):.2f} s/step)", flush=True)
+        if step % self.args.ckpt_every == 0 or step == total:
+            self.checkpoint()
 
     # ---- stages ---------------------------------------------------------------------------------
     def train_vae(self) -> None:
@@ -270,11 +269,7 @@ class Trainer:
             torch.nn.utils.clip_grad_norm_(self.vae.parameters(), 1.0)
             self.vae_opt.step()
             self.vae_step += 1
-            self.elapsed["vae"] += time.perf_counter() - t0
-            self.losses["vae"].append(loss.item())
-            self._log("vae", self.vae_step, a.vae_steps, self.losses["vae"], self.elapsed["vae"])
-            if self.vae_step % a.ckpt_every == 0 or self.vae_step == a.vae_steps:
-                self.checkpoint()
+            self._finish_step("vae", self.vae_step, a.vae_steps, loss, t0)
 
     def to_unet_stage(self) -> None:
         """Freeze the autoencoder, encode every render once and fix the latent scale."""
@@ -323,11 +318,7 @@ class Trainer:
                     for pe, pl in zip(ema.parameters(), live.parameters()):
                         pe.lerp_(pl, 1.0 - decay)
             self.step += 1
-            self.elapsed["unet"] += time.perf_counter() - t0
-            self.losses["unet"].append(loss.item())
-            self._log("unet", self.step, a.steps, self.losses["unet"], self.elapsed["unet"])
-            if self.step % a.ckpt_every == 0 or self.step == a.steps:
-                self.checkpoint()
+            self._finish_step("unet", self.step, a.steps, loss, t0)
 
     def run(self) -> None:
         if self.stage == "vae":
