@@ -572,7 +572,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="deform only: run these sections (single, blend, local, resume, step_breakdown, demo, "
                             "scaling)")
     bench.add_argument("--model", default=None,
-                       help="paper only: tiny | if | sd | a model id or diffusers folder (default: tiny)")
+                       help="paper, deform, tiny-model: tiny | tiny-v1 | if | sd | a model id, diffusers folder or "
+                            "folder of exported bundled weights (default: tiny)")
     bench.add_argument("--report", default=None, metavar="DIR", help="paper only: write DIR/EVALUATION.md and its pictures")
     bench.set_defaults(func=_cmd_bench)
     return parser

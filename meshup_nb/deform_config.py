@@ -119,8 +119,12 @@ class DeformConfig:
 
 
 def denoiser_defaults(denoiser: Denoiser) -> dict:
-    """{dotted config path: value} for the settings left ``None``, by denoiser, with their sources."""
-    if denoiser.name == "tiny":
+    """{dotted config path: value} for the settings left ``None``, by denoiser, with their sources.
+
+    The bundled models share one table, measured on the first generation ("tiny-v1"); the second
+    generation's own values are still open (models/tiny2/MODEL_CARD.md).
+    """
+    if denoiser.bundled is not None:
         camera = denoiser.camera_config()
         return {
             # measured here (icosphere -> "a cube", weights at 1.5k steps): lr 0.0025 still improving

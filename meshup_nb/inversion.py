@@ -97,7 +97,7 @@ class InversionConfig:
     def resolved(self, denoiser: Denoiser) -> InversionConfig:
         if self.steps is not None:
             return self
-        return replace(self, steps=400 if denoiser.name == "tiny" else 3000)
+        return replace(self, steps=400 if denoiser.bundled is not None else 3000)
 
 
 # ---- images ------------------------------------------------------------------------------------

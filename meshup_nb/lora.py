@@ -96,7 +96,7 @@ class LoRAConfig:
         return cls(**{"iterations": 150, "views": 16, **overrides})
 
     def resolved(self, denoiser: Denoiser) -> LoRAConfig:
-        tiny = denoiser.name == "tiny"
+        tiny = denoiser.bundled is not None
         return replace(
             self,
             iterations=self.iterations if self.iterations is not None else (150 if tiny else 500),

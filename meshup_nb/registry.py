@@ -1,9 +1,10 @@
 """Denoisers by name: the registry of loaders (name -> function returning a :class:`Denoiser`).
 
 It sits above the Denoiser interface (guidance.denoiser) and the models that fill it (the bundled
-model in models/tiny, the diffusers hub models through ``guidance.denoiser.load_pretrained``), so
-neither imports the other. ``register_loader`` adds a name; ``load_denoiser`` resolves names,
-Hugging Face ids and local diffusers folders.
+models in models/tiny and models/tiny2, the diffusers hub models through
+``guidance.denoiser.load_pretrained``), so neither imports the other. ``register_loader`` adds a
+name; ``load_denoiser`` resolves names, Hugging Face ids, local diffusers folders and folders of
+second-generation bundled weights (``models.tiny2.export_weights``).
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from collections.abc import Callable
 import torch
 
 from meshup_nb.guidance.denoiser import MODEL_IDS, Denoiser, load_pretrained
-from meshup_nb.models import tiny
+from meshup_nb.models import tiny, tiny2
 
 __all__ = ["LOADERS", "register_loader", "load_denoiser", "model_names", "resolve_device", "resolve_dtype", "dtype_name"]
 
@@ -28,7 +29,11 @@ def _load_tiny(*, device, dtype, **_) -> Denoiser:
     parts = tiny.load_components(device=device, dtype=dtype)
     return Denoiser(parts["unet"], parts["text_encoder"], parts["alphas_cumprod"], resolution=parts["resolution"],
                     suffix=parts["suffix"], default_guidance_scale=parts["guidance_scale"], device=device,
-                    name="tiny", camera=parts.get("camera"))
+                    name="tiny", camera=parts.get("camera"), bundled="tiny-v1")
+
+
+def _is_tiny2_folder(path: str) -> bool:
+    return os.path.isfile(os.path.join(path, tiny2.WEIGHTS_NAME))
 
 
 def _hub_loader(model_id: str) -> Loader:
@@ -40,7 +45,10 @@ def _hub_loader(model_id: str) -> Loader:
     return load
 
 
-LOADERS: dict[str, Loader] = {"tiny": _load_tiny, **{name: _hub_loader(mid) for name, mid in MODEL_IDS.items()}}
+# "tiny" is the default bundled model; "tiny-v1" names the first generation for good, so its
+# results stay reproducible when "tiny" moves on
+LOADERS: dict[str, Loader] = {"tiny": _load_tiny, "tiny-v1": _load_tiny,
+                              **{name: _hub_loader(mid) for name, mid in MODEL_IDS.items()}}
 
 
 def register_loader(name: str, loader: Loader) -> None:
@@ -111,10 +119,11 @@ def load_denoiser(
 ) -> Denoiser:
     """Load a :class:`Denoiser`.
 
-    name_or_path : a registered name ("tiny": the bundled offline model; "if-xl" | "if-l" | "if-m":
-        DeepFloyd IF stage I; "sd-1.5" | "sd-2.1"), a Hugging Face model id, or a local directory
-        in the diffusers layout (unet/, text_encoder/, tokenizer/, scheduler/, and vae/ for latent
-        models).
+    name_or_path : a registered name ("tiny": the bundled offline model, "tiny-v1" its first
+        generation; "if-xl" | "if-l" | "if-m": DeepFloyd IF stage I; "sd-1.5" | "sd-2.1"), a Hugging
+        Face model id, a local directory in the diffusers layout (unet/, text_encoder/, tokenizer/,
+        scheduler/, and vae/ for latent models), or a directory of second-generation bundled
+        weights (tiny2.safetensors and config.json, as ``models.tiny2.export_weights`` writes them).
     variant : weight file variant, e.g. "fp16" for the IF repositories' half-precision files.
     offload : keep modules on the CPU and move each to ``device`` while it runs (accelerate).
     attention_slicing : compute attention in slices of half the heads (less memory, slower).
@@ -128,6 +137,8 @@ def load_denoiser(
                cache_dir=cache_dir)
     if name in LOADERS:
         den = LOADERS[name](**hub)
+    elif os.path.isdir(name) and _is_tiny2_folder(name):
+        den = tiny2.load_exported_denoiser(name, device=device, dtype=dtype)
     else:
         if not os.path.isdir(name) and (os.path.isabs(name) or name.startswith(".") or name.count("/") != 1):
             raise FileNotFoundError(

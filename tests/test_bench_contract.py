@@ -54,7 +54,8 @@ def test_deform_bench_keys():
 
 def test_bench_sections_run_alone_and_unknown_ones_are_named():
     r = _bench("deform", "--only", "resume")
-    assert set(r) == {"resume"}
+    assert set(r) == {"model", "resume"} and r["model"] == "tiny"
+    assert _bench("deform", "--only", "resume", "--model", "tiny-v1")["model"] == "tiny-v1"
     bad = subprocess.run([sys.executable, "-m", "meshup_nb.cli", "bench", "deform", "--only", "nope", "--quick"],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "no section nope" in bad.stderr

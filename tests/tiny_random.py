@@ -12,4 +12,4 @@ def random_tiny_denoiser(seed: int = 0) -> Denoiser:
     unet = build_unet(config).eval().requires_grad_(False)
     text = build_text_encoder(config).eval().requires_grad_(False)
     return Denoiser(unet, text, alphas_cumprod(config), resolution=32, suffix=config.suffix,
-                    default_guidance_scale=10.0, name="tiny")
+                    default_guidance_scale=10.0, name="tiny", bundled="tiny-v1")

@@ -22,7 +22,8 @@ BENCHMARKS = {
     "gpu": "gpu",
     "paper": "paper",
 }
-OPTIONS = {"paper": ("model", "report"), "deform": ("only",)}  # benchmarks that take more than --quick
+# benchmarks that take more than --quick
+OPTIONS = {"paper": ("model", "report"), "deform": ("only", "model"), "tiny-model": ("model",)}
 
 
 def run_benchmark(name: str, quick: bool = False, **options) -> dict:

@@ -225,14 +225,16 @@ def scaling(quick: bool) -> dict:
     return {"rows": rows, "steps": steps}
 
 
-def run(quick: bool = False, only: Sequence[str] | None = None) -> dict:
-    """Every section, or those named in ``only`` (see SECTIONS)."""
+def run(quick: bool = False, only: Sequence[str] | None = None, model: str | None = None) -> dict:
+    """Every section, or those named in ``only`` (see SECTIONS), on ``model`` (None: the default
+    bundled model "tiny"; "tiny-v1", or a folder of exported second-generation weights). ``demo_s``
+    always times the command as a user runs it, on the default model."""
     chosen = list(SECTIONS) if not only else list(only)
     unknown = sorted(set(chosen) - set(SECTIONS))
     if unknown:
         raise ValueError(f"bench deform has no section {', '.join(unknown)}; choose from {', '.join(SECTIONS)}")
-    den = load_denoiser("tiny")
-    out = {}
+    den = load_denoiser(model or "tiny")
+    out = {"model": den.name}
     if "single" in chosen:
         out["single"] = single_targets(den, quick)
     if "blend" in chosen:

@@ -450,7 +450,7 @@ def run(quick: bool = False, model: str | None = None, report: str | os.PathLike
     defaults = resolve_config(DeformConfig(iterations=s.iterations), den)
     # self-blending moves the mesh by weight only where the regulariser binds (bench concepts):
     # the bundled models get the value measured there; IF/SD keep their own default (the paper's)
-    reg_weight = MESH_REG_WEIGHT if den.name.startswith("tiny") else None
+    reg_weight = MESH_REG_WEIGHT if den.bundled is not None else None
     figures: dict = {}
     out = {"r_precision": _r_precision(runs, probs, s, figures),
            "weight_guessing": _weight_guessing(runs, probs, s, figures),

@@ -31,10 +31,12 @@ def _mesh_sds_own_closest(denoiser, iterations: int) -> dict:
     return dict(count=own, distances=distances)
 
 
-def run(quick: bool = False) -> dict:
+def run(quick: bool = False, model: str | None = None) -> dict:
+    """Every figure of ``model`` (None: the default bundled model "tiny"; also "tiny-v1", or a
+    folder of exported second-generation weights). Images are scored at the classifier's 32 px."""
 
     t0 = time.perf_counter()
-    den = load_denoiser("tiny")
+    den = load_denoiser(model or "tiny")
     train_x, train_y = word_renders(2 if quick else 12, 6, seed=101)
     clf = train_classifier(train_x, train_y, steps=100 if quick else 1500)
     test_x, test_y = word_renders(1 if quick else 4, 6, seed=202)
@@ -69,6 +71,8 @@ def run(quick: bool = False) -> dict:
 
     locality = attention_locality(den, timesteps=(500,) if quick else (200, 500, 800), n_views=2 if quick else 8)
     return dict(
+        model=den.name,
+        resolution=den.resolution,
         classifier_acc=round(classifier_acc, 4),
         sample_consistency=round(sampling[best_g], 4),
         sample_guidance=best_g,

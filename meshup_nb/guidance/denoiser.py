@@ -129,6 +129,8 @@ class Denoiser:
     device : where inputs are put; with CPU offload the modules live on the CPU and move there
         on demand.
     camera : render.CameraConfig of the model's training views, or None (official MeshUp ranges).
+    bundled : which bundled model this is ("tiny-v1", "tiny2"), so that the settings measured for
+        it apply (``deform_config.denoiser_defaults``); None for hub and user models.
     """
 
     def __init__(
@@ -146,6 +148,7 @@ class Denoiser:
         device: str | torch.device | None = None,
         name: str | None = None,
         camera=None,
+        bundled: str | None = None,
     ):
         if prediction_type not in ("epsilon", "v_prediction"):
             raise ValueError(
@@ -166,6 +169,7 @@ class Denoiser:
         self.attention_slice = attention_slice
         self.name = name
         self.camera = camera
+        self.bundled = bundled
         self._cache: dict[str, torch.Tensor] = {}
         self._cache_key: tuple[int, int] | None = None
 

@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from meshup_nb.guidance import BlendedScoreDistillation, GuidanceConfig
+from meshup_nb.models.tiny.evaluate import ddim_sample
 from meshup_nb.models.tiny2 import Tiny2Config, load_checkpoint_denoiser
-from meshup_nb.models.tiny2.evaluate import ddim_sample
 from meshup_nb.models.tiny2.train import main
 
 
@@ -159,3 +159,21 @@ def test_exported_weights_errors_name_the_file(straight, tmp_path):
     weights.write_bytes(weights.read_bytes()[:1000])
     with pytest.raises(ValueError, match="truncated"):
         load_exported_denoiser(tmp_path)
+
+
+def test_a_folder_of_exported_weights_loads_by_path_with_the_bundled_defaults(straight, tmp_path):
+    from meshup_nb.deform_config import denoiser_defaults
+    from meshup_nb.models.tiny2 import export_weights, load_exported_denoiser
+    from meshup_nb.registry import load_denoiser
+
+    export_weights(straight.ckpt_path, tmp_path)
+    by_path = load_denoiser(tmp_path, dtype=torch.bfloat16)
+    direct = load_exported_denoiser(tmp_path)
+    assert by_path.latent and by_path.bundled == "tiny2" and by_path.name == str(tmp_path)
+    assert by_path.dtype == torch.bfloat16
+    x = torch.randn(1, 4, by_path.model_resolution, by_path.model_resolution, generator=torch.Generator().manual_seed(1))
+    emb = direct.encode(["a cone"])
+    torch.testing.assert_close(by_path.predict_noise(x, 300, by_path.encode(["a cone"])).float(),
+                               direct.predict_noise(x, 300, emb), rtol=0, atol=0.1)
+    # the bundled table, not the hub models' 2400 iterations
+    assert denoiser_defaults(by_path)["iterations"] == denoiser_defaults(load_denoiser("tiny-v1"))["iterations"]

@@ -56,3 +56,9 @@ def test_foreign_weights_give_a_clear_error(tmp_path):
 def test_missing_weights_say_how_to_get_them(tmp_path):
     with pytest.raises(FileNotFoundError, match="retrain"):
         load_components(weights=tmp_path / "absent.safetensors")
+
+
+def test_the_first_generation_keeps_its_own_name(tiny):
+    v1 = load_denoiser("tiny-v1")
+    assert v1.name == "tiny-v1" and v1.bundled == tiny.bundled == "tiny-v1"
+    assert forward_slice(v1) == forward_slice(tiny)

@@ -82,13 +82,22 @@ def train_classifier(images: torch.Tensor, labels: torch.Tensor, steps: int = 15
     return model.eval()
 
 
+CLASSIFIER_RESOLUTION = 32
+
+
 @torch.no_grad()
 def classify(model: ShapeClassifier, images: torch.Tensor, batch: int = 256) -> torch.Tensor:
+    """(B,) predicted word indices of (B,3,R,R) images in [0,1]; images larger than the classifier's
+    32 px are area-averaged down to it first (the 64 px second-generation model's samples)."""
+    if images.shape[-1] != CLASSIFIER_RESOLUTION:
+        images = F.interpolate(images, size=(CLASSIFIER_RESOLUTION,) * 2, mode="bilinear", align_corners=False,
+                               antialias=True)
     return torch.cat([model(images[i:i + batch].clamp(0, 1)).argmax(1) for i in range(0, len(images), batch)])
 
 
 def ddim_sample(denoiser, prompts: list[str], guidance: float, steps: int = 50, seed: int = 0) -> torch.Tensor:
-    """(B,3,R,R) DDIM samples in [0,1] with classifier-free guidance, one per prompt."""
+    """(B,3,R,R) DDIM samples in [0,1] with classifier-free guidance, one per prompt (latent models'
+    decoded by their autoencoder)."""
     return sample_images(denoiser, prompts, steps=steps, guidance_scale=guidance,
                          generator=torch.Generator().manual_seed(seed), batch=max(1, len(prompts)))
 

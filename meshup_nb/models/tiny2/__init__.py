@@ -158,6 +158,7 @@ def make_denoiser(vae, unet, text_encoder, config: Tiny2Config, device: str | to
         device=device,
         name="tiny2",
         camera=config.camera_config(),
+        bundled="tiny2",
     )
 
 

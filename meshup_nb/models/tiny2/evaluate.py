@@ -1,5 +1,5 @@
 """Measurements of a bundled model that work for pixel and latent Denoisers alike: self-attention
-locality on renders of a source mesh, DDIM samples (decoded for latent models), and free-image SDS
+locality on renders of a source mesh, sample consistency (DDIM samples, decoded for latent models) and free-image SDS
 scored by today's shape classifier.
 
 ``attention_locality`` is issue 18's figure: for control patches on renders of the source mesh the
@@ -20,7 +20,6 @@ __all__ = [
     "control_masks",
     "record_self_attention",
     "attention_locality",
-    "ddim_sample",
     "sds_consistency",
     "sample_consistency",
 ]
@@ -159,36 +158,6 @@ def attention_locality(denoiser, *, prompts=("a cube", "a cone"), timesteps=(200
 
 
 # ---------------------------------------------------------------------- samples and free-image SDS
-@torch.no_grad()
-def ddim_sample(denoiser, prompts: list[str], guidance: float, steps: int = 50, seed: int = 0) -> torch.Tensor:
-    """(B,3,R,R) DDIM samples in [0,1] with classifier-free guidance; latent models' samples are
-    decoded by their autoencoder."""
-    from meshup_nb.lora import ddim_scheduler
-
-    latent = denoiser.latent
-    scheduler = ddim_scheduler(denoiser, steps)
-    g = torch.Generator().manual_seed(seed)
-    R = denoiser.model_resolution
-    channels = denoiser.unet.config.in_channels
-    x = torch.randn(len(prompts), channels, R, R, generator=g)
-    cond = denoiser.encode(prompts)
-    emb = torch.cat([cond, denoiser.encode([""]).expand_as(cond)])
-    for t in scheduler.timesteps:
-        e_c, e_u = denoiser.predict_noise(torch.cat([x, x]), int(t), emb).chunk(2)
-        x = scheduler.step(e_u + guidance * (e_c - e_u), t, x).prev_sample
-    if latent:
-        vae = denoiser.vae
-        x = vae.decode((x / vae.config.scaling_factor).to(denoiser.device, vae.dtype)).sample.float().cpu()
-    return ((x + 1) / 2).clamp(0, 1)
-
-
-def _to_classifier(images: torch.Tensor, size: int = 32) -> torch.Tensor:
-    """Today's shape classifier reads 32 px: larger images are area-averaged down to it."""
-    if images.shape[-1] == size:
-        return images
-    return F.interpolate(images, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
-
-
 def classifier(quick: bool = False):
     """Today's augmented shape classifier (``meshup_nb.models.tiny.evaluate``), trained as bench
     tiny-model trains it, with its held-out accuracy: (model, accuracy)."""
@@ -202,13 +171,13 @@ def classifier(quick: bool = False):
 
 def sample_consistency(denoiser, clf, guidance: float, per_word: int = 4, steps: int = 50, seed: int = 0) -> float:
     """Share of DDIM samples of "a WORD" that today's classifier calls WORD."""
-    from meshup_nb.models.tiny.evaluate import classify
+    from meshup_nb.models.tiny.evaluate import classify, ddim_sample
     from meshup_nb.models.tiny.shapes import OBJECT_WORDS
 
     prompts = [f"a {w}" for w in OBJECT_WORDS for _ in range(per_word)]
     labels = torch.tensor([i for i in range(len(OBJECT_WORDS)) for _ in range(per_word)])
     samples = ddim_sample(denoiser, prompts, guidance, steps=steps, seed=seed)
-    return float((classify(clf, _to_classifier(samples)) == labels).float().mean())
+    return float((classify(clf, samples) == labels).float().mean())
 
 
 def sds_consistency(denoiser, clf, per_word: int = 2, steps: int = 300, guidance: float | None = None,
@@ -228,4 +197,4 @@ def sds_consistency(denoiser, clf, per_word: int = 2, steps: int = 300, guidance
         start = render(Vt, torch.tensor(Fc), cams, RenderConfig(raster_res=128, out_res=denoiser.resolution)).images
     scale = denoiser.default_guidance_scale if guidance is None else guidance
     images = sds_free_images(denoiser, start, prompts, scale, steps=steps)
-    return float((classify(clf, _to_classifier(images)) == labels).float().mean()), images
+    return float((classify(clf, images) == labels).float().mean()), images

@@ -39,7 +39,8 @@ def autoencoder_error(denoiser, n: int = 64, seed: int = 303) -> tuple[float, to
 def measure(denoiser, clf, *, sds_per_word: int, sds_steps: int, sample_guidance: float | None,
             timesteps=(200, 500, 800), n_views: int = 8) -> tuple[dict, dict]:
     """(figures, images) of one Denoiser; sample_guidance None skips the DDIM samples."""
-    from meshup_nb.models.tiny2.evaluate import attention_locality, ddim_sample, sample_consistency, sds_consistency
+    from meshup_nb.models.tiny.evaluate import ddim_sample
+    from meshup_nb.models.tiny2.evaluate import attention_locality, sample_consistency, sds_consistency
 
     out, images = {}, {}
     t0 = time.perf_counter()
