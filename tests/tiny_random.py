@@ -13,3 +13,13 @@ def random_tiny_denoiser(seed: int = 0) -> Denoiser:
     text = build_text_encoder(config).eval().requires_grad_(False)
     return Denoiser(unet, text, alphas_cumprod(config), resolution=32, suffix=config.suffix,
                     default_guidance_scale=10.0, name="tiny", bundled="tiny-v1")
+
+
+def random_tiny2_denoiser(seed: int = 0) -> Denoiser:
+    """The second-generation (latent, 32 px here) architecture, narrowed, with seeded random weights."""
+    from meshup_nb.models.tiny2 import Tiny2Config, build_text_encoder, build_unet, build_vae, make_denoiser
+
+    torch.manual_seed(seed)
+    config = Tiny2Config(resolution=32, vae_block_out_channels=(8, 16, 16), vae_norm_num_groups=8,
+                         unet_block_out_channels=(16, 32, 32), cross_attention_dim=32)
+    return make_denoiser(build_vae(config), build_unet(config), build_text_encoder(config), config)

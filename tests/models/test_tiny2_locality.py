@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from meshup_nb.models.tiny2.evaluate import _ratio, attention_locality, control_masks, record_self_attention
-from tests.tiny_random import random_tiny_denoiser
+from tests.tiny_random import random_tiny2_denoiser, random_tiny_denoiser
 
 
 def _grid_masks():
@@ -69,3 +69,36 @@ def test_attention_locality_reports_every_self_attention_layer_and_the_best():
     assert out["attention_locality"] == max(by_layer.values())
     assert by_layer[out["attention_locality_layer"]] == out["attention_locality"]
     assert set(out["attention_locality_by_patch"]) == {"top", "side"}
+
+
+def test_attention_maps_are_the_patch_pixels_mean_rows_at_every_layer_and_draw_as_a_figure():
+    from meshup_nb.models.tiny2.card import locality_figure
+    from meshup_nb.models.tiny2.evaluate import attention_maps
+
+    den = random_tiny_denoiser()
+    result = attention_maps(den, n_views=3)
+    layers = [n.removesuffix(".processor") for n in den.unet.attn_processors if n.endswith("attn1.processor")]
+    assert sorted(result["maps"]) == sorted(layers)
+    assert result["images"].shape == (3, 3, 32, 32) and result["patch"].shape == (3, 32, 32)
+    seen = 0
+    for maps in result["maps"].values():
+        for m in maps:
+            if m is not None:  # a mean of attention rows: a distribution over the layer's pixels
+                assert m.sum().item() == pytest.approx(1.0, abs=1e-4) and (m >= 0).all()
+                seen += 1
+    assert seen > 0
+    fig = locality_figure(result, {layers[0]: 1.23})
+    assert len(fig.axes) % (len(layers) + 1) == 0 and "1.23" in fig.axes[1].get_title()
+
+
+def test_card_figures_are_written_for_a_latent_denoiser(tmp_path):
+    from PIL import Image
+
+    from meshup_nb.models.tiny2.card import make_figures
+
+    paths = make_figures(random_tiny2_denoiser(), tmp_path, sample_guidance=1.5, sds_guidance=10.0, per_word=1,
+                         sds_steps=2)
+    assert set(paths) == {"samples", "samples_attachments", "sds", "locality"}
+    for path in paths.values():
+        assert Image.open(path).size[0] > 0
+    assert Image.open(paths["samples"]).size[1] == 8 * 32 * 2  # a row per object word, scaled 2x

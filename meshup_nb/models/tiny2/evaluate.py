@@ -20,6 +20,7 @@ __all__ = [
     "control_masks",
     "record_self_attention",
     "attention_locality",
+    "attention_maps",
     "sds_consistency",
     "sample_consistency",
 ]
@@ -155,6 +156,30 @@ def attention_locality(denoiser, *, prompts=("a cube", "a cone"), timesteps=(200
         attention_locality_by_timestep={str(t): mean([(best, t, p) for p in patches]) for t in timesteps},
         attention_locality_by_patch={p: mean([(best, t, p) for t in timesteps]) for p in patches},
     )
+
+
+@torch.no_grad()
+def attention_maps(denoiser, *, prompt: str = "a cube", patch: str = "top", t: int = 500, n_views: int = 4,
+                   seed: int = 0) -> dict:
+    """Where a control patch's pixels look, layer by layer: the self-attention rows of the patch's
+    pixels (coverage >= 0.5 at each layer's grid), averaged, on renders of the icosphere(3) source.
+
+    Returns dict(images (V,3,R,R) renders, patch (V,R,R) coverage, maps {layer: (V,h,w)} mean
+    attention of the patch's pixels to each pixel, or None for a view whose patch holds no pixel at
+    that grid). The renders and the noise are those of :func:`attention_locality` with ``seed``.
+    """
+    images, obj, patches = control_masks(n_views, denoiser.resolution, denoiser.camera_config(), seed)
+    x0 = denoiser.prepare(images)
+    noise = torch.randn(x0.shape, generator=torch.Generator().manual_seed(seed)).to(x0)
+    x_t = denoiser.add_noise(x0, noise, t)
+    with record_self_attention(denoiser.unet) as store:
+        denoiser.predict_noise(x_t, t, denoiser.encode([prompt]).expand(len(x_t), -1, -1))
+    maps = {}
+    for name, probs in store.items():
+        side = math.isqrt(probs.shape[-1])
+        pm = F.interpolate(patches[patch][:, None], size=(side, side), mode="area")[:, 0].flatten(1) >= 0.5
+        maps[name] = [probs[b][pm[b]].mean(0).view(side, side) if pm[b].any() else None for b in range(len(probs))]
+    return dict(images=images, patch=patches[patch], maps=maps)
 
 
 # ---------------------------------------------------------------------- samples and free-image SDS
