@@ -45,8 +45,8 @@ def _hub_loader(model_id: str) -> Loader:
     return load
 
 
-# "tiny" is the default bundled model; "tiny-v1" names the first generation for good, so its
-# results stay reproducible when "tiny" moves on
+# "tiny" is the default bundled model; "tiny-v1" names the first generation, so its results can
+# be compared with the second's once "tiny" moves on (models/tiny2/MODEL_CARD.md)
 LOADERS: dict[str, Loader] = {"tiny": _load_tiny, "tiny-v1": _load_tiny,
                               **{name: _hub_loader(mid) for name, mid in MODEL_IDS.items()}}
 
