@@ -288,7 +288,7 @@ def test_roi_reduction_defaults_per_denoiser_and_old_checkpoints_keep_theirs(ran
 
     assert resolve_config(DeformConfig(), random_denoiser).roi.reduction == "mean"  # bundled model: measured
     hub = type(random_denoiser).__new__(type(random_denoiser))
-    hub.__dict__.update(random_denoiser.__dict__, name="if-xl")
+    hub.__dict__.update(random_denoiser.__dict__, name="if-xl", bundled=None)
     assert resolve_config(DeformConfig(), hub).roi.reduction == "sum"  # IF/SD: the paper's V_R = sum_m P^-1(R_m)
     old = DeformConfig().to_dict()
     old["roi"]["reduction"] = "mean"
@@ -342,7 +342,7 @@ def test_grad_accum_and_timesteps_defaults_per_denoiser_and_for_old_configs(rand
     tiny = resolve_config(DeformConfig(), random_denoiser)
     assert (tiny.grad_accum, tiny.views, tiny.guidance.timesteps) == (1, 8, "per_step")  # measured defaults
     hub = type(random_denoiser).__new__(type(random_denoiser))
-    hub.__dict__.update(random_denoiser.__dict__, name="if-xl")
+    hub.__dict__.update(random_denoiser.__dict__, name="if-xl", bundled=None)
     paper = resolve_config(DeformConfig(), hub)
     assert paper.grad_accum * paper.views == 16  # the paper's renders per step (official: 8 x 2)
     assert paper.guidance.timesteps == "per_view"  # official code

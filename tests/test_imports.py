@@ -9,6 +9,9 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "meshup_nb"
 
+TOOLING = ("meshup_nb.models.tiny.train", "meshup_nb.models.tiny.card", "meshup_nb.models.tiny.evaluate",
+           "meshup_nb.models.tiny2.train", "meshup_nb.models.tiny2.card", "meshup_nb.models.tiny2.evaluate",
+           "meshup_nb.models.tiny2.probe")
 # lowest first; a module may import its own layer and those below (the package's layering rule)
 LAYERS = [
     ("meshup_nb.config", "meshup_nb.fileio", "meshup_nb.prompts"),
@@ -18,6 +21,7 @@ LAYERS = [
     ("meshup_nb.render",),
     ("meshup_nb.models.tiny",),
     ("meshup_nb.guidance",),
+    ("meshup_nb.models.tiny2",),  # the second model's definition and loaders wrap it in a Denoiser
     ("meshup_nb.registry", "meshup_nb.roi", "meshup_nb.metrics", "meshup_nb.tokens"),
     ("meshup_nb.concepts", "meshup_nb.inversion", "meshup_nb.lora"),
     ("meshup_nb.deform_config",),
@@ -25,10 +29,8 @@ LAYERS = [
     ("meshup_nb.deform",),
     ("meshup_nb.keyframes",),
     ("meshup_nb.widgets",),
-    ("meshup_nb.cli", "meshup_nb.bench", "meshup_nb.models.tiny.train", "meshup_nb.models.tiny.card",
-     "meshup_nb.models.tiny.evaluate", "meshup_nb.models.tiny2"),
+    ("meshup_nb.cli", "meshup_nb.bench", *TOOLING),
 ]
-TOOLING = ("meshup_nb.models.tiny.train", "meshup_nb.models.tiny.card", "meshup_nb.models.tiny.evaluate")
 # meshup_nb.guidance.load_denoiser: the old import path, resolved on first use (guidance/__init__.py)
 UPWARD_ALLOWED = {("meshup_nb.guidance", "meshup_nb.registry")}
 PRIVATE_ALLOWED: set[tuple[str, str]] = set()
