@@ -86,5 +86,7 @@ def run(quick: bool = False, model: str | None = None) -> dict:
         attention_locality_layer=locality["attention_locality_layer"],
         attention_locality_by_layer=locality["attention_locality_by_layer"],
         attention_locality_by_timestep=locality["attention_locality_by_timestep"],
+        attention_locality_by_patch=locality["attention_locality_by_patch"],
+        attention_locality_by_grid=locality["attention_locality_by_grid"],
         seconds=round(time.perf_counter() - t0, 1),
     )

@@ -69,6 +69,9 @@ def test_attention_locality_reports_every_self_attention_layer_and_the_best():
     assert out["attention_locality"] == max(by_layer.values())
     assert by_layer[out["attention_locality_layer"]] == out["attention_locality"]
     assert set(out["attention_locality_by_patch"]) == {"top", "side"}
+    by_grid = out["attention_locality_by_grid"]  # 32 px pixel model: 16x16 and 8x8 attention grids
+    assert set(by_grid) == {"16", "8"} and max(by_grid.values()) == out["attention_locality"]
+    assert all(v in by_layer.values() for v in by_grid.values())
 
 
 def test_attention_maps_are_the_patch_pixels_mean_rows_at_every_layer_and_draw_as_a_figure():

@@ -116,13 +116,15 @@ def attention_locality(denoiser, *, prompts=("a cube", "a cone"), timesteps=(200
 
     Returns dict(attention_locality = best layer's ratio, attention_locality_layer = its name,
     attention_locality_by_layer = {layer: ratio}, attention_locality_by_timestep = {t: best-layer
-    ratio}, attention_locality_by_patch = {patch: best-layer ratio}).
+    ratio}, attention_locality_by_patch = {patch: best-layer ratio}, attention_locality_by_grid =
+    {grid side: the best ratio among the layers at that grid}).
     """
     images, obj, patches = control_masks(n_views, denoiser.resolution, denoiser.camera_config(), seed)
     x0 = denoiser.prepare(images)
     g = torch.Generator().manual_seed(seed)
     # per (layer, t, patch): list of per-image ratios
     sums: dict[tuple[str, int, str], list[float]] = {}
+    sides: dict[str, int] = {}
     with record_self_attention(denoiser.unet) as store:
         for t in timesteps:
             noise = torch.randn(x0.shape, generator=g).to(x0)
@@ -131,7 +133,7 @@ def attention_locality(denoiser, *, prompts=("a cube", "a cone"), timesteps=(200
                 store.clear()
                 denoiser.predict_noise(x_t, t, denoiser.encode([prompt]).expand(len(x_t), -1, -1))
                 for name, probs in store.items():
-                    side = math.isqrt(probs.shape[-1])
+                    side = sides[name] = math.isqrt(probs.shape[-1])
                     o = F.interpolate(obj[:, None], size=(side, side), mode="area")[:, 0]
                     for pname, pmask in patches.items():
                         pm = F.interpolate(pmask[:, None], size=(side, side), mode="area")[:, 0]
@@ -155,6 +157,10 @@ def attention_locality(denoiser, *, prompts=("a cube", "a cone"), timesteps=(200
         attention_locality_by_layer=by_layer,
         attention_locality_by_timestep={str(t): mean([(best, t, p) for p in patches]) for t in timesteps},
         attention_locality_by_patch={p: mean([(best, t, p) for t in timesteps]) for p in patches},
+        # the best layer can be the coarsest, where a patch is a pixel or two: the best per grid
+        # says whether the fine maps the ROI draws on are local too
+        attention_locality_by_grid={str(side): max(v for k, v in by_layer.items() if sides[k] == side)
+                                    for side in sorted({sides[k] for k in by_layer}, reverse=True)},
     )
 
 
