@@ -177,3 +177,16 @@ def test_a_folder_of_exported_weights_loads_by_path_with_the_bundled_defaults(st
                                direct.predict_noise(x, 300, emb), rtol=0, atol=0.1)
     # the bundled table, not the hub models' 2400 iterations
     assert denoiser_defaults(by_path)["iterations"] == denoiser_defaults(load_denoiser("tiny-v1"))["iterations"]
+
+
+def test_bench_tiny_model_measures_an_exported_latent_model(straight, tmp_path):
+    from meshup_nb.bench.tiny_model import run
+    from meshup_nb.models.tiny2 import export_weights
+
+    export_weights(straight.ckpt_path, tmp_path)
+    r = run(quick=True, model=str(tmp_path))
+    assert r["model"] == str(tmp_path) and r["resolution"] == 32
+    for key in ("classifier_acc", "sample_consistency", "sds_image_consistency"):
+        assert 0 <= r[key] <= 1
+    assert 0 <= r["mesh_sds_own_closest"] <= 3 and r["attention_locality"] > 0
+    assert set(r["attention_locality_by_grid"]) <= {"8", "4", "2"}  # a 32 px image's 8x8 latent
