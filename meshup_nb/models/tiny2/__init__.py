@@ -59,8 +59,9 @@ class Tiny2Config:
     vocabulary: list[str] = field(default_factory=default_vocabulary)
     num_train_timesteps: int = 1000
     beta_schedule: str = "squaredcos_cap_v2"  # today's model
-    guidance_scale: float = 10.0  # today's model's SDS guidance; to be re-measured
-    sample_guidance_scale: float = 1.5  # to be re-measured
+    # today's model's SDS guidance; at 10050 steps free-image SDS scored 1.0 with it (MODEL_CARD.md)
+    guidance_scale: float = 10.0
+    sample_guidance_scale: float = 3.0  # at 10050 steps: sample consistency 1.0, against 0.9375 at 1.5 (MODEL_CARD.md)
     suffix: str = SUFFIX
     # the camera distribution of today's model (the Deformer samples the same)
     elevation: tuple[float, float] = TinyModelConfig.elevation
