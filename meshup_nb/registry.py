@@ -33,6 +33,7 @@ def _load_tiny(*, device, dtype, **_) -> Denoiser:
 
 
 def _is_tiny2_folder(path: str) -> bool:
+    """A folder holding the weights ``models.tiny2.export_weights`` writes."""
     return os.path.isfile(os.path.join(path, tiny2.WEIGHTS_NAME))
 
 
@@ -137,7 +138,7 @@ def load_denoiser(
                cache_dir=cache_dir)
     if name in LOADERS:
         den = LOADERS[name](**hub)
-    elif os.path.isdir(name) and _is_tiny2_folder(name):
+    elif _is_tiny2_folder(name):
         den = tiny2.load_exported_denoiser(name, device=device, dtype=dtype)
     else:
         if not os.path.isdir(name) and (os.path.isabs(name) or name.startswith(".") or name.count("/") != 1):

@@ -87,8 +87,8 @@ CLASSIFIER_RESOLUTION = 32
 
 @torch.no_grad()
 def classify(model: ShapeClassifier, images: torch.Tensor, batch: int = 256) -> torch.Tensor:
-    """(B,) predicted word indices of (B,3,R,R) images in [0,1]; images larger than the classifier's
-    32 px are area-averaged down to it first (the 64 px second-generation model's samples)."""
+    """(B,) predicted word indices of (B,3,R,R) images in [0,1]; images of another size are resized
+    to the classifier's 32 px first (antialiased bilinear: the 64 px second-generation model's)."""
     if images.shape[-1] != CLASSIFIER_RESOLUTION:
         images = F.interpolate(images, size=(CLASSIFIER_RESOLUTION,) * 2, mode="bilinear", align_corners=False,
                                antialias=True)

@@ -15,9 +15,9 @@ import torch
 
 from meshup_nb.models.tiny.card import image_grid
 from meshup_nb.models.tiny.evaluate import ddim_sample, sds_free_images
-from meshup_nb.models.tiny.shapes import OBJECT_WORDS, shape_mesh
-from meshup_nb.models.tiny2.evaluate import attention_locality, attention_maps
-from meshup_nb.render import RenderConfig, render, sample_cameras
+from meshup_nb.models.tiny.shapes import OBJECT_WORDS
+from meshup_nb.models.tiny2 import Tiny2Config, load_checkpoint_denoiser, load_exported_denoiser
+from meshup_nb.models.tiny2.evaluate import attention_locality, attention_maps, sphere_renders
 
 ATTACHMENT_CAPTIONS = [f"a {body} {tail}" for body in ("sphere", "cube", "cylinder")
                        for tail in ("with a spike on top", "with a bump on the side", "with horns")]
@@ -65,12 +65,7 @@ def locality_figure(result: dict, ratios: dict[str, float] | None = None, views:
 def sds_grid(denoiser, sds_guidance: float, per_word: int = 2, steps: int = 300):
     """A PIL image of free-image SDS from sphere renders: one row per object word, its starts then
     their results."""
-    V, F = shape_mesh("sphere")
-    Vt = torch.tensor(V, dtype=torch.float32)
-    n = len(OBJECT_WORDS) * per_word
-    cams = sample_cameras(n, Vt, denoiser.camera_config(), generator=torch.Generator().manual_seed(3))
-    with torch.no_grad():
-        start = render(Vt, torch.tensor(F), cams, RenderConfig(raster_res=128, out_res=denoiser.resolution)).images
+    start = sphere_renders(denoiser, len(OBJECT_WORDS) * per_word, seed=3)
     prompts = [f"a {w}" for w in OBJECT_WORDS for _ in range(per_word)]
     out = sds_free_images(denoiser, start, prompts, sds_guidance, steps=steps)
     R = denoiser.resolution
@@ -97,8 +92,6 @@ def make_figures(denoiser, out: str | Path, sample_guidance: float, sds_guidance
 
 def load_any(path: str | Path):
     """A Denoiser from an exported weights folder or a training checkpoint file."""
-    from meshup_nb.models.tiny2 import load_checkpoint_denoiser, load_exported_denoiser
-
     path = Path(path)
     return load_exported_denoiser(path) if path.is_dir() else load_checkpoint_denoiser(path)
 
@@ -107,12 +100,12 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", required=True, help="a folder of exported weights, or a training checkpoint")
     p.add_argument("--out", required=True, help="folder for the figures")
-    p.add_argument("--sample-guidance", type=float, default=None, help="default: the model's config")
+    p.add_argument("--sample-guidance", type=float, default=None,
+                   help=f"default: {Tiny2Config.sample_guidance_scale} (Tiny2Config; an export's or checkpoint's own "
+                        "config may predate it)")
     p.add_argument("--sds-guidance", type=float, default=None, help="default: the model's SDS guidance")
     args = p.parse_args(argv)
     den = load_any(args.model)
-    from meshup_nb.models.tiny2 import Tiny2Config
-
     sample_guidance = args.sample_guidance if args.sample_guidance is not None else Tiny2Config.sample_guidance_scale
     sds_guidance = args.sds_guidance if args.sds_guidance is not None else den.default_guidance_scale
     for name, path in make_figures(den, args.out, sample_guidance, sds_guidance).items():

@@ -21,6 +21,7 @@ __all__ = [
     "record_self_attention",
     "attention_locality",
     "attention_maps",
+    "sphere_renders",
     "sds_consistency",
     "sample_consistency",
 ]
@@ -211,21 +212,29 @@ def sample_consistency(denoiser, clf, guidance: float, per_word: int = 4, steps:
     return float((classify(clf, samples) == labels).float().mean())
 
 
+def sphere_renders(denoiser, n: int, seed: int) -> torch.Tensor:
+    """(n,3,R,R) renders in [0,1] of the shape world's sphere from n of the model's cameras (seeded):
+    the starting images of free-image SDS."""
+    from meshup_nb.models.tiny.shapes import shape_mesh
+    from meshup_nb.render import RenderConfig, render, sample_cameras
+
+    V, Fc = shape_mesh("sphere")
+    Vt = torch.tensor(V, dtype=torch.float32)
+    cams = sample_cameras(n, Vt, denoiser.camera_config(), generator=torch.Generator().manual_seed(seed))
+    with torch.no_grad():
+        return render(Vt, torch.tensor(Fc), cams, RenderConfig(raster_res=128, out_res=denoiser.resolution)).images
+
+
 def sds_consistency(denoiser, clf, per_word: int = 2, steps: int = 300, guidance: float | None = None,
                     seed: int = 5) -> tuple[float, torch.Tensor]:
     """bench tiny-model's free-image SDS: renders of the sphere from the model's cameras, one
     "a WORD" prompt each, optimised with SDS; returns (share the classifier calls WORD, images)."""
     from meshup_nb.models.tiny.evaluate import classify, sds_free_images
-    from meshup_nb.models.tiny.shapes import OBJECT_WORDS, shape_mesh
-    from meshup_nb.render import RenderConfig, render, sample_cameras
+    from meshup_nb.models.tiny.shapes import OBJECT_WORDS
 
     prompts = [f"a {w}" for w in OBJECT_WORDS for _ in range(per_word)]
     labels = torch.tensor([i for i in range(len(OBJECT_WORDS)) for _ in range(per_word)])
-    V, Fc = shape_mesh("sphere")
-    Vt = torch.tensor(V, dtype=torch.float32)
-    cams = sample_cameras(len(prompts), Vt, denoiser.camera_config(), generator=torch.Generator().manual_seed(seed))
-    with torch.no_grad():
-        start = render(Vt, torch.tensor(Fc), cams, RenderConfig(raster_res=128, out_res=denoiser.resolution)).images
+    start = sphere_renders(denoiser, len(prompts), seed)
     scale = denoiser.default_guidance_scale if guidance is None else guidance
     images = sds_free_images(denoiser, start, prompts, scale, steps=steps)
     return float((classify(clf, images) == labels).float().mean()), images
