@@ -373,13 +373,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     source = icosphere(level)
     runs = [("single", ["a cube"], [1.0]), ("blend", ["a cube", "a cone"], [0.5, 0.5])]
     summary = []
-    try:
-        device, dtype = _device_and_dtype(args)
-    except ValueError as exc:
-        raise CLIError(str(exc)) from exc
     from meshup_nb.registry import load_denoiser
 
-    denoiser = load_denoiser("tiny", device=device, dtype=dtype)
+    try:
+        device, dtype = _device_and_dtype(args)
+        denoiser = load_denoiser(MODEL_ALIASES.get(args.model, args.model), device=device, dtype=dtype)
+    except (ValueError, FileNotFoundError) as exc:
+        raise CLIError(str(exc)) from exc
     for name, concepts, weights in runs:
         deformer = Deformer(source, concepts, weights, config=DeformConfig(iterations=iters, seed=args.seed),
                             denoiser=denoiser, checkpoint=out / name / "checkpoint.pt", device=device)
@@ -527,6 +527,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="meshup_demo")
     demo.add_argument("--quick", action="store_true", help="a few steps only (smoke test)")
     demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--model", default="tiny", help="tiny | tiny-v1 | if | sd | a model id or folder (default: tiny)")
     demo.add_argument("--device", default="auto", help="auto (CUDA when available) | cpu | cuda | cuda:N")
     demo.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16", "float16"),
                     help="the model's weights: auto = float16 on a GPU, bfloat16 on CPUs that compute it natively "

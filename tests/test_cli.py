@@ -103,6 +103,15 @@ def test_demo_quick_runs_and_reports_where_everything_went(tmp_path, capsys):
     assert cli.main(["demo", "--quick", "--out", str(out), "--no-progress"]) == 0
 
 
+def test_demo_runs_the_model_it_is_given_and_names_a_bad_one(tmp_path, capsys):
+    assert cli.main(["demo", "--quick", "--model", "tiny-v1", "--out", str(tmp_path / "v1"), "--no-progress"]) == 0
+    assert "on model tiny-v1" in capsys.readouterr().out
+    missing = tmp_path / "no_such_model"
+    assert cli.main(["demo", "--quick", "--model", str(missing), "--out", str(tmp_path / "x"), "--no-progress"]) == 2
+    assert str(missing) in capsys.readouterr().err
+    assert not (tmp_path / "x" / "single").exists()
+
+
 def test_set_overrides_deform_config_and_names_bad_keys():
     import argparse
 

@@ -188,10 +188,12 @@ def step_breakdown(den, quick: bool) -> dict:
             "extra_target_ratio": dict(ratios["plain"], localised=ratios["localised"])}
 
 
-def demo_seconds(quick: bool) -> float:
-    """Wall seconds of ``meshup-nb demo`` (both runs, model loading included) in a fresh process."""
+def demo_seconds(quick: bool, model: str | None = None) -> float:
+    """Wall seconds of ``meshup-nb demo`` (both runs, model loading included) in a fresh process, on
+    ``model`` (None: the demo's default, the bundled model)."""
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "meshup_nb.cli", "demo", "--out", tmp, "--no-progress"] + (["--quick"] if quick else [])
+        cmd += ["--model", model] if model else []
         t0 = time.perf_counter()
         subprocess.run(cmd, check=True, capture_output=True)
         return round(time.perf_counter() - t0, 1)
@@ -228,7 +230,7 @@ def scaling(quick: bool) -> dict:
 def run(quick: bool = False, only: Sequence[str] | None = None, model: str | None = None) -> dict:
     """Every section, or those named in ``only`` (see SECTIONS), on ``model`` (None: the default
     bundled model "tiny"; "tiny-v1", or a folder of exported second-generation weights). ``demo_s``
-    always times the command as a user runs it, on the default model."""
+    times the command as a user runs it (``meshup-nb demo --model``)."""
     chosen = list(SECTIONS) if not only else list(only)
     unknown = sorted(set(chosen) - set(SECTIONS))
     if unknown:
@@ -252,7 +254,7 @@ def run(quick: bool = False, only: Sequence[str] | None = None, model: str | Non
     if "step_breakdown" in chosen:
         out.update(step_breakdown(den, quick))
     if "demo" in chosen:
-        out["demo_s"] = demo_seconds(quick)
+        out["demo_s"] = demo_seconds(quick, model)
     if "scaling" in chosen:
         out["scaling"] = scaling(quick)
     return out
