@@ -46,7 +46,7 @@ class DeformConfig:
     ``camera`` and ``late_camera`` (view distributions; render.CameraConfig)."""
 
     iterations: int | None = ranged(None, ge=1)  # IF: 2400 (paper); tiny: measured, see denoiser_defaults
-    lr: float = ranged(0.0025, gt=0)  # Adam on J: official code
+    lr: float | None = ranged(None, gt=0)  # Adam on J; None: the denoiser's default (official code 0.0025)
     views: int = ranged(8, ge=1)  # renders per forward pass: official code (paper: 16 per step, see grad_accum)
     # passes of `views` renders whose gradients one Adam step sums (each with its own cameras, t and
     # noise); None: the denoiser's default (IF/SD 2: 8 x 2 = the paper's 16 renders per step, as the
@@ -122,11 +122,12 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
     """{dotted config path: value} for the settings left ``None``, by denoiser, with their sources.
 
     The bundled models share one table, measured on the first generation ("tiny-v1"); the second
-    generation's own values are still open (models/tiny2/MODEL_CARD.md).
+    generation ("tiny2") changes what was measured on it (models/tiny2/MODEL_CARD.md).
     """
     if denoiser.bundled is not None:
         camera = denoiser.camera_config()
-        return {
+        table = {
+            "lr": 0.0025,  # official code
             # measured here (icosphere -> "a cube", weights at 1.5k steps): lr 0.0025 still improving
             # at 150 steps (rel. Chamfer 0.73); lr 0.005 collapsed to another shape by 150.
             # 450 with the view curriculum below (MODEL_CARD.md: the cube reaches 0.523 at 450, 0.848 at 300)
@@ -151,7 +152,17 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
             # was taken with; "sum" favours the vertices the top-biased cameras see most often
             "roi.reduction": "mean",
         }
+        if denoiser.bundled == "tiny2":
+            # measured on the 10,050-step weights (models/tiny2/MODEL_CARD.md, "Deformation at 10,050
+            # steps"): icosphere(4), cube / cone / capsule at 300 steps, relative Chamfer 0.717 / 0.873 /
+            # 0.814 against 1.513 / 0.777 / 0.767 with the table above (the best worst word of 9 settings)
+            table.update({"iterations": 300, "reg_weight": 2000.0, "lr": 0.0075})
+            # its self-attention is local enough for the paper's ROI: the top cap as control, 150 steps,
+            # no prior: leakage 0.0068, mask IoU 0.8431 (with 0.15: 0.0078, 1.0)
+            table["roi.proximity"] = 0.0
+        return table
     return {
+        "lr": 0.0025,  # official code
         "iterations": 2400,  # paper
         "reg_weight": 500.0,  # official: 50000 * mean((J-I)^2) + 100 * sds
         "guidance.guidance_scale": denoiser.default_guidance_scale,  # IF: 100 (paper)

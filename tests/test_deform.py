@@ -3,7 +3,7 @@ behaviours that need the bundled model's real guidance."""
 import numpy as np
 import pytest
 import torch
-from tiny_random import random_tiny_denoiser
+from tiny_random import random_tiny2_denoiser, random_tiny_denoiser
 
 from meshup_nb.config import replace_path
 from meshup_nb.deform import CheckpointError, DeformConfig, Deformer
@@ -294,6 +294,26 @@ def test_roi_reduction_defaults_per_denoiser_and_old_checkpoints_keep_theirs(ran
     old["roi"]["reduction"] = "mean"
     del old["roi"]["mask_source"]  # written before the field existed
     assert DeformConfig.from_dict(old).roi == replace_path(DeformConfig(), "roi.reduction", "mean").roi
+
+
+def test_each_bundled_generation_and_the_hub_models_get_their_own_measured_defaults(random_denoiser):
+    from meshup_nb.deform_config import resolve_config
+
+    def settings(den, config=None):
+        c = resolve_config(config or DeformConfig(), den)
+        return c.lr, c.iterations, c.reg_weight, c.roi.proximity
+
+    assert settings(random_denoiser) == (0.0025, 450, 500.0, 0.15)
+    second = random_tiny2_denoiser()
+    assert second.bundled == "tiny2"
+    assert settings(second) == (0.0075, 300, 2000.0, 0.0)  # its local self-attention: the paper's ROI
+    hub = type(random_denoiser).__new__(type(random_denoiser))
+    hub.__dict__.update(random_denoiser.__dict__, name="if-xl", bundled=None)
+    assert settings(hub) == (0.0025, 2400, 500.0, 0.0)
+    assert settings(second, DeformConfig(lr=0.001, iterations=20))[:2] == (0.001, 20)  # the user's values win
+    old = DeformConfig().to_dict()
+    old["lr"] = 0.0025  # every config written before lr had a per-model default kept its value
+    assert settings(second, DeformConfig.from_dict(old))[0] == 0.0025
 
 
 def test_face_l2_regulariser_is_the_papers_unsquared_per_face_norm(sphere, random_denoiser):
