@@ -148,7 +148,7 @@ def test_set_walks_nested_paths_with_type_checks():
         ("roi.reduction=median", "roi.reduction='median': allowed values are 'sum' | 'mean'"),
         ("guidance.max_batch=2.5", r"guidance.max_batch=2.5: expected int or None"),
         ("guidance.max_batch=true", r"guidance.max_batch=True: expected int or None"),
-        ("lr=fast", "lr='fast': expected float, got str"),
+        ("lr=fast", "lr='fast': expected float or None"),
         ("camera.elevation=[1]", r"camera.elevation=\[1\]: expected 2 values"),
         ("guidance.capture_branch=middle", "expected 'plain' | 'blend' or int"),
         ("guidance.nope=1", "'nope' is not a setting of GuidanceConfig; choose from anneal_end"),

@@ -161,7 +161,7 @@ def test_exported_weights_errors_name_the_file(straight, tmp_path):
         load_exported_denoiser(tmp_path)
 
 
-def test_a_folder_of_exported_weights_loads_by_path_with_the_bundled_defaults(straight, tmp_path):
+def test_a_folder_of_exported_weights_loads_by_path_with_its_own_defaults(straight, tmp_path):
     from meshup_nb.deform_config import denoiser_defaults
     from meshup_nb.models.tiny2 import export_weights, load_exported_denoiser
     from meshup_nb.registry import load_denoiser
@@ -175,8 +175,9 @@ def test_a_folder_of_exported_weights_loads_by_path_with_the_bundled_defaults(st
     emb = direct.encode(["a cone"])
     torch.testing.assert_close(by_path.predict_noise(x, 300, by_path.encode(["a cone"])).float(),
                                direct.predict_noise(x, 300, emb), rtol=0, atol=0.1)
-    # the bundled table, not the hub models' 2400 iterations
-    assert denoiser_defaults(by_path)["iterations"] == denoiser_defaults(load_denoiser("tiny-v1"))["iterations"]
+    # tiny2's own measured table: not the hub models' 2400 iterations, nor tiny-v1's 450
+    assert denoiser_defaults(by_path)["iterations"] == 300
+    assert denoiser_defaults(load_denoiser("tiny-v1"))["iterations"] == 450
 
 
 def test_bench_tiny_model_measures_an_exported_latent_model(straight, tmp_path):
