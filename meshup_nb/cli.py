@@ -365,6 +365,7 @@ def _cmd_deform(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from meshup_nb.deform import DeformConfig, Deformer
     from meshup_nb.mesh import icosphere
+    from meshup_nb.registry import load_denoiser
 
     out = Path(args.out)
     # the demo's own earlier output is replaced; anything else in the folder is protected
@@ -373,8 +374,6 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     source = icosphere(level)
     runs = [("single", ["a cube"], [1.0]), ("blend", ["a cube", "a cone"], [0.5, 0.5])]
     summary = []
-    from meshup_nb.registry import load_denoiser
-
     try:
         device, dtype = _device_and_dtype(args)
         denoiser = load_denoiser(MODEL_ALIASES.get(args.model, args.model), device=device, dtype=dtype)

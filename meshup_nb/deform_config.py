@@ -127,9 +127,9 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
     if denoiser.bundled is not None:
         camera = denoiser.camera_config()
         table = {
-            "lr": 0.0025,  # official code
-            # measured here (icosphere -> "a cube", weights at 1.5k steps): lr 0.0025 still improving
-            # at 150 steps (rel. Chamfer 0.73); lr 0.005 collapsed to another shape by 150.
+            # official code's; measured here (icosphere -> "a cube", weights at 1.5k steps): lr 0.0025
+            # still improving at 150 steps (rel. Chamfer 0.73); lr 0.005 collapsed to another shape by 150
+            "lr": 0.0025,
             # 450 with the view curriculum below (MODEL_CARD.md: the cube reaches 0.523 at 450, 0.848 at 300)
             "iterations": 450,
             "reg_weight": 500.0,  # the official ratio; smooth, uncrumpled results at 32 px (measured)
@@ -156,10 +156,10 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
             # measured on the 10,050-step weights (models/tiny2/MODEL_CARD.md, "Deformation at 10,050
             # steps"): icosphere(4), cube / cone / capsule at 300 steps, relative Chamfer 0.717 / 0.873 /
             # 0.814 against 1.513 / 0.777 / 0.767 with the table above (the best worst word of 9 settings)
-            table.update({"iterations": 300, "reg_weight": 2000.0, "lr": 0.0075})
-            # its self-attention is local enough for the paper's ROI: the top cap as control, 150 steps,
-            # no prior: leakage 0.0068, mask IoU 0.8431 (with 0.15: 0.0078, 1.0)
-            table["roi.proximity"] = 0.0
+            table.update({"iterations": 300, "reg_weight": 2000.0, "lr": 0.0075,
+                          # its self-attention is local enough for the paper's ROI: the top cap as control,
+                          # 150 steps, no prior: leakage 0.0068, mask IoU 0.8431 (with 0.15: 0.0078, 1.0)
+                          "roi.proximity": 0.0})
         return table
     return {
         "lr": 0.0025,  # official code
