@@ -24,12 +24,17 @@ DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch
 Loader = Callable[..., Denoiser]
 
 
-def _load_tiny(*, device, dtype, **_) -> Denoiser:
-    """The bundled offline model (models/tiny): weights shipped in the package, no hub options."""
+def _load_tiny_v1(*, device, dtype, **_) -> Denoiser:
+    """The first-generation bundled model (models/tiny): 32 px pixel diffusion, no hub options."""
     parts = tiny.load_components(device=device, dtype=dtype)
     return Denoiser(parts["unet"], parts["text_encoder"], parts["alphas_cumprod"], resolution=parts["resolution"],
                     suffix=parts["suffix"], default_guidance_scale=parts["guidance_scale"], device=device,
-                    name="tiny", camera=parts.get("camera"), bundled="tiny-v1")
+                    name="tiny-v1", camera=parts.get("camera"), bundled="tiny-v1")
+
+
+def _load_tiny2(*, device, dtype, **_) -> Denoiser:
+    """The second-generation bundled model (models/tiny2): 64 px latent diffusion, weights in the package."""
+    return tiny2.load_exported_denoiser(tiny2.PACKAGE_DIR, device=device, dtype=dtype)
 
 
 def _is_tiny2_folder(path: str) -> bool:
@@ -46,9 +51,9 @@ def _hub_loader(model_id: str) -> Loader:
     return load
 
 
-# "tiny" is the default bundled model; "tiny-v1" names the first generation, so its results can
-# be compared with the second's once "tiny" moves on (models/tiny2/MODEL_CARD.md)
-LOADERS: dict[str, Loader] = {"tiny": _load_tiny, "tiny-v1": _load_tiny,
+# "tiny" is the default bundled model, today the second generation; "tiny2" and "tiny-v1" pin a
+# generation, so results can be compared across them (models/tiny2/MODEL_CARD.md)
+LOADERS: dict[str, Loader] = {"tiny": _load_tiny2, "tiny2": _load_tiny2, "tiny-v1": _load_tiny_v1,
                               **{name: _hub_loader(mid) for name, mid in MODEL_IDS.items()}}
 
 
@@ -120,8 +125,8 @@ def load_denoiser(
 ) -> Denoiser:
     """Load a :class:`Denoiser`.
 
-    name_or_path : a registered name ("tiny": the bundled offline model, "tiny-v1" its first
-        generation; "if-xl" | "if-l" | "if-m": DeepFloyd IF stage I; "sd-1.5" | "sd-2.1"), a Hugging
+    name_or_path : a registered name ("tiny": the bundled offline model, today "tiny2", the
+        second generation; "tiny-v1" the first; "if-xl" | "if-l" | "if-m": DeepFloyd IF stage I; "sd-1.5" | "sd-2.1"), a Hugging
         Face model id, a local directory in the diffusers layout (unet/, text_encoder/, tokenizer/,
         scheduler/, and vae/ for latent models), or a directory of second-generation bundled
         weights (tiny2.safetensors and config.json, as ``models.tiny2.export_weights`` writes them).

@@ -15,7 +15,9 @@ import numpy as np
 import pytest
 
 from meshup_nb.cli import main
+from meshup_nb.deform_config import denoiser_defaults
 from meshup_nb.fileio import LOCK_NAME, locked_folder
+from meshup_nb.registry import load_denoiser
 
 TINY = ["--set", "views=1", "--set", "raster_res=32", "--no-progress"]
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,7 +91,8 @@ def test_resume_with_other_arguments_says_what_differs(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2
     assert "concepts: ['a cone'] (checkpoint: ['a cube'])" in err
-    assert "iterations: 5 (checkpoint: 2)" in err and "lr: 0.01 (checkpoint: 0.0025)" in err
+    default_lr = denoiser_defaults(load_denoiser("tiny"))["lr"]  # the first run's, as it left lr unset
+    assert "iterations: 5 (checkpoint: 2)" in err and f"lr: 0.01 (checkpoint: {default_lr})" in err
     # the same arguments resume (a finished run: exported again, the checkpoint untouched)
     ckpt = tmp_path / "out" / "checkpoint.pt"
     before = ckpt.stat().st_mtime_ns

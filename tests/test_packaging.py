@@ -1,4 +1,5 @@
-"""The install contracts: environment.yml agrees with pyproject, README and CI agree with each other."""
+"""The install contracts: environment.yml agrees with pyproject, README and CI agree with each other,
+and the wheel stays within its size budget."""
 import re
 import tomllib
 from pathlib import Path
@@ -84,3 +85,27 @@ def test_every_third_party_import_of_the_package_is_declared():
                 if not dists & declared:  # a module in several distributions: one declared is enough
                     missing.setdefault(top, set()).add(path.relative_to(ROOT).as_posix())
     assert not missing, f"imported but not declared in pyproject.toml: {missing}"
+
+
+WHEEL_BUDGET = 30 * 2**20  # bytes, for everything the package ships (the bundled model's weights)
+
+
+def _shipped_files() -> list[Path]:
+    """Every file pyproject.toml's package-data patterns put in the wheel, less its exclusions."""
+    setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    excluded = setuptools.get("exclude-package-data", {})
+    files = set((ROOT / "meshup_nb").rglob("*.py"))
+    for package, patterns in setuptools["package-data"].items():
+        folder = ROOT.joinpath(*package.split("."))
+        for pattern in patterns:
+            files |= {p for p in folder.glob(pattern)
+                      if not any(p.match(x) for x in excluded.get(package, []))}
+    return sorted(files)
+
+
+def test_the_wheel_ships_the_default_weights_within_the_budget():
+    files = _shipped_files()
+    names = {p.name for p in files}
+    assert "tiny2.safetensors" in names and "tiny.safetensors" not in names
+    total = sum(p.stat().st_size for p in files)
+    assert total <= WHEEL_BUDGET, f"the wheel would ship {total / 2**20:.1f} MB"

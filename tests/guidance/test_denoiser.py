@@ -210,7 +210,7 @@ def test_missing_directory_and_unknown_names(tmp_path):
         load_denoiser(tmp_path / "empty")
 
 
-def test_tiny_loader_wires_the_bundled_components(monkeypatch):
+def test_the_first_generation_loader_wires_its_components(monkeypatch):
     import meshup_nb.models.tiny as tiny
 
     seen = {}
@@ -223,7 +223,8 @@ def test_tiny_loader_wires_the_bundled_components(monkeypatch):
         )
 
     monkeypatch.setattr(tiny, "load_components", fake)
-    den = load_denoiser("tiny", dtype=torch.float32)
+    den = load_denoiser("tiny-v1", dtype=torch.float32)
     assert seen == {"device": torch.device("cpu"), "dtype": torch.float32}
-    assert den.name == "tiny" and den.default_guidance_scale == 10.0 and den.suffix == SUFFIX
+    assert den.name == "tiny-v1" and den.bundled == "tiny-v1" and den.default_guidance_scale == 10.0
+    assert den.suffix == SUFFIX
     assert den.resolution == 16 and not den.latent

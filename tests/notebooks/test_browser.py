@@ -1,6 +1,7 @@
 """End to end in a real browser: JupyterLab on localhost, Debian's chromium driven by Playwright.
 
-Opens notebooks/03_local_control.ipynb, runs all cells (small settings), and checks in the page
+Opens notebooks/03_local_control.ipynb, runs all cells (small settings; the model's defaults when
+refreshing the screenshots), and checks in the page
 that the 3D viewer (pyvista's trame 'server' view, rendered by VTK in the kernel) shows the mesh
 with the ROI overlay; that the overlay toggle, clicked in the page, takes the colours away; and
 that a click on the mesh picks a control vertex. Screenshots go to $MESHUP_NB_DOC_SCREENSHOTS when set.
@@ -47,7 +48,9 @@ def _overlay_fraction(png: bytes) -> tuple[float, float]:
 @pytest.fixture
 def jupyterlab(tmp_path):
     """A JupyterLab server on a free localhost port, no token, serving a copy of notebook 03."""
-    with lab.jupyterlab([NOTEBOOK], tmp_path, env=dict(MESHUP_NB_SMALL="1")) as url:
+    # small settings, except when refreshing the screenshots people look at (real results)
+    env = dict(MESHUP_NB_SMALL="1") if SCREENSHOTS is None else {}
+    with lab.jupyterlab([NOTEBOOK], tmp_path, env=env) as url:
         yield url
 
 
@@ -57,7 +60,7 @@ def test_notebook_03_in_jupyterlab_shows_the_viewer_and_the_roi_overlay(jupyterl
     assert lab.browser_missing() is None, lab.browser_missing()
     t0 = time.monotonic()
     with lab.chromium_page(tmp_path / "chromium-profile") as page:
-        assert lab.run_all_cells(page, jupyterlab, NOTEBOOK.name) == []
+        assert lab.run_all_cells(page, jupyterlab, NOTEBOOK.name, timeout_s=400 if SCREENSHOTS is None else 1800) == []
 
         frame = page.locator("iframe").first  # the trame view inside the app panel
         frame.scroll_into_view_if_needed()

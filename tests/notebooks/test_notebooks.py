@@ -3,6 +3,8 @@
 
 Each notebook also writes a PNG of its main view; the test checks it shows something and copies
 it to $MESHUP_NB_DOC_SCREENSHOTS when set (docs/screenshots/ to refresh the ones people look at).
+Those runs use the model's default settings instead of the small ones, since the pictures people
+look at should show real results (about half an hour on 2 cores).
 (`pytest --nbmake notebooks/` runs them as well, with whatever MESHUP_NB_SMALL the shell has.)
 """
 from __future__ import annotations
@@ -36,14 +38,19 @@ def test_notebook_runs_headless(path, tmp_path, monkeypatch):
     shots = tmp_path / "shots"
     shots.mkdir()
     # the kernel inherits this process's environment
-    monkeypatch.setenv("MESHUP_NB_SMALL", "1")
+    if SCREENSHOTS is None:
+        monkeypatch.setenv("MESHUP_NB_SMALL", "1")
+    else:
+        monkeypatch.delenv("MESHUP_NB_SMALL", raising=False)
     monkeypatch.setenv("MESHUP_NB_SCREENSHOTS", str(shots))
     monkeypatch.setenv("MESHUP_NB_VIEWER", "static")  # headless: PNG output, no trame server
     monkeypatch.setenv("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
     monkeypatch.delenv("JPY_SESSION_NAME", raising=False)
     monkeypatch.setenv("OMP_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "1"))
     book = nbformat.read(path, as_version=4)
-    client = NotebookClient(book, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}})
+    # a cell of the default-settings runs (05's keyframes) takes longer than a test's usual bound
+    client = NotebookClient(book, timeout=600 if SCREENSHOTS is None else None, kernel_name="python3",
+                            resources={"metadata": {"path": str(tmp_path)}})
     client.execute()  # raises CellExecutionError with the failing cell and its traceback
 
     outputs = [o for c in book.cells if c.cell_type == "code" for o in c.get("outputs", [])]

@@ -1,6 +1,8 @@
-"""The bundled offline model: a small text-conditioned pixel diffusion model of a shape world.
+"""The first-generation bundled model ("tiny-v1"): a small text-conditioned pixel diffusion model of
+a shape world, and the shape world, word tokenizer and text encoder the second generation
+(:mod:`meshup_nb.models.tiny2`, the default "tiny") builds on.
 
-It exists so that meshup_nb runs with no network and no GPU (laptops, CI, every test here). The
+It exists so that meshup_nb runs with no network and no GPU (laptops, CI). The
 architecture is a diffusers ``UNet2DConditionModel`` with standard self/cross attention, so the
 same attention processors drive it as Stable Diffusion's UNet. See MODEL_CARD.md for how it was
 trained and how well it does.
@@ -114,8 +116,9 @@ def read_weights(path: Path) -> dict[str, torch.Tensor]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(
-            f"bundled model weights not found at {path}. Reinstall meshup_nb, or retrain them with "
-            f"`python -m meshup_nb.models.tiny.train`."
+            f"first-generation model weights not found at {path}. The wheel ships only the default "
+            f"model's weights; these are in the source repository (an editable install of a clone, "
+            f"`pip install -e .`, has them), or retrain them with `python -m meshup_nb.models.tiny.train`."
         )
     try:
         return load_file(str(path))
@@ -132,7 +135,7 @@ def load_components(
     weights: str | Path | None = None,
     config: TinyModelConfig | None = None,
 ) -> dict:
-    """The bundled model's parts for ``meshup_nb.guidance.load_denoiser("tiny")``.
+    """The first-generation model's parts for ``meshup_nb.guidance.load_denoiser("tiny-v1")``.
 
     Returns dict(unet, text_encoder, alphas_cumprod (T,), resolution, guidance_scale, suffix,
     camera (render.CameraConfig), config); both modules are in eval mode with gradients off.

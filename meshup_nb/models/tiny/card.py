@@ -47,11 +47,14 @@ def make_figures(denoiser, sample_guidance: float, sds_guidance: float, per_word
 def write_card(metrics: dict, training: dict, config: TinyModelConfig) -> str:
     m = metrics
     lines = [
-        "# The bundled meshup_nb model (`load_denoiser(\"tiny\")`)",
+        "# The first-generation bundled meshup_nb model (`load_denoiser(\"tiny-v1\")`)",
         "",
-        "A small text-conditioned pixel diffusion model of a procedural shape world, shipped inside the",
-        "package so that meshup_nb runs offline on a CPU. It is a stand-in for DeepFloyd IF, not a",
-        "replacement: it knows only the words below.",
+        "The default bundled model is now the second generation (models/tiny2/MODEL_CARD.md). These",
+        "weights stay in the source repository for comparison; the wheel ships only the default's.",
+        "",
+        "A small text-conditioned pixel diffusion model of a procedural shape world, so that meshup_nb",
+        "runs offline on a CPU. It is a stand-in for DeepFloyd IF, not a replacement: it knows only the",
+        "words below.",
         "",
         "## Shape world",
         f"- Object words: {', '.join(OBJECT_WORDS)}; modifiers: {', '.join(MODIFIER_WORDS)}; captions",
@@ -153,7 +156,7 @@ def main(argv=None) -> None:
     p.add_argument("--print-slice", action="store_true", help="print the output slice tests/models store")
     args = p.parse_args(argv)
     if args.print_slice:
-        print(forward_slice(load_denoiser("tiny")))
+        print(forward_slice(load_denoiser("tiny-v1")))
         return
     if not args.metrics:
         p.error("--metrics is required unless --print-slice")
@@ -162,7 +165,7 @@ def main(argv=None) -> None:
     training = json.loads((PACKAGE_DIR / "training.json").read_text())
     config = TinyModelConfig.load()
     if not args.no_figures:
-        den = load_denoiser("tiny")
+        den = load_denoiser("tiny-v1")
         make_figures(den, metrics.get("sample_guidance", config.sample_guidance_scale), config.guidance_scale)
     (PACKAGE_DIR / "MODEL_CARD.md").write_text(write_card(metrics, training, config))
 

@@ -123,9 +123,15 @@ def sds_free_images(denoiser, start: torch.Tensor, prompts: list[str], guidance:
 
 @torch.no_grad()
 def forward_slice(denoiser) -> list[float]:
-    """A few noise-prediction values at a fixed seed: a fingerprint of weights and architecture."""
+    """A few noise-prediction values at a fixed seed: a fingerprint of weights and architecture.
+
+    The input is noise on the UNet's own grid (pixels, or latents for a latent model); the values
+    are 3 neighbouring outputs at the grid's centre row, per channel, for "a cube" and the null prompt.
+    """
     g = torch.Generator().manual_seed(0)
-    x = torch.randn(2, 3, 32, 32, generator=g)
+    side = denoiser.model_resolution
+    x = torch.randn(2, denoiser.unet.config.in_channels, side, side, generator=g)
     eps = denoiser.predict_noise(x, 500, denoiser.encode(["a cube", ""]))
-    return [round(v, 4) for v in eps[:, :, 16, 16:19].flatten().tolist()]
+    mid = side // 2
+    return [round(v, 4) for v in eps[:, :, mid, mid:mid + 3].flatten().tolist()]
 

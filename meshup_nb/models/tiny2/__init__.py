@@ -1,11 +1,11 @@
-"""The second-generation bundled model (in development): latent diffusion at 64 px over a shape
-world with attachments.
+"""The second-generation bundled model, the default ``load_denoiser("tiny")``: latent diffusion at
+64 px over a shape world with attachments; its weights ship in this folder.
 
 A small diffusers ``AutoencoderKL`` maps 64x64 renders to a 16x16x4 latent; a diffusers
 ``UNet2DConditionModel`` with cross-attention at every level denoises the latents, conditioned on
 the word-level text encoder of :mod:`meshup_nb.models.tiny`. :func:`make_denoiser` wraps the parts in
 the :class:`meshup_nb.guidance.Denoiser` latent path, as Stable Diffusion is wrapped. See
-MODEL_CARD.md for the probe training and its measurements. Today's default ``tiny`` is unchanged.
+MODEL_CARD.md for its training and measurements.
 """
 from __future__ import annotations
 

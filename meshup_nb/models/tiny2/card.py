@@ -1,5 +1,6 @@
 """The second-generation model's card figures:
-``python -m meshup_nb.models.tiny2.card --model FOLDER_OR_CHECKPOINT --out DIR``.
+``python -m meshup_nb.models.tiny2.card [--model FOLDER_OR_CHECKPOINT] --out DIR`` (default: the shipped weights);
+``--print-slice`` prints the fixed-seed output slice the tests store.
 
 Writes into DIR: samples.png (DDIM samples, one row per object word), samples_attachments.png
 (bodies with each attachment), sds.png (free-image SDS from sphere renders: each start beside its
@@ -14,9 +15,9 @@ import numpy as np
 import torch
 
 from meshup_nb.models.tiny.card import image_grid
-from meshup_nb.models.tiny.evaluate import ddim_sample, sds_free_images
+from meshup_nb.models.tiny.evaluate import ddim_sample, forward_slice, sds_free_images
 from meshup_nb.models.tiny.shapes import OBJECT_WORDS
-from meshup_nb.models.tiny2 import Tiny2Config, load_checkpoint_denoiser, load_exported_denoiser
+from meshup_nb.models.tiny2 import PACKAGE_DIR, Tiny2Config, load_checkpoint_denoiser, load_exported_denoiser
 from meshup_nb.models.tiny2.evaluate import attention_locality, attention_maps, sphere_renders
 
 ATTACHMENT_CAPTIONS = [f"a {body} {tail}" for body in ("sphere", "cube", "cylinder")
@@ -98,14 +99,22 @@ def load_any(path: str | Path):
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", required=True, help="a folder of exported weights, or a training checkpoint")
-    p.add_argument("--out", required=True, help="folder for the figures")
+    p.add_argument("--model", default=str(PACKAGE_DIR),
+                   help="a folder of exported weights, or a training checkpoint (default: the shipped weights)")
+    p.add_argument("--out", default=None, help="folder for the figures")
+    p.add_argument("--print-slice", action="store_true",
+                   help="print the model's fixed-seed output slice (tests/models store the shipped one's)")
     p.add_argument("--sample-guidance", type=float, default=None,
                    help=f"default: {Tiny2Config.sample_guidance_scale} (Tiny2Config; an export's or checkpoint's own "
                         "config may predate it)")
     p.add_argument("--sds-guidance", type=float, default=None, help="default: the model's SDS guidance")
     args = p.parse_args(argv)
     den = load_any(args.model)
+    if args.print_slice:
+        print(forward_slice(den))
+        return
+    if args.out is None:
+        p.error("--out is required unless --print-slice")
     sample_guidance = args.sample_guidance if args.sample_guidance is not None else Tiny2Config.sample_guidance_scale
     sds_guidance = args.sds_guidance if args.sds_guidance is not None else den.default_guidance_scale
     for name, path in make_figures(den, args.out, sample_guidance, sds_guidance).items():

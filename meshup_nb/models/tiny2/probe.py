@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> dict:
     result["tiny2"], new_images = measure(new, clf, sample_guidance=Tiny2Config().sample_guidance_scale, **kw)
     result["tiny2"]["step"] = new.step
     if not args.no_today:
-        today = load_denoiser("tiny")
+        today = load_denoiser("tiny-v1")
         result["tiny"], today_images = measure(today, clf, sample_guidance=None, **kw)
         result["tiny"]["step"] = json.loads(TRAINING_LOG.read_text())["steps"]
     result["seconds"] = round(time.perf_counter() - t0, 1)

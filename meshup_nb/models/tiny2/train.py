@@ -349,7 +349,10 @@ DEFAULTS = dict(
     warmup=200,  # today's model
     ema=0.999,  # today's model
     dropout=0.12,  # today's model (CFG condition dropout)
-    modifier_drop=0.3,  # today's model
+    # every modified body's caption names its modifier: with tiny-v1's 0.3, "a capsule" also covered
+    # flat capsules and mesh SDS from a sphere stalled; the shipped weights trained their last
+    # 5,400 steps at 0 and reached the capsule (MODEL_CARD.md, "Third run")
+    modifier_drop=0.0,
     attachment_drop=0.05,  # as rare as possible while "a cube" stays robust to a small bump
     ckpt_every=50,  # ~2 minutes of UNet steps on one thread
     log_every=25,
