@@ -14,6 +14,12 @@ if TYPE_CHECKING:
     from meshup_nb.mesh import Mesh
 
 MODEL_ALIASES = {"tiny": "tiny", "if": "if-xl", "sd": "sd-1.5"}
+
+
+def _model_name(given: str) -> str:
+    """--model's value as ``load_denoiser`` takes it: the short aliases resolved, anything else as given."""
+    return MODEL_ALIASES.get(given, given)
+
 OWNER_MARK = ".meshup_nb_output"  # marks folders this command wrote, so reruns may replace them
 
 
@@ -277,7 +283,7 @@ def _build_deformer(args, out: Path):
     from meshup_nb.registry import load_denoiser
 
     checkpoint = out / "checkpoint.pt"
-    model = MODEL_ALIASES.get(args.model, args.model)
+    model = _model_name(args.model)
     source = _load_source(args.source)
     config = _config_from_args(args)
     if not args.concepts:
@@ -376,7 +382,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     summary = []
     try:
         device, dtype = _device_and_dtype(args)
-        denoiser = load_denoiser(MODEL_ALIASES.get(args.model, args.model), device=device, dtype=dtype)
+        denoiser = load_denoiser(_model_name(args.model), device=device, dtype=dtype)
     except (ValueError, FileNotFoundError) as exc:
         raise CLIError(str(exc)) from exc
     for name, concepts, weights in runs:
@@ -410,7 +416,7 @@ def _cmd_keyframes(args: argparse.Namespace) -> int:
     source = _load_source(args.source)
     weights = simplex_grid(len(args.concepts), args.grid)
     config = _config_from_args(args)
-    model = MODEL_ALIASES.get(args.model, args.model)
+    model = _model_name(args.model)
     try:
         device, dtype = _device_and_dtype(args)
         denoiser = load_denoiser(model, device=device, dtype=dtype)
@@ -469,7 +475,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.only is not None:
         options["only"] = [part for part in args.only.split(",") if part]
     if args.model is not None:
-        options["model"] = MODEL_ALIASES.get(args.model, args.model)
+        options["model"] = _model_name(args.model)
     if args.report is not None:
         options["report"] = args.report
     try:

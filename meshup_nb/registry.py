@@ -126,10 +126,11 @@ def load_denoiser(
     """Load a :class:`Denoiser`.
 
     name_or_path : a registered name ("tiny": the bundled offline model, today "tiny2", the
-        second generation; "tiny-v1" the first; "if-xl" | "if-l" | "if-m": DeepFloyd IF stage I; "sd-1.5" | "sd-2.1"), a Hugging
-        Face model id, a local directory in the diffusers layout (unet/, text_encoder/, tokenizer/,
-        scheduler/, and vae/ for latent models), or a directory of second-generation bundled
-        weights (tiny2.safetensors and config.json, as ``models.tiny2.export_weights`` writes them).
+        second generation; "tiny-v1" the first; "if-xl" | "if-l" | "if-m": DeepFloyd IF stage I;
+        "sd-1.5" | "sd-2.1"), a Hugging Face model id, a local directory in the diffusers layout
+        (unet/, text_encoder/, tokenizer/, scheduler/, and vae/ for latent models), or a directory
+        of second-generation bundled weights (tiny2.safetensors and config.json, as
+        ``models.tiny2.export_weights`` writes them).
     variant : weight file variant, e.g. "fp16" for the IF repositories' half-precision files.
     offload : keep modules on the CPU and move each to ``device`` while it runs (accelerate).
     attention_slicing : compute attention in slices of half the heads (less memory, slower).

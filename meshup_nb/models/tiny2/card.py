@@ -109,12 +109,12 @@ def main(argv=None) -> None:
                         "config may predate it)")
     p.add_argument("--sds-guidance", type=float, default=None, help="default: the model's SDS guidance")
     args = p.parse_args(argv)
+    if args.out is None and not args.print_slice:
+        p.error("--out is required unless --print-slice")
     den = load_any(args.model)
     if args.print_slice:
         print(forward_slice(den))
         return
-    if args.out is None:
-        p.error("--out is required unless --print-slice")
     sample_guidance = args.sample_guidance if args.sample_guidance is not None else Tiny2Config.sample_guidance_scale
     sds_guidance = args.sds_guidance if args.sds_guidance is not None else den.default_guidance_scale
     for name, path in make_figures(den, args.out, sample_guidance, sds_guidance).items():
