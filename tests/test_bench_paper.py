@@ -10,13 +10,17 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from tiny_random import random_tiny_denoiser
 
 from meshup_nb.bench import run_benchmark
 from meshup_nb.bench.paper import (
+    QUICK,
     ClassifierSettings,
+    _Runner,
     held_out_classifier,
     leakage,
     mean_displacement,
+    model_fingerprint,
     r_at_1,
     rank_match_fraction,
     spearman,
@@ -88,6 +92,28 @@ def test_held_out_classifier_is_cached_by_its_settings(tmp_path):
         assert torch.equal(a(x), b(x)) and acc_b == acc
     held_out_classifier(ClassifierSettings(meshes_per_word=1, views=2, steps=3, subdivisions=1, seed=8), cache_dir=tmp_path)
     assert len(list(tmp_path.glob("classifier_*.pt"))) == 2  # another seed, another classifier
+
+
+def test_finished_runs_are_cached_by_their_inputs_and_the_model(tmp_path):
+    """A rerun (after an interrupted kernel, or to redraw the report) reads each finished
+    deformation back instead of running it; another model or other inputs run afresh."""
+    den = random_tiny_denoiser(0)
+    folder = tmp_path / model_fingerprint(den)
+    first = _Runner(den, QUICK, "cpu", progress=False, cache_dir=folder)
+    top = np.flatnonzero(first.sources["icosphere"].vertices[:, 1] > 0.7)
+    a = first("icosphere", ["cube"], [1.0])
+    local = first("icosphere", ["cone", "cube"], [0.5, 0.5], control={0: top})
+    assert first.cached_runs == 0 and len(list(folder.glob("run_*.npz"))) == 2
+    again = _Runner(den, QUICK, "cpu", progress=False, cache_dir=folder)
+    b, local_b = again("icosphere", ["cube"], [1.0]), again("icosphere", ["cone", "cube"], [0.5, 0.5], control={0: top})
+    assert again.cached_runs == 2
+    np.testing.assert_array_equal(a.V, b.V)
+    np.testing.assert_array_equal(a.V_unmasked, b.V_unmasked)
+    assert local_b.localised and set(local_b.masks) == {0}
+    np.testing.assert_array_equal(local.masks[0], local_b.masks[0])
+    again("icosphere", ["cube"], [1.0], seed=1)
+    assert again.cached_runs == 2 and len(list(folder.glob("run_*.npz"))) == 3  # another seed: a new run
+    assert model_fingerprint(random_tiny_denoiser(1)) != model_fingerprint(den)
 
 
 def test_only_paper_takes_model_and_report():

@@ -63,9 +63,10 @@ from meshup_nb.models.tiny.shapes import OBJECT_WORDS, shape_mesh
 from meshup_nb.models.tiny.train import render_shape_views
 from meshup_nb.registry import dtype_name, load_denoiser, resolve_device, resolve_dtype
 
-__all__ = ["PaperSettings", "ClassifierSettings", "held_out_classifier", "word_probabilities", "r_at_1",
+__all__ = ["PaperSettings", "ClassifierSettings", "held_out_classifier", "model_fingerprint", "word_probabilities", "r_at_1",
            "rank_match_fraction", "spearman", "target_mass", "leakage", "mean_displacement", "run"]
 
+# the held-out classifier and every finished deformation (cached runs: _Runner)
 CACHE_DIR = Path(os.environ.get("MESHUP_NB_CACHE", Path.home() / ".cache" / "meshup_nb")) / "paper_classifier"
 
 # The paper's numbers the report sets beside ours.
@@ -253,15 +254,63 @@ class _Result:
     V_unmasked: np.ndarray  # (N,3) without the final masked solve (= V where none applies)
 
 
-class _Runner:
-    """Deformations by (source, prompts, weights, seed, control, config overrides), each run once."""
+def model_fingerprint(denoiser) -> str:
+    """A short hash of what a deformation's result depends on besides its inputs: the model (name,
+    dtype and the weights of its UNet, text encoder and autoencoder: all of a small module's, the
+    first and last eight tensors of a large one's, which every fine-tune changes) and the package's
+    code outside ``bench``."""
+    h = hashlib.sha256(f"{denoiser.name}|{denoiser.dtype}".encode())
+    for module in (denoiser.unet, denoiser.text_encoder, denoiser.vae):
+        params = list(module.parameters()) if isinstance(module, torch.nn.Module) else []
+        if sum(p.numel() for p in params) > 50_000_000:
+            params = params[:8] + params[-8:]
+        for t in params:
+            h.update(t.detach().float().cpu().numpy().tobytes())
+    package = Path(__file__).resolve().parents[1]
+    for path in sorted(package.rglob("*.py")):
+        if "bench" not in path.relative_to(package).parts:
+            h.update(path.read_bytes())
+    return h.hexdigest()[:16]
 
-    def __init__(self, denoiser, settings: PaperSettings, device, progress: bool):
+
+class _Runner:
+    """Deformations by (source, prompts, weights, seed, control, config overrides), each run once.
+
+    With ``cache_dir``, each result is also stored there as it finishes (one .npz per run, keyed by
+    its inputs; the folder should be per ``model_fingerprint``), and found there on the next run:
+    an interrupted benchmark resumes where it stopped, and a report rerun costs no deformation."""
+
+    def __init__(self, denoiser, settings: PaperSettings, device, progress: bool, cache_dir: Path | None = None):
         self.den, self.settings, self.device, self.progress = denoiser, settings, device, progress
+        self.cache_dir = None if cache_dir is None else Path(cache_dir)
         self.sources = {"icosphere": icosphere(settings.subdivisions)}
         V, F = shape_mesh(settings.second_source, subdivisions=settings.subdivisions)
         self.sources[settings.second_source] = Mesh.from_arrays(V, F, name=settings.second_source)
         self.results: dict = {}
+        self.cached_runs = 0  # results read from cache_dir
+
+    def _cache_path(self, key: tuple) -> Path | None:
+        if self.cache_dir is None:
+            return None
+        s = self.settings
+        text = repr((key, s.iterations, s.subdivisions, s.second_source))
+        return self.cache_dir / f"run_{hashlib.sha256(text.encode()).hexdigest()[:20]}.npz"
+
+    @staticmethod
+    def _save(result: _Result, path: Path) -> None:
+        arrays = {"V": result.V, "V0": result.V0, "faces": result.faces, "V_unmasked": result.V_unmasked,
+                  "step_s": np.float64(result.step_s), "localised": np.bool_(result.localised)}
+        arrays.update({f"mask_{ci}": m for ci, m in result.masks.items()})
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, **arrays)
+
+    @staticmethod
+    def _load(path: Path) -> _Result:
+        with np.load(path) as z:
+            masks = {int(k[5:]): z[k] for k in z.files if k.startswith("mask_")}
+            return _Result(V=z["V"], V0=z["V0"], faces=z["faces"], step_s=float(z["step_s"]),
+                           localised=bool(z["localised"]), masks=masks, V_unmasked=z["V_unmasked"])
 
     def __call__(self, source: str, words, weights, seed: int = 0, control: dict | None = None,
                  overrides: tuple = ()) -> _Result:
@@ -269,6 +318,11 @@ class _Runner:
         key = (source, tuple(words), tuple(float(w) for w in weights), seed,
                None if ctrl is None else tuple(sorted(ctrl.items())), overrides)
         if key in self.results:
+            return self.results[key]
+        path = self._cache_path(key)
+        if path is not None and path.is_file():
+            self.results[key] = self._load(path)
+            self.cached_runs += 1
             return self.results[key]
         config = DeformConfig(iterations=self.settings.iterations, seed=seed)
         for path, value in overrides:
@@ -281,6 +335,8 @@ class _Runner:
                          step_s=float(np.median([h["seconds"] for h in d.history])), localised=bool(d.localized),
                          masks=masks, V_unmasked=d.solve(final=False).double().cpu().numpy())
         self.results[key] = result
+        if path is not None:
+            self._save(result, path)
         return result
 
 
@@ -442,7 +498,7 @@ def run(quick: bool = False, model: str | None = None, report: str | os.PathLike
     dtype = resolve_dtype("auto", device)
     den = load_denoiser(model or "tiny", device=device, dtype=dtype)
     clf, clf_accuracy = held_out_classifier(s.classifier, progress=not quick)
-    runs = _Runner(den, s, device, progress=not quick)
+    runs = _Runner(den, s, device, progress=not quick, cache_dir=CACHE_DIR.parent / "paper_runs" / model_fingerprint(den))
 
     def probs(res: _Result) -> np.ndarray:
         return word_probabilities(clf, res.V, res.faces, s.classifier_views)
@@ -466,7 +522,7 @@ def run(quick: bool = False, model: str | None = None, report: str | os.PathLike
         "source_faces": runs.sources["icosphere"].n_faces, "second_source": s.second_source,
         "classifier": {**dataclasses.asdict(s.classifier), "accuracy": _r(clf_accuracy),
                        "renders_per_result": s.classifier_views},
-        "counts": {"runs": len(runs.results), "global_runs": len(step_global), "localised_runs": len(step_local),
+        "counts": {"runs": len(runs.results), "cached_runs": runs.cached_runs, "global_runs": len(step_global), "localised_runs": len(step_local),
                    "words": list(s.words), "second_words": list(s.second_words), "pairs": [list(p) for p in s.pairs],
                    "seeds": list(s.seeds)},
         "step_s": {"global": _r(float(np.median(step_global))), "localised": _r(float(np.median(step_local)))},
