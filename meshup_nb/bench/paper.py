@@ -248,7 +248,8 @@ class _Result:
     V: np.ndarray  # (N,3) final vertices, normalised space
     V0: np.ndarray  # (N,3) the normalised source
     faces: np.ndarray
-    step_s: float
+    step_s: float  # median seconds a step
+    seconds: float  # the whole run's wall time (when it ran, for a cached result)
     localised: bool
     masks: dict  # localised concept -> (N,) bool 3D mask
     V_unmasked: np.ndarray  # (N,3) without the final masked solve (= V where none applies)
@@ -299,7 +300,8 @@ class _Runner:
     @staticmethod
     def _save(result: _Result, path: Path) -> None:
         arrays = {"V": result.V, "V0": result.V0, "faces": result.faces, "V_unmasked": result.V_unmasked,
-                  "step_s": np.float64(result.step_s), "localised": np.bool_(result.localised)}
+                  "step_s": np.float64(result.step_s), "seconds": np.float64(result.seconds),
+                  "localised": np.bool_(result.localised)}
         arrays.update({f"mask_{ci}": m for ci, m in result.masks.items()})
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as f:
@@ -310,7 +312,7 @@ class _Runner:
         with np.load(path) as z:
             masks = {int(k[5:]): z[k] for k in z.files if k.startswith("mask_")}
             return _Result(V=z["V"], V0=z["V0"], faces=z["faces"], step_s=float(z["step_s"]),
-                           localised=bool(z["localised"]), masks=masks, V_unmasked=z["V_unmasked"])
+                           seconds=float(z["seconds"]), localised=bool(z["localised"]), masks=masks, V_unmasked=z["V_unmasked"])
 
     def __call__(self, source: str, words, weights, seed: int = 0, control: dict | None = None,
                  overrides: tuple = ()) -> _Result:
@@ -329,10 +331,12 @@ class _Runner:
             config = replace_path(config, path, value)
         d = Deformer(self.sources[source], [f"a {w}" for w in words], list(weights), control=ctrl,
                      denoiser=self.den, config=config, device=self.device)
+        t0 = time.perf_counter()
         d.run(progress=self.progress)
+        seconds = time.perf_counter() - t0
         masks = {ci: d.roi.vertex_mask(ci).cpu().numpy() for ci in d.localized}
         result = _Result(V=d.result_vertices(source_units=False), V0=d.mesh.vertices.copy(), faces=d.mesh.faces,
-                         step_s=float(np.median([h["seconds"] for h in d.history])), localised=bool(d.localized),
+                         step_s=float(np.median([h["seconds"] for h in d.history])), seconds=seconds, localised=bool(d.localized),
                          masks=masks, V_unmasked=d.solve(final=False).double().cpu().numpy())
         self.results[key] = result
         if path is not None:
@@ -516,7 +520,7 @@ def run(quick: bool = False, model: str | None = None, report: str | os.PathLike
     step_global = [r.step_s for r in runs.results.values() if not r.localised]
     step_local = [r.step_s for r in runs.results.values() if r.localised]
     out["settings"] = {
-        "model": den.name, "device": str(device), "dtype": dtype_name(dtype), "quick": quick,
+        "model": den.name, "bundled": den.bundled, "device": str(device), "dtype": dtype_name(dtype), "quick": quick,
         "iterations": defaults.iterations,
         "views": defaults.views, "grad_accum": defaults.grad_accum, "guidance_scale": defaults.guidance.guidance_scale,
         "source_faces": runs.sources["icosphere"].n_faces, "second_source": s.second_source,
@@ -526,6 +530,8 @@ def run(quick: bool = False, model: str | None = None, report: str | os.PathLike
                    "words": list(s.words), "second_words": list(s.second_words), "pairs": [list(p) for p in s.pairs],
                    "seeds": list(s.seeds)},
         "step_s": {"global": _r(float(np.median(step_global))), "localised": _r(float(np.median(step_local)))},
+        # what the deformations cost when they ran (seconds below is this call's, cache reads included)
+        "deformation_s": round(sum(r.seconds for r in runs.results.values()), 1),
     }
     out["seconds"] = round(time.perf_counter() - t0, 1)
     if report is not None:
