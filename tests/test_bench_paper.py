@@ -94,25 +94,29 @@ def test_held_out_classifier_is_cached_by_its_settings(tmp_path):
     assert len(list(tmp_path.glob("classifier_*.pt"))) == 2  # another seed, another classifier
 
 
-def test_finished_runs_are_cached_by_their_inputs_and_the_model(tmp_path):
+def test_finished_runs_are_cached_by_their_inputs_and_the_model(tmp_path, monkeypatch):
     """A rerun (after an interrupted kernel, or to redraw the report) reads each finished
     deformation back instead of running it; another model or other inputs run afresh."""
+    monkeypatch.chdir(tmp_path)  # nothing may be written beside the cache: the working folder stays empty
     den = random_tiny_denoiser(0)
-    folder = tmp_path / model_fingerprint(den)
+    folder = tmp_path / "cache" / model_fingerprint(den)
     first = _Runner(den, QUICK, "cpu", progress=False, cache_dir=folder)
     top = np.flatnonzero(first.sources["icosphere"].vertices[:, 1] > 0.7)
     a = first("icosphere", ["cube"], [1.0])
-    local = first("icosphere", ["cone", "cube"], [0.5, 0.5], control={0: top})
+    local = first("icosphere", ["cone", "cube"], [0.5, 0.5], control={0: top}, overrides=(("roi.proximity", 0.1),))
     assert first.cached_runs == 0 and len(list(folder.glob("run_*.npz"))) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache"]
     again = _Runner(den, QUICK, "cpu", progress=False, cache_dir=folder)
-    b, local_b = again("icosphere", ["cube"], [1.0]), again("icosphere", ["cone", "cube"], [0.5, 0.5], control={0: top})
-    assert again.cached_runs == 2
+    b = again("icosphere", ["cube"], [1.0])
+    local_b = again("icosphere", ["cone", "cube"], [0.5, 0.5], control={0: top}, overrides=(("roi.proximity", 0.1),))
+    assert again.cached_runs == 2 and b.seconds == a.seconds > 0
     np.testing.assert_array_equal(a.V, b.V)
     np.testing.assert_array_equal(a.V_unmasked, b.V_unmasked)
     assert local_b.localised and set(local_b.masks) == {0}
     np.testing.assert_array_equal(local.masks[0], local_b.masks[0])
     again("icosphere", ["cube"], [1.0], seed=1)
-    assert again.cached_runs == 2 and len(list(folder.glob("run_*.npz"))) == 3  # another seed: a new run
+    again("icosphere", ["cone", "cube"], [0.5, 0.5], control={0: top})  # the same run without the override
+    assert again.cached_runs == 2 and len(list(folder.glob("run_*.npz"))) == 4  # other inputs: new runs
     assert model_fingerprint(random_tiny_denoiser(1)) != model_fingerprint(den)
 
 

@@ -321,14 +321,14 @@ class _Runner:
                None if ctrl is None else tuple(sorted(ctrl.items())), overrides)
         if key in self.results:
             return self.results[key]
-        path = self._cache_path(key)
-        if path is not None and path.is_file():
-            self.results[key] = self._load(path)
+        cached = self._cache_path(key)
+        if cached is not None and cached.is_file():
+            self.results[key] = self._load(cached)
             self.cached_runs += 1
             return self.results[key]
         config = DeformConfig(iterations=self.settings.iterations, seed=seed)
-        for path, value in overrides:
-            config = replace_path(config, path, value)
+        for field_path, value in overrides:
+            config = replace_path(config, field_path, value)
         d = Deformer(self.sources[source], [f"a {w}" for w in words], list(weights), control=ctrl,
                      denoiser=self.den, config=config, device=self.device)
         t0 = time.perf_counter()
@@ -339,8 +339,8 @@ class _Runner:
                          step_s=float(np.median([h["seconds"] for h in d.history])), seconds=seconds, localised=bool(d.localized),
                          masks=masks, V_unmasked=d.solve(final=False).double().cpu().numpy())
         self.results[key] = result
-        if path is not None:
-            self._save(result, path)
+        if cached is not None:
+            self._save(result, cached)
         return result
 
 
