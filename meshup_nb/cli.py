@@ -478,6 +478,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         options["model"] = _model_name(args.model)
     if args.report is not None:
         options["report"] = args.report
+    if args.workers is not None:
+        options["workers"] = args.workers
     try:
         result = run_benchmark(args.name, quick=args.quick, **options)
     except ValueError as exc:
@@ -581,6 +583,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="paper, deform, tiny-model: tiny | tiny-v1 | if | sd | a model id, diffusers folder or "
                             "folder of exported bundled weights (default: tiny)")
     bench.add_argument("--report", default=None, metavar="DIR", help="paper only: write DIR/EVALUATION.md and its pictures")
+    bench.add_argument("--workers", type=int, default=None, metavar="N",
+                       help="paper only: processes running the deformations, one thread each (default: one per "
+                            "CPU core, up to 8, for a bundled model on the CPU; 1 otherwise)")
     bench.set_defaults(func=_cmd_bench)
     return parser
 

@@ -129,9 +129,19 @@ def test_only_paper_takes_model_and_report():
 def test_paper_bench_quick_keys_and_report(tmp_path):
     env = {**os.environ, "MESHUP_NB_CACHE": str(tmp_path / "cache")}
     report = tmp_path / "report"
-    out = subprocess.run([sys.executable, "-m", "meshup_nb.cli", "bench", "paper", "--quick", "--json", "--report",
-                          str(report)], capture_output=True, text=True, check=True, env=env)
-    r = json.loads(out.stdout.strip().splitlines()[-1])
+    def bench(*extra):
+        out = subprocess.run([sys.executable, "-m", "meshup_nb.cli", "bench", "paper", "--quick", "--json", *extra],
+                             capture_output=True, text=True, check=True, env=env)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    r = bench("--workers", "2", "--report", str(report))
+    assert r["settings"]["workers"] == 2 and r["settings"]["counts"]["cached_runs"] == 0
+    # one process reads back every run the pool cached, and scores them the same
+    again = bench("--workers", "1")
+    assert again["settings"]["counts"]["cached_runs"] == again["settings"]["counts"]["runs"] == r["settings"]["counts"]["runs"]
+    for name in ("r_precision", "weight_guessing", "interpolation_baseline", "modified_cfg", "roi_ablation", "localisation"):
+        assert again[name] == r[name], name
+    assert again["settings"]["deformation_s"] == r["settings"]["deformation_s"]
     assert set(r) == {"r_precision", "weight_guessing", "interpolation_baseline", "modified_cfg", "roi_ablation",
                       "localisation", "settings", "seconds"}
     rp = r["r_precision"]

@@ -1,7 +1,7 @@
 """Benchmarks behind `meshup-nb bench NAME --json`.
 
 Each benchmark module defines ``run(quick: bool) -> dict``; the dict is printed as one JSON line.
-``paper`` also takes ``model`` and ``report`` (`--model`, `--report DIR`).
+``paper`` also takes ``model``, ``report`` and ``workers`` (`--model`, `--report DIR`, `--workers N`).
 Benchmarks measure; tests assert behaviour (no timing thresholds in tests).
 """
 from __future__ import annotations
@@ -23,7 +23,7 @@ BENCHMARKS = {
     "paper": "paper",
 }
 # benchmarks that take more than --quick
-OPTIONS = {"paper": ("model", "report"), "deform": ("only", "model"), "tiny-model": ("model",)}
+OPTIONS = {"paper": ("model", "report", "workers"), "deform": ("only", "model"), "tiny-model": ("model",)}
 
 
 def run_benchmark(name: str, quick: bool = False, **options) -> dict:

@@ -63,8 +63,9 @@ from meshup_nb.models.tiny.shapes import OBJECT_WORDS, shape_mesh
 from meshup_nb.models.tiny.train import render_shape_views
 from meshup_nb.registry import dtype_name, load_denoiser, resolve_device, resolve_dtype
 
-__all__ = ["PaperSettings", "ClassifierSettings", "held_out_classifier", "model_fingerprint", "word_probabilities", "r_at_1",
-           "rank_match_fraction", "spearman", "target_mass", "leakage", "mean_displacement", "run"]
+__all__ = ["PaperSettings", "ClassifierSettings", "held_out_classifier", "model_fingerprint", "auto_workers",
+           "word_probabilities", "r_at_1", "rank_match_fraction", "spearman", "target_mass", "leakage",
+           "mean_displacement", "run"]
 
 # the held-out classifier and every finished deformation (cached runs: _Runner)
 CACHE_DIR = Path(os.environ.get("MESHUP_NB_CACHE", Path.home() / ".cache" / "meshup_nb")) / "paper_classifier"
@@ -326,6 +327,13 @@ class _Runner:
             self.results[key] = self._load(cached)
             self.cached_runs += 1
             return self.results[key]
+        result = self._deform(source, words, weights, seed, ctrl, overrides)
+        self.results[key] = result
+        if cached is not None:
+            self._save(result, cached)
+        return result
+
+    def _deform(self, source: str, words, weights, seed: int, ctrl: dict | None, overrides: tuple) -> _Result:
         config = DeformConfig(iterations=self.settings.iterations, seed=seed)
         for field_path, value in overrides:
             config = replace_path(config, field_path, value)
@@ -335,13 +343,75 @@ class _Runner:
         d.run(progress=self.progress)
         seconds = time.perf_counter() - t0
         masks = {ci: d.roi.vertex_mask(ci).cpu().numpy() for ci in d.localized}
-        result = _Result(V=d.result_vertices(source_units=False), V0=d.mesh.vertices.copy(), faces=d.mesh.faces,
-                         step_s=float(np.median([h["seconds"] for h in d.history])), seconds=seconds, localised=bool(d.localized),
-                         masks=masks, V_unmasked=d.solve(final=False).double().cpu().numpy())
-        self.results[key] = result
-        if cached is not None:
-            self._save(result, cached)
-        return result
+        return _Result(V=d.result_vertices(source_units=False), V0=d.mesh.vertices.copy(), faces=d.mesh.faces,
+                       step_s=float(np.median([h["seconds"] for h in d.history])), seconds=seconds,
+                       localised=bool(d.localized), masks=masks, V_unmasked=d.solve(final=False).double().cpu().numpy())
+
+
+class _Planner(_Runner):
+    """Runs the experiments' bookkeeping without deforming: records each run not yet in the cache
+    (``planned``: the arguments of ``_Runner.__call__``) and answers it with the source itself."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.planned: list[tuple] = []
+
+    def _deform(self, source, words, weights, seed, ctrl, overrides) -> _Result:
+        self.planned.append((source, tuple(words), tuple(weights), seed, ctrl, overrides))
+        V0 = self.sources[source].vertices.astype(np.float64)
+        return _Result(V=V0, V0=V0, faces=self.sources[source].faces, step_s=0.0, seconds=0.0,
+                       localised=ctrl is not None, masks={ci: np.zeros(len(V0), dtype=bool) for ci in (ctrl or {})},
+                       V_unmasked=V0)
+
+    @staticmethod
+    def _save(result: _Result, path: Path) -> None:
+        pass  # a placeholder is no result
+
+
+_WORKER: dict = {}  # in each pool process: its _Runner
+
+
+def _worker_start(model: str, device, dtype, settings: PaperSettings, cache_dir: Path, threads: int) -> None:
+    torch.set_num_threads(threads)
+    _WORKER["runs"] = _Runner(load_denoiser(model, device=device, dtype=dtype), settings, device, progress=False,
+                              cache_dir=cache_dir)
+
+
+def _worker_deform(args: tuple) -> float:
+    source, words, weights, seed, ctrl, overrides = args
+    return _WORKER["runs"](source, words, weights, seed=seed, control=ctrl, overrides=overrides).seconds
+
+
+def _deform_in_pool(planned: list[tuple], workers: int, model: str, device, dtype, settings: PaperSettings,
+                    cache_dir: Path, progress: bool) -> None:
+    """Every planned run, ``workers`` processes of one torch thread each; each result lands in
+    ``cache_dir`` as it finishes, so an interrupted pool loses only the runs in flight."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm.auto import tqdm
+
+    # the costliest first (localised, then by the number of targets), so no worker is left alone at the end
+    order = sorted(planned, key=lambda a: (a[4] is not None, len(a[1])), reverse=True)
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_start,
+                             initargs=(model, device, dtype, settings, cache_dir, 1)) as pool:
+        futures = [pool.submit(_worker_deform, args) for args in order]
+        try:
+            for future in tqdm(as_completed(futures), total=len(futures), desc="bench paper runs", disable=not progress):
+                future.result()
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
+
+
+def auto_workers(denoiser, device) -> int:
+    """Processes for ``run(workers=None)``: one per CPU core (up to 8) for a bundled model on the
+    CPU, where one-thread processes side by side outrun one process's threads on these small
+    convolutions; one otherwise (a GPU, or a model too large to hold twice)."""
+    if torch.device(device).type != "cpu" or denoiser.bundled is None:
+        return 1
+    return max(1, min(os.cpu_count() or 1, 8))
 
 
 def _r(x, n=4):
@@ -492,31 +562,52 @@ def _localisation(runs: _Runner, s: PaperSettings, default_proximity: float, fig
 
 
 # -------------------------------------------------------------------------------------- run
-def run(quick: bool = False, model: str | None = None, report: str | os.PathLike | None = None) -> dict:
-    """All experiments on ``model`` (None: the bundled model, "tiny"); ``report``: write
-    EVALUATION.md and the picture grids into that folder."""
-    t0 = time.perf_counter()
-    s = QUICK if quick else PaperSettings()
-    device = resolve_device("auto")
-    # as the command line runs a model: float16 on a GPU, bfloat16 on CPUs that compute it natively
-    dtype = resolve_dtype("auto", device)
-    den = load_denoiser(model or "tiny", device=device, dtype=dtype)
-    clf, clf_accuracy = held_out_classifier(s.classifier, progress=not quick)
-    runs = _Runner(den, s, device, progress=not quick, cache_dir=CACHE_DIR.parent / "paper_runs" / model_fingerprint(den))
-
-    def probs(res: _Result) -> np.ndarray:
-        return word_probabilities(clf, res.V, res.faces, s.classifier_views)
-
-    defaults = resolve_config(DeformConfig(iterations=s.iterations), den)
-    # self-blending moves the mesh by weight only where the regulariser binds (bench concepts):
-    # the bundled models get the value measured there; IF/SD keep their own default (the paper's)
-    reg_weight = MESH_REG_WEIGHT if den.bundled is not None else None
+def _experiments(runs: _Runner, probs, s: PaperSettings, reg_weight, default_proximity: float) -> tuple[dict, dict]:
+    """(results by experiment, picture rows by experiment)."""
     figures: dict = {}
     out = {"r_precision": _r_precision(runs, probs, s, figures),
            "weight_guessing": _weight_guessing(runs, probs, s, figures),
            "interpolation_baseline": _interpolation(runs, probs, s, figures),
            "modified_cfg": _modified_cfg(runs, probs, s, reg_weight, figures)}
-    out["roi_ablation"], out["localisation"] = _localisation(runs, s, float(defaults.roi.proximity), figures)
+    out["roi_ablation"], out["localisation"] = _localisation(runs, s, default_proximity, figures)
+    return out, figures
+
+
+def run(quick: bool = False, model: str | None = None, report: str | os.PathLike | None = None,
+        workers: int | None = None) -> dict:
+    """All experiments on ``model`` (None: the bundled model, "tiny"); ``report``: write
+    EVALUATION.md and the picture grids into that folder; ``workers``: processes that run the
+    deformations (None: ``auto_workers``)."""
+    t0 = time.perf_counter()
+    s = QUICK if quick else PaperSettings()
+    device = resolve_device("auto")
+    # as the command line runs a model: float16 on a GPU, bfloat16 on CPUs that compute it natively
+    dtype = resolve_dtype("auto", device)
+    model = model or "tiny"
+    den = load_denoiser(model, device=device, dtype=dtype)
+    workers = auto_workers(den, device) if workers is None else int(workers)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    cache_dir = CACHE_DIR.parent / "paper_runs" / model_fingerprint(den)
+    defaults = resolve_config(DeformConfig(iterations=s.iterations), den)
+    # self-blending moves the mesh by weight only where the regulariser binds (bench concepts):
+    # the bundled models get the value measured there; IF/SD keep their own default (the paper's)
+    reg_weight = MESH_REG_WEIGHT if den.bundled is not None else None
+    proximity = float(defaults.roi.proximity)
+    pooled = 0
+    if workers > 1:
+        planner = _Planner(den, s, device, progress=False, cache_dir=cache_dir)
+        _experiments(planner, lambda res: np.full(len(OBJECT_WORDS), 1.0 / len(OBJECT_WORDS)), s, reg_weight, proximity)
+        pooled = len(planner.planned)
+        if planner.planned:
+            _deform_in_pool(planner.planned, min(workers, pooled), model, device, dtype, s, cache_dir, progress=not quick)
+    clf, clf_accuracy = held_out_classifier(s.classifier, progress=not quick)
+    runs = _Runner(den, s, device, progress=not quick, cache_dir=cache_dir)
+
+    def probs(res: _Result) -> np.ndarray:
+        return word_probabilities(clf, res.V, res.faces, s.classifier_views)
+
+    out, figures = _experiments(runs, probs, s, reg_weight, proximity)
     step_global = [r.step_s for r in runs.results.values() if not r.localised]
     step_local = [r.step_s for r in runs.results.values() if r.localised]
     out["settings"] = {
@@ -526,7 +617,9 @@ def run(quick: bool = False, model: str | None = None, report: str | os.PathLike
         "source_faces": runs.sources["icosphere"].n_faces, "second_source": s.second_source,
         "classifier": {**dataclasses.asdict(s.classifier), "accuracy": _r(clf_accuracy),
                        "renders_per_result": s.classifier_views},
-        "counts": {"runs": len(runs.results), "cached_runs": runs.cached_runs, "global_runs": len(step_global),
+        "workers": workers,
+        # cached_runs: read back from an earlier call's cache (this call's pool runs are not counted)
+        "counts": {"runs": len(runs.results), "cached_runs": runs.cached_runs - pooled, "global_runs": len(step_global),
                    "localised_runs": len(step_local),
                    "words": list(s.words), "second_words": list(s.second_words), "pairs": [list(p) for p in s.pairs],
                    "seeds": list(s.seeds)},
