@@ -5,7 +5,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-__all__ = ["sample_surface", "chamfer_distance", "normalize_to_unit_box"]
+__all__ = ["sample_surface", "chamfer_distance", "normalize_to_unit_box", "mean_dihedral_angle"]
 
 
 def normalize_to_unit_box(V: np.ndarray) -> np.ndarray:
@@ -23,6 +23,17 @@ def sample_surface(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0) -> np.nd
     if not mesh.area > 0:
         raise ValueError("cannot sample a surface whose faces all have zero area")
     return np.asarray(trimesh.sample.sample_surface(mesh, n, seed=seed)[0])
+
+
+def mean_dihedral_angle(V: np.ndarray, F: np.ndarray) -> float:
+    """Mean angle in degrees between the normals of faces that share an edge (trimesh's
+    ``face_adjacency_angles``): 0 for a plane, 5.0 for the 1280-face icosphere; crumples
+    and spikes raise it. V : (N,3); F : (F,3) int."""
+    mesh = trimesh.Trimesh(np.asarray(V, np.float64), np.asarray(F, np.int64), process=False)
+    angles = mesh.face_adjacency_angles
+    if len(angles) == 0:
+        raise ValueError("a mesh with no two faces sharing an edge has no dihedral angles")
+    return float(np.degrees(angles.mean()))
 
 
 def chamfer_distance(A: np.ndarray, B: np.ndarray) -> float:

@@ -162,6 +162,7 @@ def test_paper_bench_quick_keys_and_report(tmp_path):
         assert len(mc[mode]["displacement"]) == 3 and "spearman" in mc[mode]
     for source in ("2d", "3d"):
         assert math.isfinite(r["roi_ablation"][source]["leakage"]) and 0 < r["roi_ablation"][source]["mask_fraction"] < 1
+        assert r["roi_ablation"][source]["dihedral_deg"] > 0
     for kind in ("single", "two"):
         for prior in ("with_proximity", "without_proximity"):
             assert math.isfinite(r["localisation"][kind][prior]["leakage"])

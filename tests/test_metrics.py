@@ -1,5 +1,6 @@
-"""Shape metrics used by the benchmarks: Chamfer distance and its turn-about-the-vertical form."""
+"""Shape metrics used by the benchmarks: Chamfer distance and its turn-about-the-vertical form, dihedral angles."""
 import numpy as np
+import pytest
 
 from meshup_nb.bench.shapes import distances, surface_points
 from meshup_nb.metrics import chamfer_distance, yaw_aligned_chamfer, yaw_aligned_references
@@ -51,3 +52,21 @@ def test_surface_samples_lie_on_the_surface_spread_by_area_and_repeat_per_seed()
     assert abs(right - 0.75) < 0.03
     np.testing.assert_array_equal(P, sample_surface(V, F, 4000, seed=3))
     assert not np.array_equal(P, sample_surface(V, F, 4000, seed=4))
+
+
+def test_mean_dihedral_angle_of_a_folded_square_and_a_cube():
+    from meshup_nb.metrics import mean_dihedral_angle
+
+    # two triangles sharing the edge (0,0,0)-(1,1,0): flat, then the second folded up by 90 degrees
+    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    assert mean_dihedral_angle(V, F) == pytest.approx(0.0, abs=1e-9)
+    folded = V.copy()
+    folded[3] = [0.5, 0.5, np.sqrt(0.5)]  # the second triangle stands upright over the shared edge
+    assert mean_dihedral_angle(folded, F) == pytest.approx(90.0)
+    import trimesh
+
+    box = trimesh.creation.box()  # 12 triangles, 18 shared edges: 12 cube edges at 90, 6 diagonals at 0
+    assert mean_dihedral_angle(box.vertices, box.faces) == pytest.approx(12 * 90 / 18)
+    with pytest.raises(ValueError, match="no two faces"):
+        mean_dihedral_angle(V, F[:1])

@@ -30,12 +30,14 @@ one it changes. ``run(report=DIR)`` also writes DIR/EVALUATION.md and its pictur
 bundled model changes; ``--quick`` reports are smoke runs and say so).
 
 Counts (PaperSettings): the issue's minimums, 47 global and 5 localised deformations at the
-model's default iterations (bundled model: 450), icosphere of 1280 faces; the second source
-covers 4 of its 7 other words. Measured here on the bundled model, 2 cores shared with other jobs:
-0.31 s a step for one target and 0.92 s for two localised targets on a lightly loaded machine,
-0.49-0.66 s for one target under a load of 6; that is 2.4 h to 4.5 h for the full run, not the
-hour the issue hoped for (the minimum counts at the default iterations cannot be cut further).
-The held-out classifier trains once in ~6.5 min under that load and is cached.
+model's default iterations (the bundled model: 300), icosphere of 1280 faces; the second source
+covers 4 of its 7 other words. Measured here on the bundled model (tiny2), 2 cores: the 52 runs
+took 3672 s of deformation in one process of two threads (median step 0.22 s for a global run,
+0.30 s for a localised one), plus ~2.5 min once for the held-out classifier (cached). Two
+one-thread processes (``workers``, the default here) ran four 100-step runs in 65-66 s against
+79-81 s for one two-thread process, side by side in one session: about 1.2x, which puts the full
+run at about 55 min (an estimate from these two measurements, not timed end to end). Every finished run is cached (``_Runner``): an interrupted run resumes, and
+rewriting the report (``--report``) re-scores the cached results in seconds.
 """
 from __future__ import annotations
 
@@ -57,6 +59,7 @@ from meshup_nb.deform_config import resolve_config
 from meshup_nb.fileio import atomic_path
 from meshup_nb.keyframes import BlendSpace
 from meshup_nb.mesh import Mesh, icosphere
+from meshup_nb.metrics import mean_dihedral_angle
 from meshup_nb.models.tiny import PACKAGE_DIR, TinyModelConfig
 from meshup_nb.models.tiny.evaluate import ShapeClassifier, classify, train_classifier
 from meshup_nb.models.tiny.shapes import OBJECT_WORDS, shape_mesh
@@ -256,11 +259,15 @@ class _Result:
     V_unmasked: np.ndarray  # (N,3) without the final masked solve (= V where none applies)
 
 
+# package code that only reads, scores or shows results: editing it keeps the cached runs
+RESULT_READERS = ("bench/*.py", "widgets/*.py", "metrics.py", "export.py", "keyframes.py", "cli.py")
+
+
 def model_fingerprint(denoiser) -> str:
     """A short hash of what a deformation's result depends on besides its inputs: the model (name,
     dtype and the weights of its UNet, text encoder and autoencoder: all of a small module's, the
     first and last eight tensors of a large one's, which every fine-tune changes) and the package's
-    code outside ``bench``."""
+    code a deformation runs (all of it but ``RESULT_READERS``)."""
     h = hashlib.sha256(f"{denoiser.name}|{denoiser.dtype}".encode())
     for module in (denoiser.unet, denoiser.text_encoder, denoiser.vae):
         params = list(module.parameters()) if isinstance(module, torch.nn.Module) else []
@@ -270,7 +277,7 @@ def model_fingerprint(denoiser) -> str:
             h.update(t.detach().float().cpu().numpy().tobytes())
     package = Path(__file__).resolve().parents[1]
     for path in sorted(package.rglob("*.py")):
-        if "bench" not in path.relative_to(package).parts:
+        if not any(path.relative_to(package).match(pattern) for pattern in RESULT_READERS):
             h.update(path.read_bytes())
     return h.hexdigest()[:16]
 
@@ -408,7 +415,8 @@ def _deform_in_pool(planned: list[tuple], workers: int, model: str, device, dtyp
 def auto_workers(denoiser, device) -> int:
     """Processes for ``run(workers=None)``: one per CPU core (up to 8) for a bundled model on the
     CPU, where one-thread processes side by side outrun one process's threads on these small
-    convolutions; one otherwise (a GPU, or a model too large to hold twice)."""
+    convolutions (2 cores: 1.2x, module docstring); one otherwise (a GPU, or a model too large to
+    hold twice)."""
     if torch.device(device).type != "cpu" or denoiser.bundled is None:
         return 1
     return max(1, min(os.cpu_count() or 1, 8))
@@ -549,13 +557,18 @@ def _localisation(runs: _Runner, s: PaperSettings, default_proximity: float, fig
             m = loc[kind][name]
             rows.append((f"{kind}, {name.replace('_', ' ')}", [(f"leakage {m['leakage']}, mask {m['mask_fraction']}", res)]))
     figures["localisation"] = rows
-    roi, rows = {"prompts": [a, b], "weights": [0.5, 0.5], "proximity": default_proximity}, []
+    V0 = runs.sources["icosphere"].vertices
+    roi = {"prompts": [a, b], "weights": [0.5, 0.5], "proximity": default_proximity,
+           "source_dihedral_deg": _r(mean_dihedral_angle(V0, runs.sources["icosphere"].faces), 3)}
+    rows = []
     for source in ("2d", "3d"):  # the paper's figure: 2D maps on top, the 3D map below
         # the model's own prior: on the bundled model the 3D run is localisation's two-target run
         ov = (("roi.proximity", default_proximity),) + ((("roi.mask_source", "2d"),) if source == "2d" else ())
         res = runs("icosphere", [a, b], [0.5, 0.5], control={0: top, 1: bottom}, overrides=ov)
         m = _local_metrics(res)
-        roi[source] = {"leakage": m["leakage"], "mask_fraction": m["mask_fraction"]}
+        # the paper's case for the 3D map is consistency: per-view 2D masks give sharp artifacts
+        roi[source] = {"leakage": m["leakage"], "mask_fraction": m["mask_fraction"],
+                       "dihedral_deg": _r(mean_dihedral_angle(res.V, res.faces), 3)}
         rows.append((f"{source.upper()} ROI masks", [(f"leakage {m['leakage']}, mask {m['mask_fraction']}", res)]))
     figures["roi_ablation"] = rows
     return roi, loc

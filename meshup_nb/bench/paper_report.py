@@ -95,8 +95,13 @@ def _weight_guessing(r: dict) -> list[str]:
                     [[k, v, "; ".join(str(s) for s in wg["scores"][k])] for k, v in wg["per_pair"].items()])
     lo, hi = min(PAPER_WEIGHT_GUESSING.values()), max(PAPER_WEIGHT_GUESSING.values())
     verdict = ("above" if wg["overall"] > hi else "within" if wg["overall"] >= lo else "below")
+    lowest = {k: min(min(seed) for seed in v) for k, v in wg["scores"].items()}
+    leaning = [k for k, v in lowest.items() if v > 0.5]
+    lean = (f" Every blend of {', '.join(leaning)} scores above 0.5 (lowest "
+            f"{', '.join(str(lowest[k]) for k in leaning)}): the first word shows at every weight, even at w_A 0.2, so the "
+            "order of the weights can be read from the results but not their values." if leaning else "")
     lines += [f"Overall {wg['overall']} of the results rank where their weights do (issue target 0.9), {verdict} "
-              f"the range of the paper's users ({lo}-{hi}).", "", "![weight guessing](paper_weight_guessing.png)", ""]
+              f"the range of the paper's users ({lo}-{hi}).{lean}", "", "![weight guessing](paper_weight_guessing.png)", ""]
     return lines
 
 
@@ -136,7 +141,10 @@ def _modified_cfg(r: dict) -> list[str]:
     lines += [f"Spearman of displacement with weight: modified {_fmt(sm)}, standard {_fmt(ss)} (issue target: "
               f"modified >= 0.95 and above standard: {'met' if met else 'not met'}). At weights up to 15% the "
               f"standard CFG moves the mesh {_fmt(small_mean('standard'))} on average, the modified "
-              f"{_fmt(small_mean('modified'))}; "
+              f"{_fmt(small_mean('modified'))}"
+              + (f"; at weight 0 the standard CFG still moves it {_fmt(mc['standard']['displacement'][0])} (the null "
+                 f"prompt's bias), the modified {_fmt(mc['modified']['displacement'][0])}" if mc["weights"][0] == 0 else "")
+              + "; "
               "the paper reports (in a figure) irregular, biased results at these weights without the modified "
               f"CFG and a smooth rise with it{'' if met else ', which this run does not reproduce'}.", "",
               "![modified CFG](paper_modified_cfg.png)", ""]
@@ -149,13 +157,25 @@ def _roi(r: dict) -> list[str]:
              f"Two localised targets ({lo['control']['two']}); the cross-attention masks come from the 3D map "
              "V_R rasterised per view, or from each view's own thresholded 2D map. Leakage: mean displacement "
              "outside the 3D masks over that inside (outside's mean offset removed); mask fraction: share of "
-             "vertices inside.", ""]
-    lines += _table(["masks", "leakage", "mask fraction"], [[k, ra[k]["leakage"], ra[k]["mask_fraction"]] for k in ("2d", "3d")])
+             "vertices inside; mean dihedral angle: the mean angle between the normals of neighbouring faces, "
+             f"which creases and spikes raise (the source icosphere: {ra['source_dihedral_deg']} degrees).", ""]
+    lines += _table(["masks", "leakage", "mask fraction", "mean dihedral angle (degrees)"],
+                    [[k, ra[k]["leakage"], ra[k]["mask_fraction"], ra[k]["dihedral_deg"]] for k in ("2d", "3d")])
     l2, l3 = ra["2d"]["leakage"], ra["3d"]["leakage"]
+    d2, d3 = ra["2d"]["dihedral_deg"], ra["3d"]["dihedral_deg"]
     better = l3 is not None and l2 is not None and l3 < l2
+    # a difference under 2% of the source's own angle is the tessellation's, not a crease
+    tie = 0.02 * ra["source_dihedral_deg"]
+    smoothness = ("unknown" if d3 is None or d2 is None else "smoother" if d3 < d2 - tie else
+                  "rougher" if d3 > d2 + tie else "as smooth as the 2D maps' (within 2% of the source's angle)")
+    smoother = smoothness == "smoother"
     lines += [f"Leakage {l3} with the 3D map against {l2} with per-view 2D maps: the 3D map "
-              f"{'confines' if better else 'does not confine'} the edit better here. The paper shows (in a figure, "
-              "no number) sharp artifacts and lost detail with 2D maps.", "", "![3D ROI ablation](paper_roi_ablation.png)", "",
+              f"{'confines' if better else 'does not confine'} the edit better here. Mean dihedral angle {d3} "
+              f"against {d2} degrees: the 3D map's surface is {smoothness}. The paper "
+              "shows (in a figure, no number) sharp artifacts and lost detail with 2D maps"
+              + ("." if better and smoother else "; this run reproduces neither." if not (better or smoother)
+                 else "; this run reproduces one of the two."),
+              "", "![3D ROI ablation](paper_roi_ablation.png)", "",
               "## Localised control", "", f"Proximity prior on: geodesic falloff sigma {lo['proximity']}; off: 0 "
               f"(the paper's). Single target: {lo['control']['single']}, with the final masked solve.", ""]
     rows = []
@@ -166,9 +186,11 @@ def _roi(r: dict) -> list[str]:
     lines += _table(["targets", "prior", "leakage", "leakage before the masked solve", "mask fraction", "control in mask"], rows)
     two = lo["two"]
     lines += [f"Two targets: leakage {two['with_proximity']['leakage']} with the prior, {two['without_proximity']['leakage']} "
-              "without. A single target's final solve holds the faces outside the mask at the source, so its leakage is "
-              "small by construction; "
-              "the leakage before that solve and the mask fraction show what the ROI alone does. The paper "
+              "without. The paper's method holds nothing between two localised regions (only a single target gets the final "
+              "masked solve), so the band between the caps moves with them; leakage near or above 1 says the result "
+              "changed about as much there as inside the masks. A single target's final solve holds the faces outside "
+              "the mask at the source, so its leakage is small by construction; the leakage before that solve and the "
+              "mask fraction show what the ROI alone does. The paper "
               "shows localisation in figures only.", "", "![localisation](paper_localisation.png)", ""]
     return lines
 
