@@ -36,8 +36,9 @@ took 3672 s of deformation in one process of two threads (median step 0.22 s for
 0.30 s for a localised one), plus ~2.5 min once for the held-out classifier (cached). Two
 one-thread processes (``workers``, the default here) ran four 100-step runs in 65-66 s against
 79-81 s for one two-thread process, side by side in one session: about 1.2x, which puts the full
-run at about 55 min (an estimate from these two measurements, not timed end to end). Every finished run is cached (``_Runner``): an interrupted run resumes, and
-rewriting the report (``--report``) re-scores the cached results in seconds.
+run at about 55 min (an estimate from these two measurements, not timed end to end). Every
+finished run is cached (``_Runner``): an interrupted run resumes, and rewriting the report
+(``--report``) re-scores the cached results in seconds.
 """
 from __future__ import annotations
 
