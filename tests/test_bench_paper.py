@@ -174,3 +174,28 @@ def test_paper_bench_quick_keys_and_report(tmp_path):
         assert f"({png.name})" in text
         with Image.open(png) as img:
             assert img.format == "PNG" and img.width > 200
+
+
+@pytest.mark.slow
+def test_paper_bench_runs_an_if_folder_with_the_hub_defaults(tmp_path, monkeypatch):
+    """`--model` with a diffusers IF folder (a tiny random one): the same experiments, with the hub
+    model's own defaults (no bundled self-blending regulariser) in one process."""
+    from diffusers import DDPMScheduler
+    from guidance.guidance_components import make_if_unet, make_t5, make_tokenizer
+
+    from meshup_nb.bench import paper
+
+    root = tmp_path / "if"
+    make_if_unet().save_pretrained(root / "unet")
+    make_t5().save_pretrained(root / "text_encoder")
+    make_tokenizer().save_pretrained(root / "tokenizer")
+    DDPMScheduler(num_train_timesteps=1000, beta_schedule="squaredcos_cap_v2").save_pretrained(root / "scheduler")
+    (root / "model_index.json").write_text(json.dumps({"_class_name": "IFPipeline"}))
+    monkeypatch.setattr(paper, "CACHE_DIR", tmp_path / "cache" / "paper_classifier")
+    r = paper.run(quick=True, model=str(root), report=tmp_path / "report")
+    s = r["settings"]
+    assert s["model"] == str(root) and s["bundled"] is None and s["workers"] == 1
+    assert r["modified_cfg"]["reg_weight"] is None and s["guidance_scale"] == 100.0  # IF's own default
+    assert s["counts"]["runs"] == 21 and len(list((tmp_path / "cache" / "paper_runs").glob("*/run_*.npz"))) == 21
+    assert r["modified_cfg"]["modified"]["displacement"][0] == 0.0
+    assert "bundled weights" not in (tmp_path / "report" / "EVALUATION.md").read_text()
