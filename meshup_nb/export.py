@@ -24,22 +24,25 @@ __all__ = ["render_preview", "preview_strip", "export", "output_paths", "check_n
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".off", ".stl")  # what Mesh.save writes with UVs kept
 
 
-def render_preview(vertices, faces, cameras: Cameras, resolution: int) -> np.ndarray:
-    """(B,res,res,3) uint8 grey renders of one mesh from every camera (no gradients).
+def render_preview(vertices, faces, cameras: Cameras, resolution: int, colors=None) -> np.ndarray:
+    """(B,res,res,3) uint8 renders of one mesh from every camera (no gradients), grey or in
+    per-vertex ``colors``.
 
-    vertices : (N,3) array or tensor;  faces : (F,3)."""
+    vertices : (N,3) array or tensor;  faces : (F,3);  colors : optional (N,3) albedo in [0,1]."""
     V = torch.as_tensor(np.asarray(vertices, dtype=np.float32))
     F = torch.as_tensor(np.asarray(faces), dtype=torch.long)
+    C = None if colors is None else torch.as_tensor(np.asarray(colors, dtype=np.float32))
     with torch.no_grad():
-        imgs = render(V, F, cameras, RenderConfig(raster_res=resolution, out_res=resolution)).images
+        imgs = render(V, F, cameras, RenderConfig(raster_res=resolution, out_res=resolution), C).images
     return (imgs.clamp(0, 1).permute(0, 2, 3, 1).numpy() * 255 + 0.5).astype(np.uint8)
 
 
-def preview_strip(vertices, faces, *, n_views: int = 8, resolution: int = 128) -> np.ndarray:
-    """(res, n_views*res, 3) uint8: a horizontal strip of ring renders around the mesh."""
+def preview_strip(vertices, faces, *, n_views: int = 8, resolution: int = 128, colors=None) -> np.ndarray:
+    """(res, n_views*res, 3) uint8: a horizontal strip of ring renders around the mesh
+    (colors : optional (N,3) per-vertex albedo in [0,1])."""
     V = torch.as_tensor(np.asarray(vertices, dtype=np.float32))
     cams = ring_cameras(n_views, V, elevation=20.0, distance=3.2, fov=45.0)
-    views = render_preview(V, faces, cams, resolution)  # (B,res,res,3)
+    views = render_preview(V, faces, cams, resolution, colors)  # (B,res,res,3)
     return views.transpose(1, 0, 2, 3).reshape(resolution, n_views * resolution, 3)
 
 

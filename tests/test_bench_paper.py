@@ -199,3 +199,24 @@ def test_paper_bench_runs_an_if_folder_with_the_hub_defaults(tmp_path, monkeypat
     assert s["counts"]["runs"] == 21 and len(list((tmp_path / "cache" / "paper_runs").glob("*/run_*.npz"))) == 21
     assert r["modified_cfg"]["modified"]["displacement"][0] == 0.0
     assert "bundled weights" not in (tmp_path / "report" / "EVALUATION.md").read_text()
+
+
+def test_localised_results_are_drawn_with_their_masks_coloured():
+    from meshup_nb.bench.paper_report import GREY, MASK_COLOURS, mask_colours
+    from meshup_nb.export import preview_strip
+    from meshup_nb.mesh import icosphere
+
+    assert mask_colours({}, 4) is None  # a global result stays plain grey
+    colours = mask_colours({0: [True, False, False, False], 1: [False, False, True, False]}, 4)
+    np.testing.assert_allclose(colours, [MASK_COLOURS[0], [GREY] * 3, MASK_COLOURS[1], [GREY] * 3])
+    sphere = icosphere(2)
+    top = sphere.vertices[:, 1] > 0.0
+    grey = preview_strip(sphere.vertices, sphere.faces, n_views=1, resolution=48).astype(float)
+    tinted = preview_strip(sphere.vertices, sphere.faces, n_views=1, resolution=48,
+                           colors=mask_colours({0: top}, len(sphere.vertices))).astype(float)
+    # the camera looks down 20 degrees: the top half fills the upper rows, the lowest rows see only the bottom
+    upper, lowest = slice(5, 25), slice(37, 43)
+    assert (tinted[upper, :, 0] - tinted[upper, :, 2]).max() > 100  # orange: much more red than blue
+    assert (grey[lowest] < 250).any()  # the mesh is in those rows ...
+    np.testing.assert_allclose(tinted[lowest], grey[lowest], atol=2)  # ... and stays grey there
+    assert np.abs(grey[..., 0] - grey[..., 2]).max() <= 2

@@ -20,8 +20,22 @@ from meshup_nb.export import preview_strip
 from meshup_nb.fileio import atomic_path, atomic_write_text
 
 CELL = 96  # pixels per rendered view
+# albedo of the vertices inside each localised concept's 3D mask (by concept index), the rest grey
+MASK_COLOURS = ((0.95, 0.55, 0.15), (0.2, 0.5, 0.95))
+GREY = 0.5
 VIEWS = 2  # views per cell: front and back
 LABEL_H, ROW_LABEL_W = 14, 150
+
+
+def mask_colours(masks: dict, n: int) -> np.ndarray | None:
+    """(n,3) albedo: grey, and each localised concept's mask (concept index -> (n,) bool) in its
+    MASK_COLOURS entry; None for a result with no mask (rendered plain grey)."""
+    if not masks:
+        return None
+    colours = np.full((n, 3), GREY)
+    for ci, mask in sorted(masks.items()):
+        colours[np.asarray(mask, dtype=bool)] = MASK_COLOURS[ci % len(MASK_COLOURS)]
+    return colours
 
 
 def picture_grid(rows) -> Image.Image:
@@ -37,7 +51,8 @@ def picture_grid(rows) -> Image.Image:
         draw.text((4, y + LABEL_H + CELL // 2 - 6), label, fill="black")
         for c, (caption, res) in enumerate(cells):
             x = ROW_LABEL_W + c * VIEWS * CELL
-            strip = preview_strip(np.asarray(res.V, dtype=np.float32), res.faces, n_views=VIEWS, resolution=CELL)
+            strip = preview_strip(np.asarray(res.V, dtype=np.float32), res.faces, n_views=VIEWS, resolution=CELL,
+                                  colors=mask_colours(res.masks, len(res.V)))
             img.paste(Image.fromarray(strip), (x, y + LABEL_H))
             draw.text((x + 3, y + 1), caption, fill="black")
     return img
@@ -217,7 +232,8 @@ def write_report(result: dict, figures: dict, folder: Path) -> dict:
             f"{s['second_source']}; {s['counts']['runs']} deformations. Results are classified by a shape classifier "
             f"that guided and tuned nothing: trained here on renders of the reference shapes (seed "
             f"{s['classifier']['seed']}, data seed {s['classifier']['data_seed']}), accuracy {s['classifier']['accuracy']} "
-            "on fresh renders. Pictures: two views a result (front, back).", ""]
+            "on fresh renders. Pictures: two views a result (front, back); in a localised result the vertices "
+            "inside the first concept's 3D mask are orange, the second's blue.", ""]
     if s["quick"]:
         head += ["**Smoke settings (`--quick`): a few steps a run. These numbers say nothing about the method.**", ""]
     body = _r_precision(result, s) + _weight_guessing(result) + _interpolation(result) + _modified_cfg(result) + _roi(result)
