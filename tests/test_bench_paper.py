@@ -220,3 +220,37 @@ def test_localised_results_are_drawn_with_their_masks_coloured():
     assert (grey[lowest] < 250).any()  # the mesh is in those rows ...
     np.testing.assert_allclose(tinted[lowest], grey[lowest], atol=2)  # ... and stays grey there
     assert np.abs(grey[..., 0] - grey[..., 2]).max() <= 2
+
+
+@pytest.mark.slow
+def test_pool_workers_end_when_the_benchmark_is_killed(tmp_path):
+    """A benchmark killed outright (SIGKILL: no clean-up runs) leaves no worker deforming on."""
+    import signal
+    import time
+
+    import psutil
+
+    script = (
+        "import dataclasses, torch\n"
+        "from meshup_nb.bench.paper import QUICK, _deform_in_pool\n"
+        "s = dataclasses.replace(QUICK, iterations=100000)\n"
+        "_deform_in_pool([('icosphere', ('cube',), (1.0,), 0, None, ())], 1, 'tiny', torch.device('cpu'),\n"
+        f"                torch.float32, s, {str(tmp_path)!r}, progress=False)\n"
+    )
+    bench = subprocess.Popen([sys.executable, "-c", script], env={**os.environ, "OMP_NUM_THREADS": "1"})
+    try:
+        deadline = time.time() + 120
+        workers = []
+        while time.time() < deadline and not workers:  # the worker that loads the model and deforms
+            workers = [c for c in psutil.Process(bench.pid).children(recursive=True)
+                       if "spawn_main" in " ".join(c.cmdline())]
+            time.sleep(0.5)
+        assert workers, "no pool worker started"
+        time.sleep(3)  # well into its run
+        os.kill(bench.pid, signal.SIGKILL)
+        bench.wait()
+        gone, alive = psutil.wait_procs(workers, timeout=20)
+        assert not alive, f"workers still running after the benchmark was killed: {[p.pid for p in alive]}"
+    finally:
+        if bench.poll() is None:
+            bench.kill()

@@ -266,10 +266,10 @@ RESULT_READERS = ("bench/*.py", "widgets/*.py", "metrics.py", "export.py", "keyf
 
 def model_fingerprint(denoiser) -> str:
     """A short hash of what a deformation's result depends on besides its inputs: the model (name,
-    dtype and the weights of its UNet, text encoder and autoencoder: all of a small module's, the
+    dtype, device type and the weights of its UNet, text encoder and autoencoder: all of a small module's, the
     first and last eight tensors of a large one's, which every fine-tune changes) and the package's
     code a deformation runs (all of it but ``RESULT_READERS``)."""
-    h = hashlib.sha256(f"{denoiser.name}|{denoiser.dtype}".encode())
+    h = hashlib.sha256(f"{denoiser.name}|{denoiser.dtype}|{denoiser.device.type}".encode())
     for module in (denoiser.unet, denoiser.text_encoder, denoiser.vae):
         params = list(module.parameters()) if isinstance(module, torch.nn.Module) else []
         if sum(p.numel() for p in params) > 50_000_000:
@@ -379,7 +379,18 @@ class _Planner(_Runner):
 _WORKER: dict = {}  # in each pool process: its _Runner
 
 
+def _exit_with(parent: int, poll_s: float = 1.0) -> None:
+    """End this process once ``parent`` is gone (the parent pid changes when it dies): a pool
+    worker outliving a killed benchmark would go on deforming, unseen, for the rest of its queue."""
+    while os.getppid() == parent:
+        time.sleep(poll_s)
+    os._exit(1)
+
+
 def _worker_start(model: str, device, dtype, settings: PaperSettings, cache_dir: Path, threads: int) -> None:
+    import threading
+
+    threading.Thread(target=_exit_with, args=(os.getppid(),), daemon=True).start()
     torch.set_num_threads(threads)
     _WORKER["runs"] = _Runner(load_denoiser(model, device=device, dtype=dtype), settings, device, progress=False,
                               cache_dir=cache_dir)
