@@ -69,8 +69,8 @@ class DeformConfig:
     roi: ROIConfig = field(default_factory=ROIConfig)  # defaults: see ROIConfig
     camera: CameraConfig | None = None  # None: the denoiser's training distribution / official ranges
     # A view curriculum: from `late_camera_from` x iterations on, views come from `late_camera`.
-    # None: the denoiser's default (tiny: views from above after the first third, see
-    # denoiser_defaults; IF/SD: no switch). An explicit `camera` alone also means no switch.
+    # None: the denoiser's default (tiny-v1: views from above after the first third, see
+    # denoiser_defaults; tiny2 and IF/SD: no switch). An explicit `camera` alone also means no switch.
     late_camera: CameraConfig | None = None
     late_camera_from: float | None = ranged(None, ge=0, le=1)  # a fraction of the iterations (1: no switch)
     checkpoint_every: int = ranged(50, ge=1)  # steps between checkpoints (with a checkpoint path): here, a Ctrl-C loses <= 50
@@ -159,7 +159,14 @@ def denoiser_defaults(denoiser: Denoiser) -> dict:
             table.update({"iterations": 300, "reg_weight": 2000.0, "lr": 0.0075,
                           # its self-attention is local enough for the paper's ROI: the top cap as control,
                           # 150 steps, no prior: leakage 0.0068, mask IoU 0.8431 (with 0.15: 0.0078, 1.0)
-                          "roi.proximity": 0.0})
+                          "roi.proximity": 0.0,
+                          # measured on the shipped 16,000-step weights (MODEL_CARD.md, "Deformation
+                          # defaults on the shipped weights"): icosphere(4) -> cube / cone / capsule,
+                          # 300 steps, rel. Chamfer cube 0.3902, cone 0.1075 with guidance 25 and the training
+                          # views throughout, against 0.5596, 0.3939 with guidance 10 and tiny-v1's switch
+                          # to views from above (which leaves the cube's bottom, seen only edge-on, round)
+                          "guidance.guidance_scale": 25.0,
+                          "late_camera": camera, "late_camera_from": 1.0})
         return table
     return {
         "lr": 0.0025,  # official code

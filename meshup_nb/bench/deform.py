@@ -22,7 +22,7 @@ from meshup_nb.roi import ROIConfig
 WORDS = ("cube", "cone", "capsule")
 BLEND = ("cube", "cone")
 # a second pair, both round about the vertical axis: the cube is the hard word from a sphere
-# (it needs the full default run with its views from above, MODEL_CARD.md)
+# (its bottom is seen only edge-on, models/tiny2/MODEL_CARD.md)
 BLEND_ROUND = ("capsule", "cone")
 BLEND_WEIGHTS = (0.0, 0.3, 0.5, 0.7, 1.0)
 

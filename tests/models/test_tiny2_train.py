@@ -162,7 +162,7 @@ def test_exported_weights_errors_name_the_file(straight, tmp_path):
 
 
 def test_a_folder_of_exported_weights_loads_by_path_with_its_own_defaults(straight, tmp_path):
-    from meshup_nb.deform_config import denoiser_defaults
+    from meshup_nb.deform_config import DeformConfig, denoiser_defaults, resolve_config
     from meshup_nb.models.tiny2 import export_weights, load_exported_denoiser
     from meshup_nb.registry import load_denoiser
 
@@ -177,7 +177,15 @@ def test_a_folder_of_exported_weights_loads_by_path_with_its_own_defaults(straig
                                direct.predict_noise(x, 300, emb), rtol=0, atol=0.1)
     # tiny2's own measured table: not the hub models' 2400 iterations, nor tiny-v1's 450
     assert denoiser_defaults(by_path)["iterations"] == 300
-    assert denoiser_defaults(load_denoiser("tiny-v1"))["iterations"] == 450
+    v1 = load_denoiser("tiny-v1")
+    assert denoiser_defaults(v1)["iterations"] == 450
+    # tiny2 deforms with its training views throughout at guidance 25; tiny-v1 keeps its switch to
+    # views from above and the model's own guidance; the image-space default stays the model's
+    mine, theirs = resolve_config(DeformConfig(), by_path), resolve_config(DeformConfig(), v1)
+    assert mine.late_camera == mine.camera and mine.late_camera_from == 1.0
+    assert mine.guidance.guidance_scale == 25.0 and by_path.default_guidance_scale == 10.0
+    assert theirs.late_camera.elevation == (30.0, 60.0) and theirs.late_camera_from == pytest.approx(1 / 3)
+    assert theirs.guidance.guidance_scale == v1.default_guidance_scale
 
 
 def test_bench_tiny_model_measures_an_exported_latent_model(straight, tmp_path):
