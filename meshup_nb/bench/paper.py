@@ -46,6 +46,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -388,8 +389,6 @@ def _exit_with(parent: int, poll_s: float = 1.0) -> None:
 
 
 def _worker_start(model: str, device, dtype, settings: PaperSettings, cache_dir: Path, threads: int) -> None:
-    import threading
-
     threading.Thread(target=_exit_with, args=(os.getppid(),), daemon=True).start()
     torch.set_num_threads(threads)
     _WORKER["runs"] = _Runner(load_denoiser(model, device=device, dtype=dtype), settings, device, progress=False,

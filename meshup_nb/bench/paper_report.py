@@ -18,11 +18,12 @@ from meshup_nb.bench.paper import (
 )
 from meshup_nb.export import preview_strip
 from meshup_nb.fileio import atomic_path, atomic_write_text
+from meshup_nb.render import RenderConfig
 
 CELL = 96  # pixels per rendered view
 # albedo of the vertices inside each localised concept's 3D mask (by concept index), the rest grey
 MASK_COLOURS = ((0.95, 0.55, 0.15), (0.2, 0.5, 0.95))
-GREY = 0.5
+GREY = RenderConfig.grey  # the renderer's untextured albedo: outside the masks, as a global result
 VIEWS = 2  # views per cell: front and back
 LABEL_H, ROW_LABEL_W = 14, 150
 
