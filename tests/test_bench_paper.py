@@ -16,6 +16,7 @@ from meshup_nb.bench import run_benchmark
 from meshup_nb.bench.paper import (
     QUICK,
     ClassifierSettings,
+    _Planner,
     _Runner,
     held_out_classifier,
     leakage,
@@ -118,6 +119,20 @@ def test_finished_runs_are_cached_by_their_inputs_and_the_model(tmp_path, monkey
     again("icosphere", ["cone", "cube"], [0.5, 0.5], control={0: top})  # the same run without the override
     assert again.cached_runs == 2 and len(list(folder.glob("run_*.npz"))) == 4  # other inputs: new runs
     assert model_fingerprint(random_tiny_denoiser(1)) != model_fingerprint(den)
+
+
+def test_the_pool_planner_reads_the_cache_but_never_writes_it(tmp_path):
+    """Before the pool runs, the planner lists the runs not yet cached; its placeholders (the
+    source itself) must not land in the cache, or the next run would read them back as results."""
+    den = random_tiny_denoiser(0)
+    folder = tmp_path / "cache"
+    _Runner(den, QUICK, "cpu", progress=False, cache_dir=folder)("icosphere", ["cube"], [1.0])
+    planner = _Planner(den, QUICK, "cpu", progress=False, cache_dir=folder)
+    planner("icosphere", ["cube"], [1.0])
+    placeholder = planner("icosphere", ["cone"], [1.0])
+    assert planner.cached_runs == 1 and [p[1] for p in planner.planned] == [("cone",)]
+    np.testing.assert_array_equal(placeholder.V, placeholder.V0)
+    assert len(list(folder.glob("run_*.npz"))) == 1
 
 
 def test_only_paper_takes_model_and_report():

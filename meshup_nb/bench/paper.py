@@ -291,6 +291,8 @@ class _Runner:
     its inputs; the folder should be per ``model_fingerprint``), and found there on the next run:
     an interrupted benchmark resumes where it stopped, and a report rerun costs no deformation."""
 
+    stores_results = True  # whether a finished run is written to cache_dir
+
     def __init__(self, denoiser, settings: PaperSettings, device, progress: bool, cache_dir: Path | None = None):
         self.den, self.settings, self.device, self.progress = denoiser, settings, device, progress
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
@@ -338,7 +340,7 @@ class _Runner:
             return self.results[key]
         result = self._deform(source, words, weights, seed, ctrl, overrides)
         self.results[key] = result
-        if cached is not None:
+        if cached is not None and self.stores_results:
             self._save(result, cached)
         return result
 
@@ -359,7 +361,10 @@ class _Runner:
 
 class _Planner(_Runner):
     """Runs the experiments' bookkeeping without deforming: records each run not yet in the cache
-    (``planned``: the arguments of ``_Runner.__call__``) and answers it with the source itself."""
+    (``planned``: the arguments of ``_Runner.__call__``) and answers it with the source itself.
+    It reads the cache but never writes it: a placeholder is no result."""
+
+    stores_results = False
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -371,10 +376,6 @@ class _Planner(_Runner):
         return _Result(V=V0, V0=V0, faces=self.sources[source].faces, step_s=0.0, seconds=0.0,
                        localised=ctrl is not None, masks={ci: np.zeros(len(V0), dtype=bool) for ci in (ctrl or {})},
                        V_unmasked=V0)
-
-    @staticmethod
-    def _save(result: _Result, path: Path) -> None:
-        pass  # a placeholder is no result
 
 
 _WORKER: dict = {}  # in each pool process: its _Runner
