@@ -4,7 +4,8 @@ A checkpoint is one ``torch.save`` dict (a zip file): J, the Adam state, V_R (th
 accumulator), the RNG, the step and history, the config tree (``DeformConfig.to_dict``; the flat
 dicts written before the config had sections are read too), the concepts (``Concept.to_dict``:
 learned artifacts by file, sha256 and base model, saved beside the checkpoint when they have no
-file yet), the weights, the denoiser's name and the source mesh.
+file yet), the weights, the source mesh, and what the run ran on: the denoiser's name and
+fingerprint, its dtype and the source LoRA's digest, which ``resume`` refuses to change.
 
 ``read`` verifies before anything is used: the zip's CRC32 of every member (``torch.load`` does not
 check them, so flipped bytes would land in J), the keys and types, J finite and plausible, the step
@@ -12,6 +13,7 @@ against the history, the weights, the RNG state and the config.
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import zipfile
 from collections.abc import Sequence
@@ -28,7 +30,7 @@ from meshup_nb.guidance.bsd import validate_weights
 from meshup_nb.mesh import Mesh
 
 __all__ = ["CHECKPOINT_VERSION", "CheckpointError", "state_dict", "save", "load_state", "read", "resume",
-           "differences"]
+           "differences", "setup_differences", "adapter_digest"]
 
 CHECKPOINT_VERSION = 2  # 2: the config is the nested tree; 1: the flat config (still read)
 READABLE_VERSIONS = (1, 2)
@@ -58,9 +60,49 @@ def state_dict(deformer, folder: str | os.PathLike | None = None) -> dict:
         config=deformer.config.to_dict(),
         concepts=[c.to_dict(folder) for c in deformer.concepts],
         weights=list(deformer.weights),
-        denoiser=deformer.denoiser.name,
         mesh=dict(vertices=deformer.source.vertices, faces=deformer.source.faces, path=deformer.source.source),
+        **setup_record(deformer.denoiser, deformer.source_lora),
     )
+
+
+def adapter_digest(adapter) -> str:
+    """sha256 of what a LoRA adapter does (its weights, token embedding, rank, alpha, targets and
+    base model), not of the name or token it runs under, which attaching may change."""
+    h = hashlib.sha256()
+    for key in sorted(adapter.weights):
+        h.update(key.encode())
+        h.update(adapter.weights[key].detach().float().cpu().numpy().tobytes())
+    h.update(adapter.token_embedding.detach().float().cpu().numpy().tobytes())
+    h.update(repr((adapter.rank, float(adapter.alpha), tuple(adapter.target_modules), adapter.fingerprint)).encode())
+    return h.hexdigest()
+
+
+def setup_record(denoiser, source_lora) -> dict:
+    """What a run ran on, as checkpoints and config.json record it: the model's name and
+    fingerprint, its dtype, and the source LoRA's digest (None without one)."""
+    from meshup_nb.registry import dtype_name
+    from meshup_nb.tokens import model_fingerprint
+
+    return dict(denoiser=denoiser.name, model_fingerprint=model_fingerprint(denoiser), dtype=dtype_name(denoiser.dtype),
+                source_lora=None if source_lora is None else adapter_digest(source_lora))
+
+
+def setup_differences(state: dict, denoiser, source_lora) -> list[str]:
+    """How ``denoiser`` and ``source_lora`` differ from the model, dtype and source LoRA that
+    ``state`` (a checkpoint) records, one line each; what an old checkpoint does not record is
+    not compared."""
+    mine = setup_record(denoiser, source_lora)
+    out = []
+    if "model_fingerprint" in state and state["model_fingerprint"] != mine["model_fingerprint"]:
+        out.append(f"model {mine['denoiser']!r} (fingerprint {mine['model_fingerprint']}; checkpoint: "
+                   f"{state.get('denoiser')!r}, fingerprint {state['model_fingerprint']})")
+    if "dtype" in state and state["dtype"] != mine["dtype"]:
+        out.append(f"dtype {mine['dtype']} (checkpoint: {state['dtype']})")
+    if "source_lora" in state and state["source_lora"] != mine["source_lora"]:
+        def shown(digest):
+            return "none" if digest is None else f"sha256 {digest[:12]}..."
+        out.append(f"source LoRA {shown(mine['source_lora'])} (checkpoint: {shown(state['source_lora'])})")
+    return out
 
 
 def save(deformer, path: str | os.PathLike, state: dict | None = None) -> Path:
@@ -159,6 +201,10 @@ def _check(state: dict, path: Path) -> None:
         bad("the mesh entry lacks vertices, faces or path")
     if not isinstance(state["config"], dict):
         bad(f"config must be a dict, got {type(state['config']).__name__}")
+    for key in ("denoiser", "model_fingerprint", "dtype", "source_lora"):  # absent from older checkpoints
+        value = state.get(key)
+        if value is not None and not isinstance(value, str):
+            bad(f"{key} must be a string, got {type(value).__name__}")
 
 
 def read(path: str | os.PathLike) -> dict:
@@ -241,8 +287,22 @@ def resume(
             f"{[c['prompt'] for c in state['concepts']]}"
         )
     config = _config(state, path)
+    if denoiser is None or isinstance(denoiser, (str, os.PathLike)):
+        # a model given by name loads in the dtype the run used
+        from meshup_nb.registry import DTYPES, load_denoiser, resolve_device
+
+        name = state.get("denoiser") if denoiser is None else os.fspath(denoiser)
+        if not name:
+            raise CheckpointError(f"checkpoint {path} does not name its model; pass denoiser=")
+        denoiser = load_denoiser(name, device=resolve_device(device), dtype=DTYPES.get(state.get("dtype"), torch.float32))
+    changed = setup_differences(state, denoiser, source_lora)
+    if changed:
+        raise CheckpointError(
+            f"checkpoint {path} was written by a run on another setup: {'; '.join(changed)}. Resume with the "
+            f"run's own model, dtype and source LoRA (meshup-nb deform: the --model, --dtype and --source-lora it "
+            f"started with), or start over")
     try:
-        deformer = deformer_cls(mesh, concepts, state["weights"], denoiser=denoiser or state["denoiser"],
+        deformer = deformer_cls(mesh, concepts, state["weights"], denoiser=denoiser,
                                 config=config, checkpoint=path, device=device, source_lora=source_lora)
     except ValueError as exc:  # ModelMismatchError: learned concepts of another base model
         raise CheckpointError(f"checkpoint {path} cannot be resumed with this model: {exc}") from exc

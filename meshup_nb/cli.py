@@ -10,6 +10,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from meshup_nb.fileio import OWNER_MARK  # marks folders meshup-nb wrote, so reruns may replace them
+
 if TYPE_CHECKING:
     from meshup_nb.mesh import Mesh
 
@@ -20,7 +22,9 @@ def _model_name(given: str) -> str:
     """--model's value as ``load_denoiser`` takes it: the short aliases resolved, anything else as given."""
     return MODEL_ALIASES.get(given, given)
 
-OWNER_MARK = ".meshup_nb_output"  # marks folders this command wrote, so reruns may replace them
+# each keyframe is a whole deformation run (minutes on the bundled model): a grid past this is a
+# typo, and enumerating it would hang before anything is printed
+MAX_KEYFRAMES = 1000
 
 
 class CLIError(Exception):
@@ -55,14 +59,36 @@ def _read_ids(path: str, source: Mesh, default_numbering: str) -> np.ndarray:
         raise CLIError(f"control vertex file: {exc}") from exc
     if ids.size == 0:
         raise CLIError(f"control vertex file {path} holds no vertex ids")
+    from meshup_nb.mesh import MeshError
+
     numbering = numbering or default_numbering
-    n = len(source.index_map) if numbering == "file" else source.n_vertices
+    n = source.n_file_vertex_ids if numbering == "file" else source.n_vertices
     bad = ids[(ids < 0) | (ids >= n)]
     if bad.size:
         raise CLIError(f"control vertex file {path}: {numbering}-numbered ids {bad[:5].tolist()} are out of range "
-                       f"for {n} vertices (valid 0..{n - 1})"
+                       f"for {n} vertices (valid 0-based ids 0..{n - 1})"
                        + (" (--control-numbering geometry reads welded ids)" if numbering == "file" else ""))
-    return np.unique(source.to_geometry_ids(ids)) if numbering == "file" else ids
+    if numbering != "file":
+        return ids
+    try:
+        return np.unique(source.to_geometry_ids(ids))
+    except MeshError as exc:  # an id of a vertex no face uses
+        raise CLIError(f"control vertex file {path}: {str(exc).partition(': ')[2]}") from exc
+
+
+def _attach_negative_control(argv: list[str]) -> list[str]:
+    """``--control -1:FILE`` as ``--control=-1:FILE``: argparse takes a value starting with '-' and
+    not a plain number for an option and stops with "expected one argument", where the index
+    deserves _parse_control's message naming the valid range."""
+    out, k = [], 0
+    while k < len(argv):
+        if argv[k] == "--control" and k + 1 < len(argv) and argv[k + 1][:1] == "-" and argv[k + 1][1:2].isdigit():
+            out.append(f"--control={argv[k + 1]}")
+            k += 2
+        else:
+            out.append(argv[k])
+            k += 1
+    return out
 
 
 def _parse_control(items: list[str], n_concepts: int, source: Mesh,
@@ -70,10 +96,11 @@ def _parse_control(items: list[str], n_concepts: int, source: Mesh,
     control = {}
     for item in items or []:
         index, sep, path = item.partition(":")
-        if not sep or not index.isdigit():
+        if not sep or not (index[1:] if index[:1] == "-" else index).isdigit():
             raise CLIError(f"--control takes CONCEPT_INDEX:FILE (e.g. 0:head_ids.txt), got {item!r}")
-        if int(index) >= n_concepts:
-            raise CLIError(f"--control {item!r}: concept index {index} out of range for {n_concepts} concept(s)")
+        if not 0 <= int(index) < n_concepts:
+            raise CLIError(f"--control {item!r}: concept index {index} out of range for {n_concepts} concept(s): "
+                           f"give 0..{n_concepts - 1}, the 0-based position of the concept on the command line")
         if int(index) in control:
             raise CLIError(f"--control {item!r}: concept {index} already has a --control file; give one file per "
                            f"concept (merge the ids into one file)")
@@ -81,16 +108,25 @@ def _parse_control(items: list[str], n_concepts: int, source: Mesh,
     return control
 
 
+def output_folder(value: str) -> Path:
+    """--out as a folder; an empty or blank value is refused: it would mean the current folder,
+    whose files --overwrite then replaces."""
+    if not value.strip():
+        raise CLIError(f"--out {value!r} names no folder; give one (e.g. --out runs/cube), or --out . to write "
+                       f"into the current folder")
+    return Path(value)
+
+
 def check_output(out: Path, overwrite: bool, resume: bool) -> None:
     """Refuse a folder holding someone else's files unless --overwrite, and an --out below a file."""
-    from meshup_nb.fileio import LOCK_NAME
+    from meshup_nb.fileio import foreign_entries
 
     for parent in [out, *out.parents]:
         if parent.exists() and not parent.is_dir():
             raise CLIError(f"--out {out}: {parent} exists and is not a folder; choose another --out")
         if parent.exists():
             break
-    if out.is_dir() and any(p.name not in (OWNER_MARK, LOCK_NAME) for p in out.iterdir()):
+    if foreign_entries(out):
         ours = (out / OWNER_MARK).is_file()
         if not (ours and resume) and not overwrite:
             owner = "an earlier meshup-nb run" if ours else "files meshup-nb did not write"
@@ -102,18 +138,23 @@ def check_output(out: Path, overwrite: bool, resume: bool) -> None:
 
 def prepare_output(out: Path, overwrite: bool, resume: bool) -> None:
     """``check_output``, then create the folder and mark it as this command's."""
+    from meshup_nb.fileio import mark_own
+
     check_output(out, overwrite, resume)
     out.mkdir(parents=True, exist_ok=True)
-    (out / OWNER_MARK).write_text("written by meshup-nb\n")
+    mark_own(out)
 
 
-def _config_from_args(args):
+def _config_from_args(args, denoiser=None):
     """DeformConfig from --iters, --seed and each --set PATH=VALUE, in order. PATH is any dotted
     path through the config tree (guidance.max_batch, roi.threshold, camera.elevation, ...); VALUE
     is parsed as JSON when it is JSON (numbers, [lists], {objects}, null, true), else taken as a
-    string, and checked against the field's type."""
+    string, and checked against the field's type. The tree is checked once all are applied, so
+    settings checked together may come in any order. A path into a section the model fills
+    (camera.elevation) starts from ``denoiser``'s own section (deform_config.apply_settings);
+    without one, from the class defaults: call it again with the model once it is loaded."""
     from meshup_nb.config import ConfigError, replace_path
-    from meshup_nb.deform_config import LEGACY_PATHS, DeformConfig
+    from meshup_nb.deform_config import DeformConfig, apply_settings
 
     config = DeformConfig()
     for flag, path, value in (("--iters", "iterations", args.iters), ("--seed", "seed", args.seed)):
@@ -121,23 +162,20 @@ def _config_from_args(args):
             config = replace_path(config, path, value)
         except ConfigError as exc:
             raise CLIError(f"{flag} {value}: {str(exc).partition(': ')[2]}") from exc
+    items = []
     for item in getattr(args, "set", None) or []:
         key, sep, raw = item.partition("=")
         key = key.strip()
         if not sep or not key:
             raise CLIError(f"--set {item!r}: expected PATH=VALUE, e.g. --set guidance.guidance_scale=20")
         try:
-            value = json.loads(raw)
+            items.append((key, json.loads(raw)))
         except json.JSONDecodeError:
-            value = raw
-        try:
-            if key in LEGACY_PATHS or key == "t_range":  # the flat names from before the sections
-                config = DeformConfig.apply_legacy(config, key, value)
-            else:
-                config = replace_path(config, key, value)
-        except ConfigError as exc:
-            raise CLIError(f"--set {exc}") from exc
-    return config
+            items.append((key, raw))
+    try:
+        return apply_settings(config, items, denoiser)
+    except ConfigError as exc:
+        raise CLIError(f"--set {exc}") from exc
 
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp")
@@ -154,10 +192,36 @@ class _ConceptAction(argparse.Action):
 
 
 def _named(spec: str, flag: str) -> tuple[str, str]:
+    """(NAME, PATH) of NAME=PATH; NAME must be a plain name, as it labels the learned artifact."""
+    from meshup_nb.names import check_name, shorten
+
     name, sep, value = spec.partition("=")
     if not sep or not name.strip() or not value.strip():
-        raise CLIError(f"{flag} takes NAME=PATH (e.g. {flag} mug=photos/), got {spec!r}")
+        raise CLIError(f"{flag} takes NAME=PATH (e.g. {flag} mug=photos/), got {shorten(spec)}")
+    try:
+        check_name(name.strip(), f"{flag} {shorten(spec)}: the name")
+    except ValueError as exc:
+        raise CLIError(str(exc)) from exc
     return name.strip(), value.strip()
+
+
+def _check_concept_args(args) -> None:
+    """Every --concept / --image-concept / --mesh-concept well formed and every name given once,
+    before anything is loaded, learned or written."""
+    from meshup_nb.names import shorten
+
+    names = {}
+    for kind, spec in args.concepts or []:
+        if kind == "text":
+            if not spec.strip():
+                raise CLIError(f"--concept {shorten(spec)} is an empty prompt; give words such as --concept 'a cube'")
+            continue
+        flag = f"--{kind}-concept"
+        name, _ = _named(spec, flag)
+        if name in names:
+            raise CLIError(f"{flag} {shorten(spec)}: a concept named {name!r} is already given ({names[name]}); "
+                           f"use distinct names")
+        names[name] = f"{flag} {shorten(spec)}"
 
 
 def _image_files(value: str, flag: str) -> list[Path]:
@@ -166,7 +230,10 @@ def _image_files(value: str, flag: str) -> list[Path]:
     files = []
     for p in paths:
         if p.is_dir():
-            found = sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
+            try:
+                found = sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES and q.is_file())
+            except OSError as exc:
+                raise CLIError(f"{flag}: cannot list the folder {p} ({exc.strerror or exc})") from exc
             if not found:
                 raise CLIError(f"{flag}: folder {p} holds no images ({', '.join(IMAGE_SUFFIXES)})")
             files += found
@@ -188,12 +255,17 @@ def _cache_key(*parts) -> str:
 
 
 def _cached_artifact(out: Path, name: str, key: str, learn, load):
-    """The artifact cached as out/concepts/NAME.safetensors when it was learned from the same
-    inputs (``key``), else ``learn()`` saved there; returns what ``load(path)`` gives."""
+    """The artifact cached as out/concepts/NAME-KEY.safetensors (KEY: the head of ``key``, the hash
+    of everything it is learned from) when it exists, else ``learn()`` saved there; returns what
+    ``load(path)`` gives. Both files are checked to resolve inside ``out``."""
     from meshup_nb.fileio import atomic_write_text
+    from meshup_nb.names import check_name, inside
 
-    folder = out / "concepts"
-    path, meta = folder / f"{name}.safetensors", folder / f"{name}.json"
+    stem = f"{check_name(name, 'concept name')}-{key[:16]}"
+    try:
+        path, meta = inside(out, "concepts", f"{stem}.safetensors"), inside(out, "concepts", f"{stem}.json")
+    except ValueError as exc:
+        raise CLIError(f"--out {out}: {exc}") from exc
     if path.is_file() and meta.is_file():
         try:
             if json.loads(meta.read_text()).get("key") == key:
@@ -209,44 +281,57 @@ def _cached_artifact(out: Path, name: str, key: str, learn, load):
 
 def _concepts_from_args(args, denoiser, out: Path, source: Mesh) -> list:
     """Concept objects of --concept / --image-concept / --mesh-concept, in command-line order;
-    learned ones come from the output folder's cache when their inputs are unchanged."""
-    from meshup_nb.concepts import Concept, load_concept
-    from meshup_nb.inversion import InversionConfig, invert_images
+    learned ones come from the output folder's cache when their inputs are unchanged. Every input
+    (names, prompts, image and mesh files) is read and checked before the first one is learned."""
+    from meshup_nb.concepts import Concept, check_prompt, load_concept
+    from meshup_nb.inversion import InversionConfig, invert_images, prepare_images
     from meshup_nb.lora import LoRAConfig, fit_mesh_lora
     from meshup_nb.mesh import Mesh, MeshError
+    from meshup_nb.names import shorten
     from meshup_nb.tokens import model_fingerprint
 
-    concepts, names = [], set()
+    _check_concept_args(args)
+    plans = []  # (flag and spec, a text Concept | (name, key, learn))
     steps = args.learn_steps
+    fingerprint = model_fingerprint(denoiser)
     for kind, spec in args.concepts or []:
-        if kind == "text":
-            concepts.append(Concept(spec))
-            continue
-        flag = f"--{kind}-concept"
-        name, value = _named(spec, flag)
-        if name in names:
-            raise CLIError(f"{flag} {spec!r}: a concept named {name!r} is given twice; use distinct names")
-        names.add(name)
-        fingerprint = model_fingerprint(denoiser)
-        if kind == "image":
-            files = _image_files(value, flag)
-            config = InversionConfig(steps=steps)
-            key = _cache_key("image", name, fingerprint, config, *files)
-            learn = lambda: invert_images(denoiser, [str(f) for f in files], name=name, config=config,  # noqa: E731, B023
-                                          progress=not args.no_progress)
-        else:
-            try:
+        flag = "--concept" if kind == "text" else f"--{kind}-concept"
+        where = f"{flag} {shorten(spec)}"
+        try:
+            if kind == "text":
+                check_prompt(denoiser, spec)
+                plans.append((where, Concept(spec)))
+                continue
+            name, value = _named(spec, flag)
+            if kind == "image":
+                files = _image_files(value, flag)
+                config = InversionConfig(steps=steps)
+                key = _cache_key("image", name, fingerprint, config, *files)
+                images = prepare_images([str(f) for f in files], denoiser.resolution)
+                learn = lambda images=images, name=name, config=config: invert_images(  # noqa: E731
+                    denoiser, images, name=name, config=config, progress=not args.no_progress)
+            else:
                 mesh = Mesh.load(value)
-            except MeshError as exc:
-                raise CLIError(f"{flag} {spec!r}: {exc}") from exc
-            config = LoRAConfig(iterations=steps)
-            key = _cache_key("mesh", name, fingerprint, config, Path(value))
-            learn = lambda: fit_mesh_lora(denoiser, mesh, config=config, progress=not args.no_progress)  # noqa: E731, B023
+                config = LoRAConfig(iterations=steps)
+                key = _cache_key("mesh", name, fingerprint, config, Path(value))
+                learn = lambda mesh=mesh, config=config: fit_mesh_lora(  # noqa: E731
+                    denoiser, mesh, config=config, progress=not args.no_progress)
+        except (ValueError, MeshError) as exc:
+            raise CLIError(f"{where}: {exc}") from exc
+        except OSError as exc:  # an input that cannot be read (nothing is written yet)
+            raise CLIError(f"{where}: cannot read {exc.filename or 'an input file'} ({exc.strerror or exc})") from exc
+        plans.append((where, (name, key, learn)))
+    concepts = []
+    for where, plan in plans:
+        if isinstance(plan, Concept):
+            concepts.append(plan)
+            continue
+        name, key, learn = plan
         try:
             concepts.append(_cached_artifact(out, name, key, learn,
-                                             lambda path: load_concept(denoiser, path, name=name)))  # noqa: B023
+                                             lambda path, name=name: load_concept(denoiser, path, name=name)))
         except ValueError as exc:
-            raise CLIError(f"{flag} {spec!r}: {exc}") from exc
+            raise CLIError(f"{where}: {exc}") from exc
     if not concepts:
         raise CLIError("give at least one --concept, --image-concept or --mesh-concept")
     return concepts
@@ -285,7 +370,7 @@ def _build_deformer(args, out: Path):
     checkpoint = out / "checkpoint.pt"
     model = _model_name(args.model)
     source = _load_source(args.source)
-    config = _config_from_args(args)
+    _config_from_args(args)  # a bad --set fails before the model loads
     if not args.concepts:
         raise CLIError("give at least one --concept, --image-concept or --mesh-concept")
     weights = args.weights
@@ -298,6 +383,7 @@ def _build_deformer(args, out: Path):
         denoiser = load_denoiser(model, device=device, dtype=dtype)
     except (ValueError, FileNotFoundError) as exc:
         raise CLIError(str(exc)) from exc
+    config = _config_from_args(args, denoiser)
     source_lora = _source_lora(args, denoiser, out, source)
     if args.resume and checkpoint.is_file():
         try:
@@ -325,17 +411,22 @@ def _build_deformer(args, out: Path):
         raise CLIError(str(exc)) from exc
 
 
-def _precision(denoiser) -> str:
-    from meshup_nb.registry import dtype_name
+def _precision(denoiser, requested: str) -> str:
+    """The line naming the weights' dtype and device and why --dtype ``requested`` gave them: on a
+    CPU without native bfloat16 "auto" runs float32, about 2x slower than bfloat16 where it is native."""
+    from meshup_nb.registry import dtype_name, dtype_reason
 
-    return f"{dtype_name(denoiser.dtype)} on {denoiser.device}"
+    return f"dtype: {dtype_name(denoiser.dtype)} on {denoiser.device} ({dtype_reason(requested, denoiser.device)})"
 
 
 def _device_and_dtype(args: argparse.Namespace):
     """(torch.device, torch.dtype) of --device / --dtype ("auto": see registry.resolve_dtype)."""
-    from meshup_nb.registry import resolve_device, resolve_dtype
+    from meshup_nb.registry import DeviceError, resolve_device, resolve_dtype
 
-    device = resolve_device(args.device)
+    try:
+        device = resolve_device(args.device, label=f"--device {args.device}")
+    except DeviceError as exc:
+        raise CLIError(str(exc)) from exc
     return device, resolve_dtype(args.dtype, device)
 
 
@@ -343,7 +434,8 @@ def _cmd_deform(args: argparse.Namespace) -> int:
     from meshup_nb.export import check_not_source, output_paths
     from meshup_nb.fileio import locked_folder
 
-    out = Path(args.out)
+    out = output_folder(args.out)
+    _check_concept_args(args)
     check_output(out, args.overwrite, resume=args.resume)
     learned = any(kind != "text" for kind, _ in args.concepts or []) or args.source_lora
     # text concepts: every input is checked before anything is written; learned ones are cached in --out
@@ -356,7 +448,8 @@ def _cmd_deform(args: argparse.Namespace) -> int:
             check_not_source(output_paths(deformer, out).values(), deformer.source.source)
         except ValueError as exc:
             raise CLIError(str(exc)) from exc
-        print(f"{deformer} on model {deformer.denoiser.name} ({_precision(deformer.denoiser)})")
+        print(f"{deformer} on model {deformer.denoiser.name}")
+        print(_precision(deformer.denoiser, args.dtype))
         deformer.run(progress=not args.no_progress)
         if deformer.interrupted:
             print(f"interrupted at step {deformer.step_count}; rerun the same command with --resume to continue "
@@ -373,7 +466,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from meshup_nb.mesh import icosphere
     from meshup_nb.registry import load_denoiser
 
-    out = Path(args.out)
+    out = output_folder(args.out)
     # the demo's own earlier output is replaced; anything else in the folder is protected
     prepare_output(out, overwrite=args.overwrite or (out / OWNER_MARK).is_file(), resume=False)
     level, iters = (2, 6) if args.quick else (3, 200)
@@ -385,10 +478,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         denoiser = load_denoiser(_model_name(args.model), device=device, dtype=dtype)
     except (ValueError, FileNotFoundError) as exc:
         raise CLIError(str(exc)) from exc
+    print(_precision(denoiser, args.dtype))
     for name, concepts, weights in runs:
         deformer = Deformer(source, concepts, weights, config=DeformConfig(iterations=iters, seed=args.seed),
                             denoiser=denoiser, checkpoint=out / name / "checkpoint.pt", device=device)
-        print(f"{deformer} on model {deformer.denoiser.name} ({_precision(deformer.denoiser)})")
+        print(f"{deformer} on model {deformer.denoiser.name}")
         deformer.run(progress=not args.no_progress)
         paths = deformer.export(out / name)
         summary.append((name, concepts, weights, paths))
@@ -402,29 +496,44 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_keyframes(args: argparse.Namespace) -> int:
-    from meshup_nb.keyframes import KeyframeSet, simplex_grid
+    from meshup_nb.keyframes import KeyframeSet, simplex_grid, simplex_grid_size
 
     if len(args.concepts) < 2:
         raise CLIError("a blend space needs at least two concepts (--concept, --image-concept, --mesh-concept)")
+    _check_concept_args(args)
     if args.grid < 1:
         raise CLIError(f"--grid must be >= 1 (divisions of each simplex edge), got {args.grid}")
+    n = len(args.concepts)
+    count = simplex_grid_size(n, args.grid)
+    if count > MAX_KEYFRAMES:
+        largest = max((g for g in range(1, MAX_KEYFRAMES) if simplex_grid_size(n, g) <= MAX_KEYFRAMES), default=0)
+        raise CLIError(f"--grid {args.grid} means {count} keyframes for {n} concepts, each a full deformation run; "
+                       f"at most {MAX_KEYFRAMES} are allowed: "
+                       + (f"use --grid {largest} or less" if largest else "use fewer concepts"))
+    from meshup_nb.concepts import check_prompt
     from meshup_nb.fileio import locked_folder
+    from meshup_nb.names import shorten
     from meshup_nb.registry import dtype_name, load_denoiser
 
-    out = Path(args.out)
+    out = output_folder(args.out)
     check_output(out, args.overwrite, resume=True)
     source = _load_source(args.source)
     weights = simplex_grid(len(args.concepts), args.grid)
-    config = _config_from_args(args)
+    _config_from_args(args)  # a bad --set fails before the model loads
     model = _model_name(args.model)
     try:
         device, dtype = _device_and_dtype(args)
         denoiser = load_denoiser(model, device=device, dtype=dtype)
-        for kind, concept in args.concepts:
-            if kind == "text":
-                denoiser.encode([concept])  # an unknown word fails here, before the folder and manifest exist
     except ValueError as exc:
         raise CLIError(str(exc)) from exc
+    config = _config_from_args(args, denoiser)
+    for kind, concept in args.concepts:
+        if kind == "text":  # an unknown word fails here, before the folder and manifest exist
+            try:
+                check_prompt(denoiser, concept)
+            except ValueError as exc:
+                raise CLIError(f"--concept {shorten(concept)}: {exc}") from exc
+    print(_precision(denoiser, args.dtype))
 
     def keyframe_set() -> KeyframeSet:
         # learned concepts are cached in --out/concepts; the manifest records them by file
@@ -432,7 +541,7 @@ def _cmd_keyframes(args: argparse.Namespace) -> int:
         try:
             keyframes = KeyframeSet(source, concepts, weights, out, config=config, denoiser=model, device=str(device),
                                     dtype=dtype_name(dtype))
-            keyframes.manifest()
+            keyframes.manifest(denoiser=denoiser)  # refuses another run's folder before anything is written
         except ValueError as exc:
             raise CLIError(str(exc)) from exc
         return keyframes
@@ -444,7 +553,8 @@ def _cmd_keyframes(args: argparse.Namespace) -> int:
         if keyframes is None:
             keyframes = keyframe_set()
         denoiser = None  # each keyframe loads the model in its own worker
-        print(f"{len(weights)} keyframes, {len(keyframes.pending())} to run, in {out}")
+        print(f"--grid {args.grid} over {n} concepts: {len(weights)} keyframes, {len(keyframes.pending())} to run, "
+              f"in {out}")
         executor = None
         if args.scheduler:
             from dask.distributed import Client
@@ -509,11 +619,13 @@ def build_parser() -> argparse.ArgumentParser:
                              "file, or 'fit' to fit one (cached in --out/concepts)")
     deform.add_argument("--weights", type=float, nargs="+", help="one weight per concept, >= 0, sum <= 1")
     deform.add_argument("--control", action="append", default=[], metavar="CONCEPT_INDEX:FILE",
-                        help="localise a concept to the vertex ids in FILE (txt, json or npy)")
+                        help="localise a concept (0-based, in command-line order) to the 0-based vertex ids in "
+                             "FILE (txt, json or npy)")
     deform.add_argument("--model", default="tiny", help="tiny | if | sd | a model id or diffusers folder")
     deform.add_argument("--control-numbering", choices=("file", "geometry"), default="file",
                         help="vertex numbering of --control files that do not state one: 'file' (the mesh "
-                             "file's own order, as Blender and MeshLab number it; default) or 'geometry' "
+                             "file's own order of OBJ v lines / PLY vertices, as Blender and MeshLab number "
+                             "it; default) or 'geometry' "
                              "(meshup_nb's welded vertices). Files saved by the notebook picker state theirs")
     deform.add_argument("--iters", type=int, default=None, help="iterations (default: the model's)")
     deform.add_argument("--device", default="auto", help="auto (CUDA when available) | cpu | cuda | cuda:N")
@@ -553,7 +665,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a mesh concept (DreamBooth-LoRA on its renders), cached in --out/concepts")
     kf.add_argument("--learn-steps", type=int, default=None,
                     help="steps of textual inversion / LoRA iterations for learned concepts (default: the model's)")
-    kf.add_argument("--grid", type=int, default=2, help="divisions per simplex edge (2: corners + midpoints)")
+    kf.add_argument("--grid", type=int, default=2,
+                    help="divisions per simplex edge (2: corners + midpoints); a grid G over n concepts means "
+                         f"C(G+n-1, n-1) keyframes (2 concepts: G+1; 3 concepts: (G+1)(G+2)/2), at most {MAX_KEYFRAMES}")
     kf.add_argument("--model", default="tiny")
     kf.add_argument("--iters", type=int, default=None)
     kf.add_argument("--device", default="auto", help="auto (CUDA when available) | cpu | cuda | cuda:N")
@@ -596,7 +710,7 @@ def main(argv: list[str] | None = None) -> int:
     from meshup_nb.fileio import FolderInUseError
 
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_attach_negative_control(sys.argv[1:] if argv is None else list(argv)))
     try:
         return args.func(args)
     except (CLIError, FolderInUseError, CheckpointError, ConceptArtifactError) as exc:

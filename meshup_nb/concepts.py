@@ -10,10 +10,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+
+from meshup_nb.names import check_name, inside, is_plain, shorten
 
 __all__ = [
     "read_vertex_ids",
@@ -21,6 +24,8 @@ __all__ = [
     "Concept",
     "ConceptArtifactError",
     "as_concepts",
+    "control_ids",
+    "check_prompt",
     "image_concept",
     "load_concept",
     "mesh_concept",
@@ -39,6 +44,7 @@ def read_control_file(path: str | os.PathLike) -> tuple[np.ndarray, str | None]:
     states none): ``.txt`` whitespace/comma separated ids, ``#`` lines are comments and
     ``# meshup-nb control vertices, numbering: NAME`` states it; ``.json`` a list, or
     ``{"numbering": NAME, "ids": [...]}``; ``.npy`` an int array, or one int field named NAME.
+    Suffixes in any case; text in UTF-8 with or without a byte-order mark.
     """
     p = Path(path)
     if p.is_dir():
@@ -46,7 +52,8 @@ def read_control_file(path: str | os.PathLike) -> tuple[np.ndarray, str | None]:
     if not p.is_file():
         raise FileNotFoundError(f"vertex id file {p} does not exist")
     numbering = None
-    if p.suffix == ".npy":
+    suffix = p.suffix.lower()
+    if suffix == ".npy":
         try:
             ids = np.load(p)
         except Exception as exc:  # numpy raises ValueError, EOFError, UnpicklingError ... for a damaged file
@@ -58,9 +65,9 @@ def read_control_file(path: str | os.PathLike) -> tuple[np.ndarray, str | None]:
                 raise ValueError(f"vertex id file {p} has fields {ids.dtype.names}; expected one of {VERTEX_NUMBERINGS}")
             numbering = ids.dtype.names[0]
             ids = ids[numbering]
-    elif p.suffix == ".json":
+    elif suffix == ".json":
         try:
-            data = json.loads(p.read_text())
+            data = json.loads(p.read_text(encoding="utf-8-sig"))
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ValueError(f"vertex id file {p} is not valid JSON ({exc})") from exc
         if isinstance(data, dict):
@@ -72,7 +79,7 @@ def read_control_file(path: str | os.PathLike) -> tuple[np.ndarray, str | None]:
             raise ValueError(f"vertex id file {p} must hold a flat list of integer ids, got {str(data)[:60]}")
         ids = np.asarray(data, dtype=object)
     else:
-        lines = p.read_text().splitlines()
+        lines = p.read_text(encoding="utf-8-sig").splitlines()
         for line in lines:
             if line.startswith(_TXT_HEADER):
                 numbering = line[len(_TXT_HEADER):].strip()
@@ -132,6 +139,61 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def _artifact_key(artifact) -> str:
+    """sha256 of a learned artifact's content (tensors and identity, training losses aside), the same
+    in every process: a saved file's own sha256 is not, as safetensors writes its metadata in hash order."""
+    import dataclasses
+
+    import torch
+
+    h = hashlib.sha256()
+    for f in dataclasses.fields(artifact):
+        if f.name == "losses":
+            continue
+        value = getattr(artifact, f.name)
+        items = sorted(value.items()) if isinstance(value, dict) else [("", value)]
+        h.update(f.name.encode())
+        for key, v in items:
+            h.update(key.encode())
+            h.update(v.detach().float().cpu().numpy().tobytes() if isinstance(v, torch.Tensor) else repr(v).encode())
+    return h.hexdigest()
+
+
+def control_ids(value, what: str = "control", n_vertices: int | None = None) -> np.ndarray:
+    """(K,) sorted unique int64 vertex ids of a control selection, for ``Concept.control`` and the
+    ``control={concept: ...}`` arguments: integer ids (a list, range, set, array or tensor; floats
+    only when whole), or a boolean mask with one entry per vertex (its True ones). ValueError /
+    TypeError naming ``what`` otherwise: fractional or non-finite ids, strings, a mask of another
+    length (when ``n_vertices`` is known), nothing selected."""
+    if isinstance(value, (set, frozenset)):
+        value = sorted(value)
+    if isinstance(value, (str, bytes, dict)):
+        raise TypeError(f"{what} must be vertex ids (a list or array of ints) or a boolean mask, got a "
+                        f"{type(value).__name__}")
+    try:
+        arr = np.asarray(value.detach().cpu() if hasattr(value, "detach") else value)
+    except (TypeError, ValueError) as exc:  # ragged lists
+        raise TypeError(f"{what} must be vertex ids or a boolean mask ({exc})") from exc
+    if arr.dtype == bool:
+        if arr.ndim != 1 or (n_vertices is not None and len(arr) != n_vertices):
+            expected = f"{n_vertices} (one per vertex)" if n_vertices is not None else "one per vertex"
+            raise ValueError(f"{what}: a boolean mask needs the shape ({expected},), got {arr.shape}")
+        arr = np.flatnonzero(arr)
+    elif arr.size and not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+        raise TypeError(f"{what} must be integer vertex ids or a boolean mask, got {arr.dtype} values "
+                        f"{arr.ravel()[:3].tolist()}")
+    elif arr.size and np.issubdtype(arr.dtype, np.floating):
+        flat = arr.ravel()
+        fractional = flat[~np.isfinite(flat) | (flat != np.round(flat))]
+        if fractional.size:
+            raise ValueError(f"{what}: vertex ids must be whole numbers, got {fractional[:5].tolist()}; "
+                             f"pass ints (or a boolean mask, one entry per vertex)")
+    ids = np.unique(arr.astype(np.int64).ravel())
+    if ids.size == 0:
+        raise ValueError(f"{what}: the control vertex set is empty; pass None for a global concept")
+    return ids
+
+
 @dataclass
 class Concept:
     """One target of the blend.
@@ -150,16 +212,19 @@ class Concept:
 
     def __post_init__(self) -> None:
         if not isinstance(self.prompt, str) or not self.prompt.strip():
-            raise ValueError(f"a concept needs a non-empty prompt, got {self.prompt!r}")
+            shown = shorten(self.prompt) if isinstance(self.prompt, str) else f"a {type(self.prompt).__name__}"
+            raise ValueError(f"a concept needs a non-empty prompt, got {shown}; give words such as 'a cube'")
         if self.kind not in ("text", "image", "mesh"):
             raise ValueError(f"concept kind must be 'text', 'image' or 'mesh', got {self.kind!r}")
         if self.control is not None:
-            control = np.unique(np.asarray(self.control).astype(np.int64).ravel())
-            if control.size == 0:
-                raise ValueError(f"concept {self.prompt!r}: the control vertex set is empty; pass None for global")
-            self.control = control
+            self.control = control_ids(self.control, f"concept {shorten(self.prompt)} control")
+        if not self.name and self.kind != "text" and self.artifact is not None:
+            self.name = self.artifact.token.strip("<>")  # "<concept0>" -> "concept0"
         if not self.name:
             self.name = self.prompt.removeprefix("a ").removeprefix("an ")
+        if self.kind != "text":
+            # a learned concept's name labels its artifact in manifests and caches, so never a path
+            check_name(self.name, f"{self.kind} concept name")
 
     @property
     def localized(self) -> bool:
@@ -178,7 +243,8 @@ class Concept:
         A learned concept's artifact is referenced by file, sha256 and the base model's identity
         (name and fingerprint), never copied into the dict. Its file is the one it was saved to or
         loaded from (``extras["path"]``) while that still has the recorded content; otherwise it is
-        saved into ``folder`` as ``concept_<name>.safetensors`` (no folder: ValueError).
+        saved into ``folder`` as ``concept_<kind>_<hash of its content>.safetensors`` (no folder:
+        ValueError), so two concepts never share a file unless they hold the same artifact.
         A path inside ``folder`` is stored relative to it, so the folder can move."""
         data = dict(prompt=self.prompt, kind=self.kind, name=self.name,
                     control=None if self.control is None else self.control.tolist())
@@ -190,8 +256,7 @@ class Concept:
             if folder is None:
                 raise ValueError(f"concept {self.name!r}: its learned {_ARTIFACT[self.kind]} has no file yet; "
                                  f"save it (concept.artifact.save(path)) or give a folder to write it into")
-            safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in self.name) or "concept"
-            path = artifact.save(Path(folder) / f"concept_{safe}.safetensors")
+            path = artifact.save(inside(folder, f"concept_{self.kind}_{_artifact_key(artifact)[:16]}.safetensors"))
             self.extras.update(path=str(path), sha256=_sha256(Path(path)))
         path = Path(path)
         if folder is not None and path.resolve().is_relative_to(Path(folder).resolve()):
@@ -220,6 +285,8 @@ class Concept:
         except (TypeError, ValueError, OverflowError) as exc:
             raise ValueError(f"concept {data['prompt']!r}: control must be a list of vertex ids ({exc})") from exc
         kind, name, record = data.get("kind", "text"), data.get("name", ""), data.get("artifact")
+        if kind != "text" and isinstance(name, str) and name.startswith("<") and name.endswith(">"):
+            name = name[1:-1]  # records written before names had to be plain took the token, "<concept0>"
         if record is None:
             if kind != "text":
                 raise ConceptArtifactError(
@@ -272,12 +339,25 @@ class Concept:
 
 
 def as_concepts(items) -> list[Concept]:
-    """Accept Concept objects or plain prompt strings."""
+    """Accept Concept objects or plain prompt strings. Two learned concepts may not share a name:
+    the name labels their artifacts in manifests and caches."""
     if isinstance(items, (str, Concept)):
         items = [items]
-    concepts = [c if isinstance(c, Concept) else Concept(str(c)) for c in items]
+    if items is None or not hasattr(items, "__iter__"):
+        raise ValueError(f"concepts must be a prompt, a Concept or a list of them, got {type(items).__name__}")
+    items = list(items)
+    bad = [c for c in items if not isinstance(c, (str, Concept))]
+    if bad:
+        raise ValueError(f"concepts must be prompt strings or Concept objects, got {type(bad[0]).__name__} "
+                         f"{shorten(repr(bad[0]))}")
+    concepts = [c if isinstance(c, Concept) else Concept(c) for c in items]
     if not concepts:
         raise ValueError("at least one concept is needed")
+    learned = [c.name for c in concepts if c.kind != "text"]
+    twice = sorted({n for n in learned if learned.count(n) > 1})
+    if twice:
+        raise ValueError(f"learned concepts {twice} are given more than once; give each learned concept a "
+                         f"distinct name (name=...)")
     return concepts
 
 
@@ -292,8 +372,10 @@ def image_concept(denoiser, images, *, name: str = "", control=None, config=None
     """
     from meshup_nb.inversion import invert_images
 
+    if name:
+        check_name(name, "image concept name")  # before anything is learned
     emb = invert_images(denoiser, images, name=name, token=token, config=config, callbacks=callbacks, progress=progress)
-    return Concept(prompt=emb.prompt, control=control, kind="image", name=name or emb.token, extras={"embedding": emb})
+    return Concept(prompt=emb.prompt, control=control, kind="image", name=name, extras={"embedding": emb})
 
 
 def mesh_concept(denoiser, mesh, *, name: str = "", control=None, config=None, token: str | None = None, prior=None,
@@ -306,10 +388,11 @@ def mesh_concept(denoiser, mesh, *, name: str = "", control=None, config=None, t
     """
     from meshup_nb.lora import fit_mesh_lora
 
+    if name:
+        check_name(name, "mesh concept name")  # before anything is learned
     adapter = fit_mesh_lora(denoiser, mesh, config=config, token=token, prior=prior, callbacks=callbacks,
                             progress=progress)
-    return Concept(prompt=adapter.prompt, control=control, kind="mesh", name=name or adapter.token,
-                   extras={"lora": adapter})
+    return Concept(prompt=adapter.prompt, control=control, kind="mesh", name=name, extras={"lora": adapter})
 
 
 def load_concept(denoiser, path, *, name: str = "", control=None) -> Concept:
@@ -327,20 +410,58 @@ def load_concept(denoiser, path, *, name: str = "", control=None) -> Concept:
             file_format = (f.metadata() or {}).get("format")
     except Exception as exc:  # safetensors raises several types for a missing or damaged file
         raise ValueError(f"cannot read concept file {path}: {exc}") from exc
+    if name:
+        check_name(name, "concept name")
     if file_format == EMBEDDING_FORMAT:
         emb = install_embedding(denoiser, LearnedEmbedding.load(path))
-        return Concept(prompt=emb.prompt, control=control, kind="image", name=name or emb.name or emb.token,
+        # the file's own name when it is a plain one (files written before the rule may hold any)
+        stored = emb.name if is_plain(emb.name) else ""
+        return Concept(prompt=emb.prompt, control=control, kind="image", name=name or stored,
                        extras={"embedding": emb, "path": str(path), "sha256": _sha256(Path(path))})
     if file_format == LORA_FORMAT:
         adapter = attach_adapter(denoiser, LoRAAdapter.load(path))
-        return Concept(prompt=adapter.prompt, control=control, kind="mesh", name=name or adapter.token,
+        return Concept(prompt=adapter.prompt, control=control, kind="mesh", name=name,
                        extras={"lora": adapter, "path": str(path), "sha256": _sha256(Path(path))})
     raise ValueError(f"{path} is neither a meshup_nb embedding nor a LoRA adapter file (format {file_format!r})")
 
 
+_TOKEN = re.compile(r"<[a-z0-9_\-]+>")  # how learned tokens are spelled ("<concept0>", "<my-mug>")
+
+
+def check_prompt(denoiser, prompt: str) -> None:
+    """ValueError unless ``denoiser`` can condition on ``prompt``: every ``<token>`` in it must be
+    installed on this denoiser (a learned concept's), and on the bundled model the prompt must hold
+    a vocabulary word besides the filler ("a", "an", "3d", "rendering", ","), since its tokenizer
+    drops everything else and such a prompt would silently run as the empty one. Unknown words
+    fail in the encoding that follows."""
+    from meshup_nb.tokens import token_registry
+
+    tok = denoiser.text_encoder.tokenizer
+    installed = set(token_registry(denoiser))
+    if hasattr(tok, "get_added_vocab"):  # tokens added to a Hugging Face tokenizer by other means
+        installed |= set(tok.get_added_vocab())
+    unlearned = [t for t in dict.fromkeys(_TOKEN.findall(prompt.lower())) if t not in installed]
+    if unlearned:
+        raise ValueError(
+            f"prompt {shorten(prompt)} uses the token(s) {unlearned}, which no concept learned on this denoiser "
+            f"holds; learn the concept first (--image-concept / --mesh-concept, image_concept / mesh_concept), "
+            f"load it (load_concept), or remove the token")
+    if hasattr(tok, "words") and hasattr(tok, "reserved_tokens"):  # the bundled model's word tokenizer
+        from meshup_nb.models.tiny.text import FILLER, PAD
+
+        if not [w for w in tok.words(prompt) if w not in FILLER]:
+            known = [w for w in tok.vocabulary if w not in (PAD, *FILLER, *tok.reserved_tokens)]
+            raise ValueError(
+                f"prompt {shorten(prompt)} holds no word the bundled model knows besides filler "
+                f"({', '.join(FILLER)}), so it would run as the empty prompt; use words of its vocabulary "
+                f"({', '.join(known)}), e.g. 'a cube'")
+    denoiser.encode([prompt])
+
+
 def prepare_concepts(denoiser, concepts: list[Concept]) -> list[Concept]:
     """Install the learned tokens and attach the adapters of ``concepts`` to ``denoiser`` (idempotent);
-    returns the concepts, with prompts updated where a token had to move to a free slot."""
+    returns the concepts, with prompts updated where a token had to move to a free slot, after
+    :func:`check_prompt` of each."""
     from meshup_nb.inversion import install_embedding
     from meshup_nb.lora import attach_adapter
 
@@ -357,4 +478,6 @@ def prepare_concepts(denoiser, concepts: list[Concept]) -> list[Concept]:
                 c = replace(c, prompt=c.prompt.replace(c.extras["lora"].token, adapter.token),
                             extras={**c.extras, "lora": adapter})
         out.append(c)
+    for c in out:  # after installing, so a concept may use another's token
+        check_prompt(denoiser, c.prompt)
     return out

@@ -19,7 +19,7 @@ import types
 import typing
 from typing import Any, Literal, Union
 
-__all__ = ["ConfigError", "check_fields", "describe_type", "field_types", "from_dict", "get_path",
+__all__ = ["ConfigError", "apply_paths", "check_fields", "describe_type", "field_types", "from_dict", "get_path",
            "ranged", "replace_path", "to_dict"]
 
 
@@ -224,7 +224,7 @@ def replace_path(config, path: str, value):
 
     ``value`` may be a dict for a section: it changes the fields it names. A section that is
     ``None`` (e.g. ``camera``: "the denoiser's default") is started from its class defaults when a
-    field inside it is set."""
+    field inside it is set (``deform_config.apply_settings`` starts it from the denoiser's own)."""
     head, _, rest = path.partition(".")
     hints = field_types(type(config))
     if head not in hints:
@@ -255,6 +255,45 @@ def replace_path(config, path: str, value):
         raise
     except ValueError as exc:
         raise ConfigError(f"{path}={value!r}: {exc}") from exc
+
+
+def apply_paths(config, items, *, start=None):
+    """A copy of ``config`` with every (dotted path, value) of ``items`` applied in order, and the
+    tree built and checked once, at the end: settings checked together (``guidance.anneal_start``
+    before ``guidance.anneal_end``) may come in any order. Each value's type is checked as it
+    comes, naming its path; a dict for a section changes the fields it names.
+
+    start : ``start(section_path)`` -> the section a path into a ``None`` section (``camera``: "the
+    denoiser's default") starts from, or None for its class defaults (as replace_path)."""
+    data = to_dict(config)
+    for path, value in items:
+        _set_in(data, type(config), path, value, "", start)
+    return from_dict(type(config), data)
+
+
+def _set_in(data: dict, cls: type, path: str, value, prefix: str, start) -> None:
+    head, _, rest = path.partition(".")
+    where, full = prefix + head, prefix + path
+    hints = field_types(cls)
+    if head not in hints:
+        raise ConfigError(f"{full}: {head!r} is not a setting of {cls.__name__}; choose from {', '.join(sorted(hints))}")
+    section_type = _section_type(hints[head])
+    if not rest and not (isinstance(value, dict) and section_type is not None):
+        f = next(f for f in dataclasses.fields(cls) if f.name == head)
+        checked = coerce(hints[head], value, full)
+        check_value(f, checked, full)
+        data[head] = to_dict(checked) if dataclasses.is_dataclass(checked) else checked
+        return
+    if section_type is None:
+        raise ConfigError(f"{full}: {head} takes {describe_type(hints[head])}, it has no fields to set")
+    if data.get(head) is None:
+        begin = start(where) if start is not None else None
+        data[head] = to_dict(begin if begin is not None else section_type())
+    if rest:
+        _set_in(data[head], section_type, rest, value, where + ".", start)
+    else:
+        for key, v in value.items():
+            _set_in(data[head], section_type, key, v, where + ".", start)
 
 
 def _section_type(hint):

@@ -25,7 +25,7 @@ import torch
 from meshup_nb import checkpoint as checkpoint_io
 from meshup_nb import export as export_io
 from meshup_nb.checkpoint import CheckpointError
-from meshup_nb.concepts import Concept, as_concepts, prepare_concepts
+from meshup_nb.concepts import Concept, as_concepts, control_ids, prepare_concepts
 from meshup_nb.deform_config import DeformConfig, denoiser_defaults, resolve_config
 from meshup_nb.guidance import (
     BlendedScoreDistillation,
@@ -36,12 +36,13 @@ from meshup_nb.guidance import (
 from meshup_nb.guidance.bsd import resolve_cfg, validate_weights
 from meshup_nb.lora import attach_adapter, source_attention_rows, source_cross_attention
 from meshup_nb.mesh import Mesh
-from meshup_nb.registry import load_denoiser
+from meshup_nb.registry import load_denoiser, resolve_device
 from meshup_nb.render import RenderConfig, render, sample_cameras
 from meshup_nb.roi import CaptureTargets, Localizer, ROIAccumulator
 from meshup_nb.solver import PoissonSolver
 
-__all__ = ["DeformConfig", "Deformer", "CheckpointError", "denoiser_defaults"]
+__all__ = ["DeformConfig", "Deformer", "CheckpointError", "denoiser_defaults", "as_source", "check_control",
+           "check_iterations"]
 
 
 # Where a step's seconds go (``history[i]["phases"]``): the forward solve, rendering, the ROI's
@@ -84,12 +85,68 @@ def _deferred_sigint():
         signal.signal(signal.SIGINT, previous)
 
 
+def as_source(source) -> Mesh:
+    """A run's source as a Mesh: a Mesh, a mesh file path, or a ``trimesh.Trimesh`` (its UVs,
+    texture or vertex colours kept); TypeError naming anything else."""
+    if isinstance(source, Mesh):
+        return source
+    if isinstance(source, (str, os.PathLike)):
+        return Mesh.load(source)
+    import trimesh
+
+    if isinstance(source, trimesh.Trimesh):
+        from meshup_nb.mesh import _visual_of
+
+        uv, texture, colors, _ = _visual_of(source)
+        return Mesh.from_arrays(source.vertices, source.faces, uv=uv, texture=texture, vertex_colors=colors,
+                                name="trimesh.Trimesh source")
+    hint = "; merge it first (scene.to_geometry()) or pass its file" if isinstance(source, trimesh.Scene) else ""
+    raise TypeError(f"source must be a Mesh, a mesh file path or a trimesh.Trimesh, got "
+                    f"{'None' if source is None else type(source).__name__}{hint}")
+
+
+def check_control(control, n_concepts: int, n_vertices: int) -> dict[int, np.ndarray]:
+    """``control`` ({concept index: vertex ids or a boolean mask of the N vertices}, or None) as
+    {index: sorted unique int64 ids}; TypeError / ValueError naming the bad key or value."""
+    if control is None:
+        return {}
+    if not isinstance(control, dict):
+        raise TypeError(f"control must be a dict {{concept index: vertex ids}}, got a {type(control).__name__}; "
+                        f"e.g. control={{0: [0, 1, 2]}} localises concept 0")
+    out = {}
+    for index, ids in control.items():
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
+            raise TypeError(f"control keys are concept indices (ints 0..{n_concepts - 1}), got {index!r}")
+        if not 0 <= index < n_concepts:
+            raise ValueError(f"control given for concept {index}, but there are {n_concepts} concepts "
+                             f"(indices 0..{n_concepts - 1})")
+        out[int(index)] = control_ids(ids, f"control of concept {index}", n_vertices)
+    return out
+
+
+def check_iterations(iterations, planned: int | None = None) -> None:
+    """ValueError unless ``iterations`` (``run``'s count of further steps) is None or a whole
+    number >= 0; ``planned``: config.iterations, for the message."""
+    if iterations is None:
+        return
+    whole = isinstance(iterations, (int, np.integer)) or (
+        isinstance(iterations, (float, np.floating)) and float(iterations).is_integer())
+    if isinstance(iterations, bool) or not whole or iterations < 0:
+        default = "config.iterations" if planned is None else f"config.iterations = {planned}"
+        raise ValueError(f"run({iterations!r}): iterations is the number of further steps, a whole number >= 0 "
+                         f"(or None: up to {default})")
+
+
 class Deformer:
     """Deform ``source`` towards weighted ``concepts`` (text prompts or :class:`Concept`).
 
-    weights : one per concept, >= 0, sum <= 1 (default: equal shares summing to 1).
-    control : optional {concept index: vertex ids} (or set Concept.control) for localised control.
+    source : a Mesh, a mesh file, or a trimesh.Trimesh.
+    weights : one per concept, >= 0, sum <= 1 (default: equal shares summing to 1). All 0 is the
+        source corner of the blend simplex: the mesh stays the source, for any number of concepts.
+    control : optional {concept index: vertex ids, or a boolean mask of the N vertices} (or set
+        Concept.control) for localised control.
     denoiser : a :class:`Denoiser` or a name for ``load_denoiser`` ("tiny", "if-xl", ...).
+    device : "cpu", "cuda", "cuda:N" or "auto" (DeviceError when this machine has no such device).
     checkpoint : path written every ``config.checkpoint_every`` steps (atomically) and on Ctrl-C.
     source_lora : optional LoRAAdapter fitted to the source (meshup_nb.lora.fit_source_lora); the
         ROI's self-attention rows are then captured from it (paper: sharper maps).
@@ -111,19 +168,24 @@ class Deformer:
         device: str | torch.device = "cpu",
         source_lora=None,
     ):
-        self.source = source if isinstance(source, Mesh) else Mesh.load(source)
+        self.source = as_source(source)
         self.mesh, self.normalization = self.source.normalized()
         self.concepts = as_concepts(concepts)
-        for index, ids in (control or {}).items():
-            if not 0 <= index < len(self.concepts):
-                raise ValueError(f"control given for concept {index}, but there are {len(self.concepts)} concepts")
-            self.concepts[index] = dataclasses.replace(self.concepts[index], control=np.asarray(ids))
+        for index, ids in check_control(control, len(self.concepts), self.mesh.n_vertices).items():
+            self.concepts[index] = dataclasses.replace(self.concepts[index], control=ids)
         for concept in self.concepts:
             concept.check_control(self.mesh.n_vertices)
         if weights is None:
             weights = [1.0 / len(self.concepts)] * len(self.concepts)
         self.weights = validate_weights(weights, len(self.concepts))
-        self.device = torch.device(device)
+        if config is not None and not isinstance(config, DeformConfig):
+            raise TypeError(f"config must be a DeformConfig (e.g. DeformConfig(iterations=100)), got "
+                            f"{type(config).__name__} {config!r}"[:200])
+        if not isinstance(denoiser, (Denoiser, str, os.PathLike)):
+            raise TypeError(f"denoiser must be a Denoiser or a model name such as 'tiny', got {type(denoiser).__name__}")
+        if checkpoint is not None and not isinstance(checkpoint, (str, os.PathLike)):
+            raise TypeError(f"checkpoint must be a file path or None, got {type(checkpoint).__name__}")
+        self.device = resolve_device(device)
         self.denoiser = denoiser if isinstance(denoiser, Denoiser) else load_denoiser(denoiser, device=self.device)
         self.config = resolve_config(config or DeformConfig(), self.denoiser)
         # learned tokens into the text encoder, mesh concepts' LoRA adapters onto the UNet (disabled)
@@ -190,7 +252,17 @@ class Deformer:
         return self._vertices
 
     def roi_map(self, concept: int = 0) -> np.ndarray:
-        """(N,) float in [0,1]: the normalised 3D ROI map of a localised concept."""
+        """(N,) float in [0,1]: the normalised 3D ROI map of a localised concept (all zeros until a
+        step has seen its control vertices). A concept without control vertices has no map: it acts
+        everywhere, and asking for one is a ValueError, as is an index that names no concept."""
+        n = len(self.concepts)
+        if isinstance(concept, bool) or not isinstance(concept, (int, np.integer)) or not 0 <= concept < n:
+            raise ValueError(f"roi_map({concept!r}): give a concept index 0..{n - 1}")
+        if concept not in self.localized:
+            where = f"localised: {self.localized}" if self.localized else "none is localised"
+            raise ValueError(f"roi_map({concept}): concept {concept} ({self.concepts[concept].name!r}) has no control "
+                             f"vertices, so it acts everywhere and has no ROI map ({where}); localise it with "
+                             f"control={{{concept}: vertex_ids}}")
         return self.roi.normalized(concept).cpu().numpy()
 
     def solve(self, final: bool = False) -> torch.Tensor:
@@ -212,7 +284,46 @@ class Deformer:
     # ---------------------------------------------------------------------------- optimise
     def step(self) -> dict:
         """One optimisation step (paper, section 3): ``grad_accum`` passes of ``views`` renders, their
-        gradients summed (averaged) into one Adam step; returns its losses and diagnostics."""
+        gradients summed (averaged) into one Adam step; returns its losses and diagnostics.
+
+        Any exception inside the step (a KeyboardInterrupt, running out of memory, an error in a
+        renderer or model) undoes it before it propagates: J, Adam's state, the random generators,
+        the ROI accumulators, the history and the step count are put back as they were, so the
+        Deformer stays resumable and ``run()`` again continues exactly as an uninterrupted run."""
+        saved = self._step_state()
+        try:
+            return self._step()
+        except BaseException:
+            self._restore_step_state(saved)
+            raise
+
+    def _step_state(self) -> dict:
+        """Copies of everything a step changes (clones: J and the Adam moments are (F,3,3) each,
+        V_R (n_concepts,N)), for undoing a step that fails half-way."""
+        adam = {p: {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in state.items()}
+                for p, state in self.optimizer.state.items()}
+        return dict(J=self.J.detach().clone(), adam=adam, generator=self.generator.get_state(),
+                    torch_rng=torch.get_rng_state(),
+                    cuda_rng=torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None,
+                    roi=self.localizer.state_dict(), step=self.step_count, history=len(self.history),
+                    vertices=self._vertices)
+
+    def _restore_step_state(self, saved: dict) -> None:
+        with torch.no_grad():
+            self.J.copy_(saved["J"])
+        self.J.grad = None
+        self.optimizer.state.clear()
+        self.optimizer.state.update(saved["adam"])
+        self.generator.set_state(saved["generator"])
+        torch.set_rng_state(saved["torch_rng"])
+        if saved["cuda_rng"] is not None:
+            torch.cuda.set_rng_state(saved["cuda_rng"], self.device)
+        self.localizer.load_state_dict(saved["roi"])
+        self.step_count = saved["step"]
+        del self.history[saved["history"]:]
+        self._vertices = saved["vertices"]
+
+    def _step(self) -> dict:
         t0 = time.perf_counter()
         c = self.config
         self.optimizer.zero_grad(set_to_none=True)
@@ -253,24 +364,28 @@ class Deformer:
         out = render(V, self.faces, cameras, self._render_config)
         clock.lap("render")
         Vd = V.detach()
-        capture = self.localizer.capture_targets(Vd, cameras, out.fragments)  # control vertices -> pixels (P)
-        rows = None
-        if self.localizer.masks_need_rows and self.localizer.masks_active(self.step_count, c.iterations):
-            # roi.mask_source="2d" (the paper's 3D-ROI ablation): this step's own R_m mask it, so
-            # its rows come from a capture pass before the masked guidance call
-            rows = self._pre_rows(out.images, capture)
+        loc, step = self.localizer, self.step_count
+        capture = loc.capture_targets(Vd, cameras, out.fragments)  # control vertices -> pixels (P)
+        # roi.mask_source="2d" (the paper's 3D-ROI ablation): this step's own R_m mask it, so its
+        # rows come from a capture pass before the masked guidance call
+        pre_pass = loc.masks_need_rows and loc.masks_active(step, c.iterations)
+        # that pass and the source LoRA's read the guidance call's own t and noise (the paper's
+        # branches share them), so they are drawn first, as the guidance call would draw them
+        draw = None
+        if pre_pass or (self.source_lora is not None and capture is not None):
+            draw = self.guidance.draw(len(out.images), self.generator, step)
+        rows = self._pre_rows(out.images, capture, draw) if pre_pass else None
         source_maps = None
-        if (self.source_lora is not None and self.localizer.uses_inverse_mask
-                and self.localizer.masks_active(self.step_count, c.iterations)):
-            source_maps = self._source_maps(out.images)  # for the paper's inverse-mask term
-        masks = self.localizer.attention_masks(self.step_count, c.iterations, Vd, cameras, out.fragments,
-                                               rows=rows, capture=capture, source_maps=source_maps)  # R'_m
+        if self.source_lora is not None and loc.needs_source_maps(step, c.iterations, capture):
+            source_maps = self._source_maps(out.images, draw)  # for the paper's inverse-mask term
+        masks = loc.attention_masks(step, c.iterations, Vd, cameras, out.fragments,
+                                    rows=rows, capture=capture, source_maps=source_maps)  # R'_m
         clock.lap("roi")
-        g = self._distill(out.images, None if rows is not None else capture, masks)  # BSD (SDS: one target at w=1)
+        g = self._distill(out.images, None if rows is not None else capture, masks, draw)  # BSD (SDS: one target at w=1)
         if rows is None:
             rows = g.attention_rows
             if capture is not None and self.source_lora is not None:
-                rows = self._source_rows(out.images, g.t, capture)
+                rows = self._source_rows(out.images, draw, capture)
         clock.lap("unet")
         (g.loss / n_passes).backward()
         clock.lap("backward")
@@ -291,45 +406,55 @@ class Deformer:
         res = self.denoiser.resolution
         return RenderConfig(raster_res=max(self.config.raster_res, res), out_res=res)
 
-    def _distill(self, images: torch.Tensor, capture: CaptureTargets | None, masks) -> GuidanceOutput:
-        adapters = [cn.extras["lora"].name if "lora" in cn.extras else None for cn in self.concepts]
+    @property
+    def _adapters(self) -> list[str | None]:
+        """Per concept the name of its LoRA adapter (a mesh concept), or None."""
+        return [cn.extras["lora"].name if "lora" in cn.extras else None for cn in self.concepts]
+
+    def _distill(self, images: torch.Tensor, capture: CaptureTargets | None, masks, draw=None) -> GuidanceOutput:
+        """The step's guidance call; draw : its (t, noise) when drawn before it (BSD.draw)."""
+        adapters = self._adapters
         if len(self.concepts) == 1 and self.weights[0] == 1.0 and capture is None:
             # w = 1: the blending branch equals the target branch, so plain SDS gives the same
             # gradient with one UNet branch fewer
             return self.guidance.sds(images, self.concepts[0].prompt, adapter=adapters[0], generator=self.generator,
-                                     step=self.step_count)
+                                     step=self.step_count, draw=draw)
         return self.guidance(
             images, [cn.prompt for cn in self.concepts], self.weights, masks=masks,
             capture_pixels=None if capture is None or self.source_lora is not None else capture.pixels,
             adapters=adapters, generator=self.generator, step=self.step_count,
+            binary_masks=self.config.roi.mask_edges == "binary", draw=draw,
         )
 
-    def _pre_rows(self, images: torch.Tensor, capture: CaptureTargets) -> dict:
-        """Self-attention rows of the capture pixels from a pass of their own (null prompt, or the
-        source LoRA's model), at a timestep drawn for it."""
-        t = self.guidance.sample_timesteps(len(images), self.generator, self.step_count)
+    def _pre_rows(self, images: torch.Tensor, capture: CaptureTargets, draw) -> dict:
+        """Self-attention rows of the capture pixels from a pass of their own before the masked
+        guidance call, at its t and noise ``draw``: the source LoRA's model, or else the branch
+        ``guidance.capture_branch`` names, unmasked (a target: its prompt and adapter, at weight 0;
+        "blend": the blending branch with the run's weights; "plain": the null prompt)."""
         if self.source_lora is not None:
-            return self._source_rows(images, t, capture)
-        den = self.denoiser
+            return self._source_rows(images, draw, capture)
+        den, (t, noise) = self.denoiser, draw
+        weights = self.weights if self.guidance.config.capture_branch == "blend" else [0.0] * len(self.concepts)
         with torch.no_grad():
-            x0 = den.prepare(images.detach())
-            noise = torch.randn(x0.shape, generator=self.generator, device=self.generator.device).to(x0)
-            pred = self.guidance.predict(den.add_noise(x0, noise, t), t, [den.encode([""])], [0.0],
-                                         capture_pixels=capture.pixels)
+            x_t = den.add_noise(den.prepare(images.detach()), noise, t)
+            pred = self.guidance.predict(x_t, t, [den.encode([cn.prompt]) for cn in self.concepts], weights,
+                                         capture_pixels=capture.pixels, adapters=self._adapters)
         return pred.attention_rows or {}
 
-    def _source_maps(self, images: torch.Tensor) -> torch.Tensor:
-        """(B,res,res) the source LoRA's cross-attention map of its token, at a timestep drawn for it."""
-        t = self.guidance.sample_timesteps(len(images), self.generator, self.step_count)
-        return source_cross_attention(self.denoiser, self.source_lora, images, t, generator=self.generator,
-                                      layers=self.guidance.config.mask_layers)
+    def _source_maps(self, images: torch.Tensor, draw) -> torch.Tensor:
+        """(B,res,res) the source LoRA's cross-attention map of its token, at the step's t and noise."""
+        t, noise = draw
+        c = self.guidance.config
+        return source_cross_attention(self.denoiser, self.source_lora, images, t, noise=noise, layers=c.mask_layers,
+                                      max_batch=c.max_batch)
 
-    def _source_rows(self, images: torch.Tensor, t: int, capture: CaptureTargets) -> dict:
-        """Self-attention rows of the capture pixels from the source LoRA's UNet (paper: sharper).
-        t : an int, or one per view (a list or (B,) tensor)."""
-        t = t if isinstance(t, (int, torch.Tensor)) else torch.as_tensor(t)
-        return source_attention_rows(self.denoiser, self.source_lora, images, t, capture.pixels,
-                                     generator=self.generator, capture_layers=self.guidance.config.capture_layers)
+    def _source_rows(self, images: torch.Tensor, draw, capture: CaptureTargets) -> dict:
+        """Self-attention rows of the capture pixels from the source LoRA's UNet (paper: sharper),
+        at the step's t and noise ``draw``."""
+        t, noise = draw
+        c = self.guidance.config
+        return source_attention_rows(self.denoiser, self.source_lora, images, t, capture.pixels, noise=noise,
+                                     capture_layers=c.capture_layers, max_batch=c.max_batch)
 
     def stop(self) -> None:
         """Ask a running ``run`` to stop after the current step (widgets' Stop button)."""
@@ -344,21 +469,26 @@ class Deformer:
     ) -> Deformer:
         """Run up to ``iterations`` more steps (default: until config.iterations).
 
-        Each callback gets (deformer, record) after every step; returning False stops the run.
+        iterations : a whole number >= 0 of further steps.
+        callbacks : callables (or one) getting (deformer, record) after every step; returning False
+            stops the run.
         Ctrl-C / a kernel interrupt (SIGINT) lets the current step finish, then saves a checkpoint
         (when a path is set) and returns, so ``run()`` again or ``Deformer.resume(path)`` continues
-        exactly as an uninterrupted run would. A second Ctrl-C stops mid-step without saving (the
-        last checkpoint stays the resume point).
+        exactly as an uninterrupted run would. A second Ctrl-C, or any exception inside a step,
+        stops at once: the step is undone (see ``step``), so the same holds.
         """
         from tqdm.auto import tqdm
 
+        check_iterations(iterations, self.config.iterations)
+        if callable(callbacks):
+            callbacks = [callbacks]
         target = self.config.iterations if iterations is None else self.step_count + int(iterations)
         if target is None:
             raise ValueError("config.iterations is None: resolve the config (Deformer does) or pass iterations")
         self._stop, self.interrupted = False, False
         start = self.step_count
         bar = tqdm(total=target, initial=self.step_count, desc="MeshUp", disable=not progress, leave=True)
-        in_step = False
+        in_step = False  # an interrupt inside a step: the step undid itself
         with _deferred_sigint() as pending:
             try:
                 while self.step_count < target and not self._stop:
@@ -375,19 +505,13 @@ class Deformer:
                         break
             except KeyboardInterrupt:
                 self.interrupted = True
-                # a step cut short has advanced the RNG or Adam half-way: that state would not resume exactly
-                consistent = not in_step
-                if self.checkpoint_path and consistent:
+                if self.checkpoint_path:
                     self.save_checkpoint(self.checkpoint_path)
-                if consistent:
-                    message = (f"interrupted at step {self.step_count}"
-                               + (f"; state saved to {self.checkpoint_path}" if self.checkpoint_path else "")
-                               + "; call run() again to continue")
-                else:
-                    message = (f"interrupted during step {self.step_count + 1}, which was cut short: this "
-                               f"Deformer's state is half-stepped"
-                               + (f"; resume from the last checkpoint {self.checkpoint_path}" if self.checkpoint_path
-                                  else ""))
+                where = (f"during step {self.step_count + 1}, which was undone: state at step {self.step_count}"
+                         if in_step else f"at step {self.step_count}")
+                message = (f"interrupted {where}"
+                           + (f"; state saved to {self.checkpoint_path}" if self.checkpoint_path else "")
+                           + "; call run() again to continue")
                 warnings.warn(message, RuntimeWarning, stacklevel=2)
             finally:
                 bar.close()
@@ -441,10 +565,14 @@ class Deformer:
         return export_io.preview_strip(self.vertices if vertices is None else vertices, self.mesh.faces,
                                     n_views=n_views, resolution=resolution)
 
-    def export(self, out_dir: str | os.PathLike, *, name: str = "deformed") -> dict:
+    def export(self, out_dir: str | os.PathLike, *, name: str = "deformed", overwrite: bool = False) -> dict:
         """Write the result: mesh in the source's units with its UVs/texture, a correspondence-coloured
-        PLY, preview renders, metrics.json and config.json. Returns {what: path}."""
-        return export_io.export(self, out_dir, name=name)
+        PLY, preview renders, metrics.json and config.json. Returns {what: path}.
+
+        name : the mesh files' stem, a plain name (letters, digits, - and _; the format follows the
+        source). A folder holding files meshup_nb did not write is refused unless ``overwrite``;
+        one it wrote (an earlier export, a meshup-nb command, this run's checkpoint) is replaced."""
+        return export_io.export(self, out_dir, name=name, overwrite=overwrite)
 
     def metrics(self) -> dict:
         """Steps, timings, final loss, displacements and ROI sizes of the run so far."""

@@ -6,12 +6,12 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
-from meshup_nb.config import ConfigError, check_fields, from_dict, get_path, ranged, replace_path, to_dict
+from meshup_nb.config import ConfigError, apply_paths, check_fields, from_dict, get_path, ranged, replace_path, to_dict
 from meshup_nb.guidance import Denoiser, GuidanceConfig
 from meshup_nb.render import CameraConfig
 from meshup_nb.roi import ROIConfig
 
-__all__ = ["DeformConfig", "LEGACY_PATHS", "denoiser_defaults", "resolve_config"]
+__all__ = ["DeformConfig", "LEGACY_PATHS", "apply_settings", "denoiser_defaults", "resolve_config"]
 
 
 # Keys of the flat DeformConfig before its sections existed, and where each lives now: old
@@ -103,19 +103,40 @@ class DeformConfig:
     def apply_legacy(config: DeformConfig, key: str, value) -> DeformConfig:
         """``config`` with one setting of the old flat config applied at its new place (None: the
         default, kept)."""
-        if key in LEGACY_DROPPED or value is None:
-            return config
-        if key == "t_range":
-            if not isinstance(value, (list, tuple)) or len(value) != 2:
-                raise ConfigError(f"t_range={value!r}: expected [t_min, t_max] (now guidance.t_min, guidance.t_max)")
-            try:
-                guidance = dataclasses.replace(config.guidance, t_min=value[0], t_max=value[1])
-            except ValueError as exc:
-                raise ConfigError(f"t_range={value!r}: {exc}") from exc
-            return dataclasses.replace(config, guidance=guidance)
-        if key not in LEGACY_PATHS:
-            raise ConfigError(f"{key}: not a setting of the old flat DeformConfig")
-        return replace_path(config, LEGACY_PATHS[key], value)
+        return apply_paths(config, _legacy_items(key, value))
+
+
+def _legacy_items(key: str, value) -> list[tuple[str, object]]:
+    """(path, value) pairs of one setting of the old flat config at its new place (None: the
+    default, kept)."""
+    if key in LEGACY_DROPPED or value is None:
+        return []
+    if key == "t_range":
+        if not isinstance(value, (list, tuple)) or len(value) != 2:
+            raise ConfigError(f"t_range={value!r}: expected [t_min, t_max] (now guidance.t_min, guidance.t_max)")
+        return [("guidance.t_min", value[0]), ("guidance.t_max", value[1])]
+    if key not in LEGACY_PATHS:
+        raise ConfigError(f"{key}: not a setting of the old flat DeformConfig")
+    return [(LEGACY_PATHS[key], value)]
+
+
+def apply_settings(config: DeformConfig, items, denoiser: Denoiser | None = None) -> DeformConfig:
+    """``config`` with each (dotted path, value) of ``items`` applied in order and checked once, at
+    the end (config.apply_paths), so settings checked together may come in any order; the flat
+    names of before the sections (LEGACY_PATHS, t_range) are read at their new places.
+
+    A path into a section left ``None`` (camera, late_camera: the denoiser's default) starts from
+    ``denoiser``'s resolved section, so ``camera.elevation=[0, 30]`` keeps the bundled model's
+    training distance and fov; without a denoiser, from the class defaults (the official ranges)."""
+    paths = []
+    for key, value in items:
+        paths += _legacy_items(key, value) if key in LEGACY_PATHS or key in ("t_range", *LEGACY_DROPPED) \
+            else [(key, value)]
+    start = None
+    if denoiser is not None:
+        resolved = resolve_config(DeformConfig(), denoiser)
+        start = lambda path: get_path(resolved, path)  # noqa: E731
+    return apply_paths(config, paths, start=start)
 
 
 def denoiser_defaults(denoiser: Denoiser) -> dict:

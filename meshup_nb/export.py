@@ -13,13 +13,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from meshup_nb.fileio import atomic_path, atomic_write_text
+from meshup_nb.fileio import OWNER_MARK, atomic_path, atomic_write_text, foreign_entries, mark_own
 from meshup_nb.mesh import Mesh
+from meshup_nb.names import check_name, inside
 from meshup_nb.registry import dtype_name
 from meshup_nb.render import Cameras, RenderConfig, render, ring_cameras
 
-__all__ = ["render_preview", "preview_strip", "export", "output_paths", "check_not_source", "metrics", "describe",
-           "MESH_SUFFIXES"]
+__all__ = ["render_preview", "preview_strip", "export", "output_paths", "check_not_source", "check_export_folder",
+           "metrics", "describe", "MESH_SUFFIXES"]
 
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".off", ".stl")  # what Mesh.save writes with UVs kept
 
@@ -47,13 +48,36 @@ def preview_strip(vertices, faces, *, n_views: int = 8, resolution: int = 128, c
 
 
 def output_paths(deformer, out_dir: str | os.PathLike, *, name: str = "deformed") -> dict[str, Path]:
-    """{what: path} of every file ``export`` writes into ``out_dir``."""
+    """{what: path} of every file ``export`` writes into ``out_dir``. ``name`` (the mesh files'
+    stem) must be a plain name, and every path is checked to stay inside ``out_dir`` (ValueError)."""
+    check_name(name, "export name")
     out = Path(out_dir)
     src = deformer.source.source
     ext = Path(src).suffix.lower() if src else ".obj"
     ext = ext if ext in MESH_SUFFIXES else ".obj"
-    return {"mesh": out / f"{name}{ext}", "correspondence": out / f"{name}_correspondence.ply",
-            "preview": out / f"{name}_before_after.png", "metrics": out / "metrics.json", "config": out / "config.json"}
+    files = {"mesh": f"{name}{ext}", "correspondence": f"{name}_correspondence.ply",
+             "preview": f"{name}_before_after.png", "metrics": "metrics.json", "config": "config.json"}
+    return {what: inside(out, file) for what, file in files.items()}
+
+
+def check_export_folder(deformer, out_dir: str | os.PathLike, overwrite: bool = False) -> None:
+    """ValueError, before anything is written, when ``out_dir`` is not a folder (or lies below a
+    file), or holds files meshup_nb did not write and ``overwrite`` is false. The folder is the
+    run's own when a meshup_nb export or command marked it, or it holds the run's checkpoint."""
+    out = Path(out_dir)
+    for parent in [out, *out.parents]:
+        if parent.exists() and not parent.is_dir():
+            raise ValueError(f"cannot export into {out}: {parent} is a file, not a folder; give a folder path")
+        if parent.exists():
+            break
+    foreign = foreign_entries(out)
+    ckpt = deformer.checkpoint_path
+    own = (out / OWNER_MARK).is_file() or (ckpt is not None and out.resolve() == ckpt.parent.resolve())
+    if foreign and not own and not overwrite:
+        shown = ", ".join(p.name for p in foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
+        raise ValueError(f"export folder {out} already holds files meshup_nb did not write ({shown}); export into "
+                         f"a new or empty folder, or pass overwrite=True to write into it (its metrics.json, "
+                         f"config.json and same-named meshes are replaced)")
 
 
 def check_not_source(paths, source: str | os.PathLike | None) -> None:
@@ -67,17 +91,21 @@ def check_not_source(paths, source: str | os.PathLike | None) -> None:
                              f"folder (or move or rename the source)")
 
 
-def export(deformer, out_dir: str | os.PathLike, *, name: str = "deformed") -> dict:
+def export(deformer, out_dir: str | os.PathLike, *, name: str = "deformed", overwrite: bool = False) -> dict:
     """Write a Deformer's result into ``out_dir``; returns {what: path} (see the module docstring).
 
-    Refuses (ValueError, before writing anything) when any output would replace the source file."""
+    Refuses (ValueError, before writing anything) a name that is not plain, a folder holding
+    someone else's files unless ``overwrite`` (``check_export_folder``), and any output that would
+    replace the source file. The folder is then marked as meshup_nb's, so a re-export may replace it."""
     from PIL import Image
 
     d = deformer
     out = Path(out_dir)
     targets = output_paths(d, out, name=name)
+    check_export_folder(d, out, overwrite)
     check_not_source(targets.values(), d.source.source)
     out.mkdir(parents=True, exist_ok=True)
+    mark_own(out)
     V_final = d.result_vertices(source_units=True)
     paths = {"mesh": d.source.save(targets["mesh"], vertices=V_final)}  # refuses to replace the source's own files
     # correspondence colours: each vertex coloured by where it started (dense correspondence is free)
@@ -116,7 +144,10 @@ def metrics(deformer) -> dict:
 def describe(deformer, folder: str | os.PathLike | None = None) -> dict:
     """config.json: the source, its size, the concepts (``Concept.to_dict``: learned artifacts by
     file and fingerprint, saved into ``folder`` when they have no file yet), weights, denoiser (with
-    the dtype and device it ran in), CFG used and config tree."""
+    the dtype and device it ran in), the source LoRA's digest (checkpoint.adapter_digest; None
+    without one), CFG used and config tree."""
+    from meshup_nb.checkpoint import adapter_digest
+
     d = deformer
     return dict(
         source=d.source.source,
@@ -127,6 +158,7 @@ def describe(deformer, folder: str | os.PathLike | None = None) -> dict:
         denoiser=d.denoiser.name,
         dtype=dtype_name(d.denoiser.dtype),
         device=str(d.denoiser.device),
+        source_lora=None if d.source_lora is None else adapter_digest(d.source_lora),
         cfg=d.guidance.config.cfg,
         config=d.config.to_dict(),
     )

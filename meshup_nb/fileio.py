@@ -14,7 +14,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["FolderInUseError", "atomic_path", "atomic_write_text", "atomic_write_bytes", "locked_folder", "read_safetensors"]
+__all__ = ["FolderInUseError", "atomic_path", "atomic_write_text", "atomic_write_bytes", "locked_folder", "read_safetensors",
+           "OWNER_MARK", "foreign_entries", "mark_own"]
 
 
 @contextmanager
@@ -121,3 +122,20 @@ def _alive(pid: int) -> bool:
     except OverflowError:
         return False
     return True
+
+
+# ---- folders meshup_nb owns ---------------------------------------------------------------------
+OWNER_MARK = ".meshup_nb_output"  # marks folders meshup_nb wrote, so a rerun or re-export may replace them
+
+
+def foreign_entries(folder: str | os.PathLike) -> list[Path]:
+    """What ``folder`` holds besides meshup_nb's owner mark and lock (empty when it does not exist)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.iterdir() if p.name not in (OWNER_MARK, LOCK_NAME))
+
+
+def mark_own(folder: str | os.PathLike) -> None:
+    """Mark ``folder`` as written by meshup_nb (see OWNER_MARK)."""
+    (Path(folder) / OWNER_MARK).write_text("written by meshup-nb\n")

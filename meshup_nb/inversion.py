@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from collections.abc import Callable, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -101,23 +102,68 @@ class InversionConfig:
 
 
 # ---- images ------------------------------------------------------------------------------------
+def _pil_array(im, where: str) -> np.ndarray:
+    """A PIL image of any mode -> (H,W) grey, (H,W,3) RGB or (H,W,4) RGBA, uint8 or float32 in [0,1].
+
+    16- and 32-bit greys ("I;16*", "I", "F") are scaled by their range here: PIL's own conversion to
+    RGB clips every value above 255, which turns a 16-bit photo white. An "I" image is read as
+    16-bit when any value exceeds 255 (PNG's 16-bit greys), else as 8-bit; floats as [0, 1] or, when
+    beyond 1, as [0, 255].
+    """
+    mode = im.mode
+    if mode in ("I", "F") or mode.startswith("I;16"):
+        arr = np.asarray(im, dtype=np.float64)
+        lo, hi = (float(arr.min()), float(arr.max())) if arr.size else (0.0, 0.0)
+        if mode.startswith("I;16"):
+            scale = 65535.0
+        elif mode == "I":
+            scale = 255.0 if hi <= 255 else 65535.0
+        else:
+            scale = 1.0 if hi <= 1 else 255.0
+        if not np.isfinite(arr).all() or lo < 0 or hi > scale:
+            raise ValueError(f"{where}: {mode} image values lie in [{lo:.6g}, {hi:.6g}]; expected 8-bit (0..255), "
+                             f"16-bit (0..65535) or float (0..1) greys; save it as an 8- or 16-bit PNG")
+        return (arr / scale).astype(np.float32)
+    target = "RGBA" if ("A" in im.getbands() or "a" in im.getbands() or "transparency" in im.info) else \
+        "L" if mode in ("L", "1") else "RGB"
+    try:
+        return np.array(im if mode == target else im.convert(target))
+    except ValueError as exc:  # a mode PIL cannot convert (e.g. LAB without a colour profile)
+        raise ValueError(f"{where}: cannot convert a {mode} image to {target} ({exc}); save it as RGB") from exc
+
+
+def _read_image_file(path: Path, where: str) -> np.ndarray:
+    """The pixels of an image file (see :func:`_pil_array`), with errors that name the file."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            return _pil_array(im, where)
+    except Image.DecompressionBombError as exc:
+        raise ValueError(
+            f"{where}: too large to open safely ({exc}). It is resized to the model's resolution anyway: "
+            f"downscale the file first (e.g. to 1024 px a side), or, from Python, raise PIL.Image.MAX_IMAGE_PIXELS "
+            f"if you trust it") from exc
+    except (OSError, SyntaxError) as exc:  # not an image, truncated, unreadable; PIL raises SyntaxError for some
+        raise ValueError(f"{where}: cannot read it as an image ({exc}); give PNG, JPEG, WebP or BMP files") from exc
+
+
 def _one_image(item, where: str) -> torch.Tensor:
     """Any single image -> (C,H,W) float32 in [0,1], C in 1|3|4."""
     if isinstance(item, (str, os.PathLike)):
-        from PIL import Image
-
         path = Path(item)
         if not path.is_file():
-            raise FileNotFoundError(f"{where}: no image file at {path}")
-        with Image.open(path) as im:
-            im = im.convert("RGBA" if ("A" in im.getbands() or "transparency" in im.info) else "RGB")
-            item = np.asarray(im)
+            raise FileNotFoundError(f"{where}: no image file there")
+        item = _read_image_file(path, where)
     if type(item).__module__.startswith("PIL."):
-        item = np.asarray(item.convert("RGBA" if "A" in item.getbands() else "RGB"))
+        item = _pil_array(item, where)
     if isinstance(item, np.ndarray):
         arr = item
+        if arr.dtype == np.uint16:  # 16-bit images as numpy reads them
+            arr = arr.astype(np.float32) / 65535.0
         if arr.dtype != np.uint8 and not np.issubdtype(arr.dtype, np.floating):
-            raise TypeError(f"{where}: unsupported dtype {arr.dtype}; use uint8 (0..255) or float (0..1)")
+            raise TypeError(f"{where}: unsupported dtype {arr.dtype}; use uint8 (0..255), uint16 (0..65535) or "
+                            f"float (0..1)")
         if arr.ndim == 3 and arr.shape[-1] in (1, 3, 4):
             arr = np.moveaxis(arr, -1, 0)  # numpy images are (H,W,C)
         x = torch.from_numpy(np.ascontiguousarray(arr))
@@ -175,11 +221,15 @@ def prepare_images(images, resolution: int, background: float = 1.0) -> torch.Te
         raise ValueError("no images given; pass at least one image")
     out = []
     for k, item in enumerate(items):
-        x = _one_image(item, f"image {k}")
+        where = f"image {k}" + (f" ({item})" if isinstance(item, (str, os.PathLike)) else "")
+        x = _one_image(item, where)
         if x.shape[0] == 1:
             x = x.expand(3, -1, -1)
         elif x.shape[0] == 4:
             alpha = x[3:]
+            if float(alpha.max()) == 0.0:
+                warnings.warn(f"{where} is fully transparent (alpha 0 everywhere), so it is learned as a blank "
+                              f"background; check its alpha channel, or drop it", UserWarning, stacklevel=2)
             x = x[:3] * alpha + background * (1.0 - alpha)
         h, w = x.shape[-2:]
         side = max(h, w)

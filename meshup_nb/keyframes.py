@@ -9,29 +9,35 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import itertools
 import json
+import math
 import os
+import sys
 import time
+import warnings
 from collections.abc import Sequence
 from concurrent.futures import Executor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from meshup_nb.concepts import Concept, as_concepts
+from meshup_nb.config import ConfigError
 from meshup_nb.deform import DeformConfig, Deformer
+from meshup_nb.deform_config import resolve_config
 from meshup_nb.export import render_preview
 from meshup_nb.fileio import atomic_path, atomic_write_text
 from meshup_nb.guidance.bsd import validate_weights
 from meshup_nb.mesh import Mesh
-from meshup_nb.registry import load_denoiser, resolve_dtype
+from meshup_nb.registry import load_denoiser, registered_loaders, resolve_dtype, restore_loaders
 from meshup_nb.render import ring_cameras
 
-__all__ = ["simplex_grid", "BlendSpace", "KeyframeSet", "export_glb_morph", "read_manifest", "render_morph_animation"]
+__all__ = ["simplex_grid", "simplex_grid_size", "BlendSpace", "KeyframeSet", "export_glb_morph", "read_manifest",
+           "render_morph_animation"]
 
 MANIFEST = "manifest.json"
+SIMPLEX_GRID_LIMIT = 1_000_000  # ~8 MB per concept as float64: far past any grid of deformation runs
 
 
 def simplex_grid(n_concepts: int, density: int = 2, *, full: bool = True) -> np.ndarray:
@@ -43,12 +49,31 @@ def simplex_grid(n_concepts: int, density: int = 2, *, full: bool = True) -> np.
     """
     if n_concepts < 1 or density < 1:
         raise ValueError(f"need n_concepts >= 1 and density >= 1, got {n_concepts} and {density}")
-    points = []
-    for combo in itertools.product(range(density + 1), repeat=n_concepts):
-        s = sum(combo)
-        if s == density or (not full and s <= density):
-            points.append(np.asarray(combo, dtype=np.float64) / density)
-    return np.array(sorted(points, key=lambda p: tuple(-p)))
+    count = simplex_grid_size(n_concepts, density, full=full)
+    if count > SIMPLEX_GRID_LIMIT:
+        raise ValueError(f"simplex_grid({n_concepts}, {density}) has {count} points, more than {SIMPLEX_GRID_LIMIT}; "
+                         f"choose a smaller density")
+    return _compositions(n_concepts, density, exact=full).astype(np.float64) / density
+
+
+def simplex_grid_size(n_concepts: int, density: int, *, full: bool = True) -> int:
+    """How many weight vectors ``simplex_grid`` gives: C(density + n - 1, n - 1) summing to 1,
+    C(density + n, n) with the sum <= 1 domain."""
+    return math.comb(density + n_concepts - 1, n_concepts - 1) if full else math.comb(density + n_concepts, n_concepts)
+
+
+def _compositions(n: int, total: int, exact: bool) -> np.ndarray:
+    """(K, n) int64 tuples of non-negative integers summing to ``total`` (``exact``) or at most it,
+    in descending lexicographic order (corners first), built directly rather than filtered from
+    all (total+1)^n tuples."""
+    if n == 1:
+        last = [total] if exact else range(total, -1, -1)
+        return np.array(list(last), dtype=np.int64)[:, None]
+    blocks = []
+    for first in range(total, -1, -1):
+        rest = _compositions(n - 1, total - first, exact)
+        blocks.append(np.column_stack([np.full(len(rest), first, dtype=np.int64), rest]))
+    return np.concatenate(blocks)
 
 
 class BlendSpace:
@@ -171,19 +196,71 @@ def _keyframe_file(index: int) -> str:
     return f"keyframe_{index:03d}.npy"
 
 
-def _ignore_sigint() -> None:
+def _mesh_sha256(mesh: Mesh) -> str:
+    """The source's geometry as its keyframes depend on it: vertex positions and faces."""
+    h = hashlib.sha256(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
+    return h.hexdigest()
+
+
+def _flat(data, prefix: str = "") -> dict:
+    if isinstance(data, dict):
+        out = {}
+        for k, v in data.items():
+            out.update(_flat(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: data}
+
+
+def _differing(a: dict, b: dict) -> list[str]:
+    # JSON spelling, so a tuple and the list it was written as compare equal
+    return sorted(k for k in set(a) | set(b) if json.dumps(a.get(k)) != json.dumps(b.get(k)))
+
+
+def _grid_of(weights: np.ndarray) -> int | None:
+    """The density d with ``simplex_grid(n, d) == weights``, or None."""
+    positive = weights[weights > 1e-12]
+    if not positive.size:
+        return None
+    d = int(round(1.0 / positive.min()))
+    n = weights.shape[1]
+    if d < 1 or simplex_grid_size(n, d) != len(weights):
+        return None
+    return d if np.allclose(simplex_grid(n, d), weights, rtol=0, atol=1e-9) else None
+
+
+def _describe_weights(weights: np.ndarray) -> str:
+    d = _grid_of(weights)
+    if d is not None:
+        return f"grid {d} (--grid {d}, simplex_grid({weights.shape[1]}, {d}))"
+    shown = np.round(weights[:4], 4).tolist()
+    return f"the weights {shown}{' ...' if len(weights) > 4 else ''}"
+
+
+_STOP = None  # in the workers of KeyframeSet.run's own pool: the event set when the run is interrupted
+
+
+def _init_worker(stop) -> None:
     """Pool workers ignore Ctrl-C while idle (no traceback per worker); a running Deformer takes
-    SIGINT itself, finishes its step and saves its checkpoint."""
+    SIGINT itself, finishes its step and saves its checkpoint. ``stop`` tells them the parent was
+    interrupted, also when the SIGINT reached the parent alone (``kill -INT``)."""
     import signal
 
+    global _STOP
+    _STOP = stop
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _stopping() -> bool:
+    return _STOP is not None and _STOP.is_set()
 
 
 @contextlib.contextmanager
 def _workers_ignore_sigint(active: bool):
-    """While the pool starts its workers (in ``submit``), ignore SIGINT here: a spawned worker
+    """Ignore SIGINT here while the pool starts its workers (in ``submit``): a spawned worker
     inherits that, so a Ctrl-C while it is still importing gives no traceback. The parent's own
-    handler is back before it waits for results."""
+    handler is back before it waits for results. Also used for the few steps of winding the pool
+    down that a further Ctrl-C must not cut short."""
     import signal
     import threading
 
@@ -197,6 +274,36 @@ def _workers_ignore_sigint(active: bool):
         signal.signal(signal.SIGINT, previous)
 
 
+def _wind_down(executor, futures, progress: bool) -> None:
+    """After a Ctrl-C, shut our own pool down: queued keyframes are cancelled or skip themselves
+    (the stop event is set), running ones save their checkpoint at their step boundary. A second
+    Ctrl-C ends the workers at once, so none is left running after the command."""
+    from concurrent.futures import wait
+
+    if progress:
+        print("interrupted: the running keyframes stop after their current step and save a checkpoint "
+              "(Ctrl-C again to end them at once)", file=sys.stderr, flush=True)
+    try:
+        wait(futures)
+        executor.shutdown(wait=True, cancel_futures=True)
+    except KeyboardInterrupt:
+        with _workers_ignore_sigint(True):
+            _end_workers(executor)
+        raise
+
+
+def _end_workers(executor) -> None:
+    if hasattr(executor, "terminate_workers"):  # Python >= 3.14
+        executor.terminate_workers()
+    else:
+        processes = list((getattr(executor, "_processes", None) or {}).values())
+        for process in processes:
+            process.terminate()
+        for process in processes:
+            process.join()
+    executor.shutdown(wait=True, cancel_futures=True)
+
+
 def read_manifest(path: str | os.PathLike) -> dict:
     """A keyframe folder's manifest.json, checked: ValueError naming the file and what is wrong
     (invalid JSON, missing keys, wrong types, keyframe entries out of order)."""
@@ -208,7 +315,8 @@ def read_manifest(path: str | os.PathLike) -> dict:
     types = dict(concepts=list, config=dict, denoiser=str, n_vertices=int, keyframes=list)
     problems = [f"missing {k!r}" for k in types if not isinstance(data, dict) or k not in data] if isinstance(data, dict) \
         else ["not a JSON object"]
-    problems += [f"{k!r} must be a {t.__name__}" for k, t in types.items()
+    optional = dict(source_sha256=str)  # manifests written before it are read without it
+    problems += [f"{k!r} must be a {t.__name__}" for k, t in {**types, **optional}.items()
                  if isinstance(data, dict) and k in data and not isinstance(data[k], t)]
     if not problems:
         for i, entry in enumerate(data["keyframes"]):
@@ -230,12 +338,17 @@ def run_keyframe(job: dict) -> dict:
     """Run one keyframe (in any process or on any Dask worker) and write it atomically.
 
     job : dict(source=Mesh, concepts=[...], weights=[...], config=dict, denoiser=str, device=str,
-    dtype=str, folder=str, index=int, threads=int|None). Resumes from the keyframe's own checkpoint.
+    dtype=str, folder=str, index=int, threads=int|None, loaders=registry.registered_loaders()).
+    Resumes from the keyframe's own checkpoint.
     """
     import torch
 
+    # a keyframe already queued to this worker when the run was interrupted does not start
+    if _stopping():
+        raise KeyboardInterrupt(f"keyframe {job['index']} not started: the run was interrupted")
     if job.get("threads"):
         torch.set_num_threads(int(job["threads"]))
+    restore_loaders(job.get("loaders", {}))  # a spawned worker or Dask process starts with the built-in names
     denoiser = load_denoiser(job["denoiser"], device=job["device"],
                              dtype=resolve_dtype(job.get("dtype", "float32"), job["device"]))
     folder = Path(job["folder"])
@@ -247,8 +360,12 @@ def run_keyframe(job: dict) -> dict:
         concepts = [Concept.from_dict(c, folder=folder) for c in job["concepts"]]  # learned artifacts by file
         deformer = Deformer(job["source"], concepts, job["weights"], denoiser=denoiser,
                             config=DeformConfig.from_dict(job["config"]), checkpoint=ckpt, device=job["device"])
-    deformer.run(progress=False)
-    if deformer.interrupted:
+    if not _stopping():  # the model loads for seconds: the parent may have been interrupted meanwhile
+        with warnings.catch_warnings():
+            # the KeyboardInterrupt below reports it, and the command prints one line for all keyframes
+            warnings.filterwarnings("ignore", message="interrupted at step", category=RuntimeWarning)
+            deformer.run(progress=False, callbacks=[lambda *_: not _stopping()])
+    if deformer.interrupted or _stopping():  # run() saved the checkpoint either way (when it stepped)
         raise KeyboardInterrupt(f"keyframe {job['index']} interrupted")
     V = deformer.result_vertices(source_units=True).astype(np.float32)
     out = folder / _keyframe_file(job["index"])
@@ -275,6 +392,8 @@ class KeyframeSet:
     denoiser: str = "tiny"
     device: str = "cpu"  # where each keyframe runs ("cuda" on GPU workers)
     dtype: str = "float32"  # the model's weights in each worker: registry.resolve_dtype ("auto" per worker)
+    # the recorded config last found equal to this one (resolving model defaults may load the model)
+    _accepted_config: str | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.source, Mesh):
@@ -297,26 +416,81 @@ class KeyframeSet:
             config=self.config.to_dict(),
             denoiser=self.denoiser,
             source=self.source.source,
+            source_sha256=_mesh_sha256(self.source),
             n_vertices=self.source.n_vertices,
             keyframes=[dict(index=i, weights=w.tolist(), status="pending") for i, w in enumerate(self.weights)],
         )
 
-    def manifest(self) -> dict:
+    def manifest(self, *, denoiser=None) -> dict:
+        """The folder's manifest checked against this set (a fresh one when there is none):
+        ValueError naming what differs (concepts, model, source mesh, config, weights).
+
+        denoiser : the loaded Denoiser, to fill the config's model defaults when a manifest written
+            before a newer setting existed is compared (loaded by name when needed and not given).
+        """
         if not self.manifest_path.is_file():
             return self._fresh_manifest()
         data = read_manifest(self.manifest_path)
         mine = self._fresh_manifest()
-        for key in ("concepts", "config", "denoiser", "n_vertices"):
+        for key in ("concepts", "denoiser", "n_vertices"):
             if json.dumps(data[key], sort_keys=True) != json.dumps(mine[key], sort_keys=True):
                 raise ValueError(
                     f"{self.folder} holds keyframes of a different run ({key} differs); use another folder"
                 )
-        known = {tuple(np.round(k["weights"], 9)): k for k in data["keyframes"]}
-        data["keyframes"] = [
-            dict(known.get(tuple(np.round(w, 9)), dict(weights=w.tolist(), status="pending")), index=i)
-            for i, w in enumerate(self.weights)
-        ]
+        # manifests written before the hash existed cannot be checked; from now on they are
+        if data.setdefault("source_sha256", mine["source_sha256"]) != mine["source_sha256"]:
+            raise ValueError(
+                f"{self.folder} holds keyframes of another source mesh: {self.source.source or 'this mesh'} has "
+                f"the same {self.source.n_vertices} vertices but other positions or faces than the mesh they were "
+                f"run from; use that source, or another folder"
+            )
+        self._check_config(data["config"], denoiser)
+        self._check_weights(data["keyframes"])
         return data
+
+    def _check_config(self, recorded: dict, denoiser) -> None:
+        """ValueError naming the settings that differ, compared with every default filled in, so a
+        manifest written before a setting existed matches a run that leaves it at its default."""
+        key = json.dumps(recorded, sort_keys=True)
+        if key == self._accepted_config:
+            return
+        try:
+            theirs = DeformConfig.from_dict(recorded)
+        except ConfigError as exc:
+            raise ValueError(f"{self.manifest_path} holds a config this meshup_nb cannot read ({exc}); upgrade "
+                             f"meshup_nb to resume it, or use another folder") from exc
+        asked, recorded_flat = _flat(self.config.to_dict()), _flat(theirs.to_dict())
+        differ = _differing(asked, recorded_flat)
+        definite = [k for k in differ if asked.get(k) is not None and recorded_flat.get(k) is not None]
+        if definite:
+            differ = definite
+        elif differ:
+            # only model defaults ("None": the denoiser's value) against values: compare them resolved
+            denoiser = denoiser if denoiser is not None else load_denoiser(self.denoiser)
+            asked = _flat(resolve_config(self.config, denoiser).to_dict())
+            recorded_flat = _flat(resolve_config(theirs, denoiser).to_dict())
+            differ = _differing(asked, recorded_flat)
+        if differ:
+            shown = "; ".join(f"{k} {asked.get(k)!r} (folder: {recorded_flat.get(k)!r})" for k in differ[:4])
+            more = f" and {len(differ) - 4} more" if len(differ) > 4 else ""
+            raise ValueError(f"{self.folder} holds keyframes of a different run (config differs: {shown}{more}); "
+                             f"use another folder")
+        self._accepted_config = key
+
+    def _check_weights(self, recorded: list[dict]) -> None:
+        """Each keyframe's files are named by its index: another grid would pair them with other
+        weights (and a checkpoint resumes its own weights), so the weights must match in order."""
+        theirs = np.array([k["weights"] for k in recorded], dtype=np.float64)
+        if theirs.shape == self.weights.shape and np.allclose(theirs, self.weights, rtol=0, atol=1e-9):
+            return
+        if theirs.ndim == 2 and theirs.shape[1] == self.weights.shape[1]:
+            raise ValueError(
+                f"{self.folder} holds the {len(theirs)} keyframes of {_describe_weights(theirs)}, not the "
+                f"{len(self.weights)} of {_describe_weights(self.weights)}; rerun with the folder's grid to resume "
+                f"them, or use another folder"
+            )
+        raise ValueError(f"{self.manifest_path}: keyframe weights {theirs.tolist()} do not have one entry per concept "
+                         f"({self.weights.shape[1]}); delete the manifest to start the keyframes over")
 
     def _is_done(self, entry: dict) -> bool:
         if entry.get("status") != "done":
@@ -336,7 +510,7 @@ class KeyframeSet:
         return [
             dict(source=self.source, concepts=concepts, weights=self.weights[i].tolist(), config=self.config.to_dict(),
                  denoiser=self.denoiser, device=self.device, dtype=self.dtype, folder=str(self.folder), index=i,
-                 threads=threads)
+                 threads=threads, loaders=registered_loaders())
             for i in self.pending()
         ]
 
@@ -357,8 +531,10 @@ class KeyframeSet:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 
-            executor = ProcessPoolExecutor(max_workers=max(1, (os.cpu_count() or 2) // 2), mp_context=mp.get_context("spawn"),
-                                           initializer=_ignore_sigint)
+            context = mp.get_context("spawn")
+            stop = context.Event()
+            executor = ProcessPoolExecutor(max_workers=max(1, (os.cpu_count() or 2) // 2), mp_context=context,
+                                           initializer=_init_worker, initargs=(stop,))
         elif hasattr(executor, "get_executor"):  # dask.distributed.Client
             executor = executor.get_executor()
         futures, recorded = {}, set()
@@ -379,14 +555,17 @@ class KeyframeSet:
         except KeyboardInterrupt:
             # Ctrl-C: nothing new starts; keyframes that finished meanwhile are recorded, the running
             # ones stop at their step boundary and keep a checkpoint for the rerun
-            for future in futures:
-                future.cancel()
+            with _workers_ignore_sigint(own):  # a second Ctrl-C waits until the pool can be wound down
+                if own:
+                    stop.set()
+                for future in futures:
+                    future.cancel()
+            if own:
+                own = False
+                _wind_down(executor, futures, progress)
             for future in futures:
                 if future not in recorded and future.done() and not future.cancelled() and future.exception() is None:
                     record(future)
-            if own:
-                executor.shutdown(wait=False, cancel_futures=True)
-                own = False
             raise
         finally:
             if own:
@@ -406,9 +585,18 @@ class KeyframeSet:
 
     @classmethod
     def open(cls, folder: str | os.PathLike, source: Mesh | str | None = None) -> KeyframeSet:
-        """Reopen a keyframe folder from its manifest (learned concepts from their recorded files)."""
+        """Reopen a keyframe folder from its manifest (learned concepts from their recorded files).
+        ``folder`` may also name the folder's manifest.json."""
         folder = Path(folder)
+        if folder.is_file() and folder.name == MANIFEST:
+            folder = folder.parent
+        elif folder.exists() and not folder.is_dir():
+            raise ValueError(f"KeyframeSet.open: {folder} is a file, not a keyframe folder; pass the folder that "
+                             f"holds {MANIFEST} (the --out of `meshup-nb keyframes`)")
         path = folder / MANIFEST
+        if not path.is_file():
+            raise FileNotFoundError(f"KeyframeSet.open: {folder} holds no {MANIFEST}, so it is not a keyframe folder; "
+                                    f"pass the --out of `meshup-nb keyframes` (or KeyframeSet(...).run()'s folder)")
         data = read_manifest(path)
         source = source if source is not None else data["source"]
         if source is None:

@@ -31,8 +31,9 @@ import torch
 import torch.nn.functional as F
 
 from meshup_nb.fileio import atomic_path, read_safetensors
-from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceConfig
-from meshup_nb.guidance.crossmaps import token_attention_maps
+from meshup_nb.guidance import AttentionControl, Denoiser, controlled_attention
+from meshup_nb.guidance.attention import Segment
+from meshup_nb.guidance.crossmaps import image_chunks, timesteps_of, token_attention_maps
 from meshup_nb.inversion import LearnedEmbedding, install_embedding, prepare_images
 from meshup_nb.mesh import Mesh
 from meshup_nb.render import CameraConfig, RenderConfig, render, sample_cameras
@@ -485,35 +486,51 @@ def fit_source_lora(denoiser: Denoiser, mesh, *, config: LoRAConfig | None = Non
 
 
 # ---- capture with the source LoRA --------------------------------------------------------------
+def _source_input(den: Denoiser, images: torch.Tensor, t, generator, noise) -> torch.Tensor:
+    """x_t of the renders at t, with the given noise (the guidance step's) or noise drawn here."""
+    x0 = den.prepare(images.detach())
+    if noise is None:
+        device = generator.device if generator is not None else "cpu"
+        noise = torch.randn(x0.shape, generator=generator, device=device)
+    elif noise.shape != x0.shape:
+        raise ValueError(f"noise has shape {tuple(noise.shape)}, but the renders give model inputs of shape "
+                         f"{tuple(x0.shape)}")
+    return den.add_noise(x0, noise.to(x0), t)
+
+
 def source_attention_rows(denoiser: Denoiser, adapter: LoRAAdapter, images: torch.Tensor, t: int | torch.Tensor,
                           capture_pixels: torch.Tensor, *, generator: torch.Generator | None = None,
-                          capture_layers: tuple[str, ...] | None = None) -> dict[str, torch.Tensor]:
+                          capture_layers: tuple[str, ...] | None = None, noise: torch.Tensor | None = None,
+                          max_batch: int | None = None) -> dict[str, torch.Tensor]:
     """Self-attention rows {layer: (B,P,h,w)} of ``capture_pixels`` (B,P) for renders ``images``
     (B,3,H,W), read from the source-LoRA model conditioned on its token at timestep ``t`` (an int,
-    or (B,) one per view)."""
+    or (B,) one per view). noise : the model inputs' noise (B,C,h,w), e.g. the guidance step's
+    (None: drawn from ``generator``); max_batch : images per UNet call (None: all in one)."""
     den = denoiser
+    control = AttentionControl(n_images=len(images), capture_pixels=capture_pixels, capture_branch=("target", 0),
+                               capture_layers=capture_layers, attention_slice=den.attention_slice)
     with torch.no_grad():
-        x0 = den.prepare(images.detach())
-        device = generator.device if generator is not None else "cpu"
-        noise = torch.randn(x0.shape, generator=generator, device=device).to(x0)
-        x_t = den.add_noise(x0, noise, t)
-        guidance = BlendedScoreDistillation(den, GuidanceConfig(capture_branch=0, capture_layers=capture_layers))
-        with use_adapters(den, [adapter]):
-            pred = guidance.predict(x_t, t, [den.encode([adapter.prompt])], [0.0], capture_pixels=capture_pixels)
-    return pred.attention_rows or {}
+        x_t = _source_input(den, images, t, generator, noise)
+        emb = den.encode([adapter.prompt])
+        with use_adapters(den, [adapter]), controlled_attention(den.unet, control):
+            for chunk in image_chunks(len(x_t), max_batch):
+                x = x_t[chunk]
+                with control.call([Segment("target", 0, chunk.start, chunk.stop, 0)], x_t.shape[-2:], persist=False):
+                    den.predict_noise(x, timesteps_of(t, chunk), emb.expand(len(x), -1, -1))
+    control.finish()
+    return control.captured
 
 
 def source_cross_attention(denoiser: Denoiser, adapter: LoRAAdapter, images: torch.Tensor, t: int | torch.Tensor, *,
-                           generator: torch.Generator | None = None,
-                           layers: tuple[str, ...] | None = None) -> torch.Tensor:
+                           generator: torch.Generator | None = None, layers: tuple[str, ...] | None = None,
+                           noise: torch.Tensor | None = None, max_batch: int | None = None) -> torch.Tensor:
     """(B,res,res) in [0,1]: the source-LoRA model's cross-attention map of its token for renders
-    ``images`` (B,3,H,W) at timestep ``t`` (each view divided by its maximum; guidance.crossmaps).
+    ``images`` (B,3,H,W) at timestep ``t`` (each view divided by its maximum; see
+    guidance.crossmaps.token_attention_maps). noise, max_batch : as source_attention_rows.
     The paper's inverse-mask term adds w_lora x (~R'_m) x this map to a low-weight target's mask."""
     den = denoiser
     with torch.no_grad():
-        x0 = den.prepare(images.detach())
-        device = generator.device if generator is not None else "cpu"
-        noise = torch.randn(x0.shape, generator=generator, device=device).to(x0)
+        x_t = _source_input(den, images, t, generator, noise)
         with use_adapters(den, [adapter]):
-            return token_attention_maps(den, den.add_noise(x0, noise, t), t, adapter.prompt, adapter.token,
-                                        layers=layers)
+            return token_attention_maps(den, x_t, t, adapter.prompt, adapter.token, layers=layers,
+                                        max_batch=max_batch)

@@ -10,6 +10,14 @@ Two vertex layouts live side by side in a :class:`Mesh`:
   exactly the input's connectivity, UVs and texture (the paper's texture transfer). Without seams or
   duplicates M == N, ``index_map`` is the identity and ``file_faces`` equals ``faces``. Repair drops
   vertices no face uses (stray scan points) from both layouts; ``report.dropped_vertices`` lists them.
+* the *file's own numbering* (``file_vertex_map`` (K,)): the OBJ ``v`` lines and PLY vertex records
+  in file order (as Blender and MeshLab number them; trimesh's reading for the other formats), each
+  mapped to its geometry vertex, -1 where no face uses it. :meth:`Mesh.to_geometry_ids` reads it.
+
+Repair also winds every connected piece one way (the majority winding of the piece kept, faces
+reversed in both layouts with their order and corners kept): the renderer's face normals and the
+Poisson solve's per-face frames assume it, and one reversed face shades dark and pulls its
+Jacobian the other way.
 
 Every threshold (welding, degeneracy, slivers) and the normalisation use the bounding box of the
 vertices that faces use, so one stray point far away changes nothing.
@@ -109,6 +117,8 @@ class RepairReport:
     dropped_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     # (R,) the subset of dropped_vertices farther than one faces' bounding-box diagonal from it
     far_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    # (W,) file face ids wound against the rest of their connected piece: reversed when repaired
+    flipped_faces: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     @property
     def merged_vertices(self) -> int:
@@ -124,6 +134,9 @@ class RepairReport:
                 parts.append(f"{count} {what} {action}")
         if len(self.far_vertices):
             parts.append(f"{len(self.far_vertices)} of them far away")
+        if len(self.flipped_faces):
+            parts.append(f"{len(self.flipped_faces)} faces wound against their neighbours "
+                         f"{'reversed' if self.repaired else 'found'}")
         return ", ".join(parts) if parts else "nothing"
 
     def __str__(self) -> str:
@@ -164,6 +177,7 @@ class Mesh:
     index_map : (M,) int64           file-layout vertex -> geometry vertex
     file_faces : (F0,3) int64        the file's faces over file-layout vertices
     face_map : (F,) int64            file face id of each geometry face
+    file_vertex_map : (K,) int64     the file's own vertex records -> geometry vertex, -1 where dropped
     material : trimesh material | None   the file's material (PBR values etc.), reused on save
     report : RepairReport | None
     """
@@ -181,6 +195,7 @@ class Mesh:
     report: RepairReport | None = None
     # every file read while loading (the mesh plus its mtl/texture/buffers): save() never writes these
     source_files: frozenset = field(default_factory=frozenset, repr=False)
+    file_vertex_map: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.index_map is None:
@@ -189,6 +204,8 @@ class Mesh:
             self.file_faces = self.faces
         if self.face_map is None:
             self.face_map = np.arange(len(self.faces), dtype=np.int64)
+        if self.file_vertex_map is None:
+            self.file_vertex_map = self.index_map
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -211,6 +228,10 @@ class Mesh:
         V = _as_vertices(vertices, name)
         F = _as_faces(faces, len(V), name)
         uv = None if uv is None else _as_per_vertex(uv, len(V), 2, "uv", name).astype(np.float64)
+        if uv is not None and not np.isfinite(uv).all():
+            bad = np.flatnonzero(~np.isfinite(uv).all(axis=1))
+            raise MeshError(f"{name}: {len(bad)} of {len(uv)} uv rows are NaN/inf (first ids {bad[:5].tolist()}); "
+                            "give finite texture coordinates, or uv=None for an untextured mesh")
         colors = None if vertex_colors is None else _as_colors(vertex_colors, len(V), name)
         return cls._assemble(V, F, uv, texture, colors, None, repair, name, None, frozenset())
 
@@ -224,20 +245,28 @@ class Mesh:
         if path.is_dir():
             raise MeshError(f"{where}: is a directory, not a mesh file; give the path of the mesh file inside it")
         if path.suffix.lower() not in FORMATS:
-            raise MeshError(f"{where}: unsupported file type {path.suffix!r}; use one of {', '.join(FORMATS)}")
+            missing = "" if path.exists() else " (and no such file exists)"
+            builtin = ("; icosphere[:LEVEL] is the built-in sphere only the command line's SOURCE takes: in Python "
+                       "use meshup_nb.icosphere(LEVEL), elsewhere save it (Mesh.save) and give the file"
+                       if re.fullmatch(r"icosphere(:.*)?", path.name) else "")
+            raise MeshError(f"{where}: unsupported file type {path.suffix!r}{missing}; a mesh file ends in one of "
+                            f"{', '.join(FORMATS)}{builtin}")
         if not path.is_file():
             raise MeshError(f"{where}: no such file")
         resolver = _RecordingResolver(str(path))
         source = str(path)
         kwargs = {}
-        if path.suffix.lower() == ".obj":
-            cleaned = _check_obj(path.read_bytes(), where)
+        ext = path.suffix.lower()
+        data = path.read_bytes() if ext in (".obj", ".ply") else b""
+        if ext == ".obj":
+            cleaned = _check_obj(data, where)
             if cleaned is not None:  # comments or indentation trimesh misreads: hand it the tidied text
-                source, kwargs = io.BytesIO(cleaned), {"file_type": "obj"}
-        elif path.suffix.lower() == ".ply":
-            as_ascii = _check_ply(path.read_bytes(), where)
+                source, kwargs, data = io.BytesIO(cleaned), {"file_type": "obj"}, cleaned
+        elif ext == ".ply":
+            as_ascii = _check_ply(data, where)
             if as_ascii is not None:
-                source, kwargs = io.BytesIO(as_ascii), {"file_type": "ply"}
+                source, kwargs, data = io.BytesIO(as_ascii), {"file_type": "ply"}, as_ascii
+        bad_side_files = _check_side_files(data, ext, path, where)
         try:
             loaded = trimesh.load(source, process=False, resolver=resolver, **kwargs)
         except Exception as exc:  # trimesh raises many types for a malformed file
@@ -247,15 +276,34 @@ class Mesh:
         V = _as_vertices(np.asarray(tm.vertices), where)
         F = _as_faces(np.asarray(tm.faces), len(V), where)
         uv, texture, colors, material = _visual_of(tm)
+        if bad_side_files:  # what trimesh made up in place of a missing or unreadable file is not written back
+            texture = None
+            if "material" in bad_side_files:
+                material = None
+            elif material is not None:
+                _set_texture(material, None)
         if uv is not None:
             uv = _as_per_vertex(uv, len(V), 2, "uv", where).astype(np.float64)
+            bad = ~np.isfinite(uv).all(axis=1)
+            if bad.any():
+                warnings.warn(
+                    f"{where}: {int(bad.sum())} of {len(uv)} texture coordinates are NaN/inf (first ids "
+                    f"{np.flatnonzero(bad)[:5].tolist()} as read): the UVs and the texture are dropped and the "
+                    "mesh loads untextured; fix the UVs (e.g. re-unwrap) in the modelling tool",
+                    stacklevel=2,
+                )
+                uv = texture = material = None
         if colors is not None:
             colors = _as_colors(colors, len(V), where)
         files = frozenset({_real(path)} | resolver.read)
-        return cls._assemble(V, F, uv, texture, colors, material, repair, where, where, files)
+        positions = _file_vertex_positions(data, ext)
+        return cls._assemble(V, F, uv, texture, colors, material, repair, where, where, files, positions)
 
     @classmethod
-    def _assemble(cls, V, F, uv, texture, colors, material, repair, where, source, files) -> Mesh:
+    def _assemble(cls, V, F, uv, texture, colors, material, repair, where, source, files,
+                  file_positions=None) -> Mesh:
+        """file_positions : (K,3) the file's own vertex records (OBJ v lines, PLY vertices) when they
+        may differ from the vertices trimesh returns (V): matched by position to number them."""
         used = np.zeros(len(V), dtype=bool)
         used[F.reshape(-1)] = True
         lo, hi, diag = _face_frame(V, F, where)
@@ -271,6 +319,7 @@ class Mesh:
                 "repair or normalisation",
                 stacklevel=3,
             )
+        read = V
         if repair and len(unused):  # stray points: out of both layouts
             keep_v = used
             remap = np.cumsum(keep_v) - 1
@@ -281,6 +330,13 @@ class Mesh:
             index_map, vertices = _weld(V, lo, diag)
         else:
             index_map, vertices = np.arange(len(V), dtype=np.int64), V
+        read_map = np.full(len(read), -1, dtype=np.int64)  # vertices as read -> geometry, -1 if dropped
+        read_map[used if repair else slice(None)] = index_map
+        if file_positions is None:
+            file_vertex_map = read_map
+        else:
+            match = _match_rows(file_positions, read)
+            file_vertex_map = np.where(match >= 0, read_map[match], -1)
         geo_faces = index_map[F]
         degenerate, slivers = _face_defects(vertices, geo_faces, lo, diag)
         keep = np.ones(len(F), dtype=bool)
@@ -294,8 +350,28 @@ class Mesh:
                 "well-shaped surface); there is no surface to deform"
             )
         faces = geo_faces[keep]
+        face_map = np.flatnonzero(keep).astype(np.int64)
+        flip = _misoriented(faces, len(vertices))
+        if flip.any():
+            flipped = face_map[flip]
+            action = ("reversed in both layouts (face order and corners kept)" if repair
+                      else "kept as given (repair=False)")
+            warnings.warn(
+                f"{where}: {len(flipped)} of {len(faces)} faces are wound against the rest of their connected "
+                f"piece (first file face ids {flipped[:5].tolist()}): {action}; the renderer's normals and the "
+                "solver's per-face frames assume one winding",
+                stacklevel=3,
+            )
+            if repair:
+                faces = faces.copy()
+                faces[flip] = faces[flip][:, [0, 2, 1]]
+                F = F.copy()
+                F[flipped] = F[flipped][:, [0, 2, 1]]
+        else:
+            flipped = np.zeros(0, np.int64)
         report = _diagnose(vertices, faces, len(V) + len(unused) * repair, len(F), degenerate, repair)
         report.sliver_faces, report.dropped_vertices, report.far_vertices = slivers, unused, far
+        report.flipped_faces = flipped
         return cls(
             vertices=vertices,
             faces=faces,
@@ -305,10 +381,11 @@ class Mesh:
             source=source,
             index_map=index_map,
             file_faces=F,
-            face_map=np.flatnonzero(keep).astype(np.int64),
+            face_map=face_map,
             material=material,
             report=report,
             source_files=files,
+            file_vertex_map=file_vertex_map,
         )
 
     # ------------------------------------------------------------------ queries
@@ -339,22 +416,30 @@ class Mesh:
         return self.uv[self.file_faces[self.face_map]]
 
     def to_geometry_ids(self, file_vertex_ids) -> np.ndarray:
-        """Map vertex ids as read (e.g. picked in another tool) to geometry vertex ids.
+        """Map 0-based vertex ids in the file's own numbering (e.g. picked in Blender or MeshLab) to
+        geometry vertex ids: ``file_vertex_map[ids]``.
 
-        The ids count every vertex of the file as trimesh reads it, including those repair dropped
-        because no face uses them (``report.dropped_vertices``), which have no geometry id."""
+        The ids count the file's vertex records (OBJ ``v`` lines, PLY vertices) in file order, also
+        those no face uses; those have no geometry id (raises MeshError naming them)."""
         ids = np.asarray(file_vertex_ids, dtype=np.int64)
-        dropped = self.report.dropped_vertices if self.report is not None and self.report.repaired else np.zeros(0, np.int64)
-        n_read = len(self.index_map) + len(dropped)
-        if ids.size and (ids.min() < 0 or ids.max() >= n_read):
-            raise MeshError(f"{self._where()}: vertex ids must lie in 0..{n_read - 1}, got {ids.min()}..{ids.max()}")
-        gone = np.isin(ids, dropped)
-        if gone.any():
+        n = self.n_file_vertex_ids
+        if ids.size and (ids.min() < 0 or ids.max() >= n):
+            bad = ids[(ids < 0) | (ids >= n)]
+            raise MeshError(f"{self._where()}: file vertex ids {bad[:5].tolist()} are out of range: the file has "
+                            f"{n} vertices, 0-based ids 0..{n - 1}")
+        mapped = self.file_vertex_map[ids]
+        gone = ids[mapped < 0]
+        if gone.size:
             raise MeshError(
-                f"{self._where()}: vertex id(s) {ids[gone][:5].tolist()} belong to no face and were dropped on "
-                "load; pick vertices of the surface (or load with repair=False)"
+                f"{self._where()}: file vertex id(s) {np.unique(gone)[:5].tolist()} (0-based) belong to no face and "
+                "were dropped on load; pick vertices of the surface"
             )
-        return self.index_map[ids - np.searchsorted(dropped, ids)]
+        return mapped
+
+    @property
+    def n_file_vertex_ids(self) -> int:
+        """How many vertices the file's own numbering counts (see :meth:`to_geometry_ids`)."""
+        return len(self.file_vertex_map)
 
     def normalized(self) -> tuple[Mesh, Normalization]:
         """A copy in the unit box around the bounding-box centre (largest side 1, so coordinates lie in
@@ -673,6 +758,126 @@ def edge_length_graph(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
     e = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
     lengths = np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1)
     return sp.coo_matrix((lengths, (e[:, 0], e[:, 1])), shape=(len(V), len(V))).tocsr()
+
+
+def _misoriented(F: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(F,) bool: the faces to reverse so that each connected piece is wound one way.
+
+    Faces connect across edges shared by exactly two faces; a pair is consistent when it runs the
+    shared edge in opposite directions. Per piece the majority winding is kept. A non-orientable
+    piece (a Moebius strip) has no consistent winding and is left as it is."""
+    n = len(F)
+    half = np.stack([F, np.roll(F, -1, axis=1)], axis=2).reshape(-1, 2)  # (3F,2) directed edges
+    face = np.repeat(np.arange(n), 3)
+    key = np.sort(half, axis=1)
+    key = key[:, 0] * np.int64(n_vertices) + key[:, 1]
+    order = np.argsort(key, kind="stable")
+    key, half, face = key[order], half[order], face[order]
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    counts = np.diff(np.r_[starts, len(key)])
+    a = starts[counts == 2]
+    b = a + 1
+    same = half[a, 0] == half[b, 0]  # both faces run the edge the same way: one of them is reversed
+    flip = np.zeros(n, dtype=bool)
+    if not same.any():
+        return flip
+    fa, fb = face[a], face[b]
+    base = sp.coo_matrix((np.ones(len(a)), (fa, fb)), shape=(n, n))
+    _, piece = connected_components(base, directed=False)
+    # the double cover: node f is face f as wound, f + n face f reversed; its two sheets are the
+    # piece's two consistent windings, one sheet when none exists
+    rows = np.concatenate([fa, fa + n])
+    cols = np.concatenate([np.where(same, fb + n, fb), np.where(same, fb, fb + n)])
+    cover = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(2 * n, 2 * n))
+    _, sheet = connected_components(cover, directed=False)
+    _, first = np.unique(piece, return_index=True)
+    reference = sheet[first][piece]
+    orientable = (sheet[first] != sheet[first + n])[piece]
+    flip = (sheet[:n] != reference) & orientable
+    size = np.bincount(piece)
+    minority = np.bincount(piece, weights=flip) * 2 > size
+    return flip ^ (minority[piece] & orientable)
+
+
+def _match_rows(P: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """(K,) index of the first row of V equal to each row of P, -1 where none is."""
+    both = np.concatenate([V, P]).astype(np.float64) + 0.0  # -0.0 and 0.0 as one
+    _, inverse = np.unique(both, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    first = np.full(inverse.max() + 1, -1, dtype=np.int64)
+    first[inverse[:len(V)][::-1]] = np.arange(len(V))[::-1]
+    return first[inverse[len(V):]]
+
+
+def _file_vertex_positions(data: bytes, ext: str) -> np.ndarray | None:
+    """(K,3) the file's own vertex records in file order for OBJ and PLY, whose vertices trimesh
+    splits at UV seams and drops when no face uses them; None for the other formats."""
+    if ext == ".obj":
+        rows = [line.split()[1:4] for line in _OBJ_COMMENT.sub("", data.decode("utf-8", errors="replace")).splitlines()
+                if line.lstrip().startswith(("v ", "v\t"))]
+        return np.array(rows, dtype=np.float64).reshape(-1, 3)
+    if ext == ".ply":
+        stream = io.BytesIO(data)
+        try:
+            elements, is_ascii, _ = _ply._parse_header(stream)
+            (_ply._ply_ascii if is_ascii else _ply._ply_binary)(elements, stream)
+            columns = elements["vertex"]["data"]
+            return np.column_stack([np.asarray(columns[c], dtype=np.float64).reshape(-1) for c in "xyz"])
+        except Exception:  # a layout trimesh reads in another way: its own order stands
+            return None
+    return None
+
+
+def _check_side_files(data: bytes, ext: str, path: Path, where: str) -> set:
+    """Warn about each material library or texture the file names that is missing or unreadable
+    (trimesh drops these without a word, or puts a made-up image in place of the material).
+    Returns what was lost: {"material"} when a material library is missing, {"texture"} for a
+    texture alone, empty when everything is there."""
+    from PIL import Image
+
+    lost = set()
+    folder = path.parent
+
+    def texture(name: str, named_in: str) -> None:
+        file = folder / name
+        try:
+            with Image.open(file) as image:
+                image.load()  # a truncated file opens lazily and fails only here
+        except FileNotFoundError:
+            problem = "is missing"
+        except Exception as exc:  # PIL raises many types for a damaged image
+            problem = f"is unreadable ({type(exc).__name__}: {exc})"
+        else:
+            return
+        lost.add("texture")
+        warnings.warn(f"{where}: the texture {file} ({named_in}) {problem}: the mesh loads with its UVs but no "
+                      "texture, and is written back without one; put the image there or fix the reference",
+                      stacklevel=4)
+
+    if ext == ".obj":
+        text = data.decode("utf-8", errors="replace")
+        found = re.search(r"^[ \t]*mtllib[ \t]+(.+?)[ \t]*$", text, flags=re.M)
+        if found is None:  # trimesh reads the first mtllib only
+            return lost
+        library = folder / found.group(1)
+        try:
+            mtl = library.read_text(encoding="utf-8", errors="replace")
+        except OSError as exc:
+            problem = "is missing" if isinstance(exc, FileNotFoundError) else f"is unreadable ({exc.strerror})"
+            warnings.warn(f"{where}: its material library {library} (mtllib) {problem}: the mesh loads with its "
+                          "UVs but no material or texture, and is written back with a plain material; put the "
+                          ".mtl file beside it", stacklevel=3)
+            return {"material"}
+        for line in mtl.splitlines():
+            words = line.split(None, 1)
+            if len(words) == 2 and words[0].lower() == "map_kd":
+                texture(words[1].strip(), f"map_Kd in {library.name}")
+    elif ext == ".ply":
+        header = data[:data.find(b"end_header")].decode("ascii", errors="replace")
+        found = re.search(r"^comment TextureFile (.+?)\s*$", header, flags=re.M)
+        if found is not None:
+            texture(found.group(1), "the header's TextureFile comment")
+    return lost
 
 
 def _face_components(F: np.ndarray, n_vertices: int) -> np.ndarray:
@@ -1053,7 +1258,20 @@ def _single_trimesh(loaded, where: str):
         raise MeshError(f"{where}: empty mesh (the file holds no vertices or faces)")
     if len(meshes) == 1:
         return meshes[0]
-    return trimesh.util.concatenate(meshes)
+    joined = trimesh.util.concatenate(meshes)
+    textured = [m for m in meshes if _visual_of(m)[0] is not None]
+    if textured and _visual_of(joined)[0] is None:
+        def names(group):
+            return ", ".join(repr(m.metadata.get("name", "?")) for m in group[:3]) + (", ..." if len(group) > 3 else "")
+        plain = [m for m in meshes if _visual_of(m)[0] is None]
+        warnings.warn(
+            f"{where}: {len(textured)} of its {len(meshes)} meshes are textured ({names(textured)}) and "
+            f"{len(plain)} are not ({names(plain)}); one Mesh holds one UV set for all of them, so the "
+            "textures and UVs are dropped and the meshes load untextured; give every mesh UVs and a "
+            "texture, or export the textured part on its own",
+            stacklevel=3,
+        )
+    return joined
 
 
 def _visual_of(tm):

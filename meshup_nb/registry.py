@@ -16,7 +16,8 @@ import torch
 from meshup_nb.guidance.denoiser import MODEL_IDS, Denoiser, load_pretrained
 from meshup_nb.models import tiny, tiny2
 
-__all__ = ["LOADERS", "register_loader", "load_denoiser", "model_names", "resolve_device", "resolve_dtype", "dtype_name"]
+__all__ = ["LOADERS", "register_loader", "load_denoiser", "model_names", "resolve_device", "resolve_dtype", "dtype_name",
+           "DeviceError", "registered_loaders", "restore_loaders", "native_bfloat16", "dtype_reason"]
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
@@ -57,21 +58,130 @@ LOADERS: dict[str, Loader] = {"tiny": _load_tiny2, "tiny2": _load_tiny2, "tiny-v
                               **{name: _hub_loader(mid) for name, mid in MODEL_IDS.items()}}
 
 
-def register_loader(name: str, loader: Loader) -> None:
-    """Make ``load_denoiser(name)`` call ``loader`` (keyword arguments as in LOADERS)."""
-    if not name or os.sep in name:
+BUILT_IN = frozenset(LOADERS)
+# name -> "module:function" of each loader added with register_loader (None: not importable), so
+# the process pools of keyframes and bench, whose spawned workers start with LOADERS as above,
+# can register them again (registered_loaders, restore_loaders)
+_ADDED: dict[str, str | None] = {}
+
+
+def _import_path(loader: Loader) -> str | None:
+    """"module:qualname" of a function another process can import, else None (a lambda, a nested
+    function, one defined in a notebook or a script's __main__)."""
+    module, qualname = getattr(loader, "__module__", None), getattr(loader, "__qualname__", "")
+    if not module or module in ("__main__", "__mp_main__") or "<" in qualname:
+        return None
+    return f"{module}:{qualname}"
+
+
+def _identity(loader: Loader):
+    qualname = getattr(loader, "__qualname__", "<")
+    return id(loader) if "<" in qualname else (getattr(loader, "__module__", None), qualname)
+
+
+def _import_loader(spec: str) -> Loader:
+    import importlib
+
+    module, sep, attr = spec.partition(":")
+    if not sep or not module or not attr:
+        raise ValueError(f"loader {spec!r} is not an import path: give 'package.module:function'")
+    try:
+        found = importlib.import_module(module)
+    except ImportError as exc:
+        raise ValueError(f"loader {spec!r}: cannot import module {module!r} ({exc})") from exc
+    for part in attr.split("."):
+        if not hasattr(found, part):
+            raise ValueError(f"loader {spec!r}: {module!r} has no {attr!r}")
+        found = getattr(found, part)
+    if not callable(found):
+        raise ValueError(f"loader {spec!r} is a {type(found).__name__}, not a function")
+    return found
+
+
+def _unreachable(name: str) -> Loader:
+    def load(**_) -> Denoiser:
+        raise ValueError(f"model {name!r} was registered in the parent process with a function this worker cannot "
+                         f"import (a lambda, or one defined in a notebook or __main__); register it by import path: "
+                         f"register_loader({name!r}, 'package.module:function')")
+    return load
+
+
+def register_loader(name: str, loader: Loader | str, *, replace: bool = False) -> None:
+    """Make ``load_denoiser(name)`` call ``loader`` (keyword arguments as in LOADERS): a function,
+    or its import path "package.module:function".
+
+    The keyframe and bench process pools register it again in their workers, by its import path:
+    a function of an importable module works there, one defined in a notebook or ``__main__``
+    (or a lambda) in this process and its threads only. Registering a name again with another
+    loader raises unless ``replace``; the built-in names cannot be replaced."""
+    if not isinstance(name, str) or not name or os.sep in name:
         raise ValueError(f"a model name must be non-empty and hold no {os.sep!r}, got {name!r}")
+    if name in BUILT_IN:
+        raise ValueError(f"{name!r} is a built-in model name ({', '.join(sorted(BUILT_IN))}); register under "
+                         f"another name")
+    if isinstance(loader, str):
+        spec, loader = loader, _import_loader(loader)
+    elif callable(loader):
+        spec = _import_path(loader)
+    else:
+        raise ValueError(f"loader for {name!r} must be a function or 'package.module:function', got {loader!r}")
+    # the same function again (a notebook cell run twice defines it anew) is no conflict
+    if name in LOADERS and not replace and _identity(LOADERS[name]) != _identity(loader):
+        raise ValueError(f"model name {name!r} is already registered (with {_ADDED[name] or LOADERS[name]!r}); "
+                         f"pass replace=True to change its loader")
     LOADERS[name] = loader
+    _ADDED[name] = spec
 
 
-def resolve_device(spec: str | torch.device = "auto") -> torch.device:
-    """``spec`` as a device; "auto": CUDA when torch sees a GPU, else the CPU."""
-    if isinstance(spec, str) and spec == "auto":
+def registered_loaders() -> dict[str, str | None]:
+    """{name: import path} of the loaders added with :func:`register_loader`, as
+    :func:`restore_loaders` takes them in another process (None: a loader it cannot import)."""
+    return dict(_ADDED)
+
+
+def restore_loaders(added: dict[str, str | None]) -> None:
+    """Register, in this process (a pool worker), the loaders ``registered_loaders`` gave in the
+    parent; a name whose loader cannot be imported here raises a clear error when it is loaded."""
+    for name, spec in added.items():
+        if spec is None:
+            if name not in LOADERS:
+                LOADERS[name] = _unreachable(name)
+        elif _ADDED.get(name) != spec:
+            register_loader(name, spec, replace=True)
+
+
+class DeviceError(ValueError):
+    """A device this torch or this machine does not have; the message says what works instead."""
+
+
+def resolve_device(spec: str | torch.device = "auto", *, label: str | None = None) -> torch.device:
+    """``spec`` as a device that exists here; "auto": CUDA when torch sees a GPU, else the CPU.
+
+    The one check behind the CLI's --device, ``Deformer(device=)`` and ``MeshUpApp(device=)``:
+    DeviceError names what is missing (a CPU build of torch, no visible GPU, an index past the GPU
+    count) and what works. label : how the message names the value (default "device 'cuda:7'")."""
+    label = label or f"device {str(spec)!r}"
+    if isinstance(spec, str) and spec.strip() == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
-        return torch.device(spec)
+        device = torch.device(spec.strip() if isinstance(spec, str) else spec)
     except (RuntimeError, TypeError) as exc:
-        raise ValueError(f"device {spec!r} is not a torch device; use auto, cpu, cuda or cuda:N") from exc
+        raise DeviceError(f"{label} is not a torch device; use auto, cpu, cuda or cuda:N") from exc
+    if device.type == "cuda":
+        if torch.version.cuda is None:
+            raise DeviceError(f"{label}: this torch has no CUDA (a CPU build, {torch.__version__}); use cpu (or "
+                              f"auto), or install a CUDA build of torch")
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise DeviceError(f"{label}: torch {torch.__version__} is built for CUDA {torch.version.cuda} but sees no "
+                              f"GPU (driver missing, or CUDA_VISIBLE_DEVICES hides them); use cpu (or auto)")
+        if device.index is not None and device.index >= count:
+            valid = "cuda:0" if count == 1 else f"cuda:0..cuda:{count - 1}"
+            raise DeviceError(f"{label}: this machine has {count} CUDA device{'s' if count > 1 else ''} ({valid}); "
+                              f"use {'it' if count == 1 else 'one of them'}, or cpu")
+    elif device.type == "mps" and not torch.backends.mps.is_available():
+        raise DeviceError(f"{label}: this torch or machine has no MPS (Apple GPU) backend; use cpu (or auto)")
+    return device
 
 
 def native_bfloat16() -> bool:
@@ -99,6 +209,20 @@ def resolve_dtype(spec: str | torch.dtype, device: str | torch.device = "cpu") -
     if spec not in DTYPES:
         raise ValueError(f"dtype {spec!r} is not one of auto, {', '.join(DTYPES)}")
     return DTYPES[spec]
+
+
+def dtype_reason(spec: str | torch.dtype, device: str | torch.device = "cpu") -> str:
+    """Why ``resolve_dtype(spec, device)`` gives its dtype, in words (the CLI prints it)."""
+    gpu = torch.device(device).type == "cuda"
+    if isinstance(spec, str) and spec == "auto":
+        if gpu:
+            return "auto: half precision, a GPU's usual one"
+        if native_bfloat16():
+            return "auto: this CPU computes bfloat16 natively (AVX512-BF16/AMX)"
+        return "auto: this CPU has no native bfloat16 (AVX512-BF16/AMX); bfloat16 would be emulated and slower"
+    if resolve_dtype(spec, device) == torch.bfloat16 and not gpu and not native_bfloat16():
+        return "as asked; this CPU has no native bfloat16, so it is emulated, slower than float32"
+    return "as asked"
 
 
 def dtype_name(dtype: torch.dtype) -> str:
@@ -136,9 +260,10 @@ def load_denoiser(
     attention_slicing : compute attention in slices of half the heads (less memory, slower).
     suffix, guidance_scale : override the model's defaults (", a 3d rendering" and 100 for
         hub models; the bundled model's own values for "tiny").
-    Raises :class:`WeightsNotFoundError` naming the model id when weights are missing.
+    Raises :class:`WeightsNotFoundError` naming the model id when weights are missing, and
+    :class:`DeviceError` for a device this machine does not have.
     """
-    device = torch.device(device)
+    device = resolve_device(device)
     name = os.fspath(name_or_path)
     hub = dict(device=device, dtype=dtype, offload=offload, local_files_only=local_files_only, variant=variant,
                cache_dir=cache_dir)

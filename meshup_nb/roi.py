@@ -34,6 +34,11 @@ from meshup_nb.render import (
     vertex_pixel_map,
 )
 
+# paper supplement: the inverse-mask term applies when 1 - max(w) < 0.2 (one weight is extreme);
+# weights given in decimal (0.8) are a few ulps off, so the comparison allows for that
+INVERSE_MASK_GAP = 0.2
+GAP_TOLERANCE = 1e-9
+
 __all__ = ["ROIConfig", "ROIAccumulator", "CaptureTargets", "Localizer", "roi_from_attention_rows", "proximity_prior"]
 
 
@@ -267,8 +272,11 @@ class Localizer:
     @property
     def uses_inverse_mask(self) -> bool:
         """Paper supplement: when one weight is extreme, 1 - max(w) < 0.2, the low-weight targets'
-        localised cross-attention would get almost no signal and the blend turns unstable."""
-        return self.config.inverse_mask_weight > 0 and 1.0 - max(self.weights) < 0.2
+        localised cross-attention would get almost no signal and the blend turns unstable.
+
+        The inequality is strict, as the paper's: (0.8, 0.2) is not extreme, although in floats
+        1 - 0.8 = 0.19999999999999996, hence the tolerance."""
+        return self.config.inverse_mask_weight > 0 and 1.0 - max(self.weights) < INVERSE_MASK_GAP - GAP_TOLERANCE
 
     def masks_active(self, step: int, iterations: int) -> bool:
         """Whether ``step`` is past the warm-up in which V_R accumulates without masking."""
@@ -295,6 +303,20 @@ class Localizer:
         """Whether masks come from this step's own 2D ROIs (``mask_source="2d"``): the step's
         self-attention rows must then be captured before the masked guidance call."""
         return self.config.mask_source == "2d" and self.uses_attention_masks
+
+    def needs_source_maps(self, step: int, iterations: int, capture: CaptureTargets | None = None) -> bool:
+        """Whether this step's masks read the source LoRA's cross-attention map (the inverse-mask
+        term, cross_attention_mask): past the warm-up, for a target below the largest weight that
+        has a weight (a target at 0 is not run) and gets a mask this step (a V_R, or with
+        ``mask_source="2d"`` a place in ``capture``). Otherwise its UNet pass would be wasted."""
+        if not (self.uses_inverse_mask and self.masks_active(step, iterations)):
+            return False
+        top = max(self.weights)
+        if self.config.mask_source == "2d":
+            masked = set() if capture is None else set(capture.slices)
+        else:
+            masked = {ci for ci in self.localized if int(self.roi.updates[ci]) > 0}
+        return any(0.0 < self.weights[ci] < top for ci in masked)
 
     def attention_masks(self, step: int, iterations: int, V: torch.Tensor, cameras: Cameras,
                         fragments: Fragments | None = None, *, rows: dict[str, torch.Tensor] | None = None,
@@ -328,7 +350,7 @@ class Localizer:
         weights = visible.float() / visible.float().sum(1, keepdim=True).clamp(min=1)
         per_layer = {name: r[:, sl].flatten(2).float() * weights[:, :, None].to(r.device) * weights.shape[1]
                      for name, r in rows.items()}
-        maps = roi_from_attention_rows(per_layer, self.config.roi_resolution)  # (B,r,r)
+        maps = roi_from_attention_rows(per_layer, self._roi_resolution(rows))  # (B,r,r)
         flat = maps.flatten(1)
         lo, hi = flat.min(1, keepdim=True).values, flat.max(1, keepdim=True).values
         normalized = ((flat - lo) / (hi - lo).clamp(min=1e-12)).view_as(maps)
@@ -361,6 +383,12 @@ class Localizer:
             mask = mask + w_inv * outside
         return mask
 
+    def _roi_resolution(self, rows: dict[str, torch.Tensor]) -> int:
+        """The side R_m is formed at: the finest captured grid at least (SD-1.5's self-attention
+        runs at 64x64 latent pixels, and forming R_m coarser would average its finest layers away),
+        and ``roi.roi_resolution`` at least. rows : {layer: (B,K,h,w)}."""
+        return max([self.config.roi_resolution] + [int(round(r[0, 0].numel() ** 0.5)) for r in rows.values()])
+
     def accumulate(self, rows: dict[str, torch.Tensor], capture: CaptureTargets, V: torch.Tensor, cameras: Cameras,
                    fragments: Fragments | None = None) -> None:
         """V_R += P^-1(R_m) for every localised concept seen this step.
@@ -369,9 +397,7 @@ class Localizer:
         vertex hidden in a view contributes nothing there; the visible ones of a view are reweighted
         to keep the view's total, and views where none is visible are skipped. fragments : the
         step's render, reused for the splat's visibility where it is as fine as the splat's own."""
-        # R_m at the finest captured grid at least: SD-1.5's self-attention runs at 64x64 latent
-        # pixels, and forming R_m coarser would average its finest layers away
-        resolution = max([self.config.roi_resolution] + [int(round(r[0, 0].numel() ** 0.5)) for r in rows.values()])
+        resolution = self._roi_resolution(rows)
         if fragments is not None and not fine_enough_for_visibility(fragments, resolution):
             fragments = None
         for ci, sl in capture.slices.items():

@@ -57,7 +57,8 @@ def seamed_cube():
                 p[axis], p[u_axis], p[v_axis] = sign, 2 * du - 1, 2 * dv - 1
                 V.append(p)
                 uv.append([(side + 0.1 + 0.8 * du) / 6.0, 0.1 + 0.8 * dv])
-            quad = [[0, 1, 2], [0, 2, 3]] if sign > 0 else [[0, 2, 1], [0, 3, 2]]
+            # wound outwards: (u_axis, v_axis) is (z, x) order-reversed for the y sides
+            quad = [[0, 1, 2], [0, 2, 3]] if (sign > 0) == (axis != 1) else [[0, 2, 1], [0, 3, 2]]
             F.extend((np.array(quad) + base).tolist())
     pixels = np.random.default_rng(0).integers(0, 256, (16, 24, 3), dtype=np.uint8)
     return np.array(V), np.array(F), np.array(uv), Image.fromarray(pixels)

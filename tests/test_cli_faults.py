@@ -5,6 +5,7 @@ import errno
 import json
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -234,7 +235,7 @@ def test_image_and_mesh_concepts_from_the_command_line_are_cached_and_resumed(tm
     assert "concept square: learning it" in out and "concept blob: learning it" in out
     config = json.loads((tmp_path / "out" / "config.json").read_text())
     square, blob = config["concepts"][0], config["concepts"][1]
-    assert square["kind"] == "image" and square["artifact"]["path"] == "concepts/square.safetensors"
+    assert square["kind"] == "image" and re.fullmatch(r"concepts/square-[0-9a-f]{16}\.safetensors", square["artifact"]["path"])
     assert blob["kind"] == "mesh" and len(blob["artifact"]["sha256"]) == 64
     # --resume takes the artifacts the checkpoint names (fingerprint-checked), learning nothing again
     assert main([*args, "--resume"]) == 0
@@ -244,7 +245,7 @@ def test_image_and_mesh_concepts_from_the_command_line_are_cached_and_resumed(tm
     out = capsys.readouterr().out
     assert "concept square: reusing" in out and "concept blob: reusing" in out
     # a checkpointed artifact that changed stops the resume
-    (tmp_path / "out" / "concepts" / "square.safetensors").write_bytes(b"edited")
+    (tmp_path / "out" / square["artifact"]["path"]).write_bytes(b"edited")
     assert main([*args, "--resume"]) == 2
     assert "changed since it was recorded" in capsys.readouterr().err
 
@@ -257,7 +258,7 @@ def test_source_lora_is_fitted_once_and_reused_on_resume(tmp_path, capsys):
             "--set", "roi.warmup=0", "--out", str(tmp_path / "out")]
     assert main(args) == 0
     assert "concept source_lora: learning it" in capsys.readouterr().out
-    assert (tmp_path / "out" / "concepts" / "source_lora.safetensors").is_file()
+    assert len(list((tmp_path / "out" / "concepts").glob("source_lora-*.safetensors"))) == 1
     assert main([*args, "--resume"]) == 0
     assert "concept source_lora: reusing" in capsys.readouterr().out
 
@@ -299,7 +300,7 @@ def test_keyframes_take_an_image_concept_learned_once_and_recorded_by_file(tmp_p
     assert "concept square: learning it" in capsys.readouterr().out
     manifest = json.loads((tmp_path / "kf" / "manifest.json").read_text())
     square = manifest["concepts"][0]
-    assert square["kind"] == "image" and square["artifact"]["path"] == "concepts/square.safetensors"
+    assert square["kind"] == "image" and re.fullmatch(r"concepts/square-[0-9a-f]{16}\.safetensors", square["artifact"]["path"])
     assert [k["status"] for k in manifest["keyframes"]] == ["done", "done"]
     # rerunning the finished grid reuses the learned concept and runs nothing
     assert main(args) == 0

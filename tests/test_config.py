@@ -86,3 +86,36 @@ def test_paths_name_the_bad_part():
         replace_path(config, "roi.threshold", 2)
     assert replace_path(config, "camera.near", 0.1).camera == CameraConfig(near=0.1)  # None section: class defaults
     assert from_dict(ROIConfig, to_dict(ROIConfig(warmup=0.0))) == ROIConfig(warmup=0.0)
+
+
+@pytest.mark.parametrize("order", [
+    ["guidance.t_max_final=0.5", "guidance.anneal_start=100", "guidance.anneal_end=500"],  # start past end midway
+    ["guidance.anneal_end=500", "guidance.t_max_final=0.5", "guidance.anneal_start=100"],
+])
+def test_settings_checked_together_may_come_in_any_order(order):
+    from meshup_nb.deform_config import apply_settings
+
+    items = [(path, json.loads(value)) for path, _, value in (item.partition("=") for item in order)]
+    g = apply_settings(DeformConfig(), items).guidance
+    assert (g.t_max_final, g.anneal_start, g.anneal_end) == (0.5, 100, 500)
+    # the finished tree is still checked: an end before the start fails, naming both
+    with pytest.raises(ConfigError, match="guidance: anneal_end 50 is before anneal_start 100"):
+        apply_settings(DeformConfig(), [*items, ("guidance.anneal_end", 50)])
+
+
+def test_a_path_into_the_models_section_starts_from_the_models_values():
+    from meshup_nb.deform_config import apply_settings
+    from meshup_nb.registry import load_denoiser
+
+    den = load_denoiser("tiny")
+    trained = den.camera_config()
+    assert (trained.distance, trained.fov) != (CameraConfig().distance, CameraConfig().fov)  # (3, 4), (45, 60)
+    camera = apply_settings(DeformConfig(), [("camera.elevation", [0, 30])], den).camera
+    assert camera == dataclasses.replace(trained, elevation=(0.0, 30.0))
+    config = apply_settings(DeformConfig(), [("late_camera", {"fov": [50, 55]})], den)
+    assert config.late_camera == dataclasses.replace(trained, fov=(50.0, 55.0)) and config.camera is None
+    # an explicit section, or no model to ask, keeps the class defaults as replace_path does
+    assert apply_settings(DeformConfig(), [("camera.elevation", [0, 30])]).camera == CameraConfig(elevation=(0, 30))
+    given = DeformConfig(camera=CameraConfig(fov=(20, 40)))
+    assert apply_settings(given, [("camera.elevation", [0, 30])], den).camera == CameraConfig(fov=(20, 40),
+                                                                                             elevation=(0, 30))

@@ -370,3 +370,87 @@ def test_grad_accum_and_timesteps_defaults_per_denoiser_and_for_old_configs(rand
     del old["grad_accum"], old["guidance"]["timesteps"]  # written before the fields existed
     restored = resolve_config(DeformConfig.from_dict(old), hub)
     assert (restored.grad_accum, restored.guidance.timesteps) == (1, "per_step")  # the behaviour of then
+
+
+# ---- a step that fails half-way is undone (issue: exceptions inside a step) -----------------------
+def _fault(monkeypatch, d, where: str, step: int, exc: type[BaseException]):
+    """Make step ``step`` of ``d`` raise ``exc`` once, at ``where``: before the render or the
+    guidance call, before the second pass's solve (grad_accum=2), or after the ROI accumulation or
+    Adam have already changed the state."""
+    from meshup_nb import deform as deform_module
+
+    fired, calls = [], []
+
+    def wrap(real, after: bool = False, nth: int = 1):
+        def faulty(*args, **kwargs):
+            if d.step_count == step - 1:
+                calls.append(where)
+            due = d.step_count == step - 1 and len(calls) == nth and not fired
+            if due and not after:
+                fired.append(where)
+                raise exc(f"injected at {where}")
+            result = real(*args, **kwargs)
+            if due:
+                fired.append(where)
+                raise exc(f"injected after {where}")
+            return result
+        return faulty
+
+    if where == "render":
+        monkeypatch.setattr(deform_module, "render", wrap(deform_module.render))
+    elif where == "solve":
+        d.solver.solve = wrap(d.solver.solve, nth=2)
+    elif where == "guidance":
+        d._distill = wrap(d._distill)
+    elif where == "accumulate":
+        d.localizer.accumulate = wrap(d.localizer.accumulate, after=True)
+    elif where == "adam":
+        d.optimizer.step = wrap(d.optimizer.step, after=True)
+    return fired
+
+
+@pytest.mark.parametrize("where, exc", [("render", KeyboardInterrupt), ("solve", RuntimeError),
+                                        ("guidance", MemoryError), ("accumulate", KeyboardInterrupt),
+                                        ("adam", RuntimeError), ("callback", KeyboardInterrupt),
+                                        ("callback", ValueError)])
+def test_an_exception_inside_a_step_undoes_it_and_run_again_equals_the_uninterrupted_run(
+        where, exc, monkeypatch, random_denoiser, tmp_path):
+    sphere1 = icosphere(1)
+    kw = dict(control={0: np.arange(10)}, denoiser=random_denoiser,
+              config=_config(iterations=4, roi__warmup=0.0, checkpoint_every=100, grad_accum=2 if where == "solve" else 1))
+    full = Deformer(sphere1, ["a cube", "a cone"], [0.6, 0.4], **kw).run(progress=False)
+    d = Deformer(sphere1, ["a cube", "a cone"], [0.6, 0.4], checkpoint=tmp_path / "ck.pt", **kw)
+    callbacks = []
+    if where == "callback":
+        def callback(deformer, record):
+            if record["step"] == 3 and not callbacks[1:]:
+                callbacks.append("fired")
+                raise exc("injected in a callback")
+        callbacks.append(callback)
+        fired = callbacks
+    else:
+        fired = _fault(monkeypatch, d, where, 3, exc)
+    if exc is KeyboardInterrupt:  # run() catches it, saves and returns
+        with pytest.warns(RuntimeWarning, match="undone: state at step 2" if where != "callback" else "at step 3"):
+            d.run(callbacks=callbacks[:1], progress=False)
+        assert d.interrupted
+    else:
+        with pytest.raises(exc, match="injected"):
+            d.run(callbacks=callbacks[:1], progress=False)
+    assert fired[-1] in (where, "fired")
+    done = 3 if where == "callback" else 2
+    assert d.step_count == done == len(d.history)
+    runs = [d]
+    if exc is KeyboardInterrupt:  # the checkpoint saved at the interrupt resumes exactly too
+        resumed = Deformer.resume(tmp_path / "ck.pt", source=sphere1, denoiser=random_denoiser)
+        assert resumed.step_count == done
+        runs.append(resumed)
+    for run in runs:
+        run.run(progress=False)
+        assert run.step_count == 4
+        assert torch.equal(run.J.detach(), full.J.detach())  # bit for bit: the same process, the same ops
+        assert torch.equal(run.optimizer.state[run.J]["exp_avg_sq"], full.optimizer.state[full.J]["exp_avg_sq"])
+        assert torch.equal(run.roi.sums, full.roi.sums) and torch.equal(run.roi.updates, full.roi.updates)
+        assert torch.equal(run.generator.get_state(), full.generator.get_state())
+        np.testing.assert_array_equal(run.vertices, full.vertices)
+        assert [h["loss"] for h in run.history] == [h["loss"] for h in full.history]

@@ -204,7 +204,8 @@ def test_prepare_images_reads_files(tmp_path):
 
     path = tmp_path / "a.png"
     Image.fromarray(np.full((24, 24, 4), [255, 0, 0, 0], dtype=np.uint8)).save(path)
-    assert torch.equal(prepare_images(str(path), 24), torch.ones(1, 3, 24, 24))  # alpha 0 -> background
+    with pytest.warns(UserWarning, match=r"a\.png\) is fully transparent"):
+        assert torch.equal(prepare_images(str(path), 24), torch.ones(1, 3, 24, 24))  # alpha 0 -> background
 
 
 @pytest.mark.parametrize(

@@ -2,6 +2,7 @@
 the rest, hand-edited manifests are refused naming the file, and an image concept's embedding
 travels with the manifest by file and fingerprint (a keyframe reproduces the Deformer's result)."""
 import json
+import re
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -88,7 +89,8 @@ def test_a_keyframe_with_an_image_concept_reproduces_the_deformer(tmp_path):
     ks = KeyframeSet(icosphere(1), [concept, Concept("a cube")], weights, tmp_path / "kf", config=CFG)
     manifest = ks.manifest()
     record = manifest["concepts"][0]["artifact"]
-    assert record["path"] == "concept_square.safetensors" and len(record["sha256"]) == 64 and record["fingerprint"]
+    assert re.fullmatch(r"concept_image_[0-9a-f]{16}\.safetensors", record["path"])  # named by content, never by name
+    assert len(record["sha256"]) == 64 and record["fingerprint"]
     with ThreadPoolExecutor(1) as pool:
         ks.run(pool, progress=False)
     direct = Deformer(icosphere(1), [concept, "a cube"], [0.5, 0.5], denoiser=load_denoiser("tiny"), config=CFG)
@@ -97,10 +99,10 @@ def test_a_keyframe_with_an_image_concept_reproduces_the_deformer(tmp_path):
     # without its embedding the concept would be an untrained word: a changed or missing file stops it
     reopened = KeyframeSet.open(tmp_path / "kf", source=icosphere(1))
     assert reopened.concepts[0].prompt == concept.prompt and "embedding" in reopened.concepts[0].extras
-    (tmp_path / "kf" / "concept_square.safetensors").write_bytes(b"changed")
+    (tmp_path / "kf" / record["path"]).write_bytes(b"changed")
     with pytest.raises(ConceptArtifactError, match="changed since it was recorded"):
         KeyframeSet.open(tmp_path / "kf", source=icosphere(1))
-    (tmp_path / "kf" / "concept_square.safetensors").unlink()
+    (tmp_path / "kf" / record["path"]).unlink()
     with pytest.raises(ConceptArtifactError, match="is missing"):
         KeyframeSet.open(tmp_path / "kf", source=icosphere(1))
 

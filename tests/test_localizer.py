@@ -30,14 +30,30 @@ def _assert_close(actual, expected):
     np.testing.assert_allclose(actual, expected, rtol=1e-5, atol=1e-5)
 
 
+def _threshold_margin(margins):
+    """A callback appending, after each step, how far the V_R that the next masks (and the final
+    masked solve) threshold sits from the threshold: its seen vertices and its faces' means."""
+    def record(d, _record):
+        for ci in range(d.roi.n_concepts):
+            if int(d.roi.updates[ci]):
+                v, th = d.roi.normalized(ci), d.roi.config.threshold
+                margins.append(min(float((v[d.roi.counts[ci] > 0] - th).abs().min()),
+                                   float((v[d.faces].mean(1) - th).abs().min())))
+    return record
+
+
 def test_localised_runs_reproduce_the_recorded_reference(sphere, random_denoiser):
     ref = np.load(REFERENCE)
     top = np.flatnonzero(sphere.vertices[:, 1] > 0.5)
     bottom = np.flatnonzero(sphere.vertices[:, 1] < -0.5)
+    # the masks threshold V_R: a last-bit difference may not flip one, so every vertex and face mean
+    # of these runs sits far from the threshold, against the 1e-5 the float sums are compared to
+    # (measured: >= 0.029)
+    margins = []
     # two localised targets, one weight extreme: attention masks after the warm-up, inverse-mask term
     d = Deformer(sphere, ["a cube", "a cone"], [0.9, 0.1], control={0: top, 1: bottom}, denoiser=random_denoiser,
                  config=DeformConfig(iterations=4, views=2, raster_res=64))
-    d.run(progress=False)
+    d.run(progress=False, callbacks=[_threshold_margin(margins)])
     np.testing.assert_array_equal([h["masked"] for h in d.history], ref["multi_masked"])
     np.testing.assert_array_equal(d.roi.counts.numpy(), ref["multi_counts"])
     np.testing.assert_array_equal(d.roi.updates.numpy(), ref["multi_updates"])
@@ -49,9 +65,13 @@ def test_localised_runs_reproduce_the_recorded_reference(sphere, random_denoiser
     d = Deformer(sphere, ["a cube"], [1.0], control={0: top}, denoiser=random_denoiser,
                  config=DeformConfig(iterations=3, views=2, raster_res=64,
                                      roi=ROIConfig(proximity_geodesic="edges")))
-    d.run(progress=False)
-    for key in ("counts", "updates", "priors"):
+    d.run(progress=False, callbacks=[_threshold_margin(margins)])
+    assert len(margins) == 11 and min(margins) > 1e-2
+    for key in ("counts", "updates"):  # visibility counts and update counts: integers, exact
         np.testing.assert_array_equal(getattr(d.roi, key).numpy(), ref[f"single_{key}"])
+    # the float64 geodesic prior (exp of distances): the CPU's vector math moves its last bit (1.1e-16
+    # measured on an AVX2-only CPU against the recording one), so 1e-12 relative
+    np.testing.assert_allclose(d.roi.priors.numpy(), ref["single_priors"], rtol=1e-12, atol=0)
     _assert_close(d.roi.sums.numpy(), ref["single_sums"])
     _assert_close(d.vertices, ref["single_vertices"])
     _assert_close(d.result_vertices(source_units=False), ref["single_result"])

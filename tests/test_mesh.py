@@ -220,7 +220,7 @@ def test_bad_files_get_clear_errors(tmp_path, name, text, message):
 def test_missing_and_unsupported_files(tmp_path):
     with pytest.raises(MeshError, match="no such file"):
         Mesh.load(tmp_path / "nothing.obj")
-    with pytest.raises(MeshError, match="unsupported file type"):
+    with pytest.raises(MeshError, match=r"unsupported file type '.xyz'; a mesh file ends in one of .obj, .ply"):
         Mesh.load(_write(tmp_path, "mesh.xyz", "0 0 0\n"))
     with pytest.raises(MeshError, match="cannot save"):
         icosphere(0).save(tmp_path / "out.xyz")

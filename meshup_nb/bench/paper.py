@@ -66,7 +66,14 @@ from meshup_nb.models.tiny import PACKAGE_DIR, TinyModelConfig
 from meshup_nb.models.tiny.evaluate import ShapeClassifier, classify, train_classifier
 from meshup_nb.models.tiny.shapes import OBJECT_WORDS, shape_mesh
 from meshup_nb.models.tiny.train import render_shape_views
-from meshup_nb.registry import dtype_name, load_denoiser, resolve_device, resolve_dtype
+from meshup_nb.registry import (
+    dtype_name,
+    load_denoiser,
+    registered_loaders,
+    resolve_device,
+    resolve_dtype,
+    restore_loaders,
+)
 
 __all__ = ["PaperSettings", "ClassifierSettings", "held_out_classifier", "model_fingerprint", "auto_workers",
            "word_probabilities", "r_at_1", "rank_match_fraction", "spearman", "target_mass", "leakage",
@@ -389,9 +396,11 @@ def _exit_with(parent: int, poll_s: float = 1.0) -> None:
     os._exit(1)
 
 
-def _worker_start(model: str, device, dtype, settings: PaperSettings, cache_dir: Path, threads: int) -> None:
+def _worker_start(model: str, device, dtype, settings: PaperSettings, cache_dir: Path, threads: int,
+                  loaders: dict | None = None) -> None:
     threading.Thread(target=_exit_with, args=(os.getppid(),), daemon=True).start()
     torch.set_num_threads(threads)
+    restore_loaders(loaders or {})  # a spawned worker starts with the built-in model names only
     _WORKER["runs"] = _Runner(load_denoiser(model, device=device, dtype=dtype), settings, device, progress=False,
                               cache_dir=cache_dir)
 
@@ -413,7 +422,7 @@ def _deform_in_pool(planned: list[tuple], workers: int, model: str, device, dtyp
     # the costliest first (localised, then by the number of targets), so no worker is left alone at the end
     order = sorted(planned, key=lambda a: (a[4] is not None, len(a[1])), reverse=True)
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_start,
-                             initargs=(model, device, dtype, settings, cache_dir, 1)) as pool:
+                             initargs=(model, device, dtype, settings, cache_dir, 1, registered_loaders())) as pool:
         futures = [pool.submit(_worker_deform, args) for args in order]
         try:
             for future in tqdm(as_completed(futures), total=len(futures), desc="bench paper runs", disable=not progress):

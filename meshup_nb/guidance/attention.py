@@ -101,6 +101,10 @@ class AttentionControl:
     weights : {target index: w_j} of the targets that blend into the blending branch.
     masks : {target index: (B,H,W) float in [0,1]} cross-attention masks at any resolution; each
         layer gets them resized to its own grid (area average down, nearest up).
+    binary_masks : the masks are binary regions (1 inside; outside 0, or the inverse-mask term's
+        floor below 1) and stay so at every coarser layer: a layer pixel is inside where at least
+        half its area is, else the mean outside value under it (area averaging alone would give
+        every coarser layer soft edges).
     capture_pixels : (B,P) long flat indices into the UNet input grid (H,W); -1 gives a zero row.
     capture_branch : ("plain" | "blend" | "target", index) of the branch whose rows are captured.
     blend_layers, mask_layers, capture_layers : fnmatch patterns of layer names; None = all layers
@@ -126,6 +130,7 @@ class AttentionControl:
         capture_layers: Sequence[str] | None = None,
         blend_text_embedding: bool = True,
         attention_slice: str | None = None,
+        binary_masks: bool = False,
     ):
         if capture_branch[0] not in BRANCH_ROLES:
             raise ValueError(f"capture_branch role must be one of {BRANCH_ROLES}, got {capture_branch!r}")
@@ -138,6 +143,7 @@ class AttentionControl:
         total = sum(self.weights.values())
         self._own_share = max(0.0, 1.0 - total)
         self.masks = dict(masks or {})
+        self.binary_masks = bool(binary_masks)
         self.capture_pixels = capture_pixels
         self.capture_branch = capture_branch
         self.blend_layers, self.mask_layers, self.capture_layers = blend_layers, mask_layers, capture_layers
@@ -251,7 +257,7 @@ class AttentionControl:
         if key not in self._mask_cache:
             m = self.masks[j].float()[:, None]
             if hw[0] <= m.shape[-2] and hw[1] <= m.shape[-1]:
-                m = F.adaptive_avg_pool2d(m, hw)
+                m = _pool_binary(m, hw) if self.binary_masks else F.adaptive_avg_pool2d(m, hw)
             else:
                 m = F.interpolate(m, size=hw, mode="nearest")
             self._mask_cache[key] = m.reshape(m.shape[0], -1)
@@ -443,6 +449,16 @@ class ControlledAttnProcessor:
         self.control.add_capture(self.name, image, rows)
 
 
+def _pool_binary(m: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+    """(B,1,H,W) binary-region mask -> (B,1,h,w) at a coarser grid, still binary in its region
+    (AttentionControl's ``binary_masks``): values of 1 are the region, values below it the outside."""
+    inside = (m >= 1.0).to(m.dtype)
+    region = F.adaptive_avg_pool2d(inside, hw) >= 0.5
+    # where the region wins half a layer pixel or more, the outside values under it do not count
+    outside = F.adaptive_avg_pool2d(m * (1.0 - inside), hw) / F.adaptive_avg_pool2d(1.0 - inside, hw).clamp(min=1e-12)
+    return torch.where(region, torch.ones_like(outside), outside)
+
+
 def _sdpa(query, key, value, bias, scale, slice_heads):
     """Fused attention (N,heads,Lq,d); slice_heads: heads per call (attention slicing) or None."""
     if slice_heads is None or slice_heads >= query.shape[1]:
@@ -490,20 +506,21 @@ def controlled_attention(unet: nn.Module, control: AttentionControl) -> Iterator
         else:
             new[key] = proc
     handle = None
-    if (
-        control.blend_text_embedding
-        and control.weights
-        and getattr(unet.config, "addition_embed_type", None) == "text"
-    ):
-        def hook(module, args, output):
-            return control.blend(TEXT_EMBEDDING_LAYER, output) if control.active else output
-
-        handle = unet.add_embedding.register_forward_hook(hook)
-    unet.set_attn_processor(dict(new))
+    # everything installed inside the try: a failing install must not leave the hook behind
     try:
+        if (
+            control.blend_text_embedding
+            and control.weights
+            and getattr(unet.config, "addition_embed_type", None) == "text"
+        ):
+            def hook(module, args, output):
+                return control.blend(TEXT_EMBEDDING_LAYER, output) if control.active else output
+
+            handle = unet.add_embedding.register_forward_hook(hook)
+        unet.set_attn_processor(dict(new))
         yield kinds
     finally:
-        unet.set_attn_processor(dict(originals))
         if handle is not None:
             handle.remove()
+        unet.set_attn_processor(dict(originals))
 

@@ -41,10 +41,14 @@ CFG_MODES = tuple(m for m in get_args(CfgMode) if m != "auto")  # the two guidan
 
 def resolve_cfg(cfg: CfgMode, weights: Sequence[float]) -> str:
     """The CFG formula a step uses: ``cfg`` itself, or for "auto" the modified CFG when one target
-    has weight below 1 (self-blending: zero gradient at weight 0, paper supplement), else standard."""
+    has weight below 1 (self-blending: zero gradient at weight 0, paper supplement) or every weight
+    is 0, else standard."""
     if cfg != "auto":
         return cfg
-    return "modified" if len(weights) == 1 and float(weights[0]) < 1.0 else "standard"
+    # all weights 0 is the blend simplex's source corner: with the standard formula the null
+    # prompt's unconditional guidance would still move the mesh, the same whatever the concepts
+    idle = all(float(w) == 0.0 for w in weights)
+    return "modified" if idle or (len(weights) == 1 and float(weights[0]) < 1.0) else "standard"
 
 
 @dataclass(frozen=True)
@@ -117,7 +121,21 @@ def validate_weights(weights: Sequence[float] | torch.Tensor, n_targets: int) ->
     """One non-negative finite weight per target, summing to at most 1 (+1e-6)."""
     if isinstance(weights, torch.Tensor):
         weights = weights.detach().flatten().tolist()
-    weights = [float(w) for w in weights]
+    try:
+        items = None if isinstance(weights, (str, bytes)) else list(weights)
+    except TypeError:  # a number, a 0-d array
+        items = None
+    if items is None:
+        raise TypeError(f"weights must be a list with one weight per target, got {type(weights).__name__} "
+                        f"{weights!r}; for one target write [{weights!r}]")
+    nested = [w for w in items if isinstance(w, (str, bytes)) or hasattr(w, "__len__")]
+    if nested:
+        raise ValueError(f"weights must be a flat list of numbers, one per target, got {weights!r} (holding "
+                         f"{nested[0]!r}); e.g. [0.5, 0.5]")
+    try:
+        weights = [float(w) for w in items]
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"weights must be numbers, got {items!r} ({exc})") from exc
     if len(weights) != n_targets:
         raise ValueError(f"got {len(weights)} weights {weights} for {n_targets} targets; give one weight per target")
     bad = [w for w in weights if not (w >= 0.0 and w != float("inf"))]
@@ -200,6 +218,8 @@ class BlendedScoreDistillation:
         adapters: Sequence[str | None] | None = None,
         generator: torch.Generator | None = None,
         step: int | None = None,
+        binary_masks: bool = False,
+        draw: tuple[int | torch.Tensor, torch.Tensor] | None = None,
     ) -> GuidanceOutput:
         """One BSD step.
 
@@ -213,15 +233,19 @@ class BlendedScoreDistillation:
             concept) that acts on that target's branch; the blending branch receives it, like a
             text concept, through the blended activations.
         generator : drives t and the noise; step : optimisation step (t_max annealing).
+        binary_masks : the masks are binary regions and stay binary at every attention layer
+            (``roi.mask_edges="binary"``; AttentionControl).
+        draw : (t, noise) from ``draw`` to use instead of drawing them here, when other passes of
+            the step (the source LoRA's) must share this call's timestep and noise.
         """
         embeddings = self._target_embeddings(targets, images.shape[0])
         weights = validate_weights(weights, len(embeddings))
         masks = self._validate_masks(masks, len(embeddings), images.shape[0])
 
         def predict(x_t, t):
-            return self._predict(x_t, t, embeddings, weights, masks, capture_pixels, adapters)
+            return self._predict(x_t, t, embeddings, weights, masks, capture_pixels, adapters, binary_masks)
 
-        return self._distill(images, predict, generator, step, resolve_cfg(self.config.cfg, weights))
+        return self._distill(images, predict, generator, step, resolve_cfg(self.config.cfg, weights), draw)
 
     def sds(
         self,
@@ -231,9 +255,11 @@ class BlendedScoreDistillation:
         adapter: str | None = None,
         generator: torch.Generator | None = None,
         step: int | None = None,
+        draw: tuple[int | torch.Tensor, torch.Tensor] | None = None,
     ) -> GuidanceOutput:
         """Plain SDS towards one prompt: equal to BSD with weight 1, with one branch less.
-        adapter : an attached LoRA adapter acting on the conditional branch only (see __call__)."""
+        adapter : an attached LoRA adapter acting on the conditional branch only; draw : (t,
+        noise) to use (see __call__)."""
         (emb,) = self._target_embeddings([target], images.shape[0])
 
         def predict(x_t, t):
@@ -248,18 +274,33 @@ class BlendedScoreDistillation:
                 )
             return BranchPredictions(blend=eps[:B], plain=eps[B:])
 
-        return self._distill(images, predict, generator, step, resolve_cfg(self.config.cfg, [1.0]))
+        return self._distill(images, predict, generator, step, resolve_cfg(self.config.cfg, [1.0]), draw)
 
-    def _distill(self, images, predict, generator, step, cfg: str) -> GuidanceOutput:
+    def draw(self, n_images: int, generator: torch.Generator | None = None,
+             step: int | None = None) -> tuple[int | torch.Tensor, torch.Tensor]:
+        """(t, noise (n_images,C,h,w) float32): what a guidance call on ``n_images`` renders draws
+        from ``generator``, in the same order, for passing as its ``draw=``."""
+        r = self.denoiser.model_resolution
+        return self._draw((n_images, self.denoiser.unet.config.in_channels, r, r), generator, step)
+
+    def _draw(self, shape, generator, step):
+        t = self.sample_timesteps(shape[0], generator, step)
+        gen_device = generator.device if generator is not None else self.denoiser.device
+        noise = torch.randn(shape, generator=generator, device=gen_device).to(self.denoiser.device, torch.float32)
+        return t, noise
+
+    def _distill(self, images, predict, generator, step, cfg: str, draw=None) -> GuidanceOutput:
         if images.ndim != 4 or images.shape[1] != 3:
             raise ValueError(f"images must be (B,3,H,W) in [0,1], got shape {tuple(images.shape)}")
         if not torch.isfinite(images).all():
             raise ValueError("images contain NaN or inf; check the renderer / the deformation before guidance")
         den, c = self.denoiser, self.config
         x0 = den.prepare(images)
-        t = self.sample_timesteps(x0.shape[0], generator, step)
-        gen_device = generator.device if generator is not None else x0.device
-        noise = torch.randn(x0.shape, generator=generator, device=gen_device).to(x0.device, torch.float32)
+        t, noise = self._draw(x0.shape, generator, step) if draw is None else draw
+        if noise.shape != x0.shape:
+            raise ValueError(f"draw= noise has shape {tuple(noise.shape)}, but the renders give model inputs of "
+                             f"shape {tuple(x0.shape)}; draw it with draw({x0.shape[0]}, ...)")
+        noise = noise.to(x0.device, torch.float32)
         with torch.no_grad():
             x_t = den.add_noise(x0.detach().float(), noise, t)
             pred = predict(x_t, t)
@@ -300,19 +341,21 @@ class BlendedScoreDistillation:
         masks: Sequence[torch.Tensor | None] | None = None,
         capture_pixels: torch.Tensor | None = None,
         adapters: Sequence[str | None] | None = None,
+        binary_masks: bool = False,
     ) -> BranchPredictions:
         """Run the branches on x_t (B,C,h,w) at timestep t (an int, or (B,) one per image) under no_grad.
 
         target_embeddings : per target (1,L,D) or (B,L,D).  Targets with weight 0 are not run
         (they contribute nothing) unless their self-attention is captured; with all weights 0
         the blending branch equals the plain branch and is not run either.
-        adapters : per target None or an attached LoRA adapter's name (see __call__).
+        adapters : per target None or an attached LoRA adapter's name; binary_masks : see __call__.
         """
         weights = validate_weights(weights, len(target_embeddings))
         masks = self._validate_masks(masks, len(target_embeddings), x_t.shape[0])
-        return self._predict(x_t, t, target_embeddings, weights, masks, capture_pixels, adapters)
+        return self._predict(x_t, t, target_embeddings, weights, masks, capture_pixels, adapters, binary_masks)
 
-    def _predict(self, x_t, t, target_embeddings, weights, masks, capture_pixels, adapters) -> BranchPredictions:
+    def _predict(self, x_t, t, target_embeddings, weights, masks, capture_pixels, adapters,
+                 binary_masks: bool = False) -> BranchPredictions:
         """predict() on inputs already checked (weights, masks) at the public boundary."""
         den, c = self.denoiser, self.config
         B = x_t.shape[0]
@@ -340,6 +383,7 @@ class BlendedScoreDistillation:
             capture_layers=c.capture_layers,
             blend_text_embedding=c.blend_text_embedding,
             attention_slice=den.attention_slice,
+            binary_masks=binary_masks,
         )
         calls = _plan_calls(branches, B, c.max_batch)
         outputs = {b: [None] * B for b in branches}

@@ -20,7 +20,7 @@ from torch import nn
 from meshup_nb.guidance.attention import attention_layers
 from meshup_nb.guidance.denoiser import Denoiser, T5TextEncoder
 
-__all__ = ["token_positions", "token_attention_maps"]
+__all__ = ["token_positions", "token_attention_maps", "image_chunks", "timesteps_of"]
 
 
 def token_positions(denoiser: Denoiser, prompt: str, token: str) -> list[int]:
@@ -97,22 +97,49 @@ def _recording(unet: nn.Module, positions: Sequence[int], layers: Sequence[str] 
         unet.set_attn_processor(dict(originals))
 
 
+def image_chunks(n_images: int, max_batch: int | None) -> list[slice]:
+    """Images 0..n_images-1 in UNet calls of at most ``max_batch`` (None: one call), as
+    ``GuidanceConfig.max_batch`` splits a guidance call."""
+    size = n_images if max_batch is None else max_batch
+    if size < 1:
+        raise ValueError(f"max_batch must be >= 1 or None, got {max_batch}")
+    return [slice(lo, min(n_images, lo + size)) for lo in range(0, n_images, size)]
+
+
+def timesteps_of(t, chunk: slice):
+    """The timesteps of the images in ``chunk``: ``t`` itself for one shared t (an int or a 0-d
+    tensor), else its entries there (one per image)."""
+    return t if isinstance(t, int) or torch.as_tensor(t).ndim == 0 else t[chunk]
+
+
 def token_attention_maps(denoiser: Denoiser, x_t: torch.Tensor, t, prompt: str, token: str, *,
-                         layers: Sequence[str] | None = None) -> torch.Tensor:
+                         layers: Sequence[str] | None = None, max_batch: int | None = None) -> torch.Tensor:
     """(B,res,res) in [0,1], res = ``denoiser.model_resolution``: the attention each pixel of x_t
     (B,C,h,w) gives ``token`` of ``prompt`` at timestep ``t`` (int or (B,)), averaged over heads and
     the cross-attention layers (fnmatch ``layers``; None: all), each view divided by its maximum.
 
-    Runs the UNet once, as it stands (attach and enable any adapter first)."""
+    The maximum normalisation (this project's; the paper does not say how the map is scaled):
+    only the shape of a view's map counts, not how much of the softmax the token takes. On IF's
+    joint softmax over [text; image] the token's raw share is small everywhere, so the raw map
+    would add next to nothing; the price is that a diffuse map ends up close to 1 everywhere.
+
+    Runs the UNet as it stands (attach and enable any adapter first), once per ``max_batch``
+    images (None: one call for all)."""
     positions = token_positions(denoiser, prompt, token)
     store: list[torch.Tensor] = []
     res = denoiser.model_resolution
+    chunks = []  # per UNet call, its layers' maps in the order they ran
+    emb = denoiser.encode([prompt])
     with torch.no_grad(), _recording(denoiser.unet, positions, layers, store):
-        denoiser.predict_noise(x_t, t, denoiser.encode([prompt]).expand(len(x_t), -1, -1))
-    if not store:
+        for chunk in image_chunks(len(x_t), max_batch):
+            x = x_t[chunk]
+            denoiser.predict_noise(x, timesteps_of(t, chunk), emb.expand(len(x), -1, -1))
+            chunks.append(list(store))
+            store.clear()
+    if not chunks or not chunks[0]:
         raise ValueError(f"no cross-attention layer matched {layers!r}: no map of {token!r} was recorded")
     maps = []
-    for m in store:
+    for m in (torch.cat(per_layer) for per_layer in zip(*chunks)):
         side = int(round(m.shape[-1] ** 0.5))
         if side * side != m.shape[-1]:
             raise ValueError(f"a cross-attention layer has {m.shape[-1]} query pixels, not a square map")

@@ -59,13 +59,29 @@ class MeshUpApp:
                  control: dict[int, Sequence[int]] | None = None, denoiser="tiny", config=None,
                  viewer: Viewer | None = None, device: str = "cpu", checkpoint=None,
                  refresh_every: int = 5, min_refresh_s: float = 0.25, plot_every_s: float = 1.0):
-        from meshup_nb.deform import DeformConfig
+        from meshup_nb.deform import DeformConfig, as_source, check_control
+        from meshup_nb.guidance import Denoiser
+        from meshup_nb.guidance.bsd import validate_weights
+        from meshup_nb.registry import resolve_device
 
-        self.source = source if isinstance(source, Mesh) else Mesh.load(source)
+        # every argument is checked here, where the caller can still see it, not in the first Run
+        self.source = as_source(source)
         self.mesh, self.normalization = self.source.normalized()
         self.concepts = as_concepts(concepts)
+        control = check_control(control, len(self.concepts), self.mesh.n_vertices)
+        if weights is not None:
+            weights = validate_weights(weights, len(self.concepts))
+        if config is not None and not isinstance(config, DeformConfig):
+            raise TypeError(f"config must be a DeformConfig (e.g. DeformConfig(iterations=100)), got "
+                            f"{type(config).__name__} {config!r}"[:200])
+        if not isinstance(denoiser, (Denoiser, str)):
+            raise TypeError(f"denoiser must be a Denoiser or a model name such as 'tiny', got {type(denoiser).__name__}")
+        for what, value in (("refresh_every", refresh_every), ("min_refresh_s", min_refresh_s),
+                            ("plot_every_s", plot_every_s)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+                raise ValueError(f"{what} must be a number >= 0, got {value!r}")
         self.config = config or DeformConfig()
-        self.device = device
+        self.device = str(resolve_device(device))
         self.checkpoint = checkpoint
         self.min_refresh_s = float(min_refresh_s)
         self.plot_every_s = float(plot_every_s)
@@ -80,11 +96,11 @@ class MeshUpApp:
                         texture=self.mesh.texture if textured else None)
         self.textured = textured
         self.picker = ControlPicker(viewer, self.mesh.vertices, self.mesh.faces, self.concepts,
-                                    file_index_map=self.mesh.index_map)
+                                    file_index_map=self.mesh.file_vertex_map)
         for i, c in enumerate(self.concepts):
             if c.control is not None:
                 self.picker.set(i, c.control)
-        for i, ids in (control or {}).items():
+        for i, ids in control.items():
             self.picker.set(i, ids)
         self.sliders = WeightSliders([c.name for c in self.concepts], weights)
         self.overlay = ROIOverlay(viewer, threshold=self.config.roi.threshold, every=refresh_every)
@@ -150,8 +166,11 @@ class MeshUpApp:
         ``config.iterations``). A paused run continues with its own weights when the sliders and
         picks are unchanged; otherwise (or after Stop / the end) a new Deformer starts from them.
         ``block=True`` waits for the end (scripts)."""
+        from meshup_nb.deform import check_iterations
+
         if self.running:
             raise RuntimeError("already running; press Pause or Stop (app.pause() / app.stop()) first")
+        check_iterations(iterations, self.config.iterations)
         fresh = (self.deformer is None or self.state in ("stopped", "finished", "error")
                  or self._settings() != self._run_settings)
         if fresh:

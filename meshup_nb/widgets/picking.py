@@ -34,7 +34,8 @@ class ControlPicker:
     concepts : names (or Concept objects) in the Deformer's order.
     interactive : "auto" attaches to the viewer's clicks when it can pick (otherwise the widget
         says why not and how to switch); True insists (raises); False never attaches.
-    file_index_map : (M,) int, optional  the mesh file's vertex -> these vertices (``Mesh.index_map``),
+    file_index_map : (M,) int, optional  the mesh file's vertex -> these vertices, -1 for one no face
+        uses (``Mesh.file_vertex_map``),
         so that id files in the file's own numbering (from Blender, MeshLab) load correctly.
 
     A click (or :meth:`handle_pick`) brushes around the clicked vertex for the ``active`` concept,
@@ -206,7 +207,11 @@ class ControlPicker:
             if bad.size:
                 raise ValueError(f"{path}: file vertex ids {bad[:5].tolist()} are out of range for a file with "
                                  f"{len(self.file_index_map)} vertices")
-            ids = np.unique(self.file_index_map[ids])
+            mapped = self.file_index_map[ids]
+            if (mapped < 0).any():
+                raise ValueError(f"{path}: file vertex ids {np.unique(ids[mapped < 0])[:5].tolist()} belong to no face "
+                                 "and were dropped on load; pick vertices of the surface")
+            ids = np.unique(mapped)
         return self.set(c, ids)
 
     # ------------------------------------------------------------------ checks and drawing

@@ -27,6 +27,11 @@ from meshup_nb.guidance import (
     load_denoiser,
 )
 
+# a module saved and loaded again against the one in memory: the loaded copy may run other kernels
+# (memory layout, blocking by CPU: AVX2 vs AVX-512), which moves float32 results by ~1e-6 in a
+# model this small (measured 1.07e-6 on an AVX2-only CPU); 10x that, relative and absolute
+LOADED_COPY = dict(rtol=1e-5, atol=1e-5)
+
 
 class CountingEncoder:
     def __init__(self, inner):
@@ -59,7 +64,7 @@ def test_t5_uses_the_padding_mask_and_lower_case():
     close_ids = torch.tensor([[4, 5, 1]])  # "a dog </s>" without padding
     unpadded = model(close_ids)[0]
     torch.testing.assert_close(padded[:, :3], unpadded, rtol=0, atol=1e-6)
-    torch.testing.assert_close(padded, enc(["a dog"]), rtol=0, atol=0)
+    torch.testing.assert_close(padded, enc(["a dog"]), rtol=0, atol=0)  # one module, the same ids: bit for bit
 
 
 def test_encode_appends_suffix_caches_and_invalidates():
@@ -152,10 +157,10 @@ def test_load_if_directory_round_trip(tmp_path):
     expected_abar = DDPMScheduler(num_train_timesteps=1000, beta_schedule="squaredcos_cap_v2").alphas_cumprod
     torch.testing.assert_close(den.alphas_cumprod, expected_abar)
     emb = den.encode(["a dog"])
-    torch.testing.assert_close(emb, enc(["a dog" + SUFFIX]), rtol=0, atol=0)
+    torch.testing.assert_close(emb, enc(["a dog" + SUFFIX]), **LOADED_COPY)
     x = torch.randn(1, 3, 16, 16, generator=torch.Generator().manual_seed(0))
     ref = unet(x, torch.tensor([400]), encoder_hidden_states=emb).sample[:, :3]
-    torch.testing.assert_close(den.predict_noise(x, 400, emb), ref, rtol=0, atol=0)
+    torch.testing.assert_close(den.predict_noise(x, 400, emb), ref, **LOADED_COPY)
     # offload (CPU execution device here) and attention slicing give the same predictions
     off = load_denoiser(tmp_path, offload=True, attention_slicing=True)
     assert off.attention_slice == "auto"
@@ -185,8 +190,8 @@ def test_load_sd_directory_round_trip(tmp_path):
     assert isinstance(den.text_encoder, CLIPTextEncoder)
     images = torch.rand(1, 3, 16, 16, generator=torch.Generator().manual_seed(0))
     expected = vae.encode(images * 2 - 1).latent_dist.mean * vae.config.scaling_factor
-    torch.testing.assert_close(den.prepare(images), expected, rtol=0, atol=0)
-    torch.testing.assert_close(den.encode(["a cat"]), CLIPTextEncoder(clip, tok)(["a cat" + SUFFIX]), rtol=0, atol=0)
+    torch.testing.assert_close(den.prepare(images), expected, **LOADED_COPY)
+    torch.testing.assert_close(den.encode(["a cat"]), CLIPTextEncoder(clip, tok)(["a cat" + SUFFIX]), **LOADED_COPY)
 
 
 @pytest.mark.parametrize("name, model_id", [("if-xl", "DeepFloyd/IF-I-XL-v1.0"),

@@ -7,6 +7,7 @@ import torch
 from torch import nn
 
 from meshup_nb.models.tiny.shapes import MODIFIER_WORDS, OBJECT_WORDS
+from meshup_nb.names import shorten
 from meshup_nb.prompts import PROMPT_SUFFIX
 
 PAD = "<pad>"
@@ -74,14 +75,15 @@ class WordTokenizer:
         unknown = [w for w in words if w not in self.index]
         if unknown:
             known = ", ".join(w for w in self.vocabulary if w != PAD)
+            more = f" and {len(unknown) - 10} more" if len(unknown) > 10 else ""
             raise ValueError(
-                f"the bundled model does not know the word(s) {unknown} in {text!r}. "
+                f"the bundled model does not know the word(s) {unknown[:10]}{more} in {shorten(text)}. "
                 f"Its vocabulary is: {known}. Use DeepFloyd IF or Stable Diffusion for open vocabulary, "
                 f"or learn a new concept token with textual inversion."
             )
         if len(words) > self.max_length:
             raise ValueError(
-                f"{text!r} has {len(words)} tokens; the bundled model reads at most {self.max_length}"
+                f"{shorten(text)} has {len(words)} tokens; the bundled model reads at most {self.max_length}"
             )
 
     def encode(self, text: str) -> list[int]:
