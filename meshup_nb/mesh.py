@@ -238,8 +238,13 @@ class Mesh:
     @classmethod
     def load(cls, path, repair: bool = True) -> Mesh:
         """Read OBJ, PLY, OFF, STL, GLB or GLTF. ``repair`` welds duplicates, drops degenerate and
-        sliver faces and the vertices no face uses (see ``mesh.report``); validation errors are raised
-        either way."""
+        sliver faces and the vertices no face uses, and winds each connected piece one way (see
+        ``mesh.report``); validation errors are raised either way.
+
+        Loads what it can and warns, naming the file, where it leaves something out: a missing or
+        unreadable material library or texture (never replaced by a made-up image), UVs with
+        NaN/inf values (dropped with the texture, so the mesh is untextured rather than sampled at
+        garbage), a scene mixing textured and untextured meshes (loaded untextured)."""
         path = Path(path)
         where = str(path)
         if path.is_dir():

@@ -57,7 +57,7 @@ class ROIConfig:
     # R'_m's edges: "soft" interpolates the 0/1 vertex mask across the faces on its border (values
     # in between; here, so the mask does not jump by whole faces between steps); "binary" rounds it (paper)
     mask_edges: Literal["soft", "binary"] = "soft"
-    roi_resolution: int = 32  # least size R_m is formed at before splatting; finer captured grids raise it
+    roi_resolution: int = 32  # least size R_m is formed at (to splat, or as a "2d" mask); finer captured grids raise it
     # geodesic falloff (sigma, in units of the normalised mesh's longest side) multiplied into V_R
     # around the control vertices; 0: off (paper). None: the denoiser's default (deform_config.denoiser_defaults)
     proximity: float | None = None

@@ -90,7 +90,9 @@ def test_held_out_classifier_is_cached_by_its_settings(tmp_path):
     b, acc_b = held_out_classifier(s, cache_dir=tmp_path)
     x = torch.rand(2, 3, 32, 32)
     with torch.no_grad():
-        assert torch.equal(a(x), b(x)) and acc_b == acc
+        # the cached copy is another module: float32 to the last bits its kernels choose
+        torch.testing.assert_close(a(x), b(x), rtol=1e-5, atol=1e-5)
+    assert acc_b == acc
     held_out_classifier(ClassifierSettings(meshes_per_word=1, views=2, steps=3, subdivisions=1, seed=8), cache_dir=tmp_path)
     assert len(list(tmp_path.glob("classifier_*.pt"))) == 2  # another seed, another classifier
 

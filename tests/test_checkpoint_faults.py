@@ -119,3 +119,91 @@ def test_differences_name_every_changed_argument(saved, sphere, random_denoiser)
     assert diff == ["concepts: ['a cone'] (checkpoint: ['a cube'])", "weights: [0.5] (checkpoint: [1.0])",
                     "control of concept 0: 2 vertices (checkpoint: none)", "iterations: 5 (checkpoint: 2)",
                     "lr: 0.01 (checkpoint: 0.0025)"]
+
+
+# ---- the model, dtype and source LoRA a run used are part of it (issue: --resume did not notice) -----
+def test_a_checkpoint_records_the_model_dtype_and_source_lora(saved, random_denoiser):
+    from meshup_nb.tokens import model_fingerprint
+
+    state = saved[1]
+    assert (state["denoiser"], state["dtype"], state["source_lora"]) == ("tiny", "float32", None)
+    assert state["model_fingerprint"] == model_fingerprint(random_denoiser)
+
+
+def test_resume_refuses_another_model_under_the_same_name(saved, sphere):
+    # two models with one name and the same resolved defaults (as if-xl and if-l are): only the
+    # weights tell them apart
+    other = random_tiny_denoiser(1)
+    assert other.name == "tiny"
+    with pytest.raises(CheckpointError, match=r"another setup: model 'tiny' \(fingerprint [0-9a-f]+; checkpoint: "
+                                              r"'tiny', fingerprint [0-9a-f]+\).*--model"):
+        Deformer.resume(saved[0], source=sphere, denoiser=other)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda s: {**s, "dtype": "bfloat16"}, r"dtype float32 \(checkpoint: bfloat16\).*--dtype"),
+    (lambda s: {**s, "source_lora": "ab" * 32}, r"source LoRA none \(checkpoint: sha256 abababababab\.\.\.\)"),
+])
+def test_resume_refuses_another_dtype_or_a_missing_source_lora(saved, sphere, random_denoiser, tmp_path, edit,
+                                                              message):
+    with pytest.raises(CheckpointError, match=message):
+        Deformer.resume(_edited(saved, tmp_path, edit), source=sphere, denoiser=random_denoiser)
+
+
+def test_a_checkpoint_from_before_the_setup_was_recorded_still_resumes(saved, sphere, random_denoiser, tmp_path):
+    old = _edited(saved, tmp_path, lambda s: {k: v for k, v in s.items()
+                                              if k not in ("model_fingerprint", "dtype", "source_lora")})
+    d = Deformer.resume(old, source=sphere, denoiser=random_tiny_denoiser(1))  # nothing recorded to compare
+    assert d.step_count == 2
+
+
+def test_a_model_named_on_resume_loads_in_the_checkpoints_dtype(saved, sphere, tmp_path, monkeypatch):
+    from meshup_nb import registry
+
+    loads = []
+    monkeypatch.setitem(registry.LOADERS, "recorded-model", lambda **kw: loads.append(kw["dtype"]) or
+                        random_tiny_denoiser(0))
+    path = _edited(saved, tmp_path, lambda s: {**s, "denoiser": "recorded-model"})
+    d = Deformer.resume(path, source=sphere)
+    assert loads == [torch.float32] and d.denoiser.name == "recorded-model"
+    with pytest.raises(CheckpointError, match=r"dtype float32 \(checkpoint: bfloat16\)"):
+        # the loader above ignores the dtype it is asked for, so the check still sees float32
+        Deformer.resume(_edited(saved, tmp_path, lambda s: {**s, "denoiser": "recorded-model", "dtype": "bfloat16"}),
+                        source=sphere)
+    assert loads[-1] == torch.bfloat16
+
+
+def test_resume_refuses_a_changed_or_dropped_source_lora(sphere, random_denoiser, tmp_path):
+    import dataclasses
+
+    from meshup_nb.lora import LoRAConfig, fit_source_lora, remove_adapters
+
+    lora = fit_source_lora(random_denoiser, sphere, progress=False,
+                           config=LoRAConfig.source(iterations=1, views=1, raster_res=32))
+    path = tmp_path / "ck.pt"
+    try:
+        Deformer(sphere, ["a cube", "a cone"], [0.5, 0.5], control={0: [0, 1, 2]}, denoiser=random_denoiser,
+                 config=DeformConfig(iterations=1, views=1, raster_res=32), checkpoint=path,
+                 source_lora=lora).run(progress=False)
+        assert Deformer.resume(path, source=sphere, denoiser=random_denoiser, source_lora=lora).step_count == 1
+        with pytest.raises(CheckpointError, match=r"source LoRA none \(checkpoint: sha256"):
+            Deformer.resume(path, source=sphere, denoiser=random_denoiser)
+        changed = dataclasses.replace(lora, weights={k: v + 1e-3 for k, v in lora.weights.items()})
+        with pytest.raises(CheckpointError, match=r"source LoRA sha256 [0-9a-f]{12}\.\.\. \(checkpoint: sha256"):
+            Deformer.resume(path, source=sphere, denoiser=random_denoiser, source_lora=changed)
+    finally:
+        remove_adapters(random_denoiser)
+
+
+def test_deform_resume_names_a_changed_dtype_or_model(tmp_path, capsys):
+    from meshup_nb.cli import main
+
+    args = ["deform", "icosphere:1", "--concept", "a cube", "--iters", "1", "--set", "views=1", "--set",
+            "raster_res=32", "--no-progress", "--out", str(tmp_path / "out")]
+    assert main([*args, "--dtype", "float32"]) == 0
+    capsys.readouterr()
+    assert main([*args, "--dtype", "bfloat16", "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "dtype bfloat16 (checkpoint: float32)" in err and "--dtype" in err and "Traceback" not in err
+    assert main([*args, "--dtype", "float32", "--model", "tiny-v1", "--resume"]) == 2
+    assert "model 'tiny-v1' (fingerprint" in capsys.readouterr().err

@@ -215,6 +215,15 @@ def test_valid_files_load_exactly_solve_back_and_step(s, tmp_path_factory, denoi
     ids = np.array([lookup[tuple(p)] for p in mesh.vertices.tolist()])
     got = collections.Counter(_oriented(tuple(t)) for t in ids[mesh.faces].tolist())
     assert got == _expected_triangles(s, canonical)
+    # the file's own numbering: every generated vertex a face uses maps to its position; the others
+    # (stray points not coinciding with a used one) to no geometry vertex
+    assert mesh.n_file_vertex_ids == len(s["V"])
+    used = np.zeros(len(s["V"]), bool)
+    used[[i for poly in s["polys"] for i in poly]] = True
+    np.testing.assert_array_equal(mesh.vertices[mesh.to_geometry_ids(np.flatnonzero(used))], s["V"][used])
+    used_positions = {tuple(p) for p in s["V"][used].tolist()}
+    alone = [i for i in np.flatnonzero(~used) if tuple(s["V"][i].tolist()) not in used_positions]
+    assert (mesh.file_vertex_map[alone] == -1).all()
 
     unit, _ = mesh.normalized()
     solver = PoissonSolver(unit.vertices, unit.faces)

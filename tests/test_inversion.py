@@ -24,6 +24,9 @@ from meshup_nb.inversion import (
 from meshup_nb.mesh import icosphere
 
 PROMPTS = ["a cube", "", "a tall cone", "a sphere, a 3d rendering"]
+# the same embedding row in another copy of the text encoder: float32 to the last bits that copy's
+# kernels may choose (they differ by CPU, ~1e-6 on a model this small)
+OTHER_COPY = dict(rtol=1e-5, atol=1e-5)
 
 
 _tiny = random_tiny_denoiser
@@ -116,7 +119,7 @@ def test_embedding_file_round_trip(tmp_path):
     fresh = _tiny()  # same base model, loaded again
     installed = load_embedding(fresh, path)
     assert installed.token == emb.token
-    assert torch.equal(fresh.encode([emb.prompt]), den.encode([emb.prompt]))
+    torch.testing.assert_close(fresh.encode([emb.prompt]), den.encode([emb.prompt]), **OTHER_COPY)
     concept = load_concept(_tiny(), path)
     assert concept.kind == "image" and concept.prompt == emb.prompt
 
@@ -129,7 +132,7 @@ def test_embedding_moves_to_a_free_slot_when_its_own_is_taken(tmp_path):
     claim_token(other, "someone else")  # takes <concept0>
     installed = load_embedding(other, path)
     assert installed.token == "<concept1>"
-    assert torch.equal(other.encode([installed.prompt]), den.encode([emb.prompt]))
+    torch.testing.assert_close(other.encode([installed.prompt]), den.encode([emb.prompt]), **OTHER_COPY)
 
 
 def test_mismatched_embedding_files_are_refused(tmp_path):
@@ -167,7 +170,8 @@ def test_embedding_file_is_what_diffusers_load_textual_inversion_reads(tmp_path)
     row = pipe.tokenizer.convert_tokens_to_ids(emb.token)
     assert row != pipe.tokenizer.unk_token_id
     assert torch.equal(pipe.text_encoder.get_input_embeddings().weight[row], emb.vector)
-    assert torch.equal(fresh.encode([emb.prompt]), den.encode([emb.prompt]))  # the token means the same there
+    # the token means the same there
+    torch.testing.assert_close(fresh.encode([emb.prompt]), den.encode([emb.prompt]), **OTHER_COPY)
 
 
 def test_version_1_embedding_files_still_load(tmp_path):
@@ -264,4 +268,4 @@ def test_hf_embedding_round_trip(tmp_path):
     path = emb.save(tmp_path / "clip.safetensors")
     fresh = sd_denoiser()
     installed = load_embedding(fresh, path)
-    assert torch.equal(fresh.encode([installed.prompt]), den.encode([emb.prompt]))
+    torch.testing.assert_close(fresh.encode([installed.prompt]), den.encode([emb.prompt]), **OTHER_COPY)

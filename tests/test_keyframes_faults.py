@@ -95,7 +95,9 @@ def test_a_keyframe_with_an_image_concept_reproduces_the_deformer(tmp_path):
         ks.run(pool, progress=False)
     direct = Deformer(icosphere(1), [concept, "a cube"], [0.5, 0.5], denoiser=load_denoiser("tiny"), config=CFG)
     direct.run(progress=False)
-    np.testing.assert_array_equal(ks.vertices()[0], direct.result_vertices().astype(np.float32))
+    # two copies of the model, each loaded on its own: float32 vertices after two Adam steps, to the
+    # last bits the copies' kernels may choose (CPU-dependent)
+    np.testing.assert_allclose(ks.vertices()[0], direct.result_vertices().astype(np.float32), rtol=0, atol=1e-5)
     # without its embedding the concept would be an untrained word: a changed or missing file stops it
     reopened = KeyframeSet.open(tmp_path / "kf", source=icosphere(1))
     assert reopened.concepts[0].prompt == concept.prompt and "embedding" in reopened.concepts[0].extras

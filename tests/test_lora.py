@@ -84,7 +84,8 @@ def test_adapter_file_round_trip(target, tmp_path):
     attached = attach_adapter(fresh, loaded)
     assert attach_adapter(fresh, attached) == attached  # idempotent
     with use_adapters(fresh, [attached]):
-        assert torch.equal(_probe(fresh, attached.prompt), active)
+        # another copy of the model: float32 to the last bits its kernels may choose (CPU-dependent)
+        torch.testing.assert_close(_probe(fresh, attached.prompt), active, rtol=1e-5, atol=1e-5)
     remove_adapters(fresh, [attached])
     assert torch.equal(_probe(fresh, adapter.prompt), base)
 

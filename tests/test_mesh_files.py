@@ -113,6 +113,19 @@ def test_the_command_reports_a_dropped_control_vertex_in_one_line(tmp_path, caps
     assert "file vertex id(s) [3] (0-based) belong to no face" in err
 
 
+def test_the_picker_maps_the_files_numbering_and_names_a_dropped_vertex(tmp_path):
+    from meshup_nb.concepts import write_vertex_ids
+    from meshup_nb.widgets import ControlPicker, RecordingViewer
+
+    mesh = _load_quietly(_write(tmp_path, "seamed.obj", SEAMED_OBJ))
+    picker = ControlPicker(RecordingViewer(), mesh.vertices, mesh.faces, ["a cube"],
+                           file_index_map=mesh.file_vertex_map)
+    picker.load(write_vertex_ids(tmp_path / "blender.json", [4, 5], numbering="file"))
+    np.testing.assert_array_equal(np.sort(mesh.vertices[picker.ids(0)], axis=0), FILE_POSITIONS[[4, 5]])
+    with pytest.raises(ValueError, match=r"file vertex ids \[3\] belong to no face and were dropped on load"):
+        picker.load(write_vertex_ids(tmp_path / "stray.json", [3], numbering="file"))
+
+
 # ---------------------------------------------------------------------- control files
 @pytest.mark.parametrize("name, payload", [("ids.txt", "3\n5\n"), ("ids.json", "[3, 5]")])
 def test_a_control_file_with_a_byte_order_mark_is_read(tmp_path, name, payload):
@@ -221,7 +234,8 @@ def test_a_glb_of_a_textured_and_an_untextured_mesh_says_what_is_dropped(tmp_pat
     scene.add_geometry(ball, geom_name="ball")
     path = tmp_path / "mixed.glb"
     path.write_bytes(scene.export(file_type="glb"))
-    with pytest.warns(UserWarning, match=r"mixed.glb: 1 of its 2 meshes are textured .*textures and UVs are dropped"):
+    dropped = r"mixed.glb: 1 of its 2 meshes are textured \('crate'\) and 1 are not \('ball'\); .*textures and UVs"
+    with pytest.warns(UserWarning, match=dropped):
         mesh = Mesh.load(path)
     assert mesh.n_faces == len(box.faces) + len(ball.faces) and mesh.uv is None
 

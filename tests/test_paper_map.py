@@ -13,8 +13,9 @@ REFERENCE = re.compile(r"`([A-Za-z_][\w.]*):([A-Za-z_][\w.]*)`")
 
 
 def references(text: str) -> list[tuple[str, str]]:
-    """(module as written, attribute path) of every `module:attr` span, in page order."""
-    return REFERENCE.findall(text)
+    """(module as written, attribute path) of every `module:attr` span, in page order, without the
+    page's own description of the form (`module:function`)."""
+    return [ref for ref in REFERENCE.findall(text) if ref != ("module", "function")]
 
 
 def resolve(module: str, attr: str, full_modules: set[str]):

@@ -118,10 +118,12 @@ def token_attention_maps(denoiser: Denoiser, x_t: torch.Tensor, t, prompt: str, 
     (B,C,h,w) gives ``token`` of ``prompt`` at timestep ``t`` (int or (B,)), averaged over heads and
     the cross-attention layers (fnmatch ``layers``; None: all), each view divided by its maximum.
 
-    The maximum normalisation (this project's; the paper does not say how the map is scaled):
-    only the shape of a view's map counts, not how much of the softmax the token takes. On IF's
-    joint softmax over [text; image] the token's raw share is small everywhere, so the raw map
-    would add next to nothing; the price is that a diffuse map ends up close to 1 everywhere.
+    The maximum normalisation is this project's (the paper does not say how the map is scaled):
+    each view's largest value is 1, so w_lora bounds the inverse-mask term as in the fallback,
+    and only the map's shape counts, not how much of the softmax the token takes. The price: a
+    diffuse map stays close to 1 everywhere, and the term then acts almost as the fallback
+    (roi.Localizer.cross_attention_mask). Measured on the bundled model with a 40-iteration
+    source LoRA of an icosphere: 0.79-1 over the object (median 0.88) at t = 200, 500, 800.
 
     Runs the UNet as it stands (attach and enable any adapter first), once per ``max_batch``
     images (None: one call for all)."""
