@@ -177,3 +177,44 @@ def test_a_textured_source_is_shown_textured_with_a_toggle(recorder, random_deno
     assert recorder.texture_shown and ui["texture"].value and not ui["texture"].disabled
     ui["texture"].value = False
     assert not recorder.texture_shown
+
+
+# ---- arguments are checked where they are given (issue: Python API inputs) -------------------------
+def test_a_boolean_mask_is_a_mask_and_fractional_ids_are_refused(recorder, sphere, random_denoiser, small_config):
+    mask = np.arange(sphere.n_vertices) < 10
+    app = MeshUpApp(sphere, ["a cube"], control={0: mask}, denoiser=random_denoiser, viewer=recorder,
+                    config=small_config)
+    np.testing.assert_array_equal(app.picker.ids(0), np.arange(10))  # not the ids [0, 1] of False/True
+    with pytest.raises(ValueError, match=r"control of concept 0: vertex ids must be whole numbers, got \[0.5, 1.7\]"):
+        MeshUpApp(sphere, ["a cube"], control={0: [0.5, 1.7]}, denoiser=random_denoiser, viewer=recorder)
+    with pytest.raises(ValueError, match=r"boolean mask needs the shape \(162 \(one per vertex\),\), got \(10,\)"):
+        MeshUpApp(sphere, ["a cube"], control={0: mask[:10]}, denoiser=random_denoiser, viewer=recorder)
+
+
+@pytest.mark.parametrize("kw, error, message", [
+    (dict(config="fast"), TypeError, "config must be a DeformConfig .* got str 'fast'"),
+    (dict(control=[0, 1, 2]), TypeError, r"control must be a dict \{concept index: vertex ids\}, got a list"),
+    (dict(control={"0": [1]}), TypeError, "control keys are concept indices .* got '0'"),
+    (dict(weights=0.5), TypeError, r"weights must be a list .* for one target write \[0.5\]"),
+    (dict(device="cuda:7"), ValueError, "device 'cuda:7'"),
+    (dict(denoiser=3), TypeError, "denoiser must be a Denoiser or a model name"),
+    (dict(source=None), TypeError, "source must be a Mesh, a mesh file path or a trimesh.Trimesh, got None"),
+])
+def test_wrong_arguments_are_named_at_construction(recorder, sphere, random_denoiser, kw, error, message,
+                                                   monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.version, "cuda", None)  # a CPU build, whatever this machine has
+    args = dict(source=sphere, concepts=["a cube"], weights=None, denoiser=random_denoiser, viewer=recorder) | kw
+    with pytest.raises(error, match=message):
+        MeshUpApp(args.pop("source"), args.pop("concepts"), args.pop("weights"), **args)
+
+
+def test_run_with_a_bad_count_is_refused_and_leaves_the_state_alone(make_app):
+    app = make_app()
+    for bad in (-1, float("nan"), 2.5):
+        with pytest.raises(ValueError, match=r"run\(.*\): iterations is the number of further steps"):
+            app.run(bad)
+        assert app.state == "idle" and not app.running and app.deformer is None
+    app.run(1, block=True)
+    assert app.state == "paused" and app.deformer.step_count == 1
