@@ -249,7 +249,8 @@ def _cache_key(*parts) -> str:
 
     h = hashlib.sha256()
     for part in parts:
-        h.update(Path(part).read_bytes() if isinstance(part, Path) else repr(part).encode())
+        h.update(part if isinstance(part, bytes) else Path(part).read_bytes() if isinstance(part, Path)
+                 else repr(part).encode())
         h.update(b"\0")
     return h.hexdigest()
 
@@ -286,7 +287,7 @@ def _concepts_from_args(args, denoiser, out: Path, source: Mesh) -> list:
     from meshup_nb.concepts import Concept, check_prompt, load_concept
     from meshup_nb.inversion import InversionConfig, invert_images, prepare_images
     from meshup_nb.lora import LoRAConfig, fit_mesh_lora
-    from meshup_nb.mesh import Mesh, MeshError
+    from meshup_nb.mesh import MeshError
     from meshup_nb.names import shorten
     from meshup_nb.tokens import model_fingerprint
 
@@ -311,9 +312,13 @@ def _concepts_from_args(args, denoiser, out: Path, source: Mesh) -> list:
                 learn = lambda images=images, name=name, config=config: invert_images(  # noqa: E731
                     denoiser, images, name=name, config=config, progress=not args.no_progress)
             else:
-                mesh = Mesh.load(value)
+                try:
+                    mesh = _load_source(value)  # a mesh file, or icosphere[:LEVEL] as for the source
+                except CLIError as exc:
+                    raise CLIError(f"{where}: {exc}") from exc
                 config = LoRAConfig(iterations=steps)
-                key = _cache_key("mesh", name, fingerprint, config, Path(value))
+                # the LoRA sees the geometry only (lora._as_mesh), so that is what keys the cache
+                key = _cache_key("mesh", name, fingerprint, config, mesh.vertices.tobytes(), mesh.faces.tobytes())
                 learn = lambda mesh=mesh, config=config: fit_mesh_lora(  # noqa: E731
                     denoiser, mesh, config=config, progress=not args.no_progress)
         except (ValueError, MeshError) as exc:
@@ -424,7 +429,7 @@ def _device_and_dtype(args: argparse.Namespace):
     from meshup_nb.registry import DeviceError, resolve_device, resolve_dtype
 
     try:
-        device = resolve_device(args.device, label=f"--device {args.device}")
+        device = resolve_device(args.device, label=f"--device {args.device!r}")
     except DeviceError as exc:
         raise CLIError(str(exc)) from exc
     return device, resolve_dtype(args.dtype, device)
@@ -533,7 +538,7 @@ def _cmd_keyframes(args: argparse.Namespace) -> int:
                 check_prompt(denoiser, concept)
             except ValueError as exc:
                 raise CLIError(f"--concept {shorten(concept)}: {exc}") from exc
-    print(_precision(denoiser, args.dtype))
+    precision = _precision(denoiser, args.dtype)  # each worker loads the model as the CLI resolved it
 
     def keyframe_set() -> KeyframeSet:
         # learned concepts are cached in --out/concepts; the manifest records them by file
@@ -555,6 +560,7 @@ def _cmd_keyframes(args: argparse.Namespace) -> int:
         denoiser = None  # each keyframe loads the model in its own worker
         print(f"--grid {args.grid} over {n} concepts: {len(weights)} keyframes, {len(keyframes.pending())} to run, "
               f"in {out}")
+        print(precision)
         executor = None
         if args.scheduler:
             from dask.distributed import Client

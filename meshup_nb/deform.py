@@ -95,11 +95,7 @@ def as_source(source) -> Mesh:
     import trimesh
 
     if isinstance(source, trimesh.Trimesh):
-        from meshup_nb.mesh import _visual_of
-
-        uv, texture, colors, _ = _visual_of(source)
-        return Mesh.from_arrays(source.vertices, source.faces, uv=uv, texture=texture, vertex_colors=colors,
-                                name="trimesh.Trimesh source")
+        return Mesh.from_trimesh(source, name="trimesh.Trimesh source")
     hint = "; merge it first (scene.to_geometry()) or pass its file" if isinstance(source, trimesh.Scene) else ""
     raise TypeError(f"source must be a Mesh, a mesh file path or a trimesh.Trimesh, got "
                     f"{'None' if source is None else type(source).__name__}{hint}")
@@ -551,7 +547,11 @@ class Deformer:
         """Rebuild a Deformer from a checkpoint and continue where it stopped.
 
         source : the source mesh (default: the file it was loaded from, else the stored geometry).
+        denoiser : a Denoiser, or a model name loaded in the run's dtype (default: the run's model).
         source_lora : the source LoRA the run used, if any (adapters are not stored in checkpoints).
+        A model (told apart by its weights' fingerprint, not its name), dtype or source LoRA other
+        than the run's is refused with a CheckpointError naming each; checkpoints written before
+        these were recorded resume without the check.
         concepts : Concept objects to use instead of the checkpoint's records (default: rebuilt from
             them; learned concepts' artifacts are read from the files the records name, checked by
             sha256 and base model).

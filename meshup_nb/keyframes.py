@@ -275,8 +275,8 @@ def _workers_ignore_sigint(active: bool):
 
 
 def _wind_down(executor, futures, progress: bool) -> None:
-    """After a Ctrl-C, shut our own pool down: queued keyframes are cancelled or skip themselves
-    (the stop event is set), running ones save their checkpoint at their step boundary. A second
+    """After a Ctrl-C, shut our own pool down: queued keyframes skip themselves (the stop event is
+    set), running ones save their checkpoint at their step boundary. A second
     Ctrl-C ends the workers at once, so none is left running after the command."""
     from concurrent.futures import wait
 
@@ -285,7 +285,7 @@ def _wind_down(executor, futures, progress: bool) -> None:
               "(Ctrl-C again to end them at once)", file=sys.stderr, flush=True)
     try:
         wait(futures)
-        executor.shutdown(wait=True, cancel_futures=True)
+        executor.shutdown(wait=True)
     except KeyboardInterrupt:
         with _workers_ignore_sigint(True):
             _end_workers(executor)
@@ -301,7 +301,7 @@ def _end_workers(executor) -> None:
             process.terminate()
         for process in processes:
             process.join()
-    executor.shutdown(wait=True, cancel_futures=True)
+    executor.shutdown(wait=True)
 
 
 def read_manifest(path: str | os.PathLike) -> dict:
@@ -555,14 +555,16 @@ class KeyframeSet:
         except KeyboardInterrupt:
             # Ctrl-C: nothing new starts; keyframes that finished meanwhile are recorded, the running
             # ones stop at their step boundary and keep a checkpoint for the rerun
-            with _workers_ignore_sigint(own):  # a second Ctrl-C waits until the pool can be wound down
-                if own:
+            if own:
+                # the stop event makes queued keyframes end at once; a cancelled future would break the
+                # pool's own clean-up (it sets an exception on it) should the workers have to be ended
+                with _workers_ignore_sigint(True):  # a second Ctrl-C waits until the pool can be wound down
                     stop.set()
+                    own = False
+                _wind_down(executor, futures, progress)
+            else:
                 for future in futures:
                     future.cancel()
-            if own:
-                own = False
-                _wind_down(executor, futures, progress)
             for future in futures:
                 if future not in recorded and future.done() and not future.cancelled() and future.exception() is None:
                     record(future)

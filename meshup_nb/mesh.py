@@ -236,6 +236,14 @@ class Mesh:
         return cls._assemble(V, F, uv, texture, colors, None, repair, name, None, frozenset())
 
     @classmethod
+    def from_trimesh(cls, tm, *, repair: bool = True, name: str = "trimesh.Trimesh") -> Mesh:
+        """A ``trimesh.Trimesh`` as a Mesh, its UVs and texture or vertex colours kept (as
+        :meth:`from_arrays`)."""
+        uv, texture, colors, _ = _visual_of(tm)
+        return cls.from_arrays(tm.vertices, tm.faces, uv=uv, texture=texture, vertex_colors=colors, repair=repair,
+                               name=name)
+
+    @classmethod
     def load(cls, path, repair: bool = True) -> Mesh:
         """Read OBJ, PLY, OFF, STL, GLB or GLTF. ``repair`` welds duplicates, drops degenerate and
         sliver faces and the vertices no face uses, and winds each connected piece one way (see

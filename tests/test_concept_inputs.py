@@ -280,3 +280,16 @@ def test_an_unreadable_image_names_the_flag_and_file_before_anything_is_learned(
     assert "output folder is writable" not in line
     assert "learning" not in capsys.readouterr().out  # the good one was not learned first
     assert not list(tmp_path.glob("o/concepts/*"))
+
+
+def test_a_mesh_concept_takes_a_built_in_mesh_and_bad_meshes_name_the_flag(tmp_path, capsys):
+    (tmp_path / "empty.obj").write_text("# nothing\n")
+    for spec, message in ((f"bad={tmp_path / 'nosuch.obj'}", "nosuch.obj"), ("bad=icosphere:99", "icosphere:99"),
+                          (f"bad={tmp_path / 'empty.obj'}", "empty.obj")):
+        # icosphere:1 first: it is accepted, and not learned before the second concept fails
+        code = main(["deform", "icosphere:1", "--mesh-concept", "ball=icosphere:1", "--mesh-concept", spec, *TINY,
+                     "--out", str(tmp_path / "o")])
+        assert code == 2
+        line = _one_error_line(capsys)
+        assert f"--mesh-concept {spec!r}" in line and message in line, line
+        assert "learning" not in capsys.readouterr().out

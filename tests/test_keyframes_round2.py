@@ -154,7 +154,8 @@ def _alive_in_session(sid: int) -> list[int]:
 
 @pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads the process table from /proc")
-def test_ctrl_c_to_the_process_group_exits_130_leaves_no_process_and_resumes(tmp_path):
+@pytest.mark.parametrize("presses", [1, 2])  # a second Ctrl-C ends the workers at once
+def test_ctrl_c_to_the_process_group_exits_130_leaves_no_process_and_resumes(tmp_path, presses):
     out = tmp_path / "kf"
     sets = ["--set", "views=2", "--set", "raster_res=32", "--set", "checkpoint_every=1"]
     # --grid 1 on one worker: one keyframe runs while the other waits in the pool's queue
@@ -166,7 +167,9 @@ def test_ctrl_c_to_the_process_group_exits_130_leaves_no_process_and_resumes(tmp
     while not (out / "keyframe_000.ckpt.pt").is_file():  # the first keyframe has taken a step
         assert proc.poll() is None, proc.communicate()
         time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGINT)  # as Ctrl-C in a terminal: the command and its workers
+    for _ in range(presses):
+        os.killpg(proc.pid, signal.SIGINT)  # as Ctrl-C in a terminal: the command and its workers
+        time.sleep(0.2)
     stdout, stderr = proc.communicate(timeout=300)
     if proc.returncode == 0:
         pytest.fail("the grid finished before the interrupt; raise --iters")  # pragma: no cover

@@ -124,3 +124,17 @@ def test_a_spawned_keyframe_worker_loads_a_registered_model(own_registry, tmp_pa
     manifest = json.loads(ks.manifest_path.read_text())
     assert manifest["denoiser"] == "mine" and manifest["keyframes"][0]["status"] == "done"
     assert np.isfinite(ks.vertices()).all()
+
+
+def test_the_readme_deviation_rows_name_the_defaults_in_force():
+    from pathlib import Path
+
+    from meshup_nb.lora import LoRAConfig
+
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    rows = {line.split("|")[1].strip(): line for line in readme.splitlines() if line.startswith("| ")}
+    prior = next(line for name, line in rows.items() if "prior preservation" in name)
+    assert "`LoRAConfig.prior_prompt=None`" in prior and LoRAConfig().prior_prompt is None
+    cfg = next(line for name, line in rows.items() if name.startswith("Standard CFG"))
+    # the code's standard CFG, plain + s (cond - plain), is replayed by tests/guidance/test_bsd.py
+    assert "`ε_plain + s (ε_cond − ε_plain)`" in cfg and "α = s − 1" in cfg

@@ -27,7 +27,7 @@ from torch import nn
 from meshup_nb.guidance import (
     AttentionControl,
     BlendedScoreDistillation,
-    ControlledAttnProcessor,
+    ControlledAttnProcessor2_0,
     Denoiser,
     GuidanceConfig,
     attention_layers,
@@ -126,7 +126,7 @@ def _processor_overhead(den: Denoiser, repeats: int, n_targets: int = 3) -> dict
     finally:
         for h in hooks:
             h.remove()
-    stock, controlled = AttnProcessor2_0(), {n: ControlledAttnProcessor(control, n, k, False) for n, k in kinds.items()}
+    stock, controlled = AttnProcessor2_0(), {n: ControlledAttnProcessor2_0(control, n, k) for n, k in kinds.items()}
 
     def layers_stock():
         for name, (hs, enc) in inputs.items():

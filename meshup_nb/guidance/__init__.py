@@ -1,9 +1,20 @@
 """Guidance: one denoiser interface, attention processors, SDS and Blended Score Distillation."""
 from meshup_nb.guidance.attention import (
+    BLEND_POINTS,
     AttentionControl,
-    ControlledAttnProcessor,
-    attention_layers,
+    BlendPoint,
     controlled_attention,
+    install_attention,
+)
+from meshup_nb.guidance.attention_variants import (
+    ATTENTION_VARIANTS,
+    AttentionRecorder,
+    ControlledAttnAddedKVProcessor2_0,
+    ControlledAttnProcessor,
+    ControlledAttnProcessor2_0,
+    UnsupportedAttentionError,
+    attention_layers,
+    attention_variant,
 )
 from meshup_nb.guidance.bsd import (
     BlendedScoreDistillation,
@@ -23,20 +34,29 @@ from meshup_nb.guidance.denoiser import (
 )
 
 __all__ = [
+    "ATTENTION_VARIANTS",
     "AttentionControl",
+    "AttentionRecorder",
+    "BLEND_POINTS",
+    "BlendPoint",
     "BlendedScoreDistillation",
     "BranchPredictions",
     "CLIPTextEncoder",
+    "ControlledAttnAddedKVProcessor2_0",
     "ControlledAttnProcessor",
+    "ControlledAttnProcessor2_0",
     "Denoiser",
     "GuidanceConfig",
     "GuidanceOutput",
     "MODEL_IDS",
     "T5TextEncoder",
     "TextEncoder",
+    "UnsupportedAttentionError",
     "WeightsNotFoundError",
     "attention_layers",
+    "attention_variant",
     "controlled_attention",
+    "install_attention",
     "load_denoiser",
     "load_pretrained",
     "validate_weights",

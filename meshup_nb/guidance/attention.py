@@ -35,13 +35,19 @@ a joint mask is a log-mask bias on the text logits of the masked rows only; a ca
 the captured query pixels of the captured branch's rows.  Rows, layers and calls without a mask
 or a capture pay nothing for them.
 
-Processors are installed with ``unet.set_attn_processor`` inside :func:`controlled_attention`, which
-always puts the original processor objects back, even when the body raises.
+Where. The processors, one class per kind of diffusers attention module, and their registry are
+in :mod:`meshup_nb.guidance.attention_variants`.  Besides attention layers, a *blend point*
+(:class:`BlendPoint`, registry :data:`BLEND_POINTS`) is any other module whose output is blended by
+the same rule and selected by the same ``blend_layers`` patterns, under its own name: IF's
+attention-pooled text embedding, added to the time embedding, is the blend point
+``"add_embedding"``.  :func:`install_attention` is the one way processors and blend hooks go on a
+model (guidance, token maps and recorders alike); it always puts the original processor objects
+back and removes its hooks, even when installing or the body raises.
 """
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from fnmatch import fnmatch
@@ -50,8 +56,51 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from meshup_nb.guidance.attention_variants import (
+    KIND_OPERATIONS,
+    AttentionLayer,
+    ControlledAttnProcessor,
+    Registry,
+    attention_layers,
+    find_attention_layers,
+)
+
+__all__ = [
+    "BLEND_POINTS",
+    "AttentionControl",
+    "BlendPoint",
+    "ControlledAttnProcessor",
+    "Segment",
+    "attention_layers",
+    "controlled_attention",
+    "install_attention",
+]
+
 BRANCH_ROLES = ("target", "blend", "plain")
-TEXT_EMBEDDING_LAYER = "add_embedding"  # name used for IF's attention-pooled text embedding
+TEXT_EMBEDDING_LAYER = "add_embedding"  # the blend point of IF's attention-pooled text embedding
+
+
+@dataclass(frozen=True)
+class BlendPoint:
+    """A module of the denoiser, besides its attention layers, whose output (N, ...) is blended by
+    :meth:`AttentionControl.blend`; ``blend_layers`` selects it by ``name``.
+
+    locate : the model -> its module for this point, or None where the model has none.
+    """
+
+    name: str
+    locate: Callable[[nn.Module], nn.Module | None]
+
+
+def _text_embedding(unet: nn.Module) -> nn.Module | None:
+    # IF: the attention-pooled text embedding is added to the time embedding, so w = 1 reproduces
+    # the target branch only if it is blended too
+    if getattr(getattr(unet, "config", None), "addition_embed_type", None) == "text":
+        return unet.add_embedding
+    return None
+
+
+BLEND_POINTS: Registry[BlendPoint] = Registry("blend point", [BlendPoint(TEXT_EMBEDDING_LAYER, _text_embedding)])
 
 
 @dataclass(frozen=True)
@@ -72,24 +121,6 @@ class Segment:
         return self.stop - self.start
 
 
-def attention_layers(unet: nn.Module) -> dict[str, str]:
-    """Attention layers of a diffusers UNet: name (processor key without ".processor") -> kind.
-
-    kind : "self" (SD ``attn1``), "cross" (SD ``attn2``, or added-KV with only text keys) or
-    "joint" (IF's added-KV attention over ``[text; image]``).
-    """
-    modules = dict(unet.named_modules())
-    kinds = {}
-    for key in unet.attn_processors:
-        name = key.removesuffix(".processor")
-        attn = modules[name]
-        if getattr(attn, "added_kv_proj_dim", None) is not None:
-            kinds[name] = "cross" if attn.only_cross_attention else "joint"
-        else:
-            kinds[name] = "cross" if attn.is_cross_attention else "self"
-    return kinds
-
-
 def _selected(name: str, patterns: Sequence[str] | None) -> bool:
     return patterns is None or any(fnmatch(name, p) for p in patterns)
 
@@ -108,9 +139,10 @@ class AttentionControl:
     capture_pixels : (B,P) long flat indices into the UNet input grid (H,W); -1 gives a zero row.
     capture_branch : ("plain" | "blend" | "target", index) of the branch whose rows are captured.
     blend_layers, mask_layers, capture_layers : fnmatch patterns of layer names; None = all layers
-        of a kind that supports the operation.
-    blend_text_embedding : blend IF's attention-pooled text embedding (added to the time
-        embedding) like an attention layer, so that w = 1 reproduces the target branch exactly.
+        of a kind that supports the operation.  blend_layers also selects the blend points by their
+        names (:data:`BLEND_POINTS`; IF's pooled text embedding is "add_embedding").
+    blend_exclude : fnmatch patterns of layers and blend points never blended, whatever
+        blend_layers says; ``("add_embedding",)`` is the official code's IF blending.
     attention_slice : None or "auto" (half the heads per slice).
 
     After a step, ``captured`` maps layer name -> (B,P,h,w) float32 rows, and ``layer_hw`` the
@@ -128,7 +160,7 @@ class AttentionControl:
         blend_layers: Sequence[str] | None = None,
         mask_layers: Sequence[str] | None = None,
         capture_layers: Sequence[str] | None = None,
-        blend_text_embedding: bool = True,
+        blend_exclude: Sequence[str] = (),
         attention_slice: str | None = None,
         binary_masks: bool = False,
     ):
@@ -147,7 +179,7 @@ class AttentionControl:
         self.capture_pixels = capture_pixels
         self.capture_branch = capture_branch
         self.blend_layers, self.mask_layers, self.capture_layers = blend_layers, mask_layers, capture_layers
-        self.blend_text_embedding = blend_text_embedding
+        self.blend_exclude = tuple(blend_exclude)
         self.attention_slice = attention_slice
         self.captured: dict[str, torch.Tensor] = {}
         self.layer_hw: dict[str, tuple[int, int]] = {}
@@ -160,11 +192,16 @@ class AttentionControl:
 
     # ---- what each layer does -----------------------------------------------------------------
     def roles(self, name: str, kind: str) -> tuple[bool, bool, bool]:
-        """(blend, mask, capture) for a layer."""
-        blend = bool(self.weights) and _selected(name, self.blend_layers)
-        mask = bool(self.masks) and kind in ("cross", "joint") and _selected(name, self.mask_layers)
-        capture = self.capture_pixels is not None and kind in ("self", "joint") and _selected(name, self.capture_layers)
-        return blend, mask, capture
+        """(blend, mask, capture) for a layer of a kind in KIND_OPERATIONS."""
+        ops = KIND_OPERATIONS[kind]
+        mask = bool(self.masks) and "mask" in ops and _selected(name, self.mask_layers)
+        capture = self.capture_pixels is not None and "capture" in ops and _selected(name, self.capture_layers)
+        return "blend" in ops and self.blends(name), mask, capture
+
+    def blends(self, name: str) -> bool:
+        """Whether the layer or blend point ``name`` is blended."""
+        return (bool(self.weights) and _selected(name, self.blend_layers)
+                and not any(fnmatch(name, p) for p in self.blend_exclude))
 
     # ---- one UNet call ------------------------------------------------------------------------
     @contextmanager
@@ -285,170 +322,6 @@ class AttentionControl:
         self._capture_flat[name][image] += rows.float().cpu()
 
 
-class ControlledAttnProcessor:
-    """Processor with diffusers' ``AttnProcessor2_0`` (SD-style) or ``AttnAddedKVProcessor2_0``
-    (IF) semantics that also blends / masks / captures as its :class:`AttentionControl` says.
-
-    Attention runs in the stock (B, heads, L, d) layout through the fused
-    ``scaled_dot_product_attention``, as the stock processors do: torch 2.13's CPU kernel is 3-8x
-    slower per row on the (B*heads, L, d) layout of ``head_to_batch_dim`` (measured here at the
-    bundled model's sizes).  Masks and captures touch only the rows (and, for captures, the
-    query pixels) they concern, so a layer or a call without them costs what the stock one does.
-    Outside ``control.call(...)`` it computes plain attention.
-    """
-
-    def __init__(self, control: AttentionControl, name: str, kind: str, added_kv: bool):
-        self.control, self.name, self.kind, self.added_kv = control, name, kind, added_kv
-        self.do_blend, self.do_mask, self.do_capture = control.roles(name, kind)
-
-    def __call__(self, attn, hidden_states, encoder_hidden_states=None, attention_mask=None, temb=None, **kwargs):
-        if self.added_kv:
-            return self._added_kv(attn, hidden_states, encoder_hidden_states, attention_mask)
-        return self._standard(attn, hidden_states, encoder_hidden_states, attention_mask, temb)
-
-    # AttnProcessor2_0 semantics (diffusers 0.43)
-    def _standard(self, attn, hidden_states, encoder_hidden_states, attention_mask, temb):
-        residual = hidden_states
-        if attn.spatial_norm is not None:
-            hidden_states = attn.spatial_norm(hidden_states, temb)
-        input_ndim = hidden_states.ndim
-        if input_ndim == 4:
-            batch_size, channel, height, width = hidden_states.shape
-            hidden_states = hidden_states.view(batch_size, channel, height * width).transpose(1, 2)
-        batch_size, sequence_length, _ = (
-            hidden_states.shape if encoder_hidden_states is None else encoder_hidden_states.shape
-        )
-        if attention_mask is not None:
-            attention_mask = attn.prepare_attention_mask(attention_mask, sequence_length, batch_size)
-            attention_mask = attention_mask.view(batch_size, attn.heads, -1, attention_mask.shape[-1])
-        if attn.group_norm is not None:
-            hidden_states = attn.group_norm(hidden_states.transpose(1, 2)).transpose(1, 2)
-        query = attn.to_q(hidden_states)
-        text_keys = encoder_hidden_states is not None
-        if encoder_hidden_states is None:
-            encoder_hidden_states = hidden_states
-        elif attn.norm_cross:
-            encoder_hidden_states = attn.norm_encoder_hidden_states(encoder_hidden_states)
-        key, value = attn.to_k(encoder_hidden_states), attn.to_v(encoder_hidden_states)
-        head_dim = key.shape[-1] // attn.heads
-        query, key, value = (x.view(batch_size, -1, attn.heads, head_dim).transpose(1, 2) for x in (query, key, value))
-        if attn.norm_q is not None:
-            query = attn.norm_q(query)
-        if attn.norm_k is not None:
-            key = attn.norm_k(key)
-        n_text = key.shape[2] if text_keys else 0
-        phi = self._attend(attn, query, key, value, attention_mask, n_text=n_text, joint=False)
-        phi = phi.transpose(1, 2).reshape(batch_size, -1, attn.heads * head_dim).to(query.dtype)
-        hidden_states = self._project(attn, phi)
-        if input_ndim == 4:
-            hidden_states = hidden_states.transpose(-1, -2).reshape(batch_size, channel, height, width)
-        if attn.residual_connection:
-            hidden_states = hidden_states + residual
-        return hidden_states / attn.rescale_output_factor
-
-    # AttnAddedKVProcessor2_0 semantics (diffusers 0.43): keys/values = [text; image]
-    def _added_kv(self, attn, hidden_states, encoder_hidden_states, attention_mask):
-        residual = hidden_states
-        hidden_states = hidden_states.view(hidden_states.shape[0], hidden_states.shape[1], -1).transpose(1, 2)
-        batch_size, sequence_length, _ = hidden_states.shape
-        attention_mask = attn.prepare_attention_mask(attention_mask, sequence_length, batch_size, out_dim=4)
-        if encoder_hidden_states is None:
-            encoder_hidden_states = hidden_states
-        elif attn.norm_cross:
-            encoder_hidden_states = attn.norm_encoder_hidden_states(encoder_hidden_states)
-        hidden_states = attn.group_norm(hidden_states.transpose(1, 2)).transpose(1, 2)
-        query = attn.head_to_batch_dim(attn.to_q(hidden_states), out_dim=4)
-        text_key = attn.head_to_batch_dim(attn.add_k_proj(encoder_hidden_states), out_dim=4)
-        text_value = attn.head_to_batch_dim(attn.add_v_proj(encoder_hidden_states), out_dim=4)
-        n_text = text_key.shape[2]
-        if not attn.only_cross_attention:
-            key = torch.cat([text_key, attn.head_to_batch_dim(attn.to_k(hidden_states), out_dim=4)], dim=2)
-            value = torch.cat([text_value, attn.head_to_batch_dim(attn.to_v(hidden_states), out_dim=4)], dim=2)
-        else:
-            key, value = text_key, text_value
-        phi = self._attend(
-            attn, query, key, value, attention_mask, n_text=n_text, joint=not attn.only_cross_attention
-        )
-        phi = phi.transpose(1, 2).reshape(batch_size, -1, residual.shape[1])
-        hidden_states = self._project(attn, phi)
-        hidden_states = hidden_states.transpose(-1, -2).reshape(residual.shape)
-        return hidden_states + residual
-
-    def _project(self, attn, phi: torch.Tensor) -> torch.Tensor:
-        """The output projection, with the blending branch's rows blended after it (module docstring)."""
-        out = attn.to_out[0](phi)
-        if self.do_blend and self.control.active:
-            out = self.control.blend(self.name, out)
-        return attn.to_out[1](out)
-
-    def _attend(self, attn, query, key, value, bias, *, n_text: int, joint: bool) -> torch.Tensor:
-        """M V (N,heads,Lq,d) from query (N,heads,Lq,d), key/value (N,heads,Lk,d), with the masks
-        of this call applied and its captured rows recorded."""
-        control = self.control
-        masked, captures = [], []
-        if control.active and (self.do_mask or self.do_capture):
-            hw = control.layer_grid(self.name, query.shape[2])
-            if self.do_mask and n_text > 0:
-                masked = control.mask_segments(hw, query.device)
-            if self.do_capture:
-                captures = control.capture_targets(self.name, hw)
-        slice_heads = max(1, attn.heads // 2) if control.attention_slice == "auto" else None
-        # the kernel's own default 1/sqrt(d) where attn.scale is that (stock: bit for bit)
-        scale = None if attn.scale == query.shape[-1] ** -0.5 else attn.scale
-        if masked and joint:
-            phi = self._joint_masked(query, key, value, bias, masked, n_text, scale, slice_heads)
-        else:
-            phi = _sdpa(query, key, value, bias, scale, slice_heads)
-            if masked:
-                # a separate softmax over text keys only: probabilities times a per-pixel mask,
-                # not renormalised, is the read-out times the mask (mask constant along a row)
-                pieces, last = [], 0
-                for row, stop, m in masked:
-                    pieces += [phi[last:row], phi[row:stop] * m[:, None, :, None].to(phi.dtype)]
-                    last = stop
-                phi = torch.cat(pieces + [phi[last:]])
-        for row, image, pix in captures:
-            self._capture(attn, query[row], key[row], None if bias is None else bias[row], image, pix, n_text, joint)
-        return phi
-
-    @staticmethod
-    def _joint_masked(query, key, value, bias, masked, n_text, scale, slice_heads):
-        """Added-KV attention where masked rows get log(mask) added to their text logits: the
-        text part of the joint softmax times the mask, renormalised (module docstring)."""
-        pieces, last = [], 0
-
-        def plain(lo, hi):
-            if hi > lo:
-                b = None if bias is None else bias[lo:hi]
-                pieces.append(_sdpa(query[lo:hi], key[lo:hi], value[lo:hi], b, scale, slice_heads))
-
-        for row, stop, m in masked:
-            plain(last, row)
-            # log(0) = -inf: a zero mask removes the text keys from the joint softmax
-            log_m = torch.log(m).to(query.dtype)[:, None, :, None].expand(-1, 1, -1, n_text)
-            text_bias = torch.cat([log_m, log_m.new_zeros(*log_m.shape[:3], key.shape[2] - n_text)], dim=-1)
-            b = text_bias if bias is None else text_bias + bias[row:stop]
-            pieces.append(_sdpa(query[row:stop], key[row:stop], value[row:stop], b, scale, slice_heads))
-            last = stop
-        plain(last, query.shape[0])
-        return torch.cat(pieces)
-
-    def _capture(self, attn, query, key, bias, image, pix, n_text, joint):
-        """Self-attention rows (P, Lk) of one image's pixels pix (P,), averaged over heads; only
-        those P queries are scored.  query (heads,Lq,d), key (heads,Lk,d)."""
-        index = pix.clamp(min=0).to(query.device)
-        q = query[:, index]
-        b = None if bias is None else bias.expand(query.shape[0], query.shape[1], key.shape[1])[:, index]
-        probs = _attention_probs(attn, q, key, b)
-        if joint:
-            # the image->image block renormalised: independent of the text logits, so of masks too
-            probs = probs[..., n_text:]
-            probs = probs / probs.sum(-1, keepdim=True)
-        rows = probs.float().sum(0) / attn.heads
-        rows[(pix < 0).to(rows.device)] = 0.0
-        self.control.add_capture(self.name, image, rows)
-
-
 def _pool_binary(m: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
     """(B,1,H,W) binary-region mask -> (B,1,h,w) at a coarser grid, still binary in its region
     (AttentionControl's ``binary_masks``): values of 1 are the region, values below it the outside."""
@@ -459,68 +332,59 @@ def _pool_binary(m: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
     return torch.where(region, torch.ones_like(outside), outside)
 
 
-def _sdpa(query, key, value, bias, scale, slice_heads):
-    """Fused attention (N,heads,Lq,d); slice_heads: heads per call (attention slicing) or None."""
-    if slice_heads is None or slice_heads >= query.shape[1]:
-        return F.scaled_dot_product_attention(query, key, value, attn_mask=bias, scale=scale)
-    out = []
-    for lo in range(0, query.shape[1], slice_heads):
-        hi = lo + slice_heads
-        b = None if bias is None else (bias if bias.shape[1] == 1 else bias[:, lo:hi])
-        out.append(F.scaled_dot_product_attention(query[:, lo:hi], key[:, lo:hi], value[:, lo:hi], attn_mask=b, scale=scale))
-    return torch.cat(out, dim=1)
-
-
-def _attention_probs(attn, query, key, bias):
-    """``Attention.get_attention_scores``: query (n,Lq,d), key (n,Lk,d), bias None or (n,Lq,Lk)
-    -> probabilities (n,Lq,Lk)."""
-    dtype = query.dtype
-    if attn.upcast_attention:
-        query, key = query.float(), key.float()
-    if bias is None:
-        base = torch.empty(query.shape[0], query.shape[1], key.shape[1], dtype=query.dtype, device=query.device)
-        scores = torch.baddbmm(base, query, key.transpose(-1, -2), beta=0, alpha=attn.scale)
-    else:
-        scores = torch.baddbmm(bias.to(query.dtype), query, key.transpose(-1, -2), beta=1, alpha=attn.scale)
-    if attn.upcast_softmax:
-        scores = scores.float()
-    return scores.softmax(dim=-1).to(dtype)
+@contextmanager
+def install_attention(
+    unet: nn.Module,
+    processor_for: Callable[[AttentionLayer], object | None],
+    output_hooks: Sequence[tuple[nn.Module, Callable]] = (),
+) -> Iterator[dict[str, str]]:
+    """Inside the block, every attention layer of ``unet`` runs ``processor_for(layer)`` (an
+    :class:`~meshup_nb.guidance.attention_variants.AttentionLayer`), or keeps its own processor
+    where that is None, and each (module, hook) of ``output_hooks`` is a forward hook.  Yields
+    {layer name: kind}.  On exit, also when installing or the body raises, the exact original
+    processor objects are set back and the hooks removed."""
+    layers = find_attention_layers(unet)
+    originals = unet.attn_processors
+    new = {}
+    for layer in layers:
+        processor = processor_for(layer)
+        new[layer.key] = layer.processor if processor is None else processor
+    handles = []
+    # everything installed inside the try: a failing install must leave nothing behind
+    try:
+        for module, hook in output_hooks:
+            handles.append(module.register_forward_hook(hook))
+        unet.set_attn_processor(new)  # diffusers pops the entries it sets: this dict is spent
+        yield {layer.name: layer.kind for layer in layers}
+    finally:
+        for handle in handles:
+            handle.remove()
+        unet.set_attn_processor(dict(originals))
 
 
 @contextmanager
 def controlled_attention(unet: nn.Module, control: AttentionControl) -> Iterator[dict[str, str]]:
-    """Install :class:`ControlledAttnProcessor` on the layers ``control`` uses; yield their kinds.
+    """Install each layer's variant (:data:`~meshup_nb.guidance.attention_variants.ATTENTION_VARIANTS`)
+    where ``control`` gives the layer something to do, and a blending hook on each selected blend
+    point the model has; yield the layers' kinds.  Layers with nothing to do keep their processors.
+    On exit (also on error) everything is put back as :func:`install_attention` does."""
 
-    Layers with nothing to do keep their processors.  On exit (also on error) the exact original
-    processor objects are set back and the text-embedding hook is removed.
-    """
-    kinds = attention_layers(unet)
-    originals = unet.attn_processors
-    modules = dict(unet.named_modules())
-    new = {}
-    for key, proc in originals.items():
-        name = key.removesuffix(".processor")
-        if any(control.roles(name, kinds[name])):
-            added_kv = getattr(modules[name], "added_kv_proj_dim", None) is not None
-            new[key] = ControlledAttnProcessor(control, name, kinds[name], added_kv)
-        else:
-            new[key] = proc
-    handle = None
-    # everything installed inside the try: a failing install must not leave the hook behind
-    try:
-        if (
-            control.blend_text_embedding
-            and control.weights
-            and getattr(unet.config, "addition_embed_type", None) == "text"
-        ):
-            def hook(module, args, output):
-                return control.blend(TEXT_EMBEDDING_LAYER, output) if control.active else output
+    def processor_for(layer: AttentionLayer) -> ControlledAttnProcessor | None:
+        if any(control.roles(layer.name, layer.kind)):
+            return layer.variant(control, layer.name, layer.kind)
+        return None
 
-            handle = unet.add_embedding.register_forward_hook(hook)
-        unet.set_attn_processor(dict(new))
+    hooks = []
+    for point in BLEND_POINTS:
+        module = point.locate(unet) if control.blends(point.name) else None
+        if module is not None:
+            hooks.append((module, _blend_hook(control, point.name)))
+    with install_attention(unet, processor_for, hooks) as kinds:
         yield kinds
-    finally:
-        if handle is not None:
-            handle.remove()
-        unet.set_attn_processor(dict(originals))
 
+
+def _blend_hook(control: AttentionControl, name: str) -> Callable:
+    def hook(module, args, output):
+        return control.blend(name, output) if control.active else output
+
+    return hook

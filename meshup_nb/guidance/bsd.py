@@ -28,7 +28,7 @@ import torch
 
 from meshup_nb.config import check_fields
 from meshup_nb.guidance.adapters import RowScaledAdapters
-from meshup_nb.guidance.attention import AttentionControl, Segment, controlled_attention
+from meshup_nb.guidance.attention import TEXT_EMBEDDING_LAYER, AttentionControl, Segment, controlled_attention
 from meshup_nb.guidance.denoiser import Denoiser
 
 WEIGHT_SUM_TOLERANCE = 1e-6
@@ -70,11 +70,15 @@ class GuidanceConfig:
     grad_clip: float | None = None  # elementwise clamp of the SDS gradient: threestudio, optional
     nonfinite: NonfinitePolicy = "zero"  # official code nan_to_num; here also counted and warned ("raise" to stop)
     max_batch: int | None = None  # images per UNet call; None = all branches in one call (official)
-    blend_layers: tuple[str, ...] | None = None  # fnmatch patterns; None = every attention layer (paper)
+    # fnmatch patterns of attention layers and blend points (IF's pooled text embedding:
+    # "add_embedding"); None = every one (paper)
+    blend_layers: tuple[str, ...] | None = None
     mask_layers: tuple[str, ...] | None = None  # None = every cross-attention map (paper)
     capture_layers: tuple[str, ...] | None = None  # None = every self-attention layer (paper)
     capture_branch: Literal["plain", "blend"] | int = "plain"  # whose self-attention feeds the ROI map: here
-    blend_text_embedding: bool = True  # blend IF's pooled-text time embedding too: here (see attention.py)
+    # blend IF's pooled-text time embedding ("add_embedding") where blend_layers selects it: here
+    # (see attention.py); False leaves it out whatever blend_layers says (the official code)
+    blend_text_embedding: bool = True
 
     def __post_init__(self):
         check_fields(self)
@@ -381,7 +385,7 @@ class BlendedScoreDistillation:
             blend_layers=c.blend_layers,
             mask_layers=c.mask_layers,
             capture_layers=c.capture_layers,
-            blend_text_embedding=c.blend_text_embedding,
+            blend_exclude=() if c.blend_text_embedding else (TEXT_EMBEDDING_LAYER,),
             attention_slice=den.attention_slice,
             binary_masks=binary_masks,
         )

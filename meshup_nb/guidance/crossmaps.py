@@ -4,20 +4,23 @@ Used for the paper's inverse-mask term (supplement, localisation details): the c
 of the UNet fine-tuned on the source (the source LoRA's token), masked by ~R'_m and weighted by
 w_lora, is added to a low-weight target's cross-attention mask (roi.Localizer.cross_attention_mask).
 
-The maps are read by processors that wrap the UNet's own ones: each computes the probabilities of
-its layer once more (``Attention.get_attention_scores``) and then calls the original processor, so
-the UNet's output is unchanged and the guidance processors (attention.py) are not involved.
+The maps are read by recorders that wrap the UNet's own processors (attention_variants.AttentionRecorder,
+installed by attention.install_attention): each computes the probabilities of its layer once more
+(``Attention.get_attention_scores``, on the queries and keys of the layer's attention variant) and
+then calls the original processor, so the UNet's output is unchanged and the guidance processors
+are not involved.
 """
 from __future__ import annotations
 
 from collections.abc import Sequence
-from contextlib import contextmanager
+from fnmatch import fnmatch
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from meshup_nb.guidance.attention import attention_layers
+from meshup_nb.guidance.attention import install_attention
+from meshup_nb.guidance.attention_variants import KIND_OPERATIONS, AttentionLayer, AttentionRecorder
 from meshup_nb.guidance.denoiser import Denoiser, T5TextEncoder
 
 __all__ = ["token_positions", "token_attention_maps", "image_chunks", "timesteps_of"]
@@ -40,61 +43,18 @@ def token_positions(denoiser: Denoiser, prompt: str, token: str) -> list[int]:
     return positions
 
 
-class _TokenAttentionRecorder:
-    """Records mean-over-heads attention of every query pixel to ``positions`` at one layer, then
-    runs the original processor."""
-
-    def __init__(self, inner, positions: Sequence[int], store: list, added_kv: bool):
-        self.inner, self.positions, self.store, self.added_kv = inner, list(positions), store, added_kv
-
-    def __call__(self, attn, hidden_states, encoder_hidden_states=None, attention_mask=None, temb=None, **kwargs):
-        if encoder_hidden_states is not None:
-            with torch.no_grad():
-                self.store.append(self._maps(attn, hidden_states, encoder_hidden_states))
-        if temb is not None:
-            kwargs["temb"] = temb
-        return self.inner(attn, hidden_states, encoder_hidden_states=encoder_hidden_states,
-                          attention_mask=attention_mask, **kwargs)
-
-    def _maps(self, attn, hidden_states, text) -> torch.Tensor:
-        """(B, L) attention mass on the tokens at ``positions`` per query pixel, heads averaged."""
-        h = hidden_states
-        if h.ndim == 4:
-            h = h.view(h.shape[0], h.shape[1], -1).transpose(1, 2)
-        if attn.norm_cross:
-            text = attn.norm_encoder_hidden_states(text)
-        if attn.group_norm is not None:
-            h = attn.group_norm(h.transpose(1, 2)).transpose(1, 2)
-        query = attn.head_to_batch_dim(attn.to_q(h))
-        if self.added_kv:
-            key = attn.head_to_batch_dim(attn.add_k_proj(text))
-            if not attn.only_cross_attention:  # IF: one softmax over [text; image]
-                key = torch.cat([key, attn.head_to_batch_dim(attn.to_k(h))], dim=1)
-        else:
-            key = attn.head_to_batch_dim(attn.to_k(text))
-        probs = attn.get_attention_scores(query, key, None)  # (B*heads, L, keys)
-        mass = probs[..., self.positions].float().sum(-1)
-        return mass.view(-1, attn.heads, mass.shape[-1]).mean(1)
-
-
-@contextmanager
 def _recording(unet: nn.Module, positions: Sequence[int], layers: Sequence[str] | None, store: list):
-    from fnmatch import fnmatch
+    """Inside the block, each selected layer with text keys appends (B, L) to ``store`` per call:
+    the attention mass every query pixel gives the tokens at ``positions``, heads averaged."""
 
-    kinds = attention_layers(unet)
-    modules = dict(unet.named_modules())
-    originals = unet.attn_processors
-    new = {}
-    for key, proc in originals.items():
-        name = key.removesuffix(".processor")
-        chosen = kinds[name] in ("cross", "joint") and (layers is None or any(fnmatch(name, p) for p in layers))
-        added_kv = getattr(modules[name], "added_kv_proj_dim", None) is not None
-        new[key] = _TokenAttentionRecorder(proc, positions, store, added_kv) if chosen else proc
-    unet.set_attn_processor(new)
-    try:
-        yield
-    finally:
-        unet.set_attn_processor(dict(originals))
+    def record(probs: torch.Tensor, n_text: int) -> None:
+        store.append(probs[..., list(positions)].float().sum(-1).mean(1))
+
+    def processor_for(layer: AttentionLayer):
+        chosen = "mask" in KIND_OPERATIONS[layer.kind] and (layers is None or any(fnmatch(layer.name, p) for p in layers))
+        return AttentionRecorder(layer.processor, layer.variant, record) if chosen else None
+
+    return install_attention(unet, processor_for)
 
 
 def image_chunks(n_images: int, max_batch: int | None) -> list[slice]:

@@ -22,6 +22,7 @@ from meshup_nb.guidance import (
     ControlledAttnProcessor,
     GuidanceConfig,
     attention_layers,
+    attention_variant,
     controlled_attention,
 )
 from meshup_nb.guidance.attention import Segment
@@ -249,7 +250,7 @@ def test_processors_restored_after_guidance_and_after_errors(make, images):
     control = AttentionControl(n_images=2, weights={0: 0.5})
     with pytest.raises(RuntimeError, match="boom"):
         with controlled_attention(unet, control):
-            assert all(type(p).__name__ == "ControlledAttnProcessor" for p in unet.attn_processors.values())
+            assert all(isinstance(p, ControlledAttnProcessor) for p in unet.attn_processors.values())
             raise RuntimeError("boom")
     after = unet.attn_processors
     assert after.keys() == originals.keys()
@@ -303,7 +304,7 @@ def test_blend_only_layers_compute_the_stock_processor_bit_for_bit(make, images)
         segments = [Segment(r, j, 0, B, i * B)
                 for i, (r, j) in enumerate([("target", 0), ("target", 1), ("blend", -1), ("plain", -1)])]
         with controlled_attention(unet, control):
-            assert all(type(p).__name__ == "ControlledAttnProcessor" for p in unet.attn_processors.values())
+            assert all(isinstance(p, ControlledAttnProcessor) for p in unet.attn_processors.values())
             outside_call = unet(x, T, encoder_hidden_states=emb).sample
             with control.call(segments, x_t.shape[-2:], persist=False):
                 blended = unet(x, T, encoder_hidden_states=emb).sample
@@ -357,7 +358,7 @@ def test_masked_and_captured_rows_match_explicit_attention(make, layer, sample, 
     pixels = torch.tensor([[0, 37, sample * sample - 1], [5, -1, sample * sample // 2 + 3]])
     control = AttentionControl(n_images=B, masks={0: mask}, capture_pixels=pixels, capture_branch=("target", 0),
                                attention_slice=slicing)
-    processor = ControlledAttnProcessor(control, layer, kind, joint)
+    processor = attention_variant(attn, layer)(control, layer, kind)
     segments = [Segment(r, j, 0, B, i * B)
                 for i, (r, j) in enumerate([("target", 0), ("target", 1), ("blend", -1), ("plain", -1)])]
     phi = {}

@@ -13,7 +13,7 @@ def test_a_failing_install_leaves_no_text_embedding_hook_and_the_original_proces
     unet = if_denoiser().unet
     assert unet.config.addition_embed_type == "text"  # the hook is installed for this UNet
     originals = unet.attn_processors
-    control = AttentionControl(n_images=1, weights={0: 0.5}, blend_text_embedding=True)
+    control = AttentionControl(n_images=1, weights={0: 0.5})
     install = unet.set_attn_processor
     calls = []
 

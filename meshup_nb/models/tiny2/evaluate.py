@@ -32,38 +32,23 @@ __all__ = [
 CONTROL_PATCHES = {"top": (1, 0.7), "side": (0, 0.7)}
 
 
-class _RecordingProcessor:
-    """Wraps a self-attention layer's processor: recomputes its softmax(QK^T/sqrt(d)) rows, averaged
-    over heads, into ``store[name]`` (B,N,N), and returns the wrapped processor's output unchanged."""
-
-    def __init__(self, inner, name: str, store: dict):
-        self.inner, self.name, self.store = inner, name, store
-
-    def __call__(self, attn, hidden_states, encoder_hidden_states=None, attention_mask=None, temb=None, **kwargs):
-        if hidden_states.ndim == 3 and encoder_hidden_states is None:
-            with torch.no_grad():
-                q = attn.head_to_batch_dim(attn.to_q(hidden_states))
-                k = attn.head_to_batch_dim(attn.to_k(hidden_states))
-                probs = attn.get_attention_scores(q, k, None)
-                B = hidden_states.shape[0]
-                self.store[self.name] = probs.view(B, attn.heads, *probs.shape[1:]).mean(1).float()
-        return self.inner(attn, hidden_states, encoder_hidden_states=encoder_hidden_states,
-                          attention_mask=attention_mask, temb=temb, **kwargs)
-
-
 @contextmanager
 def record_self_attention(unet):
     """Inside the block, every self-attention layer (``attn1``) of ``unet`` records its attention
-    rows: yields a dict name -> (B,N,N) float tensor, filled by each forward pass."""
+    rows: yields a dict name -> (B,N,N) float tensor, filled by each forward pass; the layers'
+    outputs are unchanged."""
+    from meshup_nb.guidance import AttentionRecorder, install_attention
+
     store: dict[str, torch.Tensor] = {}
-    original = unet.attn_processors
-    unet.set_attn_processor({name: (_RecordingProcessor(p, name.removesuffix(".processor"), store)
-                             if name.endswith("attn1.processor") else p)
-                             for name, p in original.items()})
-    try:
+
+    def processor_for(layer):
+        if layer.kind != "self":
+            return None
+        return AttentionRecorder(layer.processor, layer.variant,
+                                 lambda probs, n_text, name=layer.name: store.__setitem__(name, probs.mean(1).float()))
+
+    with install_attention(unet, processor_for):
         yield store
-    finally:
-        unet.set_attn_processor(original)
 
 
 def control_masks(n_views: int, resolution: int, camera_config, seed: int = 0, subdivisions: int = 3):
