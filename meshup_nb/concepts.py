@@ -218,8 +218,9 @@ class Concept:
             raise ValueError(f"concept kind must be 'text', 'image' or 'mesh', got {self.kind!r}")
         if self.control is not None:
             self.control = control_ids(self.control, f"concept {shorten(self.prompt)} control")
-        if not self.name and self.kind != "text" and self.artifact is not None:
-            self.name = self.artifact.token.strip("<>")  # "<concept0>" -> "concept0"
+        if not self.name and self.kind != "text":  # the token, "<concept0>" -> "concept0"
+            token = self.artifact.token if self.artifact is not None else next(iter(_TOKEN.findall(self.prompt)), "")
+            self.name = token.strip("<>")
         if not self.name:
             self.name = self.prompt.removeprefix("a ").removeprefix("an ")
         if self.kind != "text":

@@ -14,7 +14,7 @@ TOOLING = ("meshup_nb.models.tiny.train", "meshup_nb.models.tiny.card", "meshup_
            "meshup_nb.models.tiny2.probe")
 # lowest first; a module may import its own layer and those below (the package's layering rule)
 LAYERS = [
-    ("meshup_nb.config", "meshup_nb.fileio", "meshup_nb.prompts"),
+    ("meshup_nb.config", "meshup_nb.fileio", "meshup_nb.prompts", "meshup_nb.names"),
     ("meshup_nb.mesh",),
     ("meshup_nb.geodesic",),
     ("meshup_nb.solver",),
