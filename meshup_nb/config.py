@@ -186,6 +186,10 @@ def from_dict(cls: type, data: dict, *, path: str = ""):
         if isinstance(value, dict) and dataclasses.is_dataclass(base):
             # a partial section keeps its parent's default for the fields it does not name
             value = from_dict(type(base), {**_shallow(base), **value}, path=where)
+        elif isinstance(value, dict) and _section_type(hints[key]) is not None:
+            # a section whose default is None ("the denoiser's"): built from its fields, so its own
+            # checks (a range's ends in order) speak with the field's path
+            value = from_dict(_section_type(hints[key]), value, path=where)
         values[key] = coerce(hints[key], value, where)
     try:
         return cls(**values)

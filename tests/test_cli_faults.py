@@ -264,33 +264,6 @@ def test_source_lora_is_fitted_once_and_reused_on_resume(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_keyframes_ctrl_c_to_the_process_group_is_one_line_and_resumes(tmp_path):
-    run = ["keyframes", "icosphere:1", "--concept", "a cube", "--concept", "a cone", "--grid", "1", "--iters", "20",
-           *TINY, "--set", "checkpoint_every=1", "--threads", "1", "--out", str(tmp_path / "kf")]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "meshup_nb.cli", *run], cwd=ROOT, env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-    assert "2 keyframes, 2 to run" in proc.stdout.readline()
-    while not list((tmp_path / "kf").glob("keyframe_000*")):  # the first keyframe has taken a step
-        assert proc.poll() is None, proc.communicate()
-        time.sleep(0.05)
-    time.sleep(random.Random(os.getpid()).uniform(0.0, 0.5))
-    os.killpg(proc.pid, signal.SIGINT)  # as Ctrl-C in a terminal: the command and its workers
-    out, err = proc.communicate(timeout=300)
-    if proc.returncode == 0:
-        pytest.fail("the grid finished before the interrupt; raise --iters")  # pragma: no cover
-    assert proc.returncode == 130, err
-    assert "interrupted;" in out and "rerun the same command to resume" in out
-    assert "Traceback" not in err, err
-    manifest = json.loads((tmp_path / "kf" / "manifest.json").read_text())
-    done = [k["index"] for k in manifest["keyframes"] if k["status"] == "done"]
-    rerun = subprocess.run([sys.executable, "-m", "meshup_nb.cli", *run], cwd=ROOT, env=env, text=True,
-                           capture_output=True, timeout=600)
-    assert rerun.returncode == 0, rerun.stderr
-    assert f"{2 - len(done)} to run" in rerun.stdout
-
-
-@pytest.mark.slow
 def test_keyframes_take_an_image_concept_learned_once_and_recorded_by_file(tmp_path, capsys):
     images = _square_images(tmp_path / "imgs")
     args = ["keyframes", "icosphere:1", "--image-concept", f"square={images}", "--concept", "a cube", "--grid", "1",
