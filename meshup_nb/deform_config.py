@@ -3,12 +3,12 @@ denoiser-dependent defaults that fill its ``None`` fields."""
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 from typing import Literal
 
 from meshup_nb.config import ConfigError, apply_paths, check_fields, from_dict, get_path, ranged, replace_path, to_dict
 from meshup_nb.guidance import Denoiser, GuidanceConfig
-from meshup_nb.render import CameraConfig
+from meshup_nb.render import CameraConfig, RenderConfig
 from meshup_nb.roi import ROIConfig
 
 __all__ = ["DeformConfig", "LEGACY_PATHS", "apply_settings", "denoiser_defaults", "resolve_config"]
@@ -24,6 +24,7 @@ LEGACY_PATHS = {
     "inverse_mask_weight": "roi.inverse_mask_weight",
     "final_masked_solve": "roi.final_masked_solve",
     "masked_solve_outside": "roi.masked_solve_outside",
+    "raster_res": "render.raster_res",
 }
 LEGACY_DROPPED = ("snapshot_every",)  # settings that no longer exist (nothing read them)
 
@@ -35,6 +36,11 @@ def _deform_guidance() -> GuidanceConfig:
     return GuidanceConfig(cfg="auto")
 
 
+def _deform_render() -> RenderConfig:
+    # out_res None: the denoiser's input side, filled in by resolve_config
+    return RenderConfig(raster_res=128, out_res=None)  # raster 128 measured here; the paper rasterises at 512
+
+
 @dataclass(frozen=True)
 class DeformConfig:
     """Settings of one MeshUp run, as one tree of frozen sections (``dataclasses.replace`` or
@@ -43,7 +49,11 @@ class DeformConfig:
 
     Sections: ``guidance`` (SDS/BSD: guidance scale, CFG mode, timesteps and annealing, weighting,
     layers, max_batch; guidance.bsd.GuidanceConfig), ``roi`` (localisation; roi.ROIConfig),
-    ``camera`` and ``late_camera`` (view distributions; render.CameraConfig)."""
+    ``render`` (the renderer: raster_res, out_res, shading, backend; render.RenderConfig), ``camera``
+    and ``late_camera`` (view distributions; render.CameraConfig).
+
+    ``raster_res=`` (and ``raster_res`` to read) is the old name of ``render.raster_res``: given,
+    it sets it."""
 
     iterations: int | None = ranged(None, ge=1)  # IF: 2400 (paper); tiny: measured, see denoiser_defaults
     lr: float | None = ranged(None, gt=0)  # Adam on J; None: the denoiser's default (official code 0.0025)
@@ -64,9 +74,10 @@ class DeformConfig:
     # Chamfer 1.011; face_l2 0.0174 (= the formula at d 0.2): 0.1159, 1.0087; face_l2 0.39 (= 500 / F):
     # 0.0006, 1.001 (frozen). Equal pull, equal result: the squared mean stays the default
     reg_norm: Literal["squared_mean", "face_l2"] = "squared_mean"
-    raster_res: int = ranged(128, ge=1)  # measured here; the paper rasterises at 512
     guidance: GuidanceConfig = field(default_factory=_deform_guidance)  # defaults: see GuidanceConfig
     roi: ROIConfig = field(default_factory=ROIConfig)  # defaults: see ROIConfig
+    # out_res None: the denoiser's resolution; a raster_res below out_res is raised to it (resolve_config)
+    render: RenderConfig = field(default_factory=_deform_render)
     camera: CameraConfig | None = None  # None: the denoiser's training distribution / official ranges
     # A view curriculum: from `late_camera_from` x iterations on, views come from `late_camera`.
     # None: the denoiser's default (tiny-v1: views from above after the first third, see
@@ -76,9 +87,12 @@ class DeformConfig:
     checkpoint_every: int = ranged(50, ge=1)  # steps between checkpoints (with a checkpoint path): here, a Ctrl-C loses <= 50
     # drives cameras, timesteps and noise: here, any fixed value in torch.Generator.manual_seed's range
     seed: int = ranged(0, ge=0, le=2**64 - 1)
+    raster_res: InitVar[int | None] = None  # the old name of render.raster_res (not a field: to_dict writes render's)
 
-    def __post_init__(self) -> None:
+    def __post_init__(self, raster_res: int | None) -> None:
         check_fields(self)  # types, finiteness and every field's ranged() bounds
+        if raster_res is not None:
+            object.__setattr__(self, "render", replace_path(self.render, "raster_res", raster_res))
 
     def to_dict(self) -> dict:
         return to_dict(self)
@@ -104,6 +118,11 @@ class DeformConfig:
         """``config`` with one setting of the old flat config applied at its new place (None: the
         default, kept)."""
         return apply_paths(config, _legacy_items(key, value))
+
+
+# read as render.raster_res; set after the class is built, so the InitVar keeps its None default
+DeformConfig.raster_res = property(lambda self: self.render.raster_res,
+                                   doc="The old name of render.raster_res (DeformConfig(raster_res=...) sets it).")
 
 
 def _legacy_items(key: str, value) -> list[tuple[str, object]]:
@@ -140,73 +159,25 @@ def apply_settings(config: DeformConfig, items, denoiser: Denoiser | None = None
 
 
 def denoiser_defaults(denoiser: Denoiser) -> dict:
-    """{dotted config path: value} for the settings left ``None``, by denoiser, with their sources.
-
-    The bundled models share one table, measured on the first generation ("tiny-v1"); the second
-    generation ("tiny2") changes what was measured on it (models/tiny2/MODEL_CARD.md).
-    """
-    if denoiser.bundled is not None:
-        camera = denoiser.camera_config()
-        table = {
-            # official code's; measured here (icosphere -> "a cube", weights at 1.5k steps): lr 0.0025
-            # still improving at 150 steps (rel. Chamfer 0.73); lr 0.005 collapsed to another shape by 150
-            "lr": 0.0025,
-            # 450 with the view curriculum below (MODEL_CARD.md: the cube reaches 0.523 at 450, 0.848 at 300)
-            "iterations": 450,
-            "reg_weight": 500.0,  # the official ratio; smooth, uncrumpled results at 32 px (measured)
-            "guidance.guidance_scale": denoiser.default_guidance_scale,  # the model card's SDS guidance
-            # the model's training views (elevation 0-60) first, then only views from above (30-60):
-            # from a sphere, views from above reach the cube and side views the cone, and this order
-            # reaches both (12500-step weights, 1280 faces: cube 0.523, cone 0.586; MODEL_CARD.md)
-            "camera": camera,
-            "late_camera": dataclasses.replace(camera, elevation=(30.0, 60.0)),
-            "late_camera_from": 1 / 3,
-            # its self-attention is not local (roi.py), so V_R gets a geodesic prior; 0.15 keeps
-            # a flat V_R's mask within ~0.1 of the control vertices (threshold 0.8)
-            "roi.proximity": 0.15,
-            "grad_accum": 1,  # every bundled-model default here was measured with 8 renders per Adam step
-            # measured here (icosphere 1280 faces -> "a cube", 150 steps, seed 0): "per_step" rel. Chamfer
-            # 1.011, mean displacement 0.1202; "per_view" 0.8535, 0.1573. One short seed: kept, as every
-            # other bundled default (450 steps, the view curriculum) was measured with one t per step
-            "guidance.timesteps": "per_step",
-            # the reduction every bundled-model ROI measurement here (proximity 0.15 above, MODEL_CARD.md)
-            # was taken with; "sum" favours the vertices the top-biased cameras see most often
-            "roi.reduction": "mean",
-        }
-        if denoiser.bundled == "tiny2":
-            # measured on the 10,050-step weights (models/tiny2/MODEL_CARD.md, "Deformation at 10,050
-            # steps"): icosphere(4), cube / cone / capsule at 300 steps, relative Chamfer 0.717 / 0.873 /
-            # 0.814 against 1.513 / 0.777 / 0.767 with the table above (the best worst word of 9 settings)
-            table.update({"iterations": 300, "reg_weight": 2000.0, "lr": 0.0075,
-                          # its self-attention is local enough for the paper's ROI: the top cap as control,
-                          # 150 steps, no prior: leakage 0.0068, mask IoU 0.8431 (with 0.15: 0.0078, 1.0)
-                          "roi.proximity": 0.0,
-                          # measured on the shipped 16,000-step weights (MODEL_CARD.md, "Deformation
-                          # defaults on the shipped weights"): icosphere(4) -> cube / cone / capsule,
-                          # 300 steps, rel. Chamfer cube 0.3902, cone 0.1075 with guidance 25 and the training
-                          # views throughout, against 0.5596, 0.3939 with guidance 10 and tiny-v1's switch
-                          # to views from above (which leaves the cube's bottom, seen only edge-on, round)
-                          "guidance.guidance_scale": 25.0,
-                          "late_camera": camera, "late_camera_from": 1.0})
-        return table
-    return {
-        "lr": 0.0025,  # official code
-        "iterations": 2400,  # paper
-        "reg_weight": 500.0,  # official: 50000 * mean((J-I)^2) + 100 * sds
-        "guidance.guidance_scale": denoiser.default_guidance_scale,  # IF: 100 (paper)
-        "camera": denoiser.camera_config(),  # official ranges
-        "late_camera": denoiser.camera_config(),  # official: one range throughout
-        "late_camera_from": 1.0,
-        "roi.proximity": 0.0,  # paper: the ROI comes from self-attention alone
-        "guidance.timesteps": "per_view",  # official code (one t per view); the paper does not say
-        "grad_accum": 2,  # paper: 16 renders per step; official code: 8 views x 2 accumulated steps (memory)
-        "roi.reduction": "sum",  # paper: V_R = sum_m P^-1(R_m)
-    }
+    """{dotted config path: value} for the settings left ``None``, from ``denoiser.profile`` (its
+    ModelProfile: the bundled models' measured tables in models/tiny and models/tiny2, the paper's
+    for the hub models and for a model registered without a profile, guidance.backend)."""
+    profile = denoiser.profile
+    camera = denoiser.camera_config()
+    late = camera if profile.late_elevation is None else dataclasses.replace(camera, elevation=profile.late_elevation)
+    return {"guidance.guidance_scale": denoiser.default_guidance_scale, "camera": camera, "late_camera": late,
+            **profile.deform_defaults}
 
 
 def resolve_config(config: DeformConfig, denoiser: Denoiser) -> DeformConfig:
-    """``config`` with every ``None`` default filled in for ``denoiser`` (denoiser_defaults)."""
+    """``config`` with every ``None`` default filled in for ``denoiser`` (denoiser_defaults), and
+    ``render.out_res`` left None set to the denoiser's resolution (its raster_res raised to at least
+    that: a raster coarser than the output has nothing to average down)."""
     defaults = denoiser_defaults(denoiser)
+    if config.render.out_res is None:
+        res = denoiser.resolution
+        config = dataclasses.replace(config, render=dataclasses.replace(
+            config.render, raster_res=max(config.render.raster_res, res), out_res=res))
     if config.camera is not None and config.late_camera is None:
         defaults.update(late_camera=config.camera, late_camera_from=1.0)  # the user's views throughout
     for path, value in defaults.items():

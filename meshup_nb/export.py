@@ -17,7 +17,7 @@ from meshup_nb.fileio import OWNER_MARK, atomic_path, atomic_write_text, foreign
 from meshup_nb.mesh import Mesh
 from meshup_nb.names import check_name, inside
 from meshup_nb.registry import dtype_name
-from meshup_nb.render import Cameras, RenderConfig, render, ring_cameras
+from meshup_nb.render import Cameras, RenderCache, RenderConfig, render, ring_cameras
 
 __all__ = ["render_preview", "preview_strip", "export", "output_paths", "check_not_source", "check_export_folder",
            "metrics", "describe", "MESH_SUFFIXES"]
@@ -25,16 +25,18 @@ __all__ = ["render_preview", "preview_strip", "export", "output_paths", "check_n
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".off", ".stl")  # what Mesh.save writes with UVs kept
 
 
-def render_preview(vertices, faces, cameras: Cameras, resolution: int, colors=None) -> np.ndarray:
+def render_preview(vertices, faces, cameras: Cameras, resolution: int, colors=None, *,
+                   cache: RenderCache | None = None) -> np.ndarray:
     """(B,res,res,3) uint8 renders of one mesh from every camera (no gradients), grey or in
     per-vertex ``colors``.
 
-    vertices : (N,3) array or tensor;  faces : (F,3);  colors : optional (N,3) albedo in [0,1]."""
+    vertices : (N,3) array or tensor;  faces : (F,3);  colors : optional (N,3) albedo in [0,1];
+    cache : a ``RenderCache`` kept across previews of these faces (e.g. the frames of an animation)."""
     V = torch.as_tensor(np.asarray(vertices, dtype=np.float32))
     F = torch.as_tensor(np.asarray(faces), dtype=torch.long)
     C = None if colors is None else torch.as_tensor(np.asarray(colors, dtype=np.float32))
     with torch.no_grad():
-        imgs = render(V, F, cameras, RenderConfig(raster_res=resolution, out_res=resolution), C).images
+        imgs = render(V, F, cameras, RenderConfig(raster_res=resolution, out_res=resolution), C, cache=cache).images
     return (imgs.clamp(0, 1).permute(0, 2, 3, 1).numpy() * 255 + 0.5).astype(np.uint8)
 
 

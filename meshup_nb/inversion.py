@@ -65,7 +65,7 @@ MIN_IMAGE_SIDE = 8  # here: below this an image carries no shape to learn
 class InversionConfig:
     """Settings of one textual inversion."""
 
-    # None: 400 bundled model (measured here: held-out loss flat after ~100); 3000 otherwise (diffusers README)
+    # None: the denoiser's ModelProfile.inversion_steps (bundled models 400, measured; hub models 3000, diffusers README)
     steps: int | None = None
     lr: float = 5e-3  # Adam: Gal et al.'s base rate (2e-2 measured no better on the bundled model)
     batch_size: int = 8  # images per step, drawn with replacement: here
@@ -98,7 +98,7 @@ class InversionConfig:
     def resolved(self, denoiser: Denoiser) -> InversionConfig:
         if self.steps is not None:
             return self
-        return replace(self, steps=400 if denoiser.bundled is not None else 3000)
+        return replace(self, steps=denoiser.profile.inversion_steps)
 
 
 # ---- images ------------------------------------------------------------------------------------

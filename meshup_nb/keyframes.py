@@ -29,9 +29,9 @@ from meshup_nb.deform_config import resolve_config
 from meshup_nb.export import render_preview
 from meshup_nb.fileio import atomic_path, atomic_write_text
 from meshup_nb.guidance.bsd import validate_weights
-from meshup_nb.mesh import Mesh
+from meshup_nb.mesh import Mesh, unit_box
 from meshup_nb.registry import load_denoiser, registered_loaders, resolve_dtype, restore_loaders
-from meshup_nb.render import ring_cameras
+from meshup_nb.render import RenderCache, ring_cameras
 
 __all__ = ["simplex_grid", "simplex_grid_size", "BlendSpace", "KeyframeSet", "export_glb_morph", "read_manifest",
            "render_morph_animation"]
@@ -732,13 +732,13 @@ def render_morph_animation(
 
     labels = list(labels) if labels is not None else [f"c{j}" for j in range(space.n_concepts)]
     frames = []
-    lo, hi = space.vertices.reshape(-1, 3).min(0), space.vertices.reshape(-1, 3).max(0)
-    center, scale = (lo + hi) / 2, 1.0 / max(float((hi - lo).max()), 1e-9)
-    cam_V = torch.as_tensor((space.vertices.reshape(-1, 3) - center) * scale, dtype=torch.float32)
-    camera = ring_cameras(1, cam_V, elevation=20.0, distance=3.0, fov=45.0)
+    box = unit_box(space.vertices, "render_morph_animation")  # one box for every frame: sizes compare
+    camera = ring_cameras(1, torch.as_tensor(box.apply(space.vertices.reshape(-1, 3)), dtype=torch.float32),
+                          elevation=20.0, distance=3.0, fov=45.0)
+    cache = RenderCache()
     for w in path_weights:
-        V = (space.interpolate(w, clamp=True) - center) * scale
-        frame = Image.fromarray(render_preview(V, source.faces, camera, resolution)[0])
+        V = box.apply(space.interpolate(w, clamp=True))
+        frame = Image.fromarray(render_preview(V, source.faces, camera, resolution, cache=cache)[0])
         ImageDraw.Draw(frame).text((6, 4), "  ".join(f"{n} {x:.2f}" for n, x in zip(labels, w)), fill=(20, 20, 20))
         frames.append(np.asarray(frame))
     out = Path(out)

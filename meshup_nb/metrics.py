@@ -5,14 +5,15 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from meshup_nb.mesh import unit_box
+
 __all__ = ["sample_surface", "chamfer_distance", "normalize_to_unit_box", "mean_dihedral_angle"]
 
 
 def normalize_to_unit_box(V: np.ndarray) -> np.ndarray:
-    """(N,3) positions centred on the bounding-box centre and scaled to a longest side of 1."""
-    V = np.asarray(V, dtype=np.float64)
-    lo, hi = V.min(axis=0), V.max(axis=0)
-    return (V - (lo + hi) / 2) / max(float((hi - lo).max()), 1e-12)
+    """(N,3) positions centred on the bounding-box centre and scaled to a longest side of 1
+    (``meshup_nb.mesh.unit_box``; MeshError when all coincide)."""
+    return unit_box(V, "normalize_to_unit_box").apply(V)
 
 
 def sample_surface(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0) -> np.ndarray:

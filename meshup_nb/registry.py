@@ -1,41 +1,45 @@
-"""Denoisers by name: the registry of loaders (name -> function returning a :class:`Denoiser`).
+"""Denoisers by name: the registry of loaders (name -> ``load(options: LoaderOptions) -> Denoiser``)
+and of the model profiles that go with them.
 
-It sits above the Denoiser interface (guidance.denoiser) and the models that fill it (the bundled
-models in models/tiny and models/tiny2, the diffusers hub models through
+It sits above the Denoiser interface (guidance.denoiser, guidance.backend) and the models that fill
+it (the bundled models in models/tiny and models/tiny2, the diffusers hub models through
 ``guidance.denoiser.load_pretrained``), so neither imports the other. ``register_loader`` adds a
-name; ``load_denoiser`` resolves names, Hugging Face ids, local diffusers folders and folders of
-second-generation bundled weights (``models.tiny2.export_weights``).
+name, with its :class:`~meshup_nb.guidance.backend.ModelProfile`; ``load_denoiser`` resolves names,
+Hugging Face ids, local diffusers folders and folders of second-generation bundled weights
+(``models.tiny2.export_weights``).
 """
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import os
-from collections.abc import Callable
+import warnings
 
 import torch
 
+from meshup_nb.guidance.backend import GENERIC_PROFILE, GenericProfileWarning, Loader, LoaderOptions, ModelProfile
 from meshup_nb.guidance.denoiser import MODEL_IDS, Denoiser, load_pretrained
 from meshup_nb.models import tiny, tiny2
+from meshup_nb.models.tiny.profile import TINY_V1_PROFILE
 
 __all__ = ["LOADERS", "register_loader", "load_denoiser", "model_names", "resolve_device", "resolve_dtype", "dtype_name",
-           "DeviceError", "registered_loaders", "restore_loaders", "native_bfloat16", "dtype_reason"]
+           "DeviceError", "registered_loaders", "restore_loaders", "native_bfloat16", "dtype_reason", "LoaderOptions",
+           "ModelProfile"]
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
-# loader(device=, dtype=, offload=, local_files_only=, variant=, cache_dir=) -> Denoiser
-Loader = Callable[..., Denoiser]
 
-
-def _load_tiny_v1(*, device, dtype, **_) -> Denoiser:
+def _load_tiny_v1(options: LoaderOptions) -> Denoiser:
     """The first-generation bundled model (models/tiny): 32 px pixel diffusion, no hub options."""
-    parts = tiny.load_components(device=device, dtype=dtype)
+    parts = tiny.load_components(device=options.device, dtype=options.dtype)
     return Denoiser(parts["unet"], parts["text_encoder"], parts["alphas_cumprod"], resolution=parts["resolution"],
-                    suffix=parts["suffix"], default_guidance_scale=parts["guidance_scale"], device=device,
-                    name="tiny-v1", camera=parts.get("camera"), bundled="tiny-v1")
+                    suffix=parts["suffix"], default_guidance_scale=parts["guidance_scale"], device=options.device,
+                    name="tiny-v1", profile=dataclasses.replace(TINY_V1_PROFILE, camera=parts.get("camera")))
 
 
-def _load_tiny2(*, device, dtype, **_) -> Denoiser:
+def _load_tiny2(options: LoaderOptions) -> Denoiser:
     """The second-generation bundled model (models/tiny2): 64 px latent diffusion, weights in the package."""
-    return tiny2.load_exported_denoiser(tiny2.PACKAGE_DIR, device=device, dtype=dtype)
+    return tiny2.load_exported_denoiser(tiny2.PACKAGE_DIR, device=options.device, dtype=options.dtype)
 
 
 def _is_tiny2_folder(path: str) -> bool:
@@ -44,9 +48,8 @@ def _is_tiny2_folder(path: str) -> bool:
 
 
 def _hub_loader(model_id: str) -> Loader:
-    def load(*, device, dtype, offload, local_files_only, variant, cache_dir) -> Denoiser:
-        return load_pretrained(model_id, device=device, dtype=dtype, offload=offload,
-                               local_files_only=local_files_only, variant=variant, cache_dir=cache_dir)
+    def load(options: LoaderOptions) -> Denoiser:
+        return load_pretrained(model_id, options)
 
     load.__doc__ = f"{model_id} from a local diffusers folder or the Hugging Face cache."
     return load
@@ -59,10 +62,10 @@ LOADERS: dict[str, Loader] = {"tiny": _load_tiny2, "tiny2": _load_tiny2, "tiny-v
 
 
 BUILT_IN = frozenset(LOADERS)
-# name -> "module:function" of each loader added with register_loader (None: not importable), so
-# the process pools of keyframes and bench, whose spawned workers start with LOADERS as above,
-# can register them again (registered_loaders, restore_loaders)
-_ADDED: dict[str, str | None] = {}
+# name -> ("module:function" of each loader added with register_loader (None: not importable), its
+# profile or None), so the process pools of keyframes and bench, whose spawned workers start with
+# LOADERS as above, can register them again (registered_loaders, restore_loaders)
+_ADDED: dict[str, tuple[str | None, ModelProfile | None]] = {}
 
 
 def _import_path(loader: Loader) -> str | None:
@@ -99,21 +102,50 @@ def _import_loader(spec: str) -> Loader:
 
 
 def _unreachable(name: str) -> Loader:
-    def load(**_) -> Denoiser:
+    def load(options: LoaderOptions) -> Denoiser:
         raise ValueError(f"model {name!r} was registered in the parent process with a function this worker cannot "
                          f"import (a lambda, or one defined in a notebook or __main__); register it by import path: "
                          f"register_loader({name!r}, 'package.module:function')")
     return load
 
 
-def register_loader(name: str, loader: Loader | str, *, replace: bool = False) -> None:
-    """Make ``load_denoiser(name)`` call ``loader`` (keyword arguments as in LOADERS): a function,
+def _check_signature(name: str, loader: Loader) -> None:
+    try:
+        inspect.signature(loader).bind(LoaderOptions())
+    except TypeError:
+        raise ValueError(f"loader {getattr(loader, '__qualname__', loader)!r} for {name!r} must take one argument, the "
+                         f"LoaderOptions: def load(options: LoaderOptions) -> Denoiser") from None
+    except ValueError:  # a builtin without a signature: left to the call
+        pass
+
+
+def _check_profile(name: str, profile: ModelProfile) -> None:
+    """Each deform default of ``profile`` at a setting that exists, with a value it takes."""
+    from meshup_nb.config import ConfigError, apply_paths
+    from meshup_nb.deform_config import DeformConfig
+
+    if not isinstance(profile, ModelProfile):
+        raise ValueError(f"profile for {name!r} must be a ModelProfile (meshup_nb.guidance.backend), got {profile!r}")
+    try:
+        apply_paths(DeformConfig(), profile.deform)
+    except ConfigError as exc:
+        raise ConfigError(f"profile {profile.name!r} for {name!r}: {exc}") from None
+
+
+def register_loader(name: str, loader: Loader | str, *, profile: ModelProfile | None = None,
+                    replace: bool = False) -> None:
+    """Make ``load_denoiser(name)`` call ``loader(options: LoaderOptions) -> Denoiser``: a function,
     or its import path "package.module:function".
 
-    The keyframe and bench process pools register it again in their workers, by its import path:
-    a function of an importable module works there, one defined in a notebook or ``__main__``
-    (or a lambda) in this process and its threads only. Registering a name again with another
-    loader raises unless ``replace``; the built-in names cannot be replaced."""
+    profile : the model's :class:`ModelProfile` (its deform / inversion / LoRA defaults, training
+        views, tokenizer adapter); it replaces the one the loader's Denoiser carries. None: the
+        loader's own, and where that is none, ``GENERIC_PROFILE`` (the paper's settings, measured
+        on nothing here), which ``load_denoiser`` warns about (GenericProfileWarning).
+
+    The keyframe and bench process pools register it again in their workers, by its import path,
+    with its profile: a function of an importable module works there, one defined in a notebook
+    or ``__main__`` (or a lambda) in this process and its threads only. Registering a name again
+    with another loader or profile raises unless ``replace``; the built-in names cannot be replaced."""
     if not isinstance(name, str) or not name or os.sep in name:
         raise ValueError(f"a model name must be non-empty and hold no {os.sep!r}, got {name!r}")
     if name in BUILT_IN:
@@ -125,29 +157,37 @@ def register_loader(name: str, loader: Loader | str, *, replace: bool = False) -
         spec = _import_path(loader)
     else:
         raise ValueError(f"loader for {name!r} must be a function or 'package.module:function', got {loader!r}")
+    _check_signature(name, loader)
+    if profile is not None:
+        _check_profile(name, profile)
     # the same function again (a notebook cell run twice defines it anew) is no conflict
-    if name in LOADERS and not replace and _identity(LOADERS[name]) != _identity(loader):
-        raise ValueError(f"model name {name!r} is already registered (with {_ADDED[name] or LOADERS[name]!r}); "
-                         f"pass replace=True to change its loader")
+    if name in LOADERS and not replace:
+        spec_before, profile_before = _ADDED.get(name, (None, None))
+        if _identity(LOADERS[name]) != _identity(loader) or profile_before != profile:
+            raise ValueError(f"model name {name!r} is already registered (with {spec_before or LOADERS[name]!r}, "
+                             f"profile {getattr(profile_before, 'name', None)!r}); pass replace=True to change it")
     LOADERS[name] = loader
-    _ADDED[name] = spec
+    _ADDED[name] = (spec, profile)
 
 
-def registered_loaders() -> dict[str, str | None]:
-    """{name: import path} of the loaders added with :func:`register_loader`, as
-    :func:`restore_loaders` takes them in another process (None: a loader it cannot import)."""
+def registered_loaders() -> dict[str, tuple[str | None, ModelProfile | None]]:
+    """{name: (import path, profile)} of the loaders added with :func:`register_loader`, as
+    :func:`restore_loaders` takes them in another process (import path None: a loader it cannot
+    import; profile None: none was given). It pickles: the profiles travel with the paths."""
     return dict(_ADDED)
 
 
-def restore_loaders(added: dict[str, str | None]) -> None:
+def restore_loaders(added: dict[str, tuple[str | None, ModelProfile | None]]) -> None:
     """Register, in this process (a pool worker), the loaders ``registered_loaders`` gave in the
-    parent; a name whose loader cannot be imported here raises a clear error when it is loaded."""
-    for name, spec in added.items():
+    parent, with their profiles; a name whose loader cannot be imported here raises a clear error
+    when it is loaded."""
+    for name, (spec, profile) in added.items():
         if spec is None:
             if name not in LOADERS:
                 LOADERS[name] = _unreachable(name)
-        elif _ADDED.get(name) != spec:
-            register_loader(name, spec, replace=True)
+                _ADDED[name] = (None, profile)
+        elif _ADDED.get(name) != (spec, profile):
+            register_loader(name, spec, profile=profile, replace=True)
 
 
 class DeviceError(ValueError):
@@ -263,21 +303,30 @@ def load_denoiser(
     Raises :class:`WeightsNotFoundError` naming the model id when weights are missing, and
     :class:`DeviceError` for a device this machine does not have.
     """
-    device = resolve_device(device)
     name = os.fspath(name_or_path)
-    hub = dict(device=device, dtype=dtype, offload=offload, local_files_only=local_files_only, variant=variant,
-               cache_dir=cache_dir)
+    options = LoaderOptions(device=resolve_device(device), dtype=dtype, offload=offload,
+                            local_files_only=local_files_only, variant=variant, cache_dir=cache_dir)
     if name in LOADERS:
-        den = LOADERS[name](**hub)
+        den = LOADERS[name](options)
+        if not isinstance(den, Denoiser):
+            raise TypeError(f"the loader of model {name!r} returned a {type(den).__name__}, not a Denoiser")
+        profile = _ADDED.get(name, (None, None))[1]
+        if profile is not None:
+            den.profile = profile
+        elif den.profile is GENERIC_PROFILE:
+            warnings.warn(f"model {name!r} has no ModelProfile, so it runs with the generic one: "
+                          f"{GENERIC_PROFILE.summary}. Register its own: register_loader({name!r}, loader, "
+                          f"profile=ModelProfile(...)) (meshup_nb.guidance.backend)", GenericProfileWarning,
+                          stacklevel=2)
     elif _is_tiny2_folder(name):
-        den = tiny2.load_exported_denoiser(name, device=device, dtype=dtype)
+        den = tiny2.load_exported_denoiser(name, device=options.device, dtype=dtype)
     else:
         if not os.path.isdir(name) and (os.path.isabs(name) or name.startswith(".") or name.count("/") != 1):
             raise FileNotFoundError(
                 f"{name!r} is neither a model name ({', '.join(LOADERS)}), a Hugging "
                 f"Face id like 'org/model', nor an existing directory"
             )
-        den = _hub_loader(name)(**hub)
+        den = load_pretrained(name, options)
     den.name = name
     if suffix is not None:
         den.suffix = suffix

@@ -39,7 +39,8 @@ from meshup_nb.render import (
 INVERSE_MASK_GAP = 0.2
 GAP_TOLERANCE = 1e-9
 
-__all__ = ["ROIConfig", "ROIAccumulator", "CaptureTargets", "Localizer", "roi_from_attention_rows", "proximity_prior"]
+__all__ = ["ROIConfig", "ROIAccumulator", "CaptureTargets", "LocalizePlan", "Localizer", "roi_from_attention_rows",
+           "proximity_prior"]
 
 
 @dataclass(frozen=True)
@@ -138,6 +139,10 @@ class ROIAccumulator:
         self.counts[concept] += counts.to(self.counts)
         self.updates[concept] += 1
 
+    def has_updates(self, concept: int) -> bool:
+        """Whether concept's V_R has had an update (a step that saw its control vertices)."""
+        return int(self.updates[concept]) > 0
+
     def raw(self, concept: int) -> torch.Tensor:
         """(N,) V_R before normalisation (per the configured reduction)."""
         self._check_concept(concept)
@@ -164,15 +169,17 @@ class ROIAccumulator:
 
     def vertex_mask(self, concept: int) -> torch.Tensor:
         """(N,) bool: vertices whose normalised ROI reaches the threshold."""
-        if int(self.updates[concept]) == 0:
-            raise RuntimeError(f"the ROI map of concept {concept} has no updates yet; run some steps first")
-        return self.normalized(concept) >= self.config.threshold
+        return self._updated_map(concept) >= self.config.threshold
 
     def face_mask(self, concept: int, faces: torch.Tensor) -> torch.Tensor:
         """(F,) bool: faces whose mean vertex ROI reaches the threshold (for the masked re-solve)."""
-        if int(self.updates[concept]) == 0:
+        return self._updated_map(concept)[faces].mean(dim=1) >= self.config.threshold
+
+    def _updated_map(self, concept: int) -> torch.Tensor:
+        """normalized(concept); RuntimeError before its first update, when it has no mask."""
+        if not self.has_updates(concept):
             raise RuntimeError(f"the ROI map of concept {concept} has no updates yet; run some steps first")
-        return self.normalized(concept)[faces].mean(dim=1) >= self.config.threshold
+        return self.normalized(concept)
 
     def view_masks(self, concept: int, V: torch.Tensor, faces: torch.Tensor, cameras: Cameras, resolution: int,
                    fragments: Fragments | None = None) -> torch.Tensor:
@@ -213,24 +220,55 @@ class CaptureTargets:
     slices: dict[int, slice]
 
 
+@dataclass
+class LocalizePlan:
+    """What localisation gives one step's guidance call (``Localizer.before_guidance``), and keeps
+    for ``Localizer.after_guidance``.
+
+    masks : per concept its cross-attention mask R'_m (B,res,res) or None, or None when no mask
+    applies at this step; capture_pixels : (B,K) the pixels whose self-attention rows the guidance
+    call captures, or None (nothing is localised, or the rows come from a pass of their own);
+    binary_masks : the masks are binary regions (``roi.mask_edges="binary"``). The rest is the
+    step's own: its capture targets (None: no concept is localised), rows captured before the
+    call, and the vertices, cameras, fragments, renders and (t, noise) draw they belong to."""
+
+    masks: list[torch.Tensor | None] | None = None
+    capture_pixels: torch.Tensor | None = None
+    binary_masks: bool = False
+    capture: CaptureTargets | None = None
+    rows: dict[str, torch.Tensor] | None = None
+    V: torch.Tensor | None = None
+    cameras: Cameras | None = None
+    fragments: Fragments | None = None
+    images: torch.Tensor | None = None
+    draw: tuple | None = None
+
+
 class Localizer:
     """Localised control of one run (paper, "Localized Control"), from control vertices to masks.
 
-    Per step: ``capture_targets`` maps the localised concepts' control vertices to pixels (P);
-    guidance captures those pixels' self-attention rows; ``accumulate`` weights them by
-    visibility, averages them into one 2D ROI R_m per view and splats it into V_R (P^-1). Once the
-    warm-up is over, ``attention_masks`` renders each concept's 3D mask into the views (R'_m, with
-    the inverse-mask term for a low-weight target); with one localised target, ``final_face_mask``
-    selects the faces the final masked solve keeps. Given the step's fragments, P, the masks and
-    (where fine enough) the splat reuse them instead of rasterising again.
+    Per step, two calls around the guidance call: ``before_guidance`` maps the localised concepts'
+    control vertices to pixels (P, ``capture_targets``), runs the passes that must precede the
+    call (the 2D-ROI ablation's rows, the source LoRA's cross-attention map) and, once the warm-up
+    is over, renders each concept's 3D mask into the views (R'_m, ``attention_masks``, with the
+    inverse-mask term for a low-weight target); ``after_guidance`` takes the captured
+    self-attention rows (the guidance call's, or the source LoRA's) and ``accumulate`` weights
+    them by visibility, averages them into one 2D ROI R_m per view and splats it into V_R (P^-1).
+    With one localised target, ``final_face_mask`` selects the faces the final masked solve keeps.
+    Given the step's fragments, P, the masks and (where fine enough) the splat reuse them instead
+    of rasterising again.
 
     vertices (N,3), faces (F,3) : the normalised source mesh; controls : per concept None or its
     control vertex ids; weights : the run's blend weights (validated); config : a resolved
-    ROIConfig (``proximity`` not None); resolution : the UNet input grid (Denoiser.model_resolution).
+    ROIConfig (``proximity`` not None); resolution : the UNet input grid (Denoiser.model_resolution);
+    iterations : the run's planned steps (the warm-up is a fraction of them); passes : the run's
+    ``meshup_nb.localize_passes.LocalizePasses`` (the source LoRA, if any, is theirs), needed by
+    ``before_guidance`` / ``after_guidance`` only.
     """
 
     def __init__(self, vertices: np.ndarray, faces: torch.Tensor, controls: Sequence[np.ndarray | None],
-                 weights: Sequence[float], config: ROIConfig, *, resolution: int, device=None):
+                 weights: Sequence[float], config: ROIConfig, *, resolution: int, device=None,
+                 iterations: int | None = None, passes=None):
         if config.proximity is None:
             raise ValueError("ROIConfig.proximity is None (the denoiser's default): resolve the config first "
                              "(deform_config.denoiser_defaults), or give a value (0: off)")
@@ -246,6 +284,7 @@ class Localizer:
         self.controls = [None if c is None else torch.as_tensor(np.asarray(c), dtype=torch.long, device=device)
                          for c in controls]
         self.localized = [i for i, c in enumerate(self.controls) if c is not None]
+        self.iterations, self.passes = iterations, passes
         self.roi = ROIAccumulator(len(vertices), len(controls), config, device=device)
         if config.proximity > 0:
             for ci in self.localized:
@@ -255,6 +294,51 @@ class Localizer:
     @property
     def n_concepts(self) -> int:
         return len(self.controls)
+
+    @property
+    def mapped(self) -> list[int]:
+        """The localised concepts whose V_R has had an update (they have a 3D mask)."""
+        return [ci for ci in self.localized if self.roi.has_updates(ci)]
+
+    @property
+    def source_lora(self):
+        """The source LoRA the ROI's rows are captured from (paper: sharper maps), or None."""
+        return None if self.passes is None else self.passes.source_lora
+
+    # ---- one step ---------------------------------------------------------------------------------
+    def before_guidance(self, V: torch.Tensor, cameras: Cameras, fragments: Fragments | None, images: torch.Tensor,
+                        draw, step: int) -> LocalizePlan:
+        """What step ``step``'s guidance call needs: V (N,3) its vertices, cameras and fragments
+        its render, images (B,3,H,W) the renders, draw its (t, noise) (BlendedScoreDistillation.draw),
+        which every pass here shares."""
+        V = V.detach()
+        capture = self.capture_targets(V, cameras, fragments)  # control vertices -> pixels (P)
+        if capture is None:
+            return LocalizePlan()
+        if self.passes is None or self.iterations is None:
+            raise ValueError("before_guidance needs the run's passes= and iterations= (give them to Localizer)")
+        active = self.masks_active(step, self.iterations)
+        # "2d": this step's own R_m mask its call, so their rows come from a pass before it
+        rows = self.passes.pre_rows(images, draw, capture.pixels) if active and self.masks_need_rows else None
+        source_maps = None
+        if self.source_lora is not None and active and self._source_maps_matter(capture):
+            source_maps = self.passes.source_maps(images, draw)  # for the paper's inverse-mask term
+        masks = self._masks(V, cameras, fragments, rows, capture, source_maps) if active else None
+        in_call = rows is None and self.source_lora is None
+        return LocalizePlan(masks, capture.pixels if in_call else None, self.config.mask_edges == "binary", capture,
+                            rows, V, cameras, fragments, images, draw)
+
+    def after_guidance(self, plan: LocalizePlan, result) -> None:
+        """V_R += P^-1(R_m) from the step's rows: those captured before the call, the source
+        LoRA's, or the guidance call's own (``result.attention_rows``, a GuidanceOutput's)."""
+        if plan.capture is None:
+            return
+        rows = plan.rows
+        if rows is None:
+            rows = (self.passes.source_rows(plan.images, plan.draw, plan.capture.pixels)
+                    if self.source_lora is not None else result.attention_rows)
+        if rows:
+            self.accumulate(rows, plan.capture, plan.V, plan.cameras, plan.fragments)
 
     @property
     def uses_attention_masks(self) -> bool:
@@ -309,13 +393,17 @@ class Localizer:
         term, cross_attention_mask): past the warm-up, for a target below the largest weight that
         has a weight (a target at 0 is not run) and gets a mask this step (a V_R, or with
         ``mask_source="2d"`` a place in ``capture``). Otherwise its UNet pass would be wasted."""
-        if not (self.uses_inverse_mask and self.masks_active(step, iterations)):
+        return self.masks_active(step, iterations) and self._source_maps_matter(capture)
+
+    def _source_maps_matter(self, capture: CaptureTargets | None) -> bool:
+        """needs_source_maps past the warm-up."""
+        if not self.uses_inverse_mask:
             return False
         top = max(self.weights)
         if self.config.mask_source == "2d":
             masked = set() if capture is None else set(capture.slices)
         else:
-            masked = {ci for ci in self.localized if int(self.roi.updates[ci]) > 0}
+            masked = set(self.mapped)
         return any(0.0 < self.weights[ci] < top for ci in masked)
 
     def attention_masks(self, step: int, iterations: int, V: torch.Tensor, cameras: Cameras,
@@ -328,9 +416,13 @@ class Localizer:
         rows, capture : this step's captured self-attention rows {layer: (B,K,h,w)} and their
         targets, required with ``mask_source="2d"`` (masks_need_rows), where they give the masks.
         source_maps : (B,res,res) the source LoRA's cross-attention map of its token
-        (lora.source_cross_attention), for the paper's inverse-mask term (cross_attention_mask)."""
+        (localize_passes.source_cross_attention), for the paper's inverse-mask term (cross_attention_mask)."""
         if not self.masks_active(step, iterations):
             return None
+        return self._masks(V, cameras, fragments, rows, capture, source_maps)
+
+    def _masks(self, V, cameras, fragments, rows, capture, source_maps) -> list[torch.Tensor | None]:
+        """attention_masks past the warm-up."""
         if self.config.mask_source == "2d":
             if rows is None or capture is None:
                 raise ValueError("roi.mask_source='2d' masks with this step's own 2D ROIs: pass rows= and capture= "
@@ -338,23 +430,20 @@ class Localizer:
             return [self.cross_attention_mask(ci, V, cameras, fragments, rows=rows, capture=capture,
                                               source_maps=source_maps)
                     if ci in capture.slices else None for ci in range(self.n_concepts)]
+        mapped = self.mapped
         return [self.cross_attention_mask(ci, V, cameras, fragments, source_maps=source_maps)
-                if ci in self.localized and int(self.roi.updates[ci]) > 0 else None for ci in range(self.n_concepts)]
+                if ci in mapped else None for ci in range(self.n_concepts)]
 
     def view_roi_masks(self, concept: int, rows: dict[str, torch.Tensor], capture: CaptureTargets) -> torch.Tensor:
         """(B,res,res) the per-view 2D ROI R_m of one concept, min-max normalised per view and
         thresholded (the paper's ablation without the 3D ROI); zeros in views where none of its
         control vertices is visible. rows : {layer: (B,K,h,w)} captured for ``capture``."""
-        sl = capture.slices[concept]
-        visible = capture.pixels[:, sl] >= 0
-        weights = visible.float() / visible.float().sum(1, keepdim=True).clamp(min=1)
-        per_layer = {name: r[:, sl].flatten(2).float() * weights[:, :, None].to(r.device) * weights.shape[1]
-                     for name, r in rows.items()}
+        per_layer, views = self._visible_rows(concept, rows, capture)
         maps = roi_from_attention_rows(per_layer, self._roi_resolution(rows))  # (B,r,r)
         flat = maps.flatten(1)
         lo, hi = flat.min(1, keepdim=True).values, flat.max(1, keepdim=True).values
         normalized = ((flat - lo) / (hi - lo).clamp(min=1e-12)).view_as(maps)
-        mask = (normalized >= self.config.threshold).float() * visible.any(1).float()[:, None, None].to(maps.device)
+        mask = (normalized >= self.config.threshold).float() * views.float()[:, None, None].to(maps.device)
         return F.interpolate(mask[:, None], size=(self.resolution, self.resolution), mode="nearest")[:, 0]
 
     def cross_attention_mask(self, concept: int, V: torch.Tensor, cameras: Cameras,
@@ -383,6 +472,18 @@ class Localizer:
             mask = mask + w_inv * outside
         return mask
 
+    @staticmethod
+    def _visible_rows(concept: int, rows: dict[str, torch.Tensor], capture: CaptureTargets):
+        """({layer: (B,K,h*w)} one concept's rows, (B,) bool views where one of its control
+        vertices is visible). A hidden control vertex contributes nothing in a view; the visible
+        ones are reweighted to keep the view's total."""
+        sl = capture.slices[concept]
+        visible = capture.pixels[:, sl] >= 0  # (B,K)
+        weights = visible.float() / visible.float().sum(1, keepdim=True).clamp(min=1)
+        per_layer = {name: r[:, sl].flatten(2).float() * weights[:, :, None].to(r.device) * weights.shape[1]
+                     for name, r in rows.items()}
+        return per_layer, visible.any(dim=1)
+
     def _roi_resolution(self, rows: dict[str, torch.Tensor]) -> int:
         """The side R_m is formed at: the finest captured grid at least (SD-1.5's self-attention
         runs at 64x64 latent pixels, and forming R_m coarser would average its finest layers away),
@@ -400,17 +501,11 @@ class Localizer:
         resolution = self._roi_resolution(rows)
         if fragments is not None and not fine_enough_for_visibility(fragments, resolution):
             fragments = None
-        for ci, sl in capture.slices.items():
-            visible = capture.pixels[:, sl] >= 0  # (B,K)
-            views = visible.any(dim=1)
+        for ci in capture.slices:
+            per_layer, views = self._visible_rows(ci, rows, capture)
             if not bool(views.any()):
                 continue  # no control vertex of this concept seen in any view this step
-            weights = visible.float() / visible.float().sum(1, keepdim=True).clamp(min=1)
-            per_layer = {
-                name: (r[:, sl].flatten(2) * weights[:, :, None] * weights.shape[1])[views]
-                for name, r in rows.items()
-            }
-            maps = roi_from_attention_rows(per_layer, resolution)
+            maps = roi_from_attention_rows({name: r[views.to(r.device)] for name, r in per_layer.items()}, resolution)
             seen = views.nonzero()[:, 0]
             self.roi.add(ci, maps, V.detach(), self.faces, cameras[seen],
                          None if fragments is None else fragments.select(seen))
@@ -423,7 +518,7 @@ class Localizer:
         every view so far) has no mask: it is left out of the union with a RuntimeWarning."""
         if not self.uses_final_masked_solve:
             return None
-        seen = [ci for ci in self.localized if int(self.roi.updates[ci]) > 0]
+        seen = self.mapped
         unseen = [ci for ci in self.localized if ci not in seen]
         if unseen and seen:
             warnings.warn(f"concepts {unseen} have no ROI yet (their control vertices were never visible): the "
@@ -435,6 +530,30 @@ class Localizer:
         for ci in seen:
             keep |= self.roi.face_mask(ci, self.faces)
         return keep
+
+    def final_solve(self, solver, J: torch.Tensor) -> torch.Tensor | None:
+        """(N,3) the final masked solve of J (F,3,3) by ``solver`` (a PoissonSolver): outside the
+        kept faces (final_face_mask) the vertices stay at the source ("fixed") or J is reset to I
+        and re-solved ("identity", paper); None where the run has no masked solve (yet)."""
+        keep = self.final_face_mask()
+        if keep is None:
+            return None
+        if self.config.masked_solve_outside == "fixed":
+            return solver.solve_fixed_outside(J, keep)
+        return solver.solve(J, keep=keep)
+
+    def roi_map(self, concept, names: Sequence[str]) -> torch.Tensor:
+        """(N,) the normalised V_R of ``concept``; ValueError for an index that names no concept
+        or a concept without control vertices (names : the concepts' names, for the message)."""
+        n = self.n_concepts
+        if isinstance(concept, bool) or not isinstance(concept, (int, np.integer)) or not 0 <= concept < n:
+            raise ValueError(f"roi_map({concept!r}): give a concept index 0..{n - 1}")
+        if concept not in self.localized:
+            where = f"localised: {self.localized}" if self.localized else "none is localised"
+            raise ValueError(f"roi_map({concept}): concept {concept} ({names[concept]!r}) has no control "
+                             f"vertices, so it acts everywhere and has no ROI map ({where}); localise it with "
+                             f"control={{{concept}: vertex_ids}}")
+        return self.roi.normalized(concept)
 
     def state_dict(self) -> dict:
         return self.roi.state_dict()

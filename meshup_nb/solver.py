@@ -36,7 +36,7 @@ from torch.autograd.function import once_differentiable
 
 # the repair's own test of faces, so that a mesh repaired by meshup_nb.mesh always passes the check
 # here; the same component labelling as Mesh.components()
-from meshup_nb.mesh import MeshError, face_defects, vertex_components
+from meshup_nb.mesh import MeshError, double_areas_and_normals, face_defects, squared_edge_lengths, vertex_components
 
 __all__ = ["PoissonSolver", "factorise", "pick_backend"]
 
@@ -367,9 +367,8 @@ def _check_mesh(V: np.ndarray, F: np.ndarray) -> None:
 def _raise_factorisation_failure(solver: PoissonSolver, exc: Exception):
     """Re-raise a failed factorisation as a ValueError naming the worst-shaped faces and their component."""
     V, F = solver.vertices, solver.faces
-    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    longest2 = np.max(np.stack([((b - a) ** 2).sum(1), ((c - b) ** 2).sum(1), ((a - c) ** 2).sum(1)]), axis=0)
-    quality = solver.areas * 2.0 / longest2  # height / longest edge: 0.87 equilateral, 0 collinear
+    # height / longest edge: 0.87 equilateral, 0 collinear
+    quality = solver.areas * 2.0 / squared_edge_lengths(V, F).max(axis=1)
     worst = np.argsort(quality, kind="stable")[:5]
     components = solver.vertex_components[F[worst, 0]]
     raise ValueError(
@@ -383,9 +382,7 @@ def _raise_factorisation_failure(solver: PoissonSolver, exc: Exception):
 def _hat_gradients(V: np.ndarray, F: np.ndarray):
     """(grads (F,3,3) [face, corner, coord], double areas (F,), unit normals (F,3))."""
     x0, x1, x2 = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    n = np.cross(x1 - x0, x2 - x0)
-    double_areas = np.linalg.norm(n, axis=1)
-    n /= double_areas[:, None]
+    double_areas, n = double_areas_and_normals(V, F)
     opposite = np.stack([x2 - x1, x0 - x2, x1 - x0], axis=1)  # edge facing each corner
     grads = np.cross(n[:, None, :], opposite) / double_areas[:, None, None]
     return grads, double_areas, n

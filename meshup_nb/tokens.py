@@ -62,13 +62,9 @@ def token_registry(denoiser: Denoiser) -> dict[str, str]:
     return getattr(enc, _REGISTRY)
 
 
-def _reserved(tokenizer) -> list[str] | None:
-    return list(tokenizer.reserved_tokens) if hasattr(tokenizer, "reserved_tokens") else None
-
-
 def token_id(denoiser: Denoiser, token: str) -> int:
     """The row of ``token`` in the text encoder's embedding table."""
-    return int(denoiser.text_encoder.tokenizer.convert_tokens_to_ids(token))
+    return denoiser.tokenizer.token_id(token)
 
 
 def claim_token(denoiser: Denoiser, owner: str = "", token: str | None = None, init: str | None = None) -> str:
@@ -84,8 +80,8 @@ def claim_token(denoiser: Denoiser, owner: str = "", token: str | None = None, i
         raise ValueError(f"tokens must be lower case (the text encoders lower-case prompts), got {token!r}")
     if token is not None and token in registry:
         raise ValueError(f"token {token!r} is already claimed by {registry[token]!r}; release_token() it first")
-    tok = denoiser.text_encoder.tokenizer
-    reserved = _reserved(tok)
+    tokenizer = denoiser.tokenizer  # the profile's TokenizerAdapter
+    reserved = tokenizer.reserved
     if reserved is not None:
         if token is None:
             free = [t for t in reserved if t not in registry]
@@ -96,37 +92,25 @@ def claim_token(denoiser: Denoiser, owner: str = "", token: str | None = None, i
                     f"fresh denoiser"
                 )
             token = free[0]
-        elif token not in reserved:
-            raise ValueError(f"the bundled model can only learn its reserved tokens {reserved[0]} ... {reserved[-1]}, "
-                             f"got {token!r}")
+        else:
+            tokenizer.add_token(token)  # raises unless it is a reserved slot
     else:
-        if not hasattr(tok, "add_tokens"):
-            raise TypeError(f"cannot add a token to a tokenizer of type {type(tok).__name__}: it has neither reserved "
-                            f"concept tokens nor add_tokens()")
         if token is None:
-            vocab = tok.get_vocab()
             k = 0
-            while f"<concept{k}>" in vocab or f"<concept{k}>" in registry:
+            while tokenizer.knows(f"<concept{k}>") or f"<concept{k}>" in registry:
                 k += 1
             token = f"<concept{k}>"
-        _add_hf_token(denoiser, token, init)
+        _add_token(denoiser, token, init)
     registry[token] = owner or token
     return token
 
 
-def _add_hf_token(denoiser: Denoiser, token: str, init: str | None) -> None:
+def _add_token(denoiser: Denoiser, token: str, init: str | None) -> None:
+    """Add ``token`` to a growable vocabulary, its row starting at ``init``'s embedding."""
     enc = denoiser.text_encoder
-    tok = enc.tokenizer
     with torch.no_grad():
-        start = init_vector(denoiser, init)
-    if token in tok.get_vocab() and token not in tok.get_added_vocab():
-        raise ValueError(f"{token!r} is a word of the tokenizer's own vocabulary; learning it would change every "
-                         f"prompt that uses it. Pick a new token such as '<my-concept>'")
-    if token not in tok.get_vocab():
-        tok.add_tokens([token])
-    row = token_id(denoiser, token)
-    if row >= enc.embedding.num_embeddings:
-        enc.model.resize_token_embeddings(row + 1, mean_resizing=False)
+        start = init_vector(denoiser, init)  # before the table grows: its mean is of the model's own rows
+    row = denoiser.tokenizer.add_token(token)
     with torch.no_grad():
         enc.embedding.weight[row] = start.to(enc.embedding.weight)
     denoiser.clear_cache()
@@ -137,9 +121,7 @@ def init_vector(denoiser: Denoiser, init: str | None) -> torch.Tensor:
     weight = denoiser.text_encoder.embedding.weight
     if init is None:
         return weight.detach().float().mean(0)
-    tok = denoiser.text_encoder.tokenizer
-    ids = tok.encode(init) if hasattr(tok, "index") else tok(init, add_special_tokens=False).input_ids
-    ids = [i for i in ids if i != 0]
+    ids = denoiser.tokenizer.ids(init, special=False)
     if len(ids) != 1:
         raise ValueError(f"init must be a single known word of the tokenizer, got {init!r} ({len(ids)} tokens)")
     return weight[ids[0]].detach().float().clone()

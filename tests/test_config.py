@@ -119,3 +119,45 @@ def test_a_path_into_the_models_section_starts_from_the_models_values():
     given = DeformConfig(camera=CameraConfig(fov=(20, 40)))
     assert apply_settings(given, [("camera.elevation", [0, 30])], den).camera == CameraConfig(fov=(20, 40),
                                                                                              elevation=(0, 30))
+
+
+def test_render_is_a_section_of_the_tree_and_raster_res_its_old_name():
+    from meshup_nb.deform_config import apply_settings
+    from meshup_nb.render import RenderConfig
+
+    c = apply_settings(DeformConfig(), [("render.raster_res", 256), ("render.normals", "vertex")])
+    assert (c.render.raster_res, c.render.normals, c.render.out_res) == (256, "vertex", None)
+    assert DeformConfig.from_dict(json.loads(json.dumps(c.to_dict()))) == c
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        c.render.raster_res = 64
+    # the old top-level name: a keyword, a --set path and a key of the dicts written before the section
+    assert DeformConfig(raster_res=64).render == RenderConfig(raster_res=64, out_res=None) == \
+        apply_settings(DeformConfig(), [("raster_res", 64)]).render
+    assert DeformConfig(raster_res=64).raster_res == 64 and "raster_res" not in DeformConfig().to_dict()
+    assert dataclasses.replace(DeformConfig(raster_res=64), lr=0.1).render.raster_res == 64  # kept by replace
+    assert dataclasses.replace(DeformConfig(raster_res=64), raster_res=32).render.raster_res == 32
+    old = DeformConfig().to_dict()
+    del old["render"]
+    assert DeformConfig.from_dict({**old, "raster_res": 48}).render.raster_res == 48
+    for items, message in [([("render.normals", "smooth")], "render.normals='smooth': allowed values are"),
+                           ([("render.out_res", 256)], "out_res=256 exceeds raster_res=128"),
+                           ([("raster_res", 0)], "render.raster_res=0: must be >= 1"),
+                           ([("render.background", [1, 1, 2])], r"render.background\[2\]=2.0: must be >= 0 and <= 1")]:
+        with pytest.raises(ConfigError, match=message):
+            apply_settings(DeformConfig(), items)
+
+
+def test_resolving_fills_the_render_section_from_the_denoiser():
+    from tiny_random import random_tiny_denoiser
+
+    from meshup_nb.deform_config import resolve_config
+    from meshup_nb.render import RenderConfig
+
+    den = random_tiny_denoiser()  # 32 px
+    assert resolve_config(DeformConfig(), den).render == RenderConfig(raster_res=128, out_res=32)
+    # a raster below the model's side is raised to it, as the Deformer always rendered
+    assert resolve_config(DeformConfig(raster_res=16), den).render == RenderConfig(raster_res=32, out_res=32)
+    given = replace_path(DeformConfig(), "render", {"out_res": 24, "raster_res": 48, "normals": "vertex"})
+    assert resolve_config(given, den).render == given.render  # an explicit out_res is the user's
+    resolved = resolve_config(DeformConfig(), den)
+    assert resolve_config(resolved, den) == resolved

@@ -7,6 +7,7 @@ from tiny_random import random_tiny2_denoiser, random_tiny_denoiser
 
 from meshup_nb.config import replace_path
 from meshup_nb.deform import CheckpointError, DeformConfig, Deformer
+from meshup_nb.guidance.backend import IF_PROFILE
 from meshup_nb.mesh import icosphere
 from meshup_nb.render import ring_cameras
 from meshup_nb.roi import ROIConfig
@@ -288,7 +289,7 @@ def test_roi_reduction_defaults_per_denoiser_and_old_checkpoints_keep_theirs(ran
 
     assert resolve_config(DeformConfig(), random_denoiser).roi.reduction == "mean"  # bundled model: measured
     hub = type(random_denoiser).__new__(type(random_denoiser))
-    hub.__dict__.update(random_denoiser.__dict__, name="if-xl", bundled=None)
+    hub.__dict__.update(random_denoiser.__dict__, name="if-xl", profile=IF_PROFILE)
     assert resolve_config(DeformConfig(), hub).roi.reduction == "sum"  # IF/SD: the paper's V_R = sum_m P^-1(R_m)
     old = DeformConfig().to_dict()
     old["roi"]["reduction"] = "mean"
@@ -308,7 +309,7 @@ def test_each_bundled_generation_and_the_hub_models_get_their_own_measured_defau
     assert second.bundled == "tiny2"
     assert settings(second) == (0.0075, 300, 2000.0, 0.0)  # its local self-attention: the paper's ROI
     hub = type(random_denoiser).__new__(type(random_denoiser))
-    hub.__dict__.update(random_denoiser.__dict__, name="if-xl", bundled=None)
+    hub.__dict__.update(random_denoiser.__dict__, name="if-xl", profile=IF_PROFILE)
     assert settings(hub) == (0.0025, 2400, 500.0, 0.0)
     assert settings(second, DeformConfig(lr=0.001, iterations=20))[:2] == (0.001, 20)  # the user's values win
     old = DeformConfig().to_dict()
@@ -362,7 +363,7 @@ def test_grad_accum_and_timesteps_defaults_per_denoiser_and_for_old_configs(rand
     tiny = resolve_config(DeformConfig(), random_denoiser)
     assert (tiny.grad_accum, tiny.views, tiny.guidance.timesteps) == (1, 8, "per_step")  # measured defaults
     hub = type(random_denoiser).__new__(type(random_denoiser))
-    hub.__dict__.update(random_denoiser.__dict__, name="if-xl", bundled=None)
+    hub.__dict__.update(random_denoiser.__dict__, name="if-xl", profile=IF_PROFILE)
     paper = resolve_config(DeformConfig(), hub)
     assert paper.grad_accum * paper.views == 16  # the paper's renders per step (official: 8 x 2)
     assert paper.guidance.timesteps == "per_view"  # official code
@@ -454,3 +455,20 @@ def test_an_exception_inside_a_step_undoes_it_and_run_again_equals_the_uninterru
         assert torch.equal(run.generator.get_state(), full.generator.get_state())
         np.testing.assert_array_equal(run.vertices, full.vertices)
         assert [h["loss"] for h in run.history] == [h["loss"] for h in full.history]
+
+
+def test_the_render_config_is_resolved_once_and_every_pass_renders_with_it(sphere, random_denoiser, monkeypatch):
+    import meshup_nb.deform as deform_module
+    from meshup_nb.render import RenderConfig
+
+    configs = []
+    real = deform_module.render
+    monkeypatch.setattr(deform_module, "render", lambda V, F, cams, config, **kw: configs.append(config) or
+                        real(V, F, cams, config, **kw))
+    d = Deformer(sphere, ["a cube"], [1.0], denoiser=random_denoiser,
+                 config=_config(grad_accum=2, render__raster_res=16, render__normals="vertex"))
+    # out_res from the denoiser, the raster raised to it, the user's shading kept
+    assert d.config.render == RenderConfig(raster_res=32, out_res=32, normals="vertex")
+    d.step()
+    d.step()
+    assert len(configs) == 4 and all(c is d.config.render for c in configs)

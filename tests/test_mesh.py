@@ -8,7 +8,17 @@ import pytest
 import torch
 import trimesh
 
-from meshup_nb.mesh import FORMATS, Mesh, MeshError, face_defects, icosphere
+from meshup_nb.mesh import (
+    FORMATS,
+    Mesh,
+    MeshError,
+    double_areas_and_normals,
+    edge_length_graph,
+    face_defects,
+    icosphere,
+    squared_edge_lengths,
+    unit_box,
+)
 from meshup_nb.solver import PoissonSolver
 
 # float32 storage in PLY/GLB/GLTF/STL; text with 12 digits in OBJ/OFF
@@ -177,6 +187,23 @@ def test_normalise_and_undo_round_trip():
     np.testing.assert_allclose(norm.undo(unit.vertices), mesh.vertices, atol=1e-12)
     np.testing.assert_allclose(norm.apply(mesh.vertices), unit.vertices, atol=1e-15)
     assert unit.faces is mesh.faces and mesh.vertices is not unit.vertices
+    box = unit_box(mesh.vertices)  # the one unit box the metrics, animations and viewer use too
+    assert np.array_equal(box.center, norm.center) and box.scale == norm.scale
+    with pytest.raises(MeshError, match="^previews: all vertices coincide; cannot normalise$"):
+        unit_box(np.full((4, 3), 2.0), "previews")
+
+
+def test_face_geometry_of_a_triangle_and_a_collapsed_one():
+    V = np.array([[0, 0, 0], [2, 0, 0], [0, 1, 0], [1, 0, 0]], float)
+    F = np.array([[0, 1, 2], [0, 3, 1]])  # the second face's corners lie on one line
+    double_areas, normals = double_areas_and_normals(V, F)
+    np.testing.assert_array_equal(double_areas, [2.0, 0.0])
+    np.testing.assert_array_equal(normals, [[0, 0, 1], [0, 0, 0]])  # counter-clockwise; no NaN for zero area
+    np.testing.assert_array_equal(squared_edge_lengths(V, F), [[4, 5, 1], [1, 1, 4]])  # edge k: corner k -> k+1
+    graph = edge_length_graph(V, F)
+    assert graph.nnz == 5  # each edge once, the shared edge 0-1 too
+    lengths = {tuple(sorted(e)): graph[e] or graph[e[::-1]] for e in [(0, 1), (1, 2), (2, 0), (0, 3), (3, 1)]}
+    assert lengths == {(0, 1): 2.0, (1, 2): np.sqrt(5.0), (0, 2): 1.0, (0, 3): 1.0, (1, 3): 1.0}
 
 
 # ---------------------------------------------------------------------- errors
@@ -478,16 +505,4 @@ def test_repr_is_short_and_says_what_repair_did(seamed_cube):
     big = icosphere(5)
     assert len(repr(big)) < 200 and "10,242 vertices, 20,480 faces" in repr(big)
     html = mesh._repr_html_()
-    assert "data:image/png;base64," in html and "16 duplicate vertices merged" in html and "<table>" in html
-
-
-@pytest.mark.parametrize("level", [2, 5])  # 320 faces drawn as polygons, 20480 sampled
-def test_thumbnail_shows_the_mesh(level):
-    import io
-
-    from PIL import Image
-
-    image = np.asarray(Image.open(io.BytesIO(icosphere(level).thumbnail(size=64))).convert("L"))
-    assert image.shape == (64, 64)
-    centre, corner = image[20:44, 20:44], image[:8, :8]
-    assert (corner == 255).all() and centre.max() < 250  # a shaded sphere, no holes, on a white background
+    assert "16 duplicate vertices merged" in html and "<table>" in html and "24x16" in html

@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from meshup_nb.bench.shapes import distances, surface_points
-from meshup_nb.metrics import chamfer_distance, yaw_aligned_chamfer, yaw_aligned_references
+from meshup_nb.mesh import Mesh
+from meshup_nb.metrics import chamfer_distance, normalize_to_unit_box, yaw_aligned_chamfer, yaw_aligned_references
 from meshup_nb.models.tiny.shapes import shape_mesh
 
 
@@ -70,3 +71,11 @@ def test_mean_dihedral_angle_of_a_folded_square_and_a_cube():
     assert mean_dihedral_angle(box.vertices, box.faces) == pytest.approx(12 * 90 / 18)
     with pytest.raises(ValueError, match="no two faces"):
         mean_dihedral_angle(V, F[:1])
+
+
+def test_unit_box_normalisation_is_the_deformers():
+    V, F = shape_mesh("cube", subdivisions=1)
+    V = V * np.array([3.0, 1.0, 0.5]) + np.array([10.0, -2.0, 4.0])
+    unit = normalize_to_unit_box(V)
+    np.testing.assert_allclose(unit, Mesh.from_arrays(V, F, repair=False).normalized()[0].vertices, rtol=0, atol=1e-15)
+    assert np.ptp(unit, axis=0).max() == pytest.approx(1.0)

@@ -4,6 +4,7 @@ import torch
 
 from meshup_nb.guidance import Denoiser
 from meshup_nb.models.tiny import TinyModelConfig, alphas_cumprod, build_text_encoder, build_unet
+from meshup_nb.models.tiny.profile import TINY_V1_PROFILE
 
 
 def random_tiny_denoiser(seed: int = 0) -> Denoiser:
@@ -12,7 +13,7 @@ def random_tiny_denoiser(seed: int = 0) -> Denoiser:
     unet = build_unet(config).eval().requires_grad_(False)
     text = build_text_encoder(config).eval().requires_grad_(False)
     return Denoiser(unet, text, alphas_cumprod(config), resolution=32, suffix=config.suffix,
-                    default_guidance_scale=10.0, name="tiny", bundled="tiny-v1")
+                    default_guidance_scale=10.0, name="tiny", profile=TINY_V1_PROFILE)
 
 
 def random_tiny2_denoiser(seed: int = 0) -> Denoiser:

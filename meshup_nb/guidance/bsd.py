@@ -288,10 +288,7 @@ class BlendedScoreDistillation:
         return self._draw((n_images, self.denoiser.unet.config.in_channels, r, r), generator, step)
 
     def _draw(self, shape, generator, step):
-        t = self.sample_timesteps(shape[0], generator, step)
-        gen_device = generator.device if generator is not None else self.denoiser.device
-        noise = torch.randn(shape, generator=generator, device=gen_device).to(self.denoiser.device, torch.float32)
-        return t, noise
+        return self.sample_timesteps(shape[0], generator, step), self.denoiser.draw_noise(shape, generator)
 
     def _distill(self, images, predict, generator, step, cfg: str, draw=None) -> GuidanceOutput:
         if images.ndim != 4 or images.shape[1] != 3:
@@ -301,12 +298,8 @@ class BlendedScoreDistillation:
         den, c = self.denoiser, self.config
         x0 = den.prepare(images)
         t, noise = self._draw(x0.shape, generator, step) if draw is None else draw
-        if noise.shape != x0.shape:
-            raise ValueError(f"draw= noise has shape {tuple(noise.shape)}, but the renders give model inputs of "
-                             f"shape {tuple(x0.shape)}; draw it with draw({x0.shape[0]}, ...)")
-        noise = noise.to(x0.device, torch.float32)
         with torch.no_grad():
-            x_t = den.add_noise(x0.detach().float(), noise, t)
+            x_t, noise = den.noised(x0.detach().float(), t, noise=noise)
             pred = predict(x_t, t)
             difference = pred.blend - pred.plain
             s, w = self.guidance_scale, self._weight_of(t, difference)

@@ -21,7 +21,7 @@ from torch import nn
 
 from meshup_nb.guidance.attention import install_attention
 from meshup_nb.guidance.attention_variants import KIND_OPERATIONS, AttentionLayer, AttentionRecorder
-from meshup_nb.guidance.denoiser import Denoiser, T5TextEncoder
+from meshup_nb.guidance.denoiser import Denoiser
 
 __all__ = ["token_positions", "token_attention_maps", "image_chunks", "timesteps_of"]
 
@@ -29,15 +29,10 @@ __all__ = ["token_positions", "token_attention_maps", "image_chunks", "timesteps
 def token_positions(denoiser: Denoiser, prompt: str, token: str) -> list[int]:
     """Positions of ``token`` among the text encoder's output positions for ``prompt`` (the
     suffix included, as ``Denoiser.encode`` encodes it); ValueError when it is not there."""
-    tok = denoiser.text_encoder.tokenizer
+    tokenizer = denoiser.tokenizer  # the profile's TokenizerAdapter
     text = denoiser.prompt_text(prompt)
-    if hasattr(tok, "index"):  # the bundled WordTokenizer
-        ids, token_id = tok.encode(text), tok.index[token]
-    else:
-        if isinstance(denoiser.text_encoder, T5TextEncoder):
-            text = text.lower().strip()  # as T5TextEncoder encodes it
-        ids, token_id = tok(text).input_ids, int(tok.convert_tokens_to_ids(token))
-    positions = [i for i, t in enumerate(ids) if int(t) == token_id]
+    token_id = tokenizer.token_id(token)
+    positions = [i for i, t in enumerate(tokenizer.ids(text)) if t == token_id]
     if not positions:
         raise ValueError(f"token {token!r} is not in the encoding of {text!r}: it cannot give a cross-attention map")
     return positions

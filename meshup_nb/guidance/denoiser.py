@@ -16,8 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from meshup_nb.guidance.backend import GENERIC_PROFILE, IF_PROFILE, SD_PROFILE, LoaderOptions, ModelProfile
 from meshup_nb.prompts import PROMPT_SUFFIX
-from meshup_nb.render import CameraConfig
 
 # name -> Hugging Face model id
 MODEL_IDS = {
@@ -128,9 +128,9 @@ class Denoiser:
         inside the guidance processors (memory for IF-XL on small GPUs).
     device : where inputs are put; with CPU offload the modules live on the CPU and move there
         on demand.
-    camera : render.CameraConfig of the model's training views, or None (official MeshUp ranges).
-    bundled : which bundled model this is ("tiny-v1", "tiny2"), so that the settings measured for
-        it apply (``deform_config.denoiser_defaults``); None for hub and user models.
+    profile : the model's :class:`~meshup_nb.guidance.backend.ModelProfile` (its defaults, training
+        views and tokenizer adapter); None: ``GENERIC_PROFILE``, the paper's settings, measured on
+        nothing here (``registry.load_denoiser`` warns when a registered model gets it).
     """
 
     def __init__(
@@ -147,8 +147,7 @@ class Denoiser:
         attention_slice: str | None = None,
         device: str | torch.device | None = None,
         name: str | None = None,
-        camera=None,
-        bundled: str | None = None,
+        profile: ModelProfile | None = None,
     ):
         if prediction_type not in ("epsilon", "v_prediction"):
             raise ValueError(
@@ -159,6 +158,8 @@ class Denoiser:
             raise ValueError(f"alphas_cumprod must be (T,), got shape {tuple(alphas_cumprod.shape)}")
         if attention_slice not in (None, "auto"):
             raise ValueError(f"attention_slice must be None or 'auto', got {attention_slice!r}")
+        if profile is not None and not isinstance(profile, ModelProfile):
+            raise TypeError(f"profile must be a ModelProfile (guidance.backend) or None, got {type(profile).__name__}")
         self.unet, self.text_encoder, self.vae = unet, text_encoder, vae
         self.device = torch.device(device) if device is not None else _module_device(unet)
         self.alphas_cumprod = alphas_cumprod.to(self.device, torch.float32)
@@ -168,16 +169,26 @@ class Denoiser:
         self.prediction_type = prediction_type
         self.attention_slice = attention_slice
         self.name = name
-        self.camera = camera
-        self.bundled = bundled
+        self.profile = profile if profile is not None else GENERIC_PROFILE
         self._cache: dict[str, torch.Tensor] = {}
         self._cache_key: tuple[int, int] | None = None
 
     # ---- properties -------------------------------------------------------------------------
     def camera_config(self):
-        """The view distribution renders for this model come from: its training cameras where known
-        (the bundled model), the official MeshUp ranges otherwise."""
-        return self.camera if self.camera is not None else CameraConfig()
+        """The view distribution renders for this model come from: its profile's (the bundled
+        models' training cameras), the official MeshUp ranges otherwise."""
+        return self.profile.camera_config()
+
+    @property
+    def bundled(self) -> str | None:
+        """Which bundled model this is ("tiny-v1", "tiny2"), None for hub and user models."""
+        return self.profile.name if self.profile.bundled else None
+
+    @property
+    def tokenizer(self):
+        """The profile's :class:`~meshup_nb.guidance.backend.TokenizerAdapter` over the text
+        encoder's tokenizer: token ids, the vocabulary, new tokens."""
+        return self.profile.tokenizer(self.text_encoder)
 
     @property
     def dtype(self) -> torch.dtype:
@@ -265,6 +276,26 @@ class Denoiser:
         abar = self._abar(t, x0)
         return abar.sqrt() * x0 + (1.0 - abar).sqrt() * noise
 
+    def draw_noise(self, shape, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Standard normal noise of ``shape``, float32 on this model's device. It is drawn on the
+        generator's own device, so a CPU generator gives the same numbers whichever device the
+        model is on; without a generator, from the global generator of the model's device."""
+        device = generator.device if generator is not None else self.device
+        return torch.randn(shape, generator=generator, device=device).to(self.device, torch.float32)
+
+    def noised(self, x0: torch.Tensor, t: torch.Tensor | int, generator: torch.Generator | None = None, *,
+               noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(x_t, noise): model inputs x0 (B,C,h,w) noised to timestep ``t`` (an int or (B,)), with
+        ``noise`` when given (another pass's, to share it) or noise drawn from ``generator``
+        (draw_noise); the noise is returned in x0's dtype and device."""
+        if noise is None:
+            noise = self.draw_noise(x0.shape, generator)
+        elif noise.shape != x0.shape:
+            raise ValueError(f"noise has shape {tuple(noise.shape)}, but the model inputs have shape {tuple(x0.shape)}; "
+                             f"draw it for these renders (BlendedScoreDistillation.draw(len(images)))")
+        noise = noise.to(x0)
+        return self.add_noise(x0, noise, t), noise
+
     def _abar(self, t: torch.Tensor | int, like: torch.Tensor) -> torch.Tensor:
         t = torch.as_tensor(t, device=self.device).long().reshape(-1)
         abar = self.alphas_cumprod[t].to(like.device, like.dtype)
@@ -304,7 +335,7 @@ class Denoiser:
         space = "latent" if self.latent else "pixel"
         return (
             f"Denoiser({self.name or type(self.unet).__name__}, {space} {self.resolution}px, "
-            f"T={self.num_train_timesteps}, {self.dtype}, {self.device})"
+            f"T={self.num_train_timesteps}, {self.dtype}, {self.device}, profile {self.profile.name!r})"
         )
 
 
@@ -327,26 +358,19 @@ def _weights_error(source: str, exc: BaseException) -> WeightsNotFoundError:
     )
 
 
-def load_pretrained(
-    source: str | os.PathLike,
-    *,
-    device: str | torch.device = "cpu",
-    dtype: torch.dtype = torch.float32,
-    offload: bool = False,
-    local_files_only: bool = True,
-    variant: str | None = None,
-    cache_dir: str | os.PathLike | None = None,
-) -> Denoiser:
-    """A :class:`Denoiser` from a diffusers model (IF: T5 text encoder; SD: CLIP and a VAE), a
-    local folder in the diffusers layout or a Hugging Face id; ``registry.load_denoiser`` takes
-    names too. Raises :class:`WeightsNotFoundError` naming the model when weights are missing."""
+def load_pretrained(source: str | os.PathLike, options: LoaderOptions | None = None) -> Denoiser:
+    """A :class:`Denoiser` from a diffusers model (IF: T5 text encoder, ``IF_PROFILE``; SD: CLIP
+    and a VAE, ``SD_PROFILE``), a local folder in the diffusers layout or a Hugging Face id;
+    ``registry.load_denoiser`` takes names too. Raises :class:`WeightsNotFoundError` naming the
+    model when weights are missing."""
     from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel
     from huggingface_hub import hf_hub_download
     from huggingface_hub.errors import HFValidationError
     from transformers import AutoConfig, AutoTokenizer, CLIPTextModel, T5EncoderModel
 
-    source, device = os.fspath(source), torch.device(device)
-    hub = dict(local_files_only=local_files_only, cache_dir=cache_dir)
+    options = options or LoaderOptions()
+    source, device, dtype, variant = os.fspath(source), torch.device(options.device), options.dtype, options.variant
+    hub = dict(local_files_only=options.local_files_only, cache_dir=options.cache_dir)
     try:
         if os.path.isdir(source):
             latent = os.path.isdir(os.path.join(source, "vae"))
@@ -381,7 +405,7 @@ def load_pretrained(
     modules = [m for m in (model, vae, unet) if m is not None]
     for m in modules:
         m.eval().requires_grad_(False)
-    if offload:
+    if options.offload:
         from accelerate import cpu_offload_with_hook
 
         hook = None
@@ -390,7 +414,8 @@ def load_pretrained(
     else:
         for m in modules:
             m.to(device)
-    text_encoder = T5TextEncoder(model, tokenizer) if encoder_cls is T5EncoderModel else CLIPTextEncoder(model, tokenizer)
+    t5 = encoder_cls is T5EncoderModel
+    text_encoder = T5TextEncoder(model, tokenizer) if t5 else CLIPTextEncoder(model, tokenizer)
     if latent:
         resolution = unet.config.sample_size * 2 ** (len(vae.config.block_out_channels) - 1)
     else:
@@ -405,4 +430,5 @@ def load_pretrained(
         default_guidance_scale=HUB_GUIDANCE_SCALE,
         prediction_type=scheduler.config.prediction_type,
         device=device,
+        profile=IF_PROFILE if t5 else SD_PROFILE,
     )

@@ -1,4 +1,5 @@
 """Differentiable multi-view renderer (pure torch, optional nvdiffrast), cameras, vertex<->pixel maps."""
+from .cache import RenderCache
 from .cameras import (
                        CameraConfig,
                        Cameras,
@@ -27,7 +28,7 @@ from .shading import (
 
 __all__ = [
     "CameraConfig", "Cameras", "look_at", "orbit_cameras", "perspective", "ring_cameras", "sample_cameras",
-    "Fragments", "face_adjacency", "project", "rasterize",
+    "Fragments", "RenderCache", "face_adjacency", "project", "rasterize",
     "fine_enough_for_visibility", "rasterize_vertex_field", "reusable_for", "splat_to_vertices", "vertex_pixel_map",
     "RenderConfig", "RenderOutput", "antialias", "face_normals", "render", "vertex_normals",
 ]

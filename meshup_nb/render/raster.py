@@ -17,10 +17,14 @@ with the cameras of ``cameras.py`` (distance >= 2.5 half-extents) no face comes 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import torch
 
 from .cameras import Cameras
+
+if TYPE_CHECKING:  # cache.py builds on face_adjacency here
+    from .cache import RenderCache
 
 __all__ = ["Fragments", "rasterize", "rasterize_clip", "project", "face_adjacency", "check_inputs", "screen_coords",
            "corner_table"]
@@ -42,6 +46,9 @@ class Fragments:
     computed from ``clip`` on first use, so a caller that needs only their values
     (``detached_bary_depth``) never records them for autograd.
     ``bary`` (B,H,W,3) and ``depth`` (B,H,W) are the dense versions (0 on background).
+    screen : the torch rasteriser's screen corners of every view-face, (6,B*F) [x0 x1 x2 y0 y1 y2],
+    and (B,F) bool facing (counter-clockwise in NDC), computed from ``clip``; antialiasing reads
+    them instead of computing them again. None from nvdiffrast and for ``select``.
     """
 
     face_id: torch.Tensor
@@ -49,7 +56,9 @@ class Fragments:
     pix_face: torch.Tensor
     clip: torch.Tensor
     faces: torch.Tensor
-    _cache: dict = field(default_factory=dict, repr=False)
+    screen: tuple[torch.Tensor, torch.Tensor] | None = field(default=None, repr=False)
+    # values of this object's own lazy properties, filled and read by its methods only
+    _memo: dict = field(default_factory=dict, repr=False)
 
     @property
     def pix_bary(self) -> torch.Tensor:
@@ -60,21 +69,21 @@ class Fragments:
         return self._differentiable()[1]
 
     def _differentiable(self):
-        if "grad" not in self._cache:
+        if "grad" not in self._memo:
             if not (self.clip.requires_grad and torch.is_grad_enabled()):  # nothing to record
                 return self.detached_bary_depth()
-            self._cache["grad"] = self._barycentrics()
-        return self._cache["grad"]
+            self._memo["grad"] = self._barycentrics()
+        return self._memo["grad"]
 
     def detached_bary_depth(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(K,3) barycentrics and (K,) depth, the values of pix_bary / pix_depth without autograd."""
-        if "nograd" not in self._cache:
-            if "grad" in self._cache:
-                self._cache["nograd"] = tuple(t.detach() for t in self._cache["grad"])
+        if "nograd" not in self._memo:
+            if "grad" in self._memo:
+                self._memo["nograd"] = tuple(t.detach() for t in self._memo["grad"])
             else:
                 with torch.no_grad():
-                    self._cache["nograd"] = self._barycentrics()
-        return self._cache["nograd"]
+                    self._memo["nograd"] = self._barycentrics()
+        return self._memo["nograd"]
 
     def _barycentrics(self):
         H, W = self.face_id.shape[1:]
@@ -82,16 +91,16 @@ class Fragments:
 
     def pixel_views(self) -> torch.Tensor:
         """(K,) long: the view of each covered pixel."""
-        if "views" not in self._cache:
-            self._cache["views"] = torch.div(self.pix, self.face_id.shape[1] * self.face_id.shape[2],
+        if "views" not in self._memo:
+            self._memo["views"] = torch.div(self.pix, self.face_id.shape[1] * self.face_id.shape[2],
                                              rounding_mode="floor")
-        return self._cache["views"]
+        return self._memo["views"]
 
     def pixel_corners(self) -> torch.Tensor:
         """(3,K) long: the vertices of each covered pixel's face, corner by corner."""
-        if "corners" not in self._cache:
-            self._cache["corners"] = self.faces.t().index_select(1, self.pix_face)
-        return self._cache["corners"]
+        if "corners" not in self._memo:
+            self._memo["corners"] = self.faces.t().index_select(1, self.pix_face)
+        return self._memo["corners"]
 
     @property
     def resolution(self) -> tuple[int, int]:
@@ -114,19 +123,19 @@ class Fragments:
         pix = (new_index[b[keep]] * (H * W) + self.pix[keep] % (H * W))[order]
         sub = Fragments(face_id=self.face_id[views], pix=pix, pix_face=self.pix_face[keep][order],
                         clip=self.clip[views], faces=self.faces)
-        for name, values in self._cache.items():  # per-pixel rows: the same pixels, same order
+        for name, values in self._memo.items():  # per-pixel rows: the same pixels, same order
             if name in ("grad", "nograd"):
-                sub._cache[name] = tuple(v[keep][order] for v in values)
+                sub._memo[name] = tuple(v[keep][order] for v in values)
             elif name == "corners":
-                sub._cache[name] = values[:, keep][:, order]
+                sub._memo[name] = values[:, keep][:, order]
         return sub
 
     def _scatter(self, values: torch.Tensor, name: str) -> torch.Tensor:
-        if name not in self._cache:
+        if name not in self._memo:
             B, H, W = self.face_id.shape
             out = values.new_zeros((B * H * W,) + values.shape[1:])
-            self._cache[name] = out.index_put((self.pix,), values).reshape((B, H, W) + values.shape[1:])
-        return self._cache[name]
+            self._memo[name] = out.index_put((self.pix,), values).reshape((B, H, W) + values.shape[1:])
+        return self._memo[name]
 
     @property
     def bary(self) -> torch.Tensor:
@@ -192,25 +201,26 @@ def check_inputs(V, F, cameras, resolution):
 
 
 def rasterize(V: torch.Tensor, F: torch.Tensor, cameras: Cameras, resolution, *,
-              backend: str = "auto", cull_backfaces: bool = False) -> Fragments:
+              backend: str = "auto", cull_backfaces: bool = False, cache: RenderCache | None = None) -> Fragments:
     """Rasterise a mesh into every camera.
 
     V : (N,3) or (B,N,3) float tensor (B = len(cameras));  F : (F,3) long tensor;
     resolution : int or (H, W);  backend : "auto" | "torch" | "nvdiffrast" ("auto" takes nvdiffrast
     when it is importable and V is on CUDA);  cull_backfaces : drop faces wound clockwise on screen
-    (only safe for closed, consistently oriented meshes).
+    (only safe for closed, consistently oriented meshes);  cache : a ``RenderCache`` kept for the
+    renders of this mesh (it holds nvdiffrast's context), or None.
     """
     F, (H, W) = check_inputs(V, F, cameras, resolution)
-    return rasterize_clip(project(V, cameras), F, (H, W), backend=backend, cull_backfaces=cull_backfaces)
+    return rasterize_clip(project(V, cameras), F, (H, W), backend=backend, cull_backfaces=cull_backfaces, cache=cache)
 
 
 def rasterize_clip(clip: torch.Tensor, F: torch.Tensor, resolution: tuple[int, int], *, backend: str = "auto",
-                   cull_backfaces: bool = False) -> Fragments:
+                   cull_backfaces: bool = False, cache: RenderCache | None = None) -> Fragments:
     """``rasterize`` from clip-space vertices (B,N,4) (``project``), for callers that keep the clip
     coordinates (shading's antialiasing). F : (F,3) int64 on clip's device (``check_inputs``)."""
     H, W = resolution
     if _pick_backend(backend, clip.device) == "nvdiffrast":
-        return _raster_nvdiffrast(clip, F, H, W, cull_backfaces)
+        return _raster_nvdiffrast(clip, F, H, W, cull_backfaces, cache)
     return _raster_torch(clip, F, H, W, cull_backfaces)
 
 
@@ -313,7 +323,7 @@ def _visibility_views(clip: torch.Tensor, F: torch.Tensor, H: int, W: int, cull_
     first = torch.arange(B, dtype=torch.float64, device=dev)[:, None] * (H * W)
     first = (first + (i0.double() * W + j0.double()).reshape(B, nF)).reshape(-1)  # top-left pixel, exact
     table = _planes(X[0], e1x, e2x, Y[0], e1y, e2y, Z[0], Z[1] - Z[0], Z[2] - Z[0], j0, i0, nx, count)
-    face_of = _face_ids(nF, B, dev)  # gathered below: cheaper than sel % nF
+    face_of = torch.arange(nF, device=dev).repeat(B)  # each view-face's face, gathered: cheaper than sel % nF
     pix_hits, key_hits = [], []
     for g, cap in enumerate(_CAPACITIES + (None,), start=1):
         sel = order[ends[g - 1]:ends[g]]  # flat (view, face) ids of this group
@@ -333,20 +343,6 @@ def _visibility_views(clip: torch.Tensor, F: torch.Tensor, H: int, W: int, cull_
     pix_face = face_id.index_select(0, pix) & 0xFFFFFFFF
     face_id = torch.full_like(face_id, -1).index_put_((pix,), pix_face)
     return face_id.reshape(B, H, W), pix, pix_face, torch.stack(X + Y), (area < 0).reshape(B, nF)
-
-
-_FACE_IDS: dict = {}
-
-
-def _face_ids(nF: int, B: int, device) -> torch.Tensor:
-    """(B*nF,) long: the face id of each flat view-face index (cached: the same few shapes recur)."""
-    key = (nF, B, str(device))
-    ids = _FACE_IDS.get(key)
-    if ids is None:
-        if len(_FACE_IDS) > 8:
-            _FACE_IDS.clear()
-        ids = _FACE_IDS[key] = torch.arange(nF, device=device).repeat(B)
-    return ids
 
 
 def _planes(x0, dx1, dx2, y0, dy1, dy2, z0, dz1, dz2, j0, i0, nx, cnt) -> torch.Tensor:
@@ -446,19 +442,15 @@ def _barycentrics(clip: torch.Tensor, tri: torch.Tensor, b: torch.Tensor, pix: t
 
 def _raster_torch(clip, F, H, W, cull_backfaces) -> Fragments:
     face_id, pix, pix_face, corners, facing = _visibility(clip, F, H, W, cull_backfaces)
-    frags = Fragments(face_id, pix, pix_face, clip, F)
-    frags._cache["screen"] = (corners, facing)
-    return frags
+    return Fragments(face_id, pix, pix_face, clip, F, screen=(corners, facing))
 
 
-def _raster_nvdiffrast(clip, F, H, W, cull_backfaces) -> Fragments:
+def _raster_nvdiffrast(clip, F, H, W, cull_backfaces, cache: RenderCache | None) -> Fragments:
     """Visibility from nvdiffrast's CUDA rasteriser; barycentrics recomputed the same way as the
     torch path so both backends give identical gradients downstream."""
     import nvdiffrast.torch as dr
 
-    ctx = _NV_CONTEXTS.get(clip.device)
-    if ctx is None:
-        ctx = _NV_CONTEXTS[clip.device] = dr.RasterizeCudaContext(device=clip.device)
+    ctx = dr.RasterizeCudaContext(device=clip.device) if cache is None else cache.nvdiffrast_context(clip.device)
     with torch.no_grad():
         rast, _ = dr.rasterize(ctx, clip.detach().float().contiguous(), F.to(torch.int32).contiguous(),
                                resolution=[H, W])
@@ -475,9 +467,6 @@ def _raster_nvdiffrast(clip, F, H, W, cull_backfaces) -> Fragments:
         pix = torch.nonzero(flat >= 0).squeeze(1)
         pix_face = flat[pix]
     return Fragments(tid, pix, pix_face, clip, F)
-
-
-_NV_CONTEXTS: dict = {}
 
 
 def face_adjacency(F: torch.Tensor, n_vertices: int | None = None) -> torch.Tensor:

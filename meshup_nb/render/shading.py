@@ -9,16 +9,19 @@ their centres, blend them by where it crosses), then area-averages down to ``out
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn.functional as Fn
 
+from meshup_nb.config import check_fields, ranged
+
+from .cache import RenderCache, Topology
 from .cameras import Cameras
 from .raster import (
     Fragments,
     check_inputs,
     corner_table,
-    face_adjacency,
     project,
     rasterize_clip,
     screen_coords,
@@ -27,19 +30,31 @@ from .raster import (
 __all__ = ["RenderConfig", "RenderOutput", "render", "face_normals", "vertex_normals", "antialias"]
 
 
-@dataclass
+@dataclass(frozen=True)
 class RenderConfig:
-    raster_res: int = 128  # measured here (speed on 2 cores); the paper rasterises at 512
-    out_res: int = 64  # DeepFloyd IF stage I input (paper); 32 for the bundled model
-    background: float | tuple[float, float, float] = 1.0  # white, paper / official code
-    grey: float = 0.5  # albedo of the untextured mesh, paper
-    ambient: float = 0.2  # light from everywhere; measured here: keeps grazing faces off black
-    diffuse: float = 0.8  # headlight strength, ambient + diffuse = 1 so a facing surface is exactly `grey`
-    normals: str = "face"  # "face": true geometry, crisp edges on primitives (VTK's flat default); or "vertex"
+    """Settings of ``render`` (frozen: ``dataclasses.replace`` to change); the ``render`` section
+    of a DeformConfig."""
+
+    raster_res: int = ranged(128, ge=1)  # measured here (speed on 2 cores); the paper rasterises at 512
+    # DeepFloyd IF stage I input (paper); 32 for the bundled model. None: the denoiser's resolution,
+    # which only a DeformConfig's render section may leave open (deform_config.resolve_config fills it)
+    out_res: int | None = ranged(64, ge=1)
+    background: float | tuple[float, float, float] = ranged(1.0, ge=0, le=1)  # white, paper / official code
+    grey: float = ranged(0.5, ge=0, le=1)  # albedo of the untextured mesh, paper
+    ambient: float = ranged(0.2, ge=0)  # light from everywhere; measured here: keeps grazing faces off black
+    diffuse: float = ranged(0.8, ge=0)  # headlight strength, ambient + diffuse = 1 so a facing surface is exactly `grey`
+    # "face": true geometry, crisp edges on primitives (VTK's flat default); or "vertex"
+    normals: Literal["face", "vertex"] = "face"
     two_sided: bool = True  # |n.l|: open meshes and flipped faces shade like VTK's two-sided lighting
     antialias: bool = True  # silhouette gradients; off only for quick previews
-    backend: str = "auto"  # "auto" | "torch" | "nvdiffrast" (CUDA only)
+    backend: Literal["auto", "torch", "nvdiffrast"] = "auto"  # nvdiffrast: CUDA only
     cull_backfaces: bool = False  # only safe for closed, consistently oriented meshes
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        if self.out_res is not None and self.out_res > self.raster_res:
+            raise ValueError(f"out_res={self.out_res} exceeds raster_res={self.raster_res}; "
+                             "rasterise at least at the output resolution")
 
 
 @dataclass
@@ -52,16 +67,21 @@ class RenderOutput:
     fragments: Fragments
 
 
+def _area_normals(V: torch.Tensor, F: torch.Tensor) -> torch.Tensor:
+    """Face normals scaled by twice the face area (torch, for autograd; the numpy version is
+    ``meshup_nb.mesh.double_areas_and_normals``). V : (N,3) or (B,N,3). Returns (F,3) / (B,F,3)."""
+    v0, v1, v2 = V[..., F[:, 0], :], V[..., F[:, 1], :], V[..., F[:, 2], :]
+    return torch.linalg.cross(v1 - v0, v2 - v0)
+
+
 def face_normals(V: torch.Tensor, F: torch.Tensor) -> torch.Tensor:
     """Unit face normals (counter-clockwise winding). V : (N,3) or (B,N,3). Returns (F,3) / (B,F,3)."""
-    v0, v1, v2 = V[..., F[:, 0], :], V[..., F[:, 1], :], V[..., F[:, 2], :]
-    return Fn.normalize(torch.linalg.cross(v1 - v0, v2 - v0), dim=-1, eps=1e-20)
+    return Fn.normalize(_area_normals(V, F), dim=-1, eps=1e-20)
 
 
 def vertex_normals(V: torch.Tensor, F: torch.Tensor) -> torch.Tensor:
     """Area-weighted unit vertex normals. V : (N,3) or (B,N,3). Returns the shape of V."""
-    v0, v1, v2 = V[..., F[:, 0], :], V[..., F[:, 1], :], V[..., F[:, 2], :]
-    n = torch.linalg.cross(v1 - v0, v2 - v0)
+    n = _area_normals(V, F)
     out = torch.zeros_like(V)
     for k in range(3):
         out = out.index_add(-2, F[:, k], n)
@@ -69,22 +89,21 @@ def vertex_normals(V: torch.Tensor, F: torch.Tensor) -> torch.Tensor:
 
 
 def _check_config(config: RenderConfig) -> None:
-    if config.raster_res < 1 or config.out_res < 1:
-        raise ValueError(f"raster_res and out_res must be positive, got {config.raster_res}, {config.out_res}")
-    if config.out_res > config.raster_res:
-        raise ValueError(f"out_res={config.out_res} exceeds raster_res={config.raster_res}; "
-                         "rasterise at least at the output resolution")
-    if config.normals not in ("face", "vertex"):
-        raise ValueError(f"RenderConfig.normals must be 'face' or 'vertex', got {config.normals!r}")
+    if config.out_res is None:
+        raise ValueError("RenderConfig.out_res=None means the denoiser's resolution, which only a DeformConfig fills "
+                         "in (deform_config.resolve_config); give render() an out_res")
 
 
 def render(V: torch.Tensor, F: torch.Tensor, cameras: Cameras, config: RenderConfig | None = None,
-           colors: torch.Tensor | None = None, *, face_colors: torch.Tensor | None = None) -> RenderOutput:
+           colors: torch.Tensor | None = None, *, face_colors: torch.Tensor | None = None,
+           cache: RenderCache | None = None) -> RenderOutput:
     """Render a mesh into every camera, differentiably w.r.t. V (shading and silhouettes).
 
     V : (N,3) or (B,N,3) float tensor;  F : (F,3) long;  cameras : B cameras;
     colors : optional (N,3) or (B,N,3) per-vertex albedo in [0,1] (replaces ``config.grey``);
-    face_colors : optional (F,3) or (B,F,3) per-face albedo.
+    face_colors : optional (F,3) or (B,F,3) per-face albedo;  cache : a ``RenderCache`` the caller
+    keeps for the renders of this mesh (its topology, nvdiffrast's context), or None to compute
+    them for this call.
     """
     config = config or RenderConfig()
     _check_config(config)
@@ -95,7 +114,7 @@ def render(V: torch.Tensor, F: torch.Tensor, cameras: Cameras, config: RenderCon
         if c is not None and (c.shape[-1] != 3 or c.shape[-2] != n or c.ndim not in (2, 3)):
             raise ValueError(f"{name} must be ({n},3) or (B,{n},3), got {tuple(c.shape)}")
     clip = project(V, cameras)
-    frags = rasterize_clip(clip, F, (H, W), backend=config.backend, cull_backfaces=config.cull_backfaces)
+    frags = rasterize_clip(clip, F, (H, W), backend=config.backend, cull_backfaces=config.cull_backfaces, cache=cache)
     B = len(cameras)
     dt = V.dtype
     bg = torch.as_tensor(config.background, dtype=dt, device=V.device).expand(3)
@@ -103,7 +122,7 @@ def render(V: torch.Tensor, F: torch.Tensor, cameras: Cameras, config: RenderCon
     base = torch.cat([bg, bg.new_zeros(1)]).expand(B * H * W, 4)
     img = base.index_copy(0, frags.pix, rgba)  # backward: an index_select, not advanced indexing
     if config.antialias:
-        img = antialias(img, frags, clip, F, covered=rgba)
+        img = antialias(img, frags, clip, F, covered=rgba, topology=None if cache is None else cache.topology(F))
     # several neighbours can blend into one sliver pixel: keep colours and coverage in [0, 1]
     img = _downsample(img.reshape(B, H, W, 4), config.out_res, clamp=config.antialias).permute(0, 3, 1, 2)
     return RenderOutput(img[:, :3], img[:, 3:], frags)
@@ -222,36 +241,7 @@ class _ClampedAreaMean(torch.autograd.Function):
         return g, None, None, None
 
 
-class _Topology:
-    """Face adjacency and the unique edge list of one face array (computed once, then cached)."""
-
-    def __init__(self, F: torch.Tensor):
-        self.faces = F.clone()
-        self.adj = face_adjacency(F)  # (F,3)
-        nF = F.shape[0]
-        f = torch.arange(nF, device=F.device)[:, None].expand(nF, 3)
-        once = (self.adj < 0) | (f < self.adj)  # each edge once: from its lower-numbered face
-        self.edge_face = f[once]  # (E,) and the face across it (-1 on boundary)
-        self.edge_other = self.adj[once]
-        self.edge_v0 = F[once]
-        self.edge_v1 = F.roll(-1, dims=1)[once]
-        self.has_boundary = bool((self.edge_other < 0).any())
-
-
-_TOPOLOGY: dict = {}
-
-
-def _topology(F: torch.Tensor) -> _Topology:
-    key = (tuple(F.shape), F.device)
-    topo = _TOPOLOGY.get(key)
-    if topo is None or not torch.equal(topo.faces, F):  # contents, not identity: F may be rebuilt
-        if len(_TOPOLOGY) > 8:
-            _TOPOLOGY.clear()
-        topo = _TOPOLOGY[key] = _Topology(F)
-    return topo
-
-
-def _near_silhouettes(x, y, facing, topo: _Topology, H: int, W: int) -> torch.Tensor:
+def _near_silhouettes(x, y, facing, topo: Topology, H: int, W: int) -> torch.Tensor:
     """(B,H,W) bool: pixels whose centre lies within one pixel of the bounding box of a silhouette
     edge of its view. Only pairs of such pixels can have a silhouette between their centres.
     The pixels an edge's bounding box touches are marked, then the marks grow by one pixel."""
@@ -292,12 +282,13 @@ _MAX_WALK = 8  # faces crossed between two pixel centres; measured here: enough 
 
 
 def antialias(img: torch.Tensor, frags: Fragments, clip: torch.Tensor, F: torch.Tensor, *,
-              covered: torch.Tensor | None = None) -> torch.Tensor:
+              covered: torch.Tensor | None = None, topology: Topology | None = None) -> torch.Tensor:
     """Analytic silhouette antialiasing of a flat (B*H*W, C) image (nvdiffrast-style).
 
     covered : optional (K,C), the rows of img at ``frags.pix`` (what img was composed from): the
     blended colours are then read from it where a pixel is covered, so that backward fills a
     (K,C) gradient buffer instead of a dense (B*H*W,C) one; the result is the same.
+    topology : F's ``Topology`` (``RenderCache.topology``); built here when None.
 
     For every horizontally or vertically adjacent pixel pair that sees different faces, take the
     front one (smaller depth; background is infinitely far) and walk from its face along the segment
@@ -315,11 +306,11 @@ def antialias(img: torch.Tensor, frags: Fragments, clip: torch.Tensor, F: torch.
     F = F.to(device=dev, dtype=torch.int64)
     targets, ends, alphas = [], [], []
     with torch.no_grad():
-        topo = _topology(F)
+        topo = Topology(F) if topology is None else topology
         x, y, _, _ = screen_coords(clip.detach(), H, W)  # (B,N)
         nF = F.shape[0]
-        if "screen" in frags._cache and clip is frags.clip and frags.faces is F:
-            corners, facing = frags._cache["screen"]  # the torch rasteriser's, the same formula
+        if frags.screen is not None and clip is frags.clip and frags.faces is F:
+            corners, facing = frags.screen  # the torch rasteriser's, the same formula
         else:
             X, Y = corner_table([x, y], F)  # 3 corners of (B*F,) each
             facing = (((X[1] - X[0]) * (Y[2] - Y[0]) - (X[2] - X[0]) * (Y[1] - Y[0])) < 0).reshape(B, nF)

@@ -34,11 +34,12 @@ def _thumbnails(vertices: np.ndarray, faces: np.ndarray, size: int) -> list[byte
     import torch
 
     from meshup_nb.export import render_preview
-    from meshup_nb.render import ring_cameras
+    from meshup_nb.render import RenderCache, ring_cameras
 
     everything = torch.as_tensor(np.asarray(vertices, dtype=np.float32).reshape(-1, 3))
     camera = ring_cameras(1, everything, elevation=20.0, distance=3.0, fov=45.0)
-    return [png_bytes(render_preview(V, faces, camera, size)[0]) for V in vertices]
+    cache = RenderCache()
+    return [png_bytes(render_preview(V, faces, camera, size, cache=cache)[0]) for V in vertices]
 
 
 class KeyframeGallery:

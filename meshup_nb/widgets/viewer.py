@@ -27,6 +27,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from meshup_nb.mesh import unit_box
+
 __all__ = [
     "BACKENDS",
     "PICKING_BACKENDS",
@@ -773,12 +775,11 @@ def cluster_vertices(vertices: np.ndarray, faces: np.ndarray, max_faces: int) ->
 
     vertices : (N,3), faces : (F,3) -> keep : (K,) vertex ids, faces : (F',3) int over keep.
     """
-    V = np.asarray(vertices, dtype=np.float64)
     F = np.asarray(faces, dtype=np.int64)
-    lo, extent = V.min(0), max(float(np.ptp(V, axis=0).max()), 1e-12)
+    X = unit_box(vertices, "cluster_vertices").apply(vertices) + 0.5  # in [0, 1]: cell k of n is [k/n, (k+1)/n)
 
     def cluster(cells_per_side: float):
-        keys = np.floor((V - lo) / extent * cells_per_side).astype(np.int64)
+        keys = np.floor(X * cells_per_side).astype(np.int64)
         _, first, label = np.unique(keys, axis=0, return_index=True, return_inverse=True)
         G = label.ravel()[F]
         G = G[(G[:, 0] != G[:, 1]) & (G[:, 1] != G[:, 2]) & (G[:, 0] != G[:, 2])]

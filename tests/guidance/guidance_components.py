@@ -9,6 +9,7 @@ from __future__ import annotations
 import torch
 
 from meshup_nb.guidance import CLIPTextEncoder, Denoiser, T5TextEncoder
+from meshup_nb.guidance.backend import IF_PROFILE, SD_PROFILE
 
 WORDS = ["<pad>", "</s>", "<unk>", "<s>", "a", "dog", "cat", "turtle", "bunny", ",", "3d", "rendering", "red", "blue"]
 TEXT_DIM = 12
@@ -104,21 +105,21 @@ def alphas_cumprod():
 def if_denoiser() -> Denoiser:
     return Denoiser(
         make_if_unet(), T5TextEncoder(make_t5(), make_tokenizer()), alphas_cumprod(),
-        resolution=16, suffix=SUFFIX, default_guidance_scale=100.0,
+        resolution=16, suffix=SUFFIX, default_guidance_scale=100.0, profile=IF_PROFILE,
     )
 
 
 def sd_denoiser() -> Denoiser:
     return Denoiser(
         make_sd_unet(), CLIPTextEncoder(make_clip(), make_tokenizer(bos=True, max_length=8)), alphas_cumprod(),
-        resolution=16, suffix=SUFFIX, default_guidance_scale=7.5,
+        resolution=16, suffix=SUFFIX, default_guidance_scale=7.5, profile=SD_PROFILE,
     )
 
 
 def sd_latent_denoiser() -> Denoiser:
     return Denoiser(
         make_sd_unet(in_channels=4, sample_size=8), CLIPTextEncoder(make_clip(), make_tokenizer(bos=True, max_length=8)),
-        alphas_cumprod(), resolution=16, vae=make_vae(), suffix=SUFFIX, default_guidance_scale=7.5,
+        alphas_cumprod(), resolution=16, vae=make_vae(), suffix=SUFFIX, default_guidance_scale=7.5, profile=SD_PROFILE,
     )
 
 

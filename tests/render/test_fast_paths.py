@@ -14,7 +14,7 @@ import pytest
 import torch
 import torch.nn.functional as Fn
 
-from meshup_nb.render import Cameras, RenderConfig, rasterize, render, ring_cameras
+from meshup_nb.render import Cameras, RenderCache, RenderConfig, rasterize, render, ring_cameras
 from meshup_nb.render import raster as raster_mod
 from meshup_nb.render import shading as shading_mod
 
@@ -55,6 +55,29 @@ def test_render_matches_the_renderer_before_the_fast_paths(name):
     scale = t["grad"].abs().max()
     assert scale > 1.0
     assert (grad - t["grad"]).abs().max() <= 1e-8 * scale
+
+
+def test_a_render_cache_changes_nothing_and_follows_the_faces(bumpy_sphere):
+    V, F = bumpy_sphere
+    cams = ring_cameras(3, V, elevation=20.0, fov=40.0).to(dtype=D)
+    cfg = RenderConfig(raster_res=32, out_res=16)
+    cache = RenderCache()
+
+    def image_and_grad(F, cache=None):
+        Vr = V.clone().requires_grad_(True)
+        images = render(Vr, F, cams, cfg, cache=cache).images
+        (images * torch.linspace(0, 1, images.numel(), dtype=D).reshape(images.shape)).sum().backward()
+        return images.detach(), Vr.grad
+
+    for a, b in zip(image_and_grad(F), image_and_grad(F, cache)):
+        assert torch.equal(a, b)
+    topology = cache.topology(F)
+    image_and_grad(F.clone(), cache)  # the same faces in a new tensor: the topology is kept
+    assert cache.topology(F) is topology
+    reordered = F.flip(0)  # other face ids: a stale adjacency would walk the wrong faces
+    for a, b in zip(image_and_grad(reordered), image_and_grad(reordered, cache)):
+        assert torch.equal(a, b)
+    assert torch.equal(cache.topology(reordered).faces, reordered)
 
 
 def test_headlight_fast_path_equals_the_general_formula(bumpy_sphere, monkeypatch):
@@ -116,7 +139,7 @@ def test_rasterising_views_in_chunks_equals_one_batch(bumpy_sphere, monkeypatch)
     chunked = rasterize(V, F, cams, 40)
     for name in ("face_id", "pix", "pix_face", "pix_bary", "pix_depth"):
         assert torch.equal(getattr(whole, name), getattr(chunked, name)), name
-    for a, b in zip(whole._cache["screen"], chunked._cache["screen"]):
+    for a, b in zip(whole.screen, chunked.screen):
         assert torch.equal(a, b)
 
 

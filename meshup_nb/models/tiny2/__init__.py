@@ -10,7 +10,7 @@ MODEL_CARD.md for its training and measurements.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -145,6 +145,7 @@ def make_denoiser(vae, unet, text_encoder, config: Tiny2Config, device: str | to
     """A latent :class:`meshup_nb.guidance.Denoiser` over the three parts (all put in eval mode with
     gradients off); ``vae.config.scaling_factor`` must already hold the trained latent scale."""
     from meshup_nb.guidance import Denoiser
+    from meshup_nb.models.tiny2.profile import TINY2_PROFILE
 
     for module in (vae, unet, text_encoder):
         module.to(device).eval().requires_grad_(False)
@@ -158,8 +159,7 @@ def make_denoiser(vae, unet, text_encoder, config: Tiny2Config, device: str | to
         default_guidance_scale=config.guidance_scale,
         device=device,
         name="tiny2",
-        camera=config.camera_config(),
-        bundled="tiny2",
+        profile=replace(TINY2_PROFILE, camera=config.camera_config()),
     )
 
 
