@@ -49,12 +49,14 @@ class CheckpointError(RuntimeError):
 def state_dict(deformer, folder: str | os.PathLike | None = None) -> dict:
     """Everything ``resume`` needs to continue ``deformer`` bit for bit (learned concepts' artifacts
     without a file are saved into ``folder``)."""
+    rngs = deformer.rngs.state_dict()
     return dict(
         version=CHECKPOINT_VERSION,
         J=deformer.J.detach().cpu().clone(),
         optimizer=deformer.optimizer.state_dict(),
         roi=deformer.localizer.state_dict(),
-        generator=deformer.generator.get_state(),
+        generator=rngs["primary"],
+        generators=rngs["named"],  # the named streams (meshup_nb.rng); absent from older checkpoints
         step=deformer.step_count,
         history=list(deformer.history),
         config=deformer.config.to_dict(),
@@ -132,7 +134,7 @@ def load_state(deformer, state: dict) -> None:
     try:
         deformer.optimizer.load_state_dict(state["optimizer"])
         deformer.localizer.load_state_dict(state["roi"])
-        deformer.generator.set_state(state["generator"])
+        deformer.rngs.load_state_dict({"primary": state["generator"], "named": state.get("generators", {})})
     except (ValueError, RuntimeError, KeyError, TypeError, IndexError) as exc:
         raise CheckpointError(f"checkpoint optimiser / ROI / RNG state does not fit this run "
                               f"({type(exc).__name__}: {exc}); {_DAMAGED}") from exc
@@ -140,7 +142,7 @@ def load_state(deformer, state: dict) -> None:
         deformer.J.copy_(state["J"].to(deformer.J))
     deformer.step_count = int(state["step"])
     deformer.history = list(state["history"])
-    deformer._vertices = None  # solved on demand from the restored J
+    deformer.invalidate_vertices()  # solved on demand from the restored J
 
 
 def _verify_zip(path: Path) -> None:
@@ -180,11 +182,14 @@ def _check(state: dict, path: Path) -> None:
     opt = state["optimizer"]
     if not isinstance(opt, dict) or not {"state", "param_groups"} <= set(opt):
         bad("the optimizer entry is not an Adam state dict")
-    gen = state["generator"]
-    try:
-        torch.Generator(device="cpu").set_state(gen)
-    except (TypeError, RuntimeError, ValueError) as exc:
-        bad(f"the random generator state is invalid ({exc})")
+    named = state.get("generators", {})
+    if not isinstance(named, dict):
+        bad(f"generators must be a dict of named generator states, got {type(named).__name__}")
+    for name, gen in [("the random generator", state["generator"])] + [(f"generator {n!r}", g) for n, g in named.items()]:
+        try:
+            torch.Generator(device="cpu").set_state(gen)
+        except (TypeError, RuntimeError, ValueError) as exc:
+            bad(f"{name} state is invalid ({exc})")
     concepts = state["concepts"]
     if not isinstance(concepts, list) or not concepts or not all(isinstance(c, dict) and isinstance(c.get("prompt"), str)
                                                                   for c in concepts):

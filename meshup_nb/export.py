@@ -139,7 +139,7 @@ def metrics(deformer) -> dict:
         mean_displacement=float(disp.mean()),
         max_displacement=float(disp.max()),
         roi_vertices={d.concepts[c].name: int(d.roi.vertex_mask(c).sum())
-                      for c in d.localized if int(d.roi.updates[c]) > 0},
+                      for c in d.localizer.mapped},
     )
 
 

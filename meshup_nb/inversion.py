@@ -409,7 +409,7 @@ class TextualInversion:
         the model input (B,C,h,w). Differentiable in ``self.vector`` only."""
         den = self.denoiser
         with torch.no_grad():
-            x_t = den.add_noise(den.prepare(images), noise.to(den.device), t)
+            x_t, _ = den.noised(den.prepare(images), t, noise=noise)
         with _substitute(den, self.token_id, self.vector):
             emb = den.text_encoder([den.prompt_text(self.prompt)])
         eps = den.predict_noise(x_t, t, emb.expand(len(images), -1, -1))

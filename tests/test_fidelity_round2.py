@@ -11,7 +11,8 @@ from tiny_random import random_tiny_denoiser
 from meshup_nb.deform import DeformConfig, Deformer
 from meshup_nb.guidance import AttentionControl, BlendedScoreDistillation, GuidanceConfig
 from meshup_nb.keyframes import simplex_grid
-from meshup_nb.lora import LoRAConfig, fit_source_lora, remove_adapters, source_attention_rows, source_cross_attention
+from meshup_nb.localize_passes import source_attention_rows, source_cross_attention
+from meshup_nb.lora import LoRAConfig, fit_source_lora, remove_adapters
 from meshup_nb.mesh import icosphere
 from meshup_nb.render import ring_cameras
 from meshup_nb.roi import CaptureTargets, Localizer, ROIConfig

@@ -14,7 +14,7 @@ TOOLING = ("meshup_nb.models.tiny.train", "meshup_nb.models.tiny.card", "meshup_
            "meshup_nb.models.tiny2.probe")
 # lowest first; a module may import its own layer and those below (the package's layering rule)
 LAYERS = [
-    ("meshup_nb.config", "meshup_nb.fileio", "meshup_nb.prompts", "meshup_nb.names"),
+    ("meshup_nb.config", "meshup_nb.fileio", "meshup_nb.prompts", "meshup_nb.names", "meshup_nb.rng"),
     ("meshup_nb.mesh",),
     ("meshup_nb.geodesic",),
     ("meshup_nb.solver",),
@@ -24,8 +24,10 @@ LAYERS = [
     ("meshup_nb.models.tiny2",),  # the second model's definition and loaders wrap it in a Denoiser
     ("meshup_nb.registry", "meshup_nb.roi", "meshup_nb.metrics", "meshup_nb.tokens"),
     ("meshup_nb.concepts", "meshup_nb.inversion", "meshup_nb.lora"),
-    ("meshup_nb.deform_config",),
-    ("meshup_nb.checkpoint", "meshup_nb.export"),
+    ("meshup_nb.localize_passes",),  # the source LoRA's passes use lora's adapters
+    ("meshup_nb.deform_config", "meshup_nb.deform_checks"),
+    ("meshup_nb.checkpoint", "meshup_nb.export", "meshup_nb.step_state"),
+    ("meshup_nb.deform_io",),
     ("meshup_nb.deform",),
     ("meshup_nb.keyframes",),
     ("meshup_nb.widgets",),

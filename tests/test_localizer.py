@@ -269,7 +269,7 @@ def test_two_d_mask_source_masks_a_run_from_its_first_step(sphere, random_denois
 
 def test_inverse_mask_term_with_a_source_lora_adds_its_cross_attention_outside_the_mask(sphere, random_denoiser,
                                                                                        monkeypatch):
-    import meshup_nb.deform as deform_module
+    import meshup_nb.localize_passes as passes_module
     from meshup_nb.guidance import BlendedScoreDistillation
     from meshup_nb.lora import LoRAConfig, fit_source_lora, remove_adapters
     from meshup_nb.roi import ROIAccumulator
@@ -282,7 +282,7 @@ def test_inverse_mask_term_with_a_source_lora_adds_its_cross_attention_outside_t
                  config=DeformConfig(iterations=4, views=3, raster_res=64, roi=ROIConfig(warmup=0.0)), source_lora=src)
     seen = {"masks": [], "plain": [], "source": []}
     call, view_masks = BlendedScoreDistillation.__call__, ROIAccumulator.view_masks
-    cross = deform_module.source_cross_attention
+    cross = passes_module.source_cross_attention
 
     def spy_call(self, images, targets, weights, *, masks=None, **kw):
         seen["masks"].append((masks, list(seen["plain"][-2:]), seen["source"][-1] if seen["source"] else None))
@@ -291,7 +291,7 @@ def test_inverse_mask_term_with_a_source_lora_adds_its_cross_attention_outside_t
     monkeypatch.setattr(BlendedScoreDistillation, "__call__", spy_call)
     monkeypatch.setattr(ROIAccumulator, "view_masks", lambda *a, **k: seen["plain"].append(view_masks(*a, **k))
                         or seen["plain"][-1])
-    monkeypatch.setattr(deform_module, "source_cross_attention", lambda *a, **k: seen["source"].append(cross(*a, **k))
+    monkeypatch.setattr(passes_module, "source_cross_attention", lambda *a, **k: seen["source"].append(cross(*a, **k))
                         or seen["source"][-1])
     try:
         d.run(progress=False)

@@ -262,7 +262,7 @@ class MeshUpApp:
 
     def _roi_snapshot(self, deformer) -> np.ndarray | None:
         c = self.overlay_concept
-        if c is None or int(deformer.roi.updates[c]) == 0:
+        if c is None or not deformer.roi.has_updates(c):
             return None
         return deformer.roi_map(c)
 
