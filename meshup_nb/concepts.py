@@ -238,28 +238,46 @@ class Concept:
         concept) or None for a text concept."""
         return self.extras.get("embedding", self.extras.get("lora"))
 
+    def _has_file(self) -> bool:
+        """Whether the learned artifact's recorded file still holds the recorded content."""
+        path = self.extras.get("path")
+        return path is not None and Path(path).is_file() and _sha256(Path(path)) == self.extras.get("sha256")
+
+    def save_artifact(self, folder: str | os.PathLike) -> Concept:
+        """This concept with its learned artifact on file: itself when it is a text concept or its
+        file (``extras["path"]``) still holds the recorded content; otherwise a copy recording the
+        file the artifact is saved to in ``folder``, ``concept_<kind>_<hash of its content>.safetensors``,
+        so two concepts never share a file unless they hold the same artifact. A file of that name
+        already holding this artifact is kept as it is, so records written earlier stay true."""
+        artifact = self.artifact
+        if artifact is None or self._has_file():
+            return self
+        path = inside(folder, f"concept_{self.kind}_{_artifact_key(artifact)[:16]}.safetensors")
+        try:
+            same = path.is_file() and _artifact_key(type(artifact).load(path)) == _artifact_key(artifact)
+        except ValueError:  # a damaged file of that name is written again
+            same = False
+        if not same:
+            artifact.save(path)
+        return replace(self, extras={**self.extras, "path": str(path), "sha256": _sha256(path)})
+
     def to_dict(self, folder: str | os.PathLike | None = None) -> dict:
-        """A JSON-able dict that :meth:`from_dict` turns back into this concept.
+        """A JSON-able dict that :meth:`from_dict` turns back into this concept; it writes nothing.
 
         A learned concept's artifact is referenced by file, sha256 and the base model's identity
-        (name and fingerprint), never copied into the dict. Its file is the one it was saved to or
-        loaded from (``extras["path"]``) while that still has the recorded content; otherwise it is
-        saved into ``folder`` as ``concept_<kind>_<hash of its content>.safetensors`` (no folder:
-        ValueError), so two concepts never share a file unless they hold the same artifact.
-        A path inside ``folder`` is stored relative to it, so the folder can move."""
+        (name and fingerprint), never copied into the dict: its file is the one it was saved to or
+        loaded from (``extras["path"]``, see :meth:`save_artifact`), which must still hold the
+        recorded content (ValueError otherwise). A path inside ``folder`` is stored relative to it,
+        so the folder can move."""
         data = dict(prompt=self.prompt, kind=self.kind, name=self.name,
                     control=None if self.control is None else self.control.tolist())
         artifact = self.artifact
         if artifact is None:
             return data
-        path = self.extras.get("path")
-        if path is None or not Path(path).is_file() or _sha256(Path(path)) != self.extras.get("sha256"):
-            if folder is None:
-                raise ValueError(f"concept {self.name!r}: its learned {_ARTIFACT[self.kind]} has no file yet; "
-                                 f"save it (concept.artifact.save(path)) or give a folder to write it into")
-            path = artifact.save(inside(folder, f"concept_{self.kind}_{_artifact_key(artifact)[:16]}.safetensors"))
-            self.extras.update(path=str(path), sha256=_sha256(Path(path)))
-        path = Path(path)
+        if not self._has_file():
+            raise ValueError(f"concept {self.name!r}: its learned {_ARTIFACT[self.kind]} has no file yet (or its "
+                             f"file changed); save it first: concept = concept.save_artifact(folder)")
+        path = Path(self.extras["path"])
         if folder is not None and path.resolve().is_relative_to(Path(folder).resolve()):
             stored = str(path.resolve().relative_to(Path(folder).resolve()))
         else:
@@ -435,10 +453,8 @@ def check_prompt(denoiser, prompt: str) -> None:
     a vocabulary word besides the filler ("a", "an", "3d", "rendering", ","), since its tokenizer
     drops everything else and such a prompt would silently run as the empty one. Unknown words
     fail in the encoding that follows."""
-    from meshup_nb.tokens import token_registry
-
     tok = denoiser.text_encoder.tokenizer
-    installed = set(token_registry(denoiser))
+    installed = set(denoiser.tokens)
     if hasattr(tok, "get_added_vocab"):  # tokens added to a Hugging Face tokenizer by other means
         installed |= set(tok.get_added_vocab())
     unlearned = [t for t in dict.fromkeys(_TOKEN.findall(prompt.lower())) if t not in installed]

@@ -3,7 +3,7 @@ denoiser-dependent defaults that fill its ``None`` fields."""
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import InitVar, dataclass, field
+from dataclasses import dataclass, field
 from typing import Literal
 
 from meshup_nb.config import ConfigError, apply_paths, check_fields, from_dict, get_path, ranged, replace_path, to_dict
@@ -87,12 +87,9 @@ class DeformConfig:
     checkpoint_every: int = ranged(50, ge=1)  # steps between checkpoints (with a checkpoint path): here, a Ctrl-C loses <= 50
     # drives cameras, timesteps and noise: here, any fixed value in torch.Generator.manual_seed's range
     seed: int = ranged(0, ge=0, le=2**64 - 1)
-    raster_res: InitVar[int | None] = None  # the old name of render.raster_res (not a field: to_dict writes render's)
 
-    def __post_init__(self, raster_res: int | None) -> None:
+    def __post_init__(self) -> None:
         check_fields(self)  # types, finiteness and every field's ranged() bounds
-        if raster_res is not None:
-            object.__setattr__(self, "render", replace_path(self.render, "raster_res", raster_res))
 
     def to_dict(self) -> dict:
         return to_dict(self)
@@ -120,7 +117,19 @@ class DeformConfig:
         return apply_paths(config, _legacy_items(key, value))
 
 
-# read as render.raster_res; set after the class is built, so the InitVar keeps its None default
+def _with_old_raster_res(init):
+    # the keyword of before the render section: not a field, so to_dict writes render.raster_res
+    # alone and dataclasses.replace never passes it again over a new render section
+    def __init__(self, *args, raster_res: int | None = None, **kwargs) -> None:
+        init(self, *args, **kwargs)
+        if raster_res is not None:
+            object.__setattr__(self, "render", replace_path(self.render, "raster_res", raster_res))
+
+    __init__.__doc__ = init.__doc__
+    return __init__
+
+
+DeformConfig.__init__ = _with_old_raster_res(DeformConfig.__init__)
 DeformConfig.raster_res = property(lambda self: self.render.raster_res,
                                    doc="The old name of render.raster_res (DeformConfig(raster_res=...) sets it).")
 

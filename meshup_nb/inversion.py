@@ -39,7 +39,6 @@ from meshup_nb.tokens import (
     model_fingerprint,
     release_token,
     token_id,
-    token_registry,
 )
 
 __all__ = [
@@ -308,7 +307,7 @@ def install_embedding(denoiser: Denoiser, embedding: LearnedEmbedding) -> Learne
     dim = denoiser.text_encoder.embedding.embedding_dim
     if embedding.vector.shape != (dim,):
         raise ModelMismatchError(f"embedding has shape {tuple(embedding.vector.shape)}, this text encoder needs ({dim},)")
-    registry = token_registry(denoiser)
+    registry = denoiser.tokens
     owner = embedding.name or embedding.token
     token = embedding.token
     if token in registry:

@@ -35,7 +35,7 @@ from meshup_nb.guidance import Denoiser
 from meshup_nb.inversion import LearnedEmbedding, install_embedding, prepare_images
 from meshup_nb.mesh import Mesh
 from meshup_nb.render import CameraConfig, RenderCache, RenderConfig, render, sample_cameras
-from meshup_nb.tokens import check_identity, claim_token, model_fingerprint, release_token, token_id, token_registry
+from meshup_nb.tokens import check_identity, claim_token, model_fingerprint, release_token, token_id
 
 __all__ = [
     "LoRAAdapter",
@@ -241,7 +241,7 @@ def attach_adapter(denoiser: Denoiser, adapter: LoRAAdapter) -> LoRAAdapter:
                                                        name=adapter.name, template=adapter.template))
     if emb.token != adapter.token:  # its slot is taken here: it runs under another token
         adapter = replace(adapter, token=emb.token, name=_adapter_name(adapter.kind, emb.token))
-        token_registry(denoiser)[emb.token] = adapter.name
+        denoiser.tokens[emb.token] = adapter.name
     unet = denoiser.unet
     configs = _peft_configs(unet)
     if adapter.name in configs:
@@ -293,7 +293,7 @@ def remove_adapters(denoiser: Denoiser, adapters: Sequence[LoRAAdapter | str] | 
     unknown = [n for n in names if n not in attached]
     if unknown:
         raise ValueError(f"adapters {unknown} are not attached (attached: {sorted(attached)})")
-    registry = token_registry(denoiser)
+    registry = denoiser.tokens
     for n in names:
         unet.delete_adapters(n)
         for token in [t for t, owner in registry.items() if owner == n]:
@@ -418,7 +418,7 @@ def _fit(denoiser: Denoiser, instance: Callable[[int, torch.Generator], torch.Te
 
     token = claim_token(den, kind, token=token)
     name = _adapter_name(kind, token)
-    token_registry(den)[token] = name  # the adapter owns its token: remove_adapters frees it
+    den.tokens[token] = name  # the adapter owns its token: remove_adapters frees it
     if name in _peft_configs(unet):
         unet.delete_adapters(name)
     alpha = float(c.rank if c.alpha is None else c.alpha)

@@ -13,10 +13,8 @@ from torch import nn
 
 from meshup_nb.guidance import Denoiser
 
-__all__ = ["ModelMismatchError", "model_fingerprint", "check_identity", "token_registry", "token_id", "claim_token",
-           "release_token", "init_vector"]
-
-_REGISTRY = "_meshup_tokens"  # attribute on the text encoder: {token: owner} of claimed tokens
+__all__ = ["ModelMismatchError", "model_fingerprint", "check_identity", "token_id", "claim_token", "release_token",
+           "init_vector"]
 
 
 class ModelMismatchError(ValueError):
@@ -53,15 +51,7 @@ def check_identity(denoiser: Denoiser, model: str | None, fingerprint: str, what
         )
 
 
-# ---- token slots -------------------------------------------------------------------------------
-def token_registry(denoiser: Denoiser) -> dict[str, str]:
-    """{token: owner} of the tokens claimed on ``denoiser``'s text encoder (kept on the encoder)."""
-    enc = denoiser.text_encoder
-    if not hasattr(enc, _REGISTRY):
-        setattr(enc, _REGISTRY, {})
-    return getattr(enc, _REGISTRY)
-
-
+# ---- token slots (claimed ones are recorded in ``denoiser.tokens``, {token: owner}) ------------
 def token_id(denoiser: Denoiser, token: str) -> int:
     """The row of ``token`` in the text encoder's embedding table."""
     return denoiser.tokenizer.token_id(token)
@@ -75,7 +65,7 @@ def claim_token(denoiser: Denoiser, owner: str = "", token: str | None = None, i
     vocabulary) is added, the embedding table grows if it has no spare row, and the row starts at
     ``init``'s embedding (a word; None: the mean of the table).
     """
-    registry = token_registry(denoiser)
+    registry = denoiser.tokens
     if token is not None and token != token.lower():
         raise ValueError(f"tokens must be lower case (the text encoders lower-case prompts), got {token!r}")
     if token is not None and token in registry:
@@ -129,7 +119,7 @@ def init_vector(denoiser: Denoiser, init: str | None) -> torch.Tensor:
 
 def release_token(denoiser: Denoiser, token: str) -> None:
     """Free a claimed token slot (its embedding row keeps its value until it is claimed again)."""
-    registry = token_registry(denoiser)
+    registry = denoiser.tokens
     if token not in registry:
         raise KeyError(f"token {token!r} is not claimed; claimed: {sorted(registry)}")
     del registry[token]

@@ -161,7 +161,7 @@ def test_a_model_named_on_resume_loads_in_the_checkpoints_dtype(saved, sphere, t
     from meshup_nb import registry
 
     loads = []
-    monkeypatch.setitem(registry.LOADERS, "recorded-model", lambda **kw: loads.append(kw["dtype"]) or
+    monkeypatch.setitem(registry.LOADERS, "recorded-model", lambda options: loads.append(options.dtype) or
                         random_tiny_denoiser(0))
     path = _edited(saved, tmp_path, lambda s: {**s, "denoiser": "recorded-model"})
     d = Deformer.resume(path, source=sphere)

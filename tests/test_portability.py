@@ -65,9 +65,9 @@ def test_set_camera_keeps_the_bundled_models_training_views(tmp_path):
     assert recorded["fov"] == list(trained.fov)
 
 
-def tiny_by_another_name(**kwargs):
-    """A user's loader, in an importable module: the bundled model."""
-    return registry.LOADERS["tiny"](**kwargs)
+def tiny_by_another_name(options):
+    """A user's loader, in an importable module: the bundled model (its own profile with it)."""
+    return registry.LOADERS["tiny"](options)
 
 
 @pytest.fixture
@@ -81,12 +81,12 @@ def test_register_loader_adds_a_name_and_refuses_conflicts(own_registry):
     registry.register_loader("mine", tiny_by_another_name)
     den = registry.load_denoiser("mine")
     assert den.name == "mine" and den.bundled == "tiny2" and "mine" in registry.model_names()
-    assert registry.registered_loaders() == {"mine": "test_portability:tiny_by_another_name"}
+    assert registry.registered_loaders() == {"mine": ("test_portability:tiny_by_another_name", None)}
     registry.register_loader("mine", tiny_by_another_name)  # the same loader again: no conflict
     registry.register_loader("by-path", "test_portability:tiny_by_another_name")
     assert registry.LOADERS["by-path"] is tiny_by_another_name
     with pytest.raises(ValueError, match="'mine' is already registered .*replace=True"):
-        registry.register_loader("mine", lambda **kw: None)
+        registry.register_loader("mine", lambda options: None)
     registry.register_loader("mine", registry.LOADERS["tiny-v1"], replace=True)
     assert registry.load_denoiser("mine").bundled == "tiny-v1"
     for name, loader, message in [
@@ -104,9 +104,9 @@ def test_register_loader_adds_a_name_and_refuses_conflicts(own_registry):
 
 
 def test_restore_loaders_names_a_loader_a_worker_cannot_import(own_registry):
-    registry.register_loader("here-only", lambda **kw: registry.LOADERS["tiny"](**kw))
+    registry.register_loader("here-only", lambda options: registry.LOADERS["tiny"](options))
     added = registry.registered_loaders()
-    assert added == {"here-only": None}
+    assert added == {"here-only": (None, None)}
     del registry.LOADERS["here-only"]  # as in a fresh worker
     registry.restore_loaders(added)
     with pytest.raises(ValueError, match="'here-only' was registered in the parent process with a function this "

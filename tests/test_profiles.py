@@ -127,7 +127,8 @@ def test_a_backend_registered_with_a_profile_gets_its_own_defaults(own_registry)
     assert c.camera == CameraConfig(elevation=(10.0, 20.0))  # its views, and its curriculum
     assert c.late_camera == CameraConfig(elevation=(15.0, 20.0)) and c.late_camera_from == 1.0
     assert c.guidance.guidance_scale == 7.5  # the Denoiser's own scale where the profile names none
-    assert c.grad_accum is None and c.reg_weight is None  # a profile fills what it names, nothing else
+    # what it does not name takes the paper's settings
+    assert (c.grad_accum, c.reg_weight, c.roi.proximity) == (2, 500.0, 0.0)
     lora = LoRAConfig().resolved(den)
     assert (lora.iterations, lora.lr, lora.camera) == (13, 0.02, c.camera)
     assert InversionConfig().resolved(den).steps == 11

@@ -127,6 +127,20 @@ class T5TokenizerAdapter(HFTokenizerAdapter):
 
 
 # ---- profiles ----------------------------------------------------------------------------------
+# the paper's and the official code's settings: the defaults of the hub models, which nobody has
+# measured here, and of every setting a profile does not name
+PAPER_DEFORM = {
+    "lr": 0.0025,  # official code
+    "iterations": 2400,  # paper
+    "reg_weight": 500.0,  # official: 50000 * mean((J-I)^2) + 100 * sds
+    "late_camera_from": 1.0,  # official: one range throughout
+    "roi.proximity": 0.0,  # paper: the ROI comes from self-attention alone
+    "guidance.timesteps": "per_view",  # official code (one t per view); the paper does not say
+    "grad_accum": 2,  # paper: 16 renders per step; official code: 8 views x 2 accumulated steps (memory)
+    "roi.reduction": "sum",  # paper: V_R = sum_m P^-1(R_m)
+}
+
+
 class GenericProfileWarning(UserWarning):
     """A model was loaded without a ModelProfile and runs with GENERIC_PROFILE's defaults."""
 
@@ -139,8 +153,8 @@ class ModelProfile:
     deform : {dotted DeformConfig path: default} for the settings a DeformConfig leaves ``None``
         (``deform_config.resolve_config``): lr, iterations, reg_weight, grad_accum,
         late_camera_from, guidance.timesteps, roi.proximity, roi.reduction, and
-        guidance.guidance_scale where it is not the Denoiser's ``default_guidance_scale``; any
-        other path of the tree may be given too. Stored as (path, value) pairs.
+        guidance.guidance_scale where it is not the Denoiser's ``default_guidance_scale``. The
+        paths it does not name take the paper's (PAPER_DEFORM). Stored as (path, value) pairs.
     inversion_steps : ``InversionConfig.steps`` when left None.
     lora_iterations, lora_lr : ``LoRAConfig.iterations`` / ``lr`` when left None.
     camera : the views renders for this model come from (its training distribution); None: the
@@ -166,7 +180,7 @@ class ModelProfile:
 
     def __post_init__(self) -> None:
         # pairs, not a dict: the profile stays immutable, comparable and picklable
-        object.__setattr__(self, "deform", tuple(dict(self.deform).items()))
+        object.__setattr__(self, "deform", tuple({**PAPER_DEFORM, **dict(self.deform)}.items()))
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f"a ModelProfile needs a non-empty name, got {self.name!r}")
         if self.camera is not None and not isinstance(self.camera, CameraConfig):
@@ -189,18 +203,6 @@ class ModelProfile:
         return self.camera if self.camera is not None else CameraConfig()
 
 
-# the paper's and the official code's settings: the defaults of the hub models, which nobody has
-# measured here
-PAPER_DEFORM = {
-    "lr": 0.0025,  # official code
-    "iterations": 2400,  # paper
-    "reg_weight": 500.0,  # official: 50000 * mean((J-I)^2) + 100 * sds
-    "late_camera_from": 1.0,  # official: one range throughout
-    "roi.proximity": 0.0,  # paper: the ROI comes from self-attention alone
-    "guidance.timesteps": "per_view",  # official code (one t per view); the paper does not say
-    "grad_accum": 2,  # paper: 16 renders per step; official code: 8 views x 2 accumulated steps (memory)
-    "roi.reduction": "sum",  # paper: V_R = sum_m P^-1(R_m)
-}
 _PAPER = dict(deform=PAPER_DEFORM,
               inversion_steps=3000,  # diffusers textual_inversion README
               lora_iterations=500, lora_lr=1e-4)  # diffusers DreamBooth-LoRA example

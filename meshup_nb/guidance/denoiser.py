@@ -170,6 +170,8 @@ class Denoiser:
         self.attention_slice = attention_slice
         self.name = name
         self.profile = profile if profile is not None else GENERIC_PROFILE
+        # {token: owner} of the learned tokens claimed on this text encoder (meshup_nb.tokens)
+        self.tokens: dict[str, str] = {}
         self._cache: dict[str, torch.Tensor] = {}
         self._cache_key: tuple[int, int] | None = None
 

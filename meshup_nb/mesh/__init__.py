@@ -25,7 +25,8 @@ vertices that faces use, so one stray point far away changes nothing.
 One job a module: ``core`` (the :class:`Mesh` type and :func:`icosphere`), ``repair`` (validation,
 repair and diagnosis), ``files`` (the OBJ/PLY checks and the file's own vertex numbering),
 ``trimesh_io`` (reading and writing through trimesh), ``geometry`` (areas, normals, edge lengths,
-components, the unit box), ``checks`` (array checks and :class:`MeshError`).
+components, the unit box), ``simplify`` (a coarse stand-in by vertex clustering), ``checks`` (array checks
+and :class:`MeshError`).
 
 Nothing here knows about torch.
 """

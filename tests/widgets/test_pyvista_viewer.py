@@ -179,7 +179,7 @@ def test_clicks_on_a_textured_mesh_return_welded_vertex_ids(seamed_cube):
 
 def test_cluster_vertices_keeps_a_subset_within_the_face_budget():
     from meshup_nb.mesh import icosphere
-    from meshup_nb.widgets.viewer import cluster_vertices
+    from meshup_nb.mesh.simplify import cluster_vertices
 
     m = icosphere(4)  # 5120 faces
     keep, faces = cluster_vertices(m.vertices, m.faces, 600)
