@@ -22,8 +22,8 @@ _EXPORTS = {
     "Denoiser": "meshup_nb.guidance",
     "load_denoiser": "meshup_nb.registry",
     "register_loader": "meshup_nb.registry",
-    "LoaderOptions": "meshup_nb.guidance.backend",
-    "ModelProfile": "meshup_nb.guidance.backend",
+    "LoaderOptions": "meshup_nb.backend",
+    "ModelProfile": "meshup_nb.backend",
     "GuidanceConfig": "meshup_nb.guidance",
     "BlendedScoreDistillation": "meshup_nb.guidance",
     "ROIAccumulator": "meshup_nb.roi",
@@ -35,6 +35,12 @@ _EXPORTS = {
     "KeyframeSet": "meshup_nb.keyframes",
     "BlendSpace": "meshup_nb.keyframes",
     "simplex_grid": "meshup_nb.keyframes",
+    "BernsteinField": "meshup_nb.blendfield",
+    "ConstantJacobians": "meshup_nb.blendfield",
+    "WeightSchedule": "meshup_nb.blendfield",
+    "ShapePath": "meshup_nb.blendfield",
+    "save_field": "meshup_nb.blendfield",
+    "load_field": "meshup_nb.blendfield",
 }
 
 __all__ = sorted(_EXPORTS)

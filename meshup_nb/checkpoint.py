@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from meshup_nb.concepts import Concept, ConceptArtifactError
+from meshup_nb.concepts import Concept, ConceptArtifactError, concept_records
 from meshup_nb.config import ConfigError, to_dict
 from meshup_nb.deform_config import DeformConfig
 from meshup_nb.fileio import atomic_path
@@ -60,7 +60,7 @@ def state_dict(deformer, folder: str | os.PathLike | None = None) -> dict:
         step=deformer.step_count,
         history=list(deformer.history),
         config=deformer.config.to_dict(),
-        concepts=[c.to_dict(folder) for c in deformer.concepts],
+        concepts=concept_records(deformer.concepts, folder),
         weights=list(deformer.weights),
         mesh=dict(vertices=deformer.source.vertices, faces=deformer.source.faces, path=deformer.source.source),
         **setup_record(deformer.denoiser, deformer.source_lora),

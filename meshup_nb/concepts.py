@@ -26,6 +26,7 @@ __all__ = [
     "as_concepts",
     "control_ids",
     "check_prompt",
+    "concept_records",
     "image_concept",
     "load_concept",
     "mesh_concept",
@@ -378,6 +379,13 @@ def as_concepts(items) -> list[Concept]:
         raise ValueError(f"learned concepts {twice} are given more than once; give each learned concept a "
                          f"distinct name (name=...)")
     return concepts
+
+
+def concept_records(concepts, folder: str | os.PathLike | None = None) -> list[dict]:
+    """:meth:`Concept.to_dict` of each concept, for manifests, checkpoints and config.json: a learned
+    artifact without a file is saved into ``folder`` first (:meth:`Concept.save_artifact`; no
+    folder: ValueError). The concepts themselves are left as they are."""
+    return [(c if folder is None else c.save_artifact(folder)).to_dict(folder) for c in concepts]
 
 
 # ---- learned concepts ----------------------------------------------------------------------------

@@ -2,10 +2,12 @@
 
 Per step (paper, section 3):  J (F,3,3) --solver--> V (N,3) --renderer--> B views --BSD--> SDS
 gradient, for ``grad_accum`` passes of views; loss = SDS + reg_weight * L_I (``reg_norm``: the
-official mean((J - I)^2) or the paper's sum_i ||J_i - I||); one Adam step on J. Localised concepts additionally
-capture the self-attention rows of their control vertices' pixels, splat them into the 3D ROI map
-V_R, and (several targets) mask their cross-attention by the rasterised 3D mask, or (one target)
-reset J outside the mask to I and re-solve at the end.
+official mean((J - I)^2) or the paper's sum_i ||J_i - I||); one Adam step on J. Each pass reads
+solve -> render -> plan -> guidance -> backward -> update: the Localizer (roi.py) plans what the
+guidance call needs (``before_guidance``: the masks R'_m, the pixels to capture, and its own UNet
+passes) and afterwards splats the captured self-attention rows into the 3D ROI map V_R
+(``after_guidance``); with one localised target J outside the mask is reset to I and re-solved at
+the end. A pass's timestep and noise are drawn once, before the plan: all its UNet passes share them.
 """
 from __future__ import annotations
 
@@ -202,14 +204,6 @@ class Deformer(DeformerIO):
         self.history.append(step_record(self.step_count, passes, reg.item(), c.reg_weight, t0, phases))
         return self.history[-1]
 
-    def regularizer(self) -> torch.Tensor:
-        """L_I / alpha of the current J: mean_i ||J_i - I||_F^2 ("squared_mean", official code) or
-        sum_i ||J_i - I||_F ("face_l2", paper); differentiable in J."""
-        diff = self.J - self._identity
-        if self.config.reg_norm == "squared_mean":
-            return (diff**2).mean()
-        return torch.linalg.matrix_norm(diff).sum()  # Frobenius per face; its gradient at J_i = I is 0
-
     def _accumulate_pass(self, n_passes: int, phases: dict[str, float]) -> dict:
         """Render ``views`` fresh views, back-propagate their SDS loss / n_passes into J.grad, and
         accumulate the ROI; returns this pass's diagnostics and adds its seconds to ``phases``."""
@@ -218,7 +212,7 @@ class Deformer(DeformerIO):
         clock.lap("solve")
         cameras = self._sample_views(V)
         out = render(V, self.faces, cameras, self.config.render, cache=self._render_cache)  # resolved once, in __init__
-        draw = self.guidance.draw(len(out.images), self.generator, step)  # t, noise: every pass of the step shares them
+        draw = self.guidance.draw(len(out.images), self.generator, step)  # t, noise: all UNet passes here share them
         clock.lap("render")
         plan = self.localizer.before_guidance(V, cameras, out.fragments, out.images, draw, step)  # R'_m, pixels to capture
         clock.lap("roi")
@@ -229,18 +223,6 @@ class Deformer(DeformerIO):
         self.localizer.after_guidance(plan, g)  # V_R += P^-1(R_m)
         clock.lap("roi")
         return dict(sds=g.loss.item(), t=g.t, grad_norm=g.grad_norm, masked=plan.masks is not None)
-
-    def _sample_views(self, V: torch.Tensor):
-        """This step's random cameras: ``late_camera`` from ``late_camera_from`` x iterations on."""
-        c = self.config
-        late = self.step_count >= int(c.late_camera_from * c.iterations)
-        return sample_cameras(c.views, V.detach(), c.late_camera if late else c.camera,
-                              generator=self.generator).to(self.device)
-
-    @property
-    def _adapters(self) -> list[str | None]:
-        """Per concept the name of its LoRA adapter (a mesh concept), or None."""
-        return [cn.extras["lora"].name if "lora" in cn.extras else None for cn in self.concepts]
 
     def _distill(self, images: torch.Tensor, plan: LocalizePlan, draw) -> GuidanceOutput:
         """The step's guidance call at its (t, noise) ``draw``, with the localisation plan's masks
@@ -253,6 +235,26 @@ class Deformer(DeformerIO):
         return self.guidance(images, [cn.prompt for cn in self.concepts], self.weights, masks=plan.masks,
                              capture_pixels=plan.capture_pixels, adapters=adapters, binary_masks=plan.binary_masks,
                              draw=draw)
+
+    def regularizer(self) -> torch.Tensor:
+        """L_I / alpha of the current J: mean_i ||J_i - I||_F^2 ("squared_mean", official code) or
+        sum_i ||J_i - I||_F ("face_l2", paper); differentiable in J."""
+        diff = self.J - self._identity
+        if self.config.reg_norm == "squared_mean":
+            return (diff**2).mean()
+        return torch.linalg.matrix_norm(diff).sum()  # Frobenius per face; its gradient at J_i = I is 0
+
+    def _sample_views(self, V: torch.Tensor):
+        """This step's random cameras: ``late_camera`` from ``late_camera_from`` x iterations on."""
+        c = self.config
+        late = self.step_count >= int(c.late_camera_from * c.iterations)
+        return sample_cameras(c.views, V.detach(), c.late_camera if late else c.camera,
+                              generator=self.generator).to(self.device)
+
+    @property
+    def _adapters(self) -> list[str | None]:
+        """Per concept the name of its LoRA adapter (a mesh concept), or None."""
+        return [cn.extras["lora"].name if "lora" in cn.extras else None for cn in self.concepts]
 
     def stop(self) -> None:
         """Ask a running ``run`` to stop after the current step (widgets' Stop button)."""

@@ -29,6 +29,11 @@ LEGACY_PATHS = {
 LEGACY_DROPPED = ("snapshot_every",)  # settings that no longer exist (nothing read them)
 
 
+def _is_legacy(key: str) -> bool:
+    """Whether ``key`` is a setting of the flat config of before the sections (_legacy_items reads it)."""
+    return key in LEGACY_PATHS or key in LEGACY_DROPPED or key == "t_range"
+
+
 def _deform_guidance() -> GuidanceConfig:
     # "auto": modified CFG for one target below weight 1 (self-blending), standard otherwise (this
     # project's rule, guidance.bsd.resolve_cfg); "modified" for a whole self-blending sweep, weight 1
@@ -104,7 +109,7 @@ class DeformConfig:
         data.setdefault("grad_accum", 1)
         if isinstance(data.get("guidance", {}), dict):
             data["guidance"] = {"timesteps": "per_step", **data.get("guidance", {})}
-        legacy = [(key, data.pop(key)) for key in list(data) if key in LEGACY_PATHS or key in ("t_range", *LEGACY_DROPPED)]
+        legacy = [(key, data.pop(key)) for key in list(data) if _is_legacy(key)]
         config = from_dict(cls, data)
         for key, value in legacy:
             config = cls.apply_legacy(config, key, value)
@@ -158,8 +163,7 @@ def apply_settings(config: DeformConfig, items, denoiser: Denoiser | None = None
     training distance and fov; without a denoiser, from the class defaults (the official ranges)."""
     paths = []
     for key, value in items:
-        paths += _legacy_items(key, value) if key in LEGACY_PATHS or key in ("t_range", *LEGACY_DROPPED) \
-            else [(key, value)]
+        paths += _legacy_items(key, value) if _is_legacy(key) else [(key, value)]
     start = None
     if denoiser is not None:
         resolved = resolve_config(DeformConfig(), denoiser)
@@ -170,12 +174,17 @@ def apply_settings(config: DeformConfig, items, denoiser: Denoiser | None = None
 def denoiser_defaults(denoiser: Denoiser) -> dict:
     """{dotted config path: value} for the settings left ``None``, from ``denoiser.profile`` (its
     ModelProfile: the bundled models' measured tables in models/tiny and models/tiny2, the paper's
-    for the hub models and for a model registered without a profile, guidance.backend)."""
+    for the hub models and for a model registered without a profile, meshup_nb.backend)."""
     profile = denoiser.profile
     camera = denoiser.camera_config()
     late = camera if profile.late_elevation is None else dataclasses.replace(camera, elevation=profile.late_elevation)
-    return {"guidance.guidance_scale": denoiser.default_guidance_scale, "camera": camera, "late_camera": late,
-            **profile.deform_defaults}
+    defaults = {"guidance.guidance_scale": denoiser.default_guidance_scale, "camera": camera, "late_camera": late,
+                **profile.deform_defaults}
+    try:  # a user's profile may name a setting that does not exist, or a value it does not take
+        apply_paths(DeformConfig(), defaults.items())
+    except ConfigError as exc:
+        raise ConfigError(f"model profile {profile.name!r} of {denoiser.name!r}: {exc}") from None
+    return defaults
 
 
 def resolve_config(config: DeformConfig, denoiser: Denoiser) -> DeformConfig:

@@ -28,7 +28,10 @@ class DeformerIO:
         return checkpoint_io.state_dict(self)
 
     def save_checkpoint(self, path: str | os.PathLike) -> Path:
-        """Write the full state (J, Adam, ROI, RNG, step, config) atomically: write, then rename."""
+        """Write the full state (J, Adam, ROI, RNG, step, config) atomically: write, then rename.
+        Learned concepts' artifacts without a file are saved beside it first, and the run records
+        those files from then on (later checkpoints and exports name them)."""
+        self.concepts = [c.save_artifact(Path(path).parent) for c in self.concepts]
         return checkpoint_io.save(self, path)
 
     def load_state_dict(self, state: dict) -> None:

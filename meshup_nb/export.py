@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from meshup_nb.concepts import concept_records
 from meshup_nb.fileio import OWNER_MARK, atomic_path, atomic_write_text, foreign_entries, mark_own
 from meshup_nb.mesh import Mesh
 from meshup_nb.names import check_name, inside
@@ -155,7 +156,7 @@ def describe(deformer, folder: str | os.PathLike | None = None) -> dict:
         source=d.source.source,
         vertices=d.mesh.n_vertices,
         faces=d.mesh.n_faces,
-        concepts=[c.to_dict(folder) for c in d.concepts],
+        concepts=concept_records(d.concepts, folder),
         weights=d.weights,
         denoiser=d.denoiser.name,
         dtype=dtype_name(d.denoiser.dtype),

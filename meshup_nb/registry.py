@@ -1,10 +1,10 @@
 """Denoisers by name: the registry of loaders (name -> ``load(options: LoaderOptions) -> Denoiser``)
 and of the model profiles that go with them.
 
-It sits above the Denoiser interface (guidance.denoiser, guidance.backend) and the models that fill
+It sits above the Denoiser interface (guidance.denoiser, meshup_nb.backend) and the models that fill
 it (the bundled models in models/tiny and models/tiny2, the diffusers hub models through
 ``guidance.denoiser.load_pretrained``), so neither imports the other. ``register_loader`` adds a
-name, with its :class:`~meshup_nb.guidance.backend.ModelProfile`; ``load_denoiser`` resolves names,
+name, with its :class:`~meshup_nb.backend.ModelProfile`; ``load_denoiser`` resolves names,
 Hugging Face ids, local diffusers folders and folders of second-generation bundled weights
 (``models.tiny2.export_weights``).
 """
@@ -17,7 +17,7 @@ import warnings
 
 import torch
 
-from meshup_nb.guidance.backend import GENERIC_PROFILE, GenericProfileWarning, Loader, LoaderOptions, ModelProfile
+from meshup_nb.backend import GENERIC_PROFILE, GenericProfileWarning, Loader, LoaderOptions, ModelProfile
 from meshup_nb.guidance.denoiser import MODEL_IDS, Denoiser, load_pretrained
 from meshup_nb.models import tiny, tiny2
 from meshup_nb.models.tiny.profile import TINY_V1_PROFILE
@@ -119,19 +119,6 @@ def _check_signature(name: str, loader: Loader) -> None:
         pass
 
 
-def _check_profile(name: str, profile: ModelProfile) -> None:
-    """Each deform default of ``profile`` at a setting that exists, with a value it takes."""
-    from meshup_nb.config import ConfigError, apply_paths
-    from meshup_nb.deform_config import DeformConfig
-
-    if not isinstance(profile, ModelProfile):
-        raise ValueError(f"profile for {name!r} must be a ModelProfile (meshup_nb.guidance.backend), got {profile!r}")
-    try:
-        apply_paths(DeformConfig(), profile.deform)
-    except ConfigError as exc:
-        raise ConfigError(f"profile {profile.name!r} for {name!r}: {exc}") from None
-
-
 def register_loader(name: str, loader: Loader | str, *, profile: ModelProfile | None = None,
                     replace: bool = False) -> None:
     """Make ``load_denoiser(name)`` call ``loader(options: LoaderOptions) -> Denoiser``: a function,
@@ -158,8 +145,8 @@ def register_loader(name: str, loader: Loader | str, *, profile: ModelProfile | 
     else:
         raise ValueError(f"loader for {name!r} must be a function or 'package.module:function', got {loader!r}")
     _check_signature(name, loader)
-    if profile is not None:
-        _check_profile(name, profile)
+    if profile is not None and not isinstance(profile, ModelProfile):
+        raise ValueError(f"profile for {name!r} must be a ModelProfile (meshup_nb.backend), got {profile!r}")
     # the same function again (a notebook cell run twice defines it anew) is no conflict
     if name in LOADERS and not replace:
         spec_before, profile_before = _ADDED.get(name, (None, None))
@@ -316,7 +303,7 @@ def load_denoiser(
         elif den.profile is GENERIC_PROFILE:
             warnings.warn(f"model {name!r} has no ModelProfile, so it runs with the generic one: "
                           f"{GENERIC_PROFILE.summary}. Register its own: register_loader({name!r}, loader, "
-                          f"profile=ModelProfile(...)) (meshup_nb.guidance.backend)", GenericProfileWarning,
+                          f"profile=ModelProfile(...)) (meshup_nb.backend)", GenericProfileWarning,
                           stacklevel=2)
     elif _is_tiny2_folder(name):
         den = tiny2.load_exported_denoiser(name, device=options.device, dtype=dtype)

@@ -4,6 +4,7 @@ reproductions, each refused with one line naming the flag, or read correctly).""
 import io
 import struct
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ from PIL import Image
 from tiny_random import random_tiny_denoiser
 
 from meshup_nb.cli import CLIError, _cached_artifact, main
-from meshup_nb.concepts import Concept, as_concepts, check_prompt, image_concept
+from meshup_nb.concepts import Concept, as_concepts, check_prompt, concept_records, image_concept
 from meshup_nb.deform import Deformer
 from meshup_nb.inversion import LearnedEmbedding, claim_token, install_embedding, prepare_images
 from meshup_nb.mesh import icosphere
@@ -124,18 +125,36 @@ def test_two_learned_concepts_with_one_name_are_refused_up_front():
 def test_same_named_artifacts_get_their_own_files_and_records_do_not_churn(tmp_path):
     den = random_tiny_denoiser()
     a, b = _learned(den, 0), _learned(den, 1)
-    first, second = a.to_dict(tmp_path), b.to_dict(tmp_path)
+    first, second = a.save_artifact(tmp_path).to_dict(tmp_path), b.save_artifact(tmp_path).to_dict(tmp_path)
     assert first["artifact"]["path"] != second["artifact"]["path"]
-    files = sorted(p.name for p in tmp_path.iterdir())
+    files = {p.name: p.stat().st_mtime_ns for p in tmp_path.iterdir()}
     assert len(files) == 2 and all(f.startswith("concept_image_") for f in files)
-    # writing the records again rewrites nothing: same dicts, same files
-    assert (a.to_dict(tmp_path), b.to_dict(tmp_path)) == (first, second)
-    assert sorted(p.name for p in tmp_path.iterdir()) == files
+    # saving and recording again rewrites nothing: same dicts, same files untouched
+    assert (a.save_artifact(tmp_path).to_dict(tmp_path), b.save_artifact(tmp_path).to_dict(tmp_path)) == (first, second)
+    assert {p.name: p.stat().st_mtime_ns for p in tmp_path.iterdir()} == files
     for record, concept in ((first, a), (second, b)):
         loaded = Concept.from_dict(record, folder=tmp_path)
         assert torch.equal(loaded.artifact.vector, concept.artifact.vector)
     # the same artifact saved by another concept object goes to the same file
-    assert _learned(den, 0).to_dict(tmp_path)["artifact"]["path"] == first["artifact"]["path"]
+    assert concept_records([_learned(den, 0)], tmp_path)[0]["artifact"]["path"] == first["artifact"]["path"]
+
+
+def test_recording_a_concept_writes_nothing_and_leaves_it_as_it_was(tmp_path):
+    den = random_tiny_denoiser()
+    concept = _learned(den, 0)
+    with pytest.raises(ValueError, match=r"has no file yet .*concept.save_artifact\(folder\)"):
+        concept.to_dict(tmp_path)
+    assert list(tmp_path.iterdir()) == [] and set(concept.extras) == {"embedding"}
+    saved = concept.save_artifact(tmp_path)
+    assert saved is not concept and set(concept.extras) == {"embedding"}  # the original is not changed
+    assert Path(saved.extras["path"]).parent == tmp_path and saved.to_dict(tmp_path)["artifact"]["path"] == \
+        Path(saved.extras["path"]).name
+    assert saved.save_artifact(tmp_path) is saved  # its file holds what it records: nothing to do
+    Path(saved.extras["path"]).write_bytes(b"changed")
+    with pytest.raises(ValueError, match="its file changed"):
+        saved.to_dict(tmp_path)
+    assert concept_records([saved], tmp_path) == concept_records([concept], tmp_path)  # written again, same name
+    assert Concept.from_dict(concept_records([saved], tmp_path)[0], folder=tmp_path).artifact.token == "<concept0>"
 
 
 def test_duplicate_names_on_the_command_line_are_refused_before_learning(tmp_path, capsys):

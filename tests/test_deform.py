@@ -5,9 +5,9 @@ import pytest
 import torch
 from tiny_random import random_tiny2_denoiser, random_tiny_denoiser
 
+from meshup_nb.backend import IF_PROFILE
 from meshup_nb.config import replace_path
 from meshup_nb.deform import CheckpointError, DeformConfig, Deformer
-from meshup_nb.guidance.backend import IF_PROFILE
 from meshup_nb.mesh import icosphere
 from meshup_nb.render import ring_cameras
 from meshup_nb.roi import ROIConfig

@@ -19,10 +19,12 @@ LAYERS = [
     ("meshup_nb.geodesic",),
     ("meshup_nb.solver",),
     ("meshup_nb.render",),
+    ("meshup_nb.backend",),  # what a denoiser backend provides: loader options, model profiles, tokenizer adapters
     ("meshup_nb.models.tiny",),
     ("meshup_nb.guidance",),
     ("meshup_nb.models.tiny2",),  # the second model's definition and loaders wrap it in a Denoiser
     ("meshup_nb.registry", "meshup_nb.roi", "meshup_nb.metrics", "meshup_nb.tokens"),
+    ("meshup_nb.blendfield",),  # J(w) over the blend simplex: Chamfer from metrics, used by deform
     ("meshup_nb.concepts", "meshup_nb.inversion", "meshup_nb.lora"),
     ("meshup_nb.localize_passes",),  # the source LoRA's passes use lora's adapters
     ("meshup_nb.deform_config", "meshup_nb.deform_checks"),

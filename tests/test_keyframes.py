@@ -4,7 +4,14 @@ import json
 import numpy as np
 import pytest
 
-from meshup_nb.keyframes import BlendSpace, KeyframeSet, export_glb_morph, render_morph_animation, simplex_grid
+from meshup_nb.keyframes import (
+    BlendSpace,
+    KeyframeSet,
+    closed_path,
+    export_glb_morph,
+    render_morph_animation,
+    simplex_grid,
+)
 from meshup_nb.mesh import Mesh, icosphere
 
 
@@ -49,6 +56,16 @@ def test_outside_the_hull_errors_or_clamps():
     with pytest.raises(ValueError, match="outside the hull"):
         inner.interpolate([1.0, 0.0])
     np.testing.assert_allclose(inner.interpolate([1.0, 0.0], clamp=True), inner.vertices[1], atol=1e-6)
+    # the weights a clamped interpolation shows: the nearest keyframe's outside, w itself inside
+    np.testing.assert_allclose(inner.reached([1.0, 0.0]), [0.75, 0.25], atol=1e-12)
+    np.testing.assert_allclose(inner.reached([0.4, 0.6]), [0.4, 0.6], atol=1e-12)
+
+
+def test_the_closed_path_visits_every_keyframe_and_returns():
+    W = simplex_grid(3, 1)
+    path = closed_path(W, frames_per_leg=2)
+    np.testing.assert_allclose(path, [W[0], (W[0] + W[1]) / 2, W[1], (W[1] + W[2]) / 2, W[2], (W[2] + W[0]) / 2],
+                               atol=1e-12)
 
 
 def test_naive_baseline_blends_corner_results():

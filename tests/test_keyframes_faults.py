@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from meshup_nb import keyframes as keyframes_mod
 from meshup_nb.cli import main
 from meshup_nb.concepts import Concept, ConceptArtifactError, image_concept
 from meshup_nb.deform import DeformConfig, Deformer
 from meshup_nb.inversion import InversionConfig
 from meshup_nb.keyframes import KeyframeSet, read_manifest, simplex_grid
+from meshup_nb.keyframes import workers as keyframe_workers
 from meshup_nb.mesh import icosphere
 from meshup_nb.registry import load_denoiser
 
@@ -23,14 +23,14 @@ CFG = DeformConfig(iterations=2, views=1, raster_res=32)
 
 def test_ctrl_c_records_finished_keyframes_and_cancels_the_rest(tmp_path, monkeypatch):
     ks = KeyframeSet(icosphere(1), ["a cube", "a cone"], simplex_grid(2, 2), tmp_path / "kf", config=CFG)
-    real = keyframes_mod.as_completed
+    real = keyframe_workers.as_completed
 
     def interrupted_after_the_first(futures, *a, **k):
         first = next(iter(real(futures)))
         first.result()
         raise KeyboardInterrupt  # Ctrl-C while waiting for the others
 
-    monkeypatch.setattr(keyframes_mod, "as_completed", interrupted_after_the_first)
+    monkeypatch.setattr(keyframe_workers, "as_completed", interrupted_after_the_first)
     with ThreadPoolExecutor(1) as pool:
         with pytest.raises(KeyboardInterrupt):
             ks.run(pool, progress=False)
@@ -115,7 +115,7 @@ def test_an_artifact_of_another_model_is_refused(tmp_path):
     den = load_denoiser("tiny")
     concept = image_concept(den, _images(), name="square", config=InversionConfig(steps=1, batch_size=2),
                             progress=False)
-    data = concept.to_dict(tmp_path)
+    data = concept.save_artifact(tmp_path).to_dict(tmp_path)
     with pytest.raises(ConceptArtifactError, match="learned on model"):
         Concept.from_dict(data, denoiser=random_tiny_denoiser(0), folder=tmp_path)
     assert Concept.from_dict(data, denoiser=load_denoiser("tiny"), folder=tmp_path).kind == "image"

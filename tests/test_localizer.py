@@ -77,6 +77,27 @@ def test_localised_runs_reproduce_the_recorded_reference(sphere, random_denoiser
     _assert_close(d.result_vertices(source_units=False), ref["single_result"])
 
 
+def test_a_step_plans_localisation_in_one_call_that_asks_the_warm_up_once(sphere, random_denoiser, monkeypatch):
+    from meshup_nb.roi import Localizer
+
+    top = np.flatnonzero(sphere.vertices[:, 1] > 0.5)
+    asked, plans = [], []
+    masks_active, before = Localizer.masks_active, Localizer.before_guidance
+    monkeypatch.setattr(Localizer, "masks_active", lambda self, *a: asked.append(a) or masks_active(self, *a))
+    monkeypatch.setattr(Localizer, "before_guidance", lambda self, *a: plans.append(before(self, *a)) or plans[-1])
+    d = Deformer(sphere, ["a cube", "a cone"], [0.5, 0.5], control={0: top}, denoiser=random_denoiser,
+                 config=DeformConfig(iterations=2, views=2, raster_res=64, roi=ROIConfig(warmup=0.5)))
+    d.run(progress=False)
+    assert asked == [(0, 2), (1, 2)]
+    assert plans[0].masks is None and plans[1].masks[1] is None and plans[1].masks[0].shape == (2, 32, 32)
+    assert all(p.capture_pixels is p.capture.pixels for p in plans)  # no source LoRA: the guidance call captures
+    assert [h["masked"] for h in d.history] == [False, True] and d.localizer.mapped == [0]
+    bare = _localizer([top], [1.0])[2]  # built without the run's passes
+    V = torch.as_tensor(sphere.vertices, dtype=torch.float32)
+    with pytest.raises(ValueError, match="passes= and iterations="):
+        bare.before_guidance(V, ring_cameras(2, V), None, torch.zeros(2, 3, 32, 32), None, 0)
+
+
 def _localizer(controls, weights, **roi):
     from meshup_nb.roi import Localizer, ROIConfig
 

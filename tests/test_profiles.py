@@ -25,10 +25,7 @@ from guidance.guidance_components import (
 from tiny_random import random_tiny2_denoiser, random_tiny_denoiser
 
 from meshup_nb import registry
-from meshup_nb.config import ConfigError, get_path
-from meshup_nb.deform_config import DeformConfig, resolve_config
-from meshup_nb.guidance import CLIPTextEncoder, Denoiser, T5TextEncoder
-from meshup_nb.guidance.backend import (
+from meshup_nb.backend import (
     GENERIC_PROFILE,
     IF_PROFILE,
     GenericProfileWarning,
@@ -37,6 +34,9 @@ from meshup_nb.guidance.backend import (
     ModelProfile,
     T5TokenizerAdapter,
 )
+from meshup_nb.config import ConfigError, get_path
+from meshup_nb.deform_config import DeformConfig, resolve_config
+from meshup_nb.guidance import CLIPTextEncoder, Denoiser, T5TextEncoder
 from meshup_nb.inversion import InversionConfig
 from meshup_nb.lora import LoRAConfig
 from meshup_nb.models.tiny.profile import WordTokenizerAdapter
@@ -153,14 +153,15 @@ def test_a_backend_registered_without_a_profile_gets_the_generic_one_and_is_told
 def test_register_loader_checks_the_loader_contract_and_the_profile(own_registry):
     with pytest.raises(ValueError, match="must take one argument, the LoaderOptions: def load\\(options: LoaderOptions\\)"):
         registry.register_loader("old", lambda **kwargs: None)  # the keyword contract before LoaderOptions
-    bad = dataclasses.replace(MINE, deform={"roi.nope": 1})
-    with pytest.raises(ConfigError, match="profile 'mine' for 'x': roi.nope: 'nope' is not a setting of ROIConfig"):
-        registry.register_loader("x", _tiny_sd, profile=bad)
-    with pytest.raises(ConfigError, match="profile 'mine' for 'x': iterations=0: must be >= 1"):
-        registry.register_loader("x", _tiny_sd, profile=dataclasses.replace(MINE, deform={"iterations": 0}))
     with pytest.raises(ValueError, match="profile for 'x' must be a ModelProfile"):
         registry.register_loader("x", _tiny_sd, profile={"iterations": 7})
     assert "x" not in registry.LOADERS and "old" not in registry.LOADERS
+    # a profile's defaults are checked against the config tree where they are first used
+    for deform, message in [({"roi.nope": 1}, "roi.nope: 'nope' is not a setting of ROIConfig"),
+                            ({"iterations": 0}, "iterations=0: must be >= 1")]:
+        registry.register_loader("x", _tiny_sd, profile=dataclasses.replace(MINE, deform=deform), replace=True)
+        with pytest.raises(ConfigError, match=f"model profile 'mine' of 'x': {message}"):
+            resolve_config(DeformConfig(), registry.load_denoiser("x"))
     registry.LOADERS["broken"] = lambda options: "not a denoiser"
     with pytest.raises(TypeError, match="the loader of model 'broken' returned a str, not a Denoiser"):
         registry.load_denoiser("broken")

@@ -33,6 +33,7 @@ from importlib import resources
 
 import torch
 
+from meshup_nb.backend import IF_PROFILE, SD_PROFILE
 from meshup_nb.deform import DeformConfig, Deformer
 from meshup_nb.guidance import (
     BlendedScoreDistillation,
@@ -163,7 +164,8 @@ def build_denoiser(model: str, *, quick: bool = False, dtype: torch.dtype = torc
     resolution = unet.config.sample_size * (2 ** (len(vae.config.block_out_channels) - 1) if vae is not None else 1)
     return Denoiser(unet, text, scheduler.alphas_cumprod.float(), resolution=resolution, vae=vae,
                     suffix=PROMPT_SUFFIX, default_guidance_scale=spec.guidance_scale,
-                    prediction_type=scheduler.config.prediction_type, device=device, name=model)
+                    prediction_type=scheduler.config.prediction_type, device=device, name=model,
+                    profile=IF_PROFILE if spec.text == "t5" else SD_PROFILE)  # as load_pretrained picks
 
 
 def parameter_count(model: str) -> dict:

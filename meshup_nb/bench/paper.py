@@ -269,7 +269,7 @@ class _Result:
 
 
 # package code that only reads, scores or shows results: editing it keeps the cached runs
-RESULT_READERS = ("bench/*.py", "widgets/*.py", "metrics.py", "export.py", "keyframes.py", "cli.py")
+RESULT_READERS = ("bench/*.py", "widgets/*.py", "metrics.py", "export.py", "keyframes/*.py", "cli/*.py")
 
 
 def model_fingerprint(denoiser) -> str:

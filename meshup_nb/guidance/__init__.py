@@ -16,7 +16,6 @@ from meshup_nb.guidance.attention_variants import (
     attention_layers,
     attention_variant,
 )
-from meshup_nb.guidance.backend import GENERIC_PROFILE, LoaderOptions, ModelProfile, TokenizerAdapter
 from meshup_nb.guidance.bsd import (
     BlendedScoreDistillation,
     BranchPredictions,
@@ -47,10 +46,6 @@ __all__ = [
     "ControlledAttnProcessor",
     "ControlledAttnProcessor2_0",
     "Denoiser",
-    "GENERIC_PROFILE",
-    "LoaderOptions",
-    "ModelProfile",
-    "TokenizerAdapter",
     "GuidanceConfig",
     "GuidanceOutput",
     "MODEL_IDS",

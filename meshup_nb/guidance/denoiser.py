@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from meshup_nb.guidance.backend import GENERIC_PROFILE, IF_PROFILE, SD_PROFILE, LoaderOptions, ModelProfile
+from meshup_nb.backend import GENERIC_PROFILE, IF_PROFILE, SD_PROFILE, LoaderOptions, ModelProfile
 from meshup_nb.prompts import PROMPT_SUFFIX
 
 # name -> Hugging Face model id
@@ -128,7 +128,7 @@ class Denoiser:
         inside the guidance processors (memory for IF-XL on small GPUs).
     device : where inputs are put; with CPU offload the modules live on the CPU and move there
         on demand.
-    profile : the model's :class:`~meshup_nb.guidance.backend.ModelProfile` (its defaults, training
+    profile : the model's :class:`~meshup_nb.backend.ModelProfile` (its defaults, training
         views and tokenizer adapter); None: ``GENERIC_PROFILE``, the paper's settings, measured on
         nothing here (``registry.load_denoiser`` warns when a registered model gets it).
     """
@@ -159,7 +159,7 @@ class Denoiser:
         if attention_slice not in (None, "auto"):
             raise ValueError(f"attention_slice must be None or 'auto', got {attention_slice!r}")
         if profile is not None and not isinstance(profile, ModelProfile):
-            raise TypeError(f"profile must be a ModelProfile (guidance.backend) or None, got {type(profile).__name__}")
+            raise TypeError(f"profile must be a ModelProfile (meshup_nb.backend) or None, got {type(profile).__name__}")
         self.unet, self.text_encoder, self.vae = unet, text_encoder, vae
         self.device = torch.device(device) if device is not None else _module_device(unet)
         self.alphas_cumprod = alphas_cumprod.to(self.device, torch.float32)
@@ -188,7 +188,7 @@ class Denoiser:
 
     @property
     def tokenizer(self):
-        """The profile's :class:`~meshup_nb.guidance.backend.TokenizerAdapter` over the text
+        """The profile's :class:`~meshup_nb.backend.TokenizerAdapter` over the text
         encoder's tokenizer: token ids, the vocabulary, new tokens."""
         return self.profile.tokenizer(self.text_encoder)
 

@@ -256,8 +256,7 @@ class BlendExplorer:
         preview = preview and self._schedule_settle()
         self.viewer.set_positions(V, preview=preview)
         self.weights = w.tolist()
-        # the weight vector actually shown: the blend of keyframe weights the interpolation used
-        self.shown_weights = (self.space.coefficients(w, clamp=True) @ self.space.weights).tolist()
+        self.shown_weights = self.space.reached(w).tolist()
         self.updates += 1
         self.viewer.refresh()
         self._update_status()
@@ -294,10 +293,9 @@ class BlendExplorer:
     # ------------------------------------------------------------------ export
     def path(self) -> np.ndarray:
         """A closed path of weight vectors through the keyframes, in their order (for the GIF)."""
-        W = self.space.weights
-        legs = [a + (b - a) * t for a, b in zip(W, np.roll(W, -1, axis=0))
-                for t in np.linspace(0.0, 1.0, self.frames_per_leg, endpoint=False)]
-        return np.asarray(legs)
+        from meshup_nb.keyframes import closed_path
+
+        return closed_path(self.space.weights, self.frames_per_leg)
 
     def export(self, kinds: Sequence[str] = ("glb", "gif"), out_dir: str | os.PathLike | None = None) -> dict[str, Path]:
         """Write ``blend_space.glb`` (keyframes as morph targets) and/or ``blend_path.gif``."""

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import torch
 
+from meshup_nb.backend import IF_PROFILE, SD_PROFILE
 from meshup_nb.guidance import CLIPTextEncoder, Denoiser, T5TextEncoder
-from meshup_nb.guidance.backend import IF_PROFILE, SD_PROFILE
 
 WORDS = ["<pad>", "</s>", "<unk>", "<s>", "a", "dog", "cat", "turtle", "bunny", ",", "3d", "rendering", "red", "blue"]
 TEXT_DIM = 12

@@ -2,7 +2,7 @@
 deformation, textual-inversion and LoRA defaults measured on it (MODEL_CARD.md)."""
 from __future__ import annotations
 
-from meshup_nb.guidance.backend import ModelProfile
+from meshup_nb.backend import ModelProfile
 
 __all__ = ["TINY_V1_DEFORM", "TINY_V1_PROFILE", "WordTokenizerAdapter"]
 

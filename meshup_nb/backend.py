@@ -7,8 +7,9 @@ A new backend is a loader ``load(options: LoaderOptions) -> Denoiser`` and a pro
 together: ``registry.register_loader("mine", "my_pkg.models:load", profile=MY_PROFILE)``. Without a
 profile a model runs with :data:`GENERIC_PROFILE`, and ``load_denoiser`` says so.
 
-This module imports nothing from the package but the config and camera types, so the models may
-import it as well as the guidance layer.
+It sits below the models and the guidance layer (it imports only ``render.CameraConfig``), so the
+bundled models' profiles (models/tiny/profile.py, models/tiny2/profile.py) and the hub models'
+(here, chosen by ``guidance.denoiser.load_pretrained``) are written against it.
 """
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ import torch
 
 from meshup_nb.render import CameraConfig
 
-__all__ = ["GENERIC_PROFILE", "IF_PROFILE", "SD_PROFILE", "GenericProfileWarning", "HFTokenizerAdapter", "Loader",
+__all__ = ["GENERIC_PROFILE", "IF_PROFILE", "PAPER_DEFORM", "SD_PROFILE", "GenericProfileWarning", "HFTokenizerAdapter", "Loader",
            "LoaderOptions", "ModelProfile", "T5TokenizerAdapter", "TokenizerAdapter"]
 
 

@@ -1,0 +1,93 @@
+"""``meshup-nb deform``: one deformation run, resumable from the checkpoint in --out."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from meshup_nb.cli.concept_inputs import check_concept_args, concepts_from_args, named, source_lora
+from meshup_nb.cli.options import CLIError, config_from_args, load_model, precision
+from meshup_nb.cli.output import check_output, output_folder, prepare_output
+from meshup_nb.cli.sources import load_source, parse_control
+
+
+def _describe_concepts(concepts) -> list[str]:
+    return [c.prompt if c.kind == "text" else f"{c.kind} concept {c.name!r}" for c in concepts]
+
+
+def _check_resumed(args, deformer, checkpoint: Path, config, weights, control) -> None:
+    """CLIError naming each setting in which this command differs from the run it resumes."""
+    from meshup_nb import checkpoint as checkpoint_io
+
+    asked = [c if kind == "text" else f"{kind} concept {named(c, '--' + kind + '-concept')[0]!r}"
+             for kind, c in args.concepts]
+    diffs = [] if asked == _describe_concepts(deformer.concepts) else [
+        f"concepts: {asked} (checkpoint: {_describe_concepts(deformer.concepts)})"]
+    diffs += checkpoint_io.differences(
+        deformer, weights=weights if weights is not None else [1.0 / len(asked)] * len(asked), config=config,
+        control=control)
+    if diffs:
+        raise CLIError(f"--resume: this command differs from the run checkpointed in {checkpoint}: "
+                       + "; ".join(diffs) + ". Repeat the original arguments to resume it, or start a new run "
+                       "(another --out, or --overwrite)")
+
+
+def _build_deformer(args, out: Path):
+    from meshup_nb.deform import CheckpointError, Deformer
+
+    checkpoint = out / "checkpoint.pt"
+    source = load_source(args.source)
+    config_from_args(args)  # a bad --set fails before the model loads
+    if not args.concepts:
+        raise CLIError("give at least one --concept, --image-concept or --mesh-concept")
+    weights = args.weights
+    if weights is not None and len(weights) != len(args.concepts):
+        raise CLIError(f"got {len(weights)} --weights {weights} for {len(args.concepts)} concept(s); give one weight "
+                       f"per concept")
+    control = parse_control(args.control, len(args.concepts), source, args.control_numbering)
+    denoiser, device, _ = load_model(args)
+    config = config_from_args(args, denoiser)
+    adapter = source_lora(args, denoiser, out, source)
+    if args.resume and checkpoint.is_file():
+        try:
+            deformer = Deformer.resume(checkpoint, source=source, denoiser=denoiser, source_lora=adapter, device=device)
+        except CheckpointError as exc:
+            raise CLIError(str(exc)) from exc
+        _check_resumed(args, deformer, checkpoint, config, weights, control)
+        return deformer
+    concepts = concepts_from_args(args, denoiser, out)
+    try:
+        return Deformer(source, concepts, weights, control=control, denoiser=denoiser, config=config,
+                        checkpoint=checkpoint, source_lora=adapter, device=device)
+    except (ValueError, FileNotFoundError) as exc:
+        raise CLIError(str(exc)) from exc
+
+
+def cmd_deform(args: argparse.Namespace) -> int:
+    from meshup_nb.export import check_not_source, output_paths
+    from meshup_nb.fileio import locked_folder
+
+    out = output_folder(args.out)
+    check_concept_args(args)
+    check_output(out, args.overwrite, resume=args.resume)
+    learned = any(kind != "text" for kind, _ in args.concepts or []) or args.source_lora
+    # text concepts: every input is checked before anything is written; learned ones are cached in --out
+    deformer = None if learned or args.resume else _build_deformer(args, out)
+    with locked_folder(out):
+        prepare_output(out, args.overwrite, resume=args.resume)
+        if deformer is None:
+            deformer = _build_deformer(args, out)
+        try:
+            check_not_source(output_paths(deformer, out).values(), deformer.source.source)
+        except ValueError as exc:
+            raise CLIError(str(exc)) from exc
+        print(f"{deformer} on model {deformer.denoiser.name}")
+        print(precision(deformer.denoiser, args.dtype))
+        deformer.run(progress=not args.no_progress)
+        if deformer.interrupted:
+            print(f"interrupted at step {deformer.step_count}; rerun the same command with --resume to continue "
+                  f"(checkpoint in {out})")
+            return 130
+        paths = deformer.export(out)
+    for what, path in paths.items():
+        print(f"{what:>15}: {path}")
+    return 0
