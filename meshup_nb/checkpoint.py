@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from meshup_nb.concepts import Concept, ConceptArtifactError, concept_records
-from meshup_nb.config import ConfigError, to_dict
+from meshup_nb.config import ConfigError, flat_dict, to_dict
 from meshup_nb.deform_config import DeformConfig
 from meshup_nb.fileio import atomic_path
 from meshup_nb.guidance.bsd import validate_weights
@@ -315,15 +315,6 @@ def resume(
     return deformer
 
 
-def _flat(data, prefix: str = "") -> dict:
-    if isinstance(data, dict):
-        out = {}
-        for k, v in data.items():
-            out.update(_flat(v, f"{prefix}{k}."))
-        return out
-    return {prefix[:-1]: data}
-
-
 def differences(deformer, *, concepts: Sequence[Concept] | None = None, weights: Sequence[float] | None = None,
                 config: DeformConfig | None = None, control: dict | None = None) -> list[str]:
     """What a new command asks for that the resumed ``deformer`` does not do, one line each
@@ -347,7 +338,7 @@ def differences(deformer, *, concepts: Sequence[Concept] | None = None, weights:
     if config is not None:
         from meshup_nb.deform_config import resolve_config
 
-        asked, mine = _flat(to_dict(resolve_config(config, deformer.denoiser))), _flat(deformer.config.to_dict())
+        asked, mine = flat_dict(to_dict(resolve_config(config, deformer.denoiser))), flat_dict(deformer.config.to_dict())
         for key in sorted(set(asked) | set(mine)):
             if asked.get(key) != mine.get(key):
                 out.append(f"{key}: {asked.get(key)!r} (checkpoint: {mine.get(key)!r})")

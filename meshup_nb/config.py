@@ -19,8 +19,8 @@ import types
 import typing
 from typing import Any, Literal, Union
 
-__all__ = ["ConfigError", "apply_paths", "check_fields", "describe_type", "field_types", "from_dict", "get_path",
-           "ranged", "replace_path", "to_dict"]
+__all__ = ["ConfigError", "apply_paths", "check_fields", "describe_type", "field_types", "flat_dict", "from_dict",
+           "get_path", "ranged", "replace_path", "to_dict"]
 
 
 class ConfigError(ValueError):
@@ -165,6 +165,17 @@ def check_fields(config) -> None:
 def to_dict(config) -> dict:
     """Plain JSON-able dict of a config tree (tuples become lists in JSON, and come back as tuples)."""
     return dataclasses.asdict(config)
+
+
+def flat_dict(data, prefix: str = "") -> dict:
+    """{dotted path: value} of a nested dict such as to_dict's: {"roi": {"threshold": 0.8}} gives
+    {"roi.threshold": 0.8}."""
+    if isinstance(data, dict):
+        out = {}
+        for k, v in data.items():
+            out.update(flat_dict(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: data}
 
 
 def from_dict(cls: type, data: dict, *, path: str = ""):

@@ -9,7 +9,8 @@ only, and reaches the blending branch through the blended activations, like a te
 (:mod:`meshup_nb.guidance.adapters` says why).
 
 Source LoRA (paper supplement): the same objective on 16 renders of the *source* for 150
-iterations; the Deformer captures the ROI's self-attention rows with it for sharper maps.
+iterations; localisation (:mod:`meshup_nb.localize_passes`) captures the ROI's self-attention rows
+with it for sharper maps.
 
 Adapters are attached to the UNet once and stay *disabled* outside :func:`use_adapters` (the whole
 UNet; used for fitting and the source LoRA's capture), where peft's layers return exactly the base

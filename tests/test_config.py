@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from meshup_nb.config import ConfigError, from_dict, get_path, replace_path, to_dict
+from meshup_nb.config import ConfigError, flat_dict, from_dict, get_path, replace_path, to_dict
 from meshup_nb.deform import DeformConfig
 from meshup_nb.guidance import GuidanceConfig
 from meshup_nb.render import CameraConfig
@@ -161,3 +161,10 @@ def test_resolving_fills_the_render_section_from_the_denoiser():
     assert resolve_config(given, den).render == given.render  # an explicit out_res is the user's
     resolved = resolve_config(DeformConfig(), den)
     assert resolve_config(resolved, den) == resolved
+
+
+def test_the_flat_dict_names_every_setting_by_its_dotted_path():
+    config = replace_path(DeformConfig(), "roi.threshold", 0.7)
+    flat = flat_dict(to_dict(config))
+    assert flat["roi.threshold"] == 0.7 and flat["views"] == config.views
+    assert len(flat) > 20 and all(get_path(config, path) == value for path, value in flat.items())

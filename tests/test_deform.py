@@ -343,9 +343,9 @@ def test_grad_accum_sums_several_passes_of_views_into_one_adam_step(sphere, rand
     renders = []
     real = deform_module.render
 
-    def counting(V, faces, cameras, config):
+    def counting(V, faces, cameras, config, **kwargs):
         renders.append(len(cameras))
-        return real(V, faces, cameras, config)
+        return real(V, faces, cameras, config, **kwargs)
 
     monkeypatch.setattr(deform_module, "render", counting)
     d = Deformer(sphere, ["a cube", "a cone"], [0.5, 0.5], denoiser=random_denoiser, config=_config(grad_accum=3))

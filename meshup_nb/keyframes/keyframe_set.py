@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from meshup_nb.concepts import Concept, as_concepts, concept_records
-from meshup_nb.config import ConfigError
+from meshup_nb.config import ConfigError, flat_dict
 from meshup_nb.deform import DeformConfig
 from meshup_nb.deform_config import resolve_config
 from meshup_nb.fileio import atomic_write_text
@@ -26,15 +26,6 @@ from meshup_nb.mesh import Mesh
 from meshup_nb.registry import load_denoiser, registered_loaders
 
 __all__ = ["KeyframeSet"]
-
-
-def _flat(data, prefix: str = "") -> dict:
-    if isinstance(data, dict):
-        out = {}
-        for k, v in data.items():
-            out.update(_flat(v, f"{prefix}{k}."))
-        return out
-    return {prefix[:-1]: data}
 
 
 def _differing(a: dict, b: dict) -> list[str]:
@@ -126,7 +117,7 @@ class KeyframeSet:
         except ConfigError as exc:
             raise ValueError(f"{self.manifest_path} holds a config this meshup_nb cannot read ({exc}); upgrade "
                              f"meshup_nb to resume it, or use another folder") from exc
-        asked, recorded_flat = _flat(self.config.to_dict()), _flat(theirs.to_dict())
+        asked, recorded_flat = flat_dict(self.config.to_dict()), flat_dict(theirs.to_dict())
         differ = _differing(asked, recorded_flat)
         definite = [k for k in differ if asked.get(k) is not None and recorded_flat.get(k) is not None]
         if definite:
@@ -134,8 +125,8 @@ class KeyframeSet:
         elif differ:
             # only model defaults ("None": the denoiser's value) against values: compare them resolved
             denoiser = denoiser if denoiser is not None else load_denoiser(self.denoiser)
-            asked = _flat(resolve_config(self.config, denoiser).to_dict())
-            recorded_flat = _flat(resolve_config(theirs, denoiser).to_dict())
+            asked = flat_dict(resolve_config(self.config, denoiser).to_dict())
+            recorded_flat = flat_dict(resolve_config(theirs, denoiser).to_dict())
             differ = _differing(asked, recorded_flat)
         if differ:
             shown = "; ".join(f"{k} {asked.get(k)!r} (folder: {recorded_flat.get(k)!r})" for k in differ[:4])
