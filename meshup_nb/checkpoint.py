@@ -1,7 +1,8 @@
 """Checkpoints of a Deformer: what a resume needs, written atomically, read back with checks.
 
-A checkpoint is one ``torch.save`` dict (a zip file): J, the Adam state, V_R (the Localizer's
-accumulator), the RNG, the step and history, the config tree (``DeformConfig.to_dict``; the flat
+A checkpoint is one ``torch.save`` dict (a zip file): J (a blend field's at its default weights,
+beside its control sets under ``field``), the Adam state, the weight schedule's state, V_R (the
+Localizer's accumulator), the RNG, the step and history, the config tree (``DeformConfig.to_dict``; the flat
 dicts written before the config had sections are read too), the concepts (``Concept.to_dict``:
 learned artifacts by file, sha256 and base model, saved beside the checkpoint when they have no
 file yet), the weights, the source mesh, and what the run ran on: the denoiser's name and
@@ -50,9 +51,12 @@ def state_dict(deformer, folder: str | os.PathLike | None = None) -> dict:
     """Everything ``resume`` needs to continue ``deformer`` bit for bit (learned concepts' artifacts
     without a file are saved into ``folder``)."""
     rngs = deformer.rngs.state_dict()
+    field = dict(control=deformer.param.control.detach().cpu().clone()) if deformer.is_field else None
     return dict(
         version=CHECKPOINT_VERSION,
-        J=deformer.J.detach().cpu().clone(),
+        J=deformer.jacobians().detach().cpu().clone(),
+        field=field,  # absent from older checkpoints, None for a plain run
+        schedule=deformer.schedule.state_dict(),  # absent from older checkpoints
         optimizer=deformer.optimizer.state_dict(),
         roi=deformer.localizer.state_dict(),
         generator=rngs["primary"],
@@ -113,7 +117,8 @@ def save(deformer, path: str | os.PathLike, state: dict | None = None) -> Path:
     raises OSError naming the file."""
     path = Path(path)
     state = state_dict(deformer, path.parent) if state is None else state
-    if not torch.isfinite(state["J"]).all():
+    field = state.get("field")
+    if not torch.isfinite(state["J"]).all() or (field is not None and not torch.isfinite(field["control"]).all()):
         raise ValueError(f"the run diverged: J is not finite at step {state['step']}; not saving it over {path}. "
                          f"Lower lr or guidance.guidance_scale, or raise reg_weight")
     try:
@@ -127,19 +132,35 @@ def save(deformer, path: str | os.PathLike, state: dict | None = None) -> Path:
 
 
 def load_state(deformer, state: dict) -> None:
-    """Put a checkpoint's optimisation state into a Deformer built for the same mesh and concepts."""
-    if state["J"].shape != deformer.J.shape:
+    """Put a checkpoint's optimisation state into a Deformer built for the same mesh, concepts and
+    parameterisation (a plain run's J, or a blend field of the same degree)."""
+    needs = (deformer.param.n_faces, 3, 3)
+    if tuple(state["J"].shape) != needs:
         raise CheckpointError(f"checkpoint Jacobians have shape {tuple(state['J'].shape)}, this mesh needs "
-                              f"{tuple(deformer.J.shape)}: the checkpoint belongs to another mesh")
+                              f"{needs}: the checkpoint belongs to another mesh")
+    field = state.get("field")
+    if (field is not None) != deformer.is_field:
+        theirs, mine = ("a blend field", "a plain run") if field is not None else ("a plain run", "a blend field")
+        raise CheckpointError(f"the checkpoint holds {theirs}, this Deformer is {mine} (config field.degree "
+                              f"{deformer.config.field.degree}); resume with the checkpoint's own config")
+    target = deformer.param.control if field is not None else deformer.J
+    saved = field["control"] if field is not None else state["J"]
+    if tuple(saved.shape) != tuple(target.shape):
+        raise CheckpointError(f"checkpoint field control sets have shape {tuple(saved.shape)}, this field needs "
+                              f"{tuple(target.shape)}: it belongs to another field degree or concept count")
     try:
         deformer.optimizer.load_state_dict(state["optimizer"])
         deformer.localizer.load_state_dict(state["roi"])
         deformer.rngs.load_state_dict({"primary": state["generator"], "named": state.get("generators", {})})
+        if "schedule" in state:  # after the generators: the schedule's own is one of them
+            deformer.schedule.load_state_dict(state["schedule"])
+        elif deformer.is_field:
+            raise KeyError("schedule")
     except (ValueError, RuntimeError, KeyError, TypeError, IndexError) as exc:
-        raise CheckpointError(f"checkpoint optimiser / ROI / RNG state does not fit this run "
+        raise CheckpointError(f"checkpoint optimiser / ROI / RNG / weight schedule state does not fit this run "
                               f"({type(exc).__name__}: {exc}); {_DAMAGED}") from exc
     with torch.no_grad():
-        deformer.J.copy_(state["J"].to(deformer.J))
+        target.copy_(saved.to(target))
     deformer.step_count = int(state["step"])
     deformer.history = list(state["history"])
     deformer.invalidate_vertices()  # solved on demand from the restored J
@@ -174,6 +195,18 @@ def _check(state: dict, path: Path) -> None:
     if big > J_PLAUSIBLE:
         bad(f"J has an entry of magnitude {big:.4g} (a deformation holds |J| < {J_PLAUSIBLE:g}), so the file was "
             f"damaged or edited")
+    field = state.get("field")
+    if field is not None:
+        control = field.get("control") if isinstance(field, dict) else None
+        if not isinstance(control, torch.Tensor) or control.ndim != 4 or tuple(control.shape[1:]) != tuple(J.shape) \
+                or not control.is_floating_point():
+            bad(f"field must hold (K,F,3,3) float control sets matching J {tuple(J.shape)}, got "
+                f"{tuple(getattr(control, 'shape', ()))}")
+        if not torch.isfinite(control).all() or float(control.abs().max()) > J_PLAUSIBLE:
+            bad(f"field control sets hold non-finite entries or entries above {J_PLAUSIBLE:g}, which no run saves, "
+                f"so the file was damaged or edited")
+    if not isinstance(state.get("schedule", {}), dict):
+        bad(f"schedule must be a weight schedule's state dict, got {type(state['schedule']).__name__}")
     step, history = state["step"], state["history"]
     if not isinstance(history, list) or not all(isinstance(h, dict) for h in history):
         bad(f"history must be a list of per-step records, got {type(history).__name__}")

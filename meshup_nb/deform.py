@@ -20,16 +20,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from meshup_nb.blendfield import (SIMPLEX_TOLERANCE, BernsteinField, BlendFieldError, ConstantJacobians, FieldConfig,
+                                  WeightSchedule, check_weights)
 from meshup_nb.checkpoint import CheckpointError
+from meshup_nb.config import replace_path
 from meshup_nb.concepts import Concept, as_concepts, prepare_concepts
-from meshup_nb.deform_checks import as_source, check_control, check_iterations, check_setup, default_weights, with_control
+from meshup_nb.deform_checks import as_source, check_control, check_iterations, check_setup, with_control
 from meshup_nb.deform_config import DeformConfig, denoiser_defaults, resolve_config
 from meshup_nb.deform_io import DeformerIO
 from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceOutput
-from meshup_nb.guidance.bsd import resolve_cfg, validate_weights
 from meshup_nb.localize_passes import LocalizePasses
 from meshup_nb.lora import attach_adapter
 from meshup_nb.mesh import Mesh
+from meshup_nb.painted import run_cfg, run_weights, view_weights
 from meshup_nb.registry import load_denoiser, resolve_device
 from meshup_nb.render import RenderCache, render, sample_cameras
 from meshup_nb.rng import RunGenerators
@@ -49,6 +52,12 @@ class Deformer(DeformerIO):
         source corner of the blend simplex: the mesh stays the source, for any number of concepts.
     control : optional {concept index: vertex ids, or a boolean mask of the N vertices} (or set
         Concept.control) for localised control.
+    weight_maps : optional painted weights, an (N, n_concepts) array (then no ``weights``) or
+        {concept index: (N,) array} with ``weights`` for the others: concept j's weight at each
+        vertex, in [0, 1], every vertex's total <= 1 (meshup_nb.painted). Each step rasterises
+        them into its views and BSD blends pixel by pixel; maps that are one value each are that
+        scalar run exactly. Localisation acts as for a number: a localised concept's cross-attention
+        is masked by its R'_m, so the 3D ROI mask multiplies what its map lets through.
     denoiser : a :class:`Denoiser` or a name for ``load_denoiser`` ("tiny", "if-xl", ...).
     device : "cpu", "cuda", "cuda:N" or "auto" (DeviceError when this machine has no such device).
     checkpoint : path written every ``config.checkpoint_every`` steps (atomically) and on Ctrl-C.
@@ -66,6 +75,7 @@ class Deformer(DeformerIO):
         weights: Sequence[float] | None = None,
         *,
         control: dict[int, Sequence[int]] | None = None,
+        weight_maps=None,
         denoiser: Denoiser | str = "tiny",
         config: DeformConfig | None = None,
         checkpoint: str | os.PathLike | None = None,
@@ -75,8 +85,11 @@ class Deformer(DeformerIO):
         self.source = as_source(source)
         self.mesh, self.normalization = self.source.normalized()
         self.concepts = with_control(as_concepts(concepts), control, self.mesh.n_vertices)
-        self.weights = validate_weights(default_weights(weights, len(self.concepts)), len(self.concepts))
+        self.weights, self.weight_maps = run_weights(weights, weight_maps, self.mesh.n_vertices, len(self.concepts))
         check_setup(config, denoiser, checkpoint)
+        field = (config or DeformConfig()).field
+        if field.is_field:  # a field's default w (field_mesh, the result, exports) lies on its simplex
+            check_weights(self.weights, len(self.concepts), full=field.domain(len(self.concepts)))
         self.device = resolve_device(device)
         self.denoiser = denoiser if isinstance(denoiser, Denoiser) else load_denoiser(denoiser, device=self.device)
         self.config = c = resolve_config(config or DeformConfig(), self.denoiser)
@@ -86,16 +99,20 @@ class Deformer(DeformerIO):
         for concept in self.concepts:
             self.denoiser.encode([concept.prompt])  # unknown words fail here, not at step 1
         # a single target below full weight is self-blending: the modified CFG gives zero gradient
-        # at weight 0 and scales with w (paper supplement)
-        guidance = dataclasses.replace(c.guidance, cfg=resolve_cfg(c.guidance.cfg, self.weights))
+        # at weight 0 and scales with w (paper supplement). A field over several concepts leaves
+        # "auto" to each step's guidance call, at its w; over one, its whole sweep w in [0, 1]
+        # self-blends and keeps one CFG, as a self-blending sweep does
+        cfg_at = self.weights if not c.field.is_field else [0.0] if len(self.concepts) == 1 else None
+        cfg = c.guidance.cfg if cfg_at is None else run_cfg(c.guidance.cfg, cfg_at, self.weight_maps)
+        guidance = dataclasses.replace(c.guidance, cfg=cfg)
         self.guidance = BlendedScoreDistillation(self.denoiser, guidance)
         self.solver = PoissonSolver(self.mesh.vertices, self.mesh.faces)
         self.faces = torch.as_tensor(self.mesh.faces, dtype=torch.long, device=self.device)
         self._render_cache = RenderCache()  # what every step's render of these faces shares
-        self.J = torch.nn.Parameter(self.solver.identity_jacobians(dtype=torch.float32, device=self.device))
         self._identity = self.solver.identity_jacobians(dtype=torch.float32, device=self.device)
-        self.optimizer = torch.optim.Adam([self.J], lr=c.lr)
         self.rngs = RunGenerators(c.seed)
+        self.param, self.schedule = self._parameterisation(c.field)
+        self.optimizer = torch.optim.Adam(self.param.parameters(), lr=c.lr)
         passes = LocalizePasses(self.guidance, [cn.prompt for cn in self.concepts], self.weights, self._adapters,
                                 source_lora)
         self.localizer = Localizer(self.mesh.vertices, self.faces, [cn.control for cn in self.concepts], self.weights,
@@ -109,6 +126,32 @@ class Deformer(DeformerIO):
         self._vertices: np.ndarray | None = self.mesh.vertices.astype(np.float32)  # None: solve on demand
 
     # ------------------------------------------------------------------------------- set-up
+    def _parameterisation(self, field: FieldConfig):
+        """(param, schedule): one J at the run's weights, drawn at every step, or a Bernstein field
+        from the identity with its schedule, on a stream of its own (the primary's draws, cameras,
+        timesteps and noise, stay those of a plain run)."""
+        if not field.is_field:
+            J = torch.nn.Parameter(self.solver.identity_jacobians(dtype=torch.float32, device=self.device))
+            return ConstantJacobians(J), WeightSchedule.fixed(self.weights)
+        n, full = len(self.concepts), field.domain(len(self.concepts))
+        param = BernsteinField(n, field.degree, self.mesh.n_faces, full=full, device=self.device)
+        schedule = WeightSchedule(n, corner_share=field.corner_share, strata=field.strata, full=full,
+                                  generator=self.rngs["weights"])
+        return param, schedule
+
+    @property
+    def is_field(self) -> bool:
+        """Whether this run trains a blend field J(w) (config.field.degree >= 1)."""
+        return isinstance(self.param, BernsteinField)
+
+    @property
+    def J(self) -> torch.nn.Parameter:
+        """J (F,3,3): the Jacobians a plain run optimises (``param.J``, the same tensor)."""
+        if self.is_field:
+            raise AttributeError("a blend field run has no single J: J(w) is jacobians(w), its parameters are "
+                                 "param.control")
+        return self.param.J
+
     @property
     def generator(self) -> torch.Generator:
         """The run's primary generator: each pass's cameras, then its timestep and noise."""
@@ -162,17 +205,68 @@ class Deformer(DeformerIO):
         everywhere, and asking for one is a ValueError, as is an index that names no concept."""
         return self.localizer.roi_map(concept, [cn.name for cn in self.concepts]).cpu().numpy()
 
-    def solve(self, final: bool = False) -> torch.Tensor:
-        """(N,3) vertices for the current J; with ``final`` the masked re-solve is applied when the
-        run uses it (single localised target: J outside the 3D mask reset to I)."""
+    def jacobians(self, w=None) -> torch.Tensor:
+        """J(w) (F,3,3), differentiable in ``param``'s parameters. w : (n,) weights on the run's
+        simplex (default: ``weights``); a plain run has one J, at its own weights, and refuses others
+        (BlendFieldError, as for weights off the simplex)."""
+        return self.param.jacobians(self._checked_weights(w))
+
+    def _checked_weights(self, w) -> torch.Tensor:
+        """w (n,) as checked float64 weights of this run (None: ``weights``)."""
+        n, mine = len(self.concepts), torch.tensor(self.weights, dtype=torch.float64)
+        if w is None:
+            return mine
+        rows = check_weights(w, n, full=self.param.full if self.is_field else False)
+        if rows.ndim != 1:
+            raise BlendFieldError(f"give one weight vector of {n} weights, got shape {tuple(rows.shape)}; for a "
+                                  f"batch use blend_field().vertices(W)")
+        if not self.is_field and (rows - mine).abs().max() > SIMPLEX_TOLERANCE:
+            raise BlendFieldError(f"this is a plain run at weights {self.weights}: its mesh at {rows.tolist()} needs a "
+                                  f"blend field run (config field.degree >= 1, e.g. --set field.degree=3), or bake a "
+                                  f"run at those weights")
+        return rows
+
+    def solve(self, final: bool = False, w=None) -> torch.Tensor:
+        """(N,3) vertices of J(w) (default w: ``weights``; a plain run: its J); with ``final`` the
+        masked re-solve is applied when the run uses it (single localised target: J outside the 3D
+        mask reset to I)."""
         with torch.no_grad():
-            V = self.localizer.final_solve(self.solver, self.J.detach()) if final else None
-            return self.solver.solve(self.J.detach()) if V is None else V
+            J = self.jacobians(w).detach()
+            V = self.localizer.final_solve(self.solver, J) if final else None
+            return self.solver.solve(J) if V is None else V
+
+    def field_mesh(self, w=None, *, source_units: bool = True) -> np.ndarray:
+        """(N,3) float64 mesh at weights w (n,) (default ``weights``): J(w), one Poisson solve, with
+        the final masked solve where localisation uses it. BlendFieldError for w off the field's
+        simplex (sum 1 for several concepts, <= 1 for one; see config.field.full)."""
+        V = self.solve(final=True, w=w).double().cpu().numpy()
+        return self.normalization.undo(V) if source_units else V
 
     def result_vertices(self, source_units: bool = True) -> np.ndarray:
-        """(N,3) final positions (with the masked re-solve where it applies)."""
-        V = self.solve(final=True).double().cpu().numpy()
-        return self.normalization.undo(V) if source_units else V
+        """(N,3) final positions (with the masked re-solve where it applies; a field: at ``weights``)."""
+        return self.field_mesh(source_units=source_units)
+
+    def bake(self, w=None, steps: int = 0, *, progress: bool = False) -> Deformer:
+        """A plain run at weights w (default ``weights``) that starts from J(w): a gallery keyframe
+        of a field, refined by ``steps`` more BSD steps at w (0: its mesh is ``field_mesh(w)``).
+
+        It shares this run's denoiser, concepts, control vertices and config (``field`` a plain
+        run's) and starts from this run's ROI map V_R, with the masks' warm-up over if it is over
+        here; Adam starts afresh."""
+        rows = self._checked_weights(w)
+        check_iterations(steps)
+        config = dataclasses.replace(self.config, field=FieldConfig())
+        if self.localizer.masks_active(self.step_count, self.config.iterations):
+            config = replace_path(config, "roi.warmup", 0.0)  # V_R is as warm as here: mask from the first step
+        baked = type(self)(self.source, self.concepts, rows.tolist(), denoiser=self.denoiser, config=config,
+                           device=self.device, source_lora=self.source_lora)
+        with torch.no_grad():
+            baked.J.copy_(self.jacobians(rows))
+        baked.localizer.load_state_dict(self.localizer.state_dict())
+        baked.invalidate_vertices()
+        if steps:
+            baked.run(int(steps), progress=progress)
+        return baked
 
     # ---------------------------------------------------------------------------- optimise
     def step(self) -> dict:
@@ -195,20 +289,23 @@ class Deformer(DeformerIO):
         t0, c = time.perf_counter(), self.config
         self.optimizer.zero_grad(set_to_none=True)
         phases = dict.fromkeys(PHASES, 0.0)
-        passes = [self._accumulate_pass(c.grad_accum, phases) for _ in range(c.grad_accum)]
-        reg = self.regularizer()
+        w = self.schedule.next()  # this step's weights: a plain run's own, a field's drawn over its simplex
+        self.localizer.set_weights(w.tolist())
+        passes = [self._accumulate_pass(c.grad_accum, phases, w) for _ in range(c.grad_accum)]
+        reg = self.regularizer(w)
         (c.reg_weight * reg).backward()  # alpha L_I (reg_norm)
         self.optimizer.step()
         self.step_count += 1
         self._vertices = None
-        self.history.append(step_record(self.step_count, passes, reg.item(), c.reg_weight, t0, phases))
+        self.history.append(step_record(self.step_count, passes, reg.item(), c.reg_weight, t0, phases, w.tolist()))
         return self.history[-1]
 
-    def _accumulate_pass(self, n_passes: int, phases: dict[str, float]) -> dict:
-        """Render ``views`` fresh views, back-propagate their SDS loss / n_passes into J.grad, and
-        accumulate the ROI; returns this pass's diagnostics and adds its seconds to ``phases``."""
+    def _accumulate_pass(self, n_passes: int, phases: dict[str, float], w: torch.Tensor) -> dict:
+        """Render ``views`` fresh views of the mesh of J(w), back-propagate their SDS loss at w /
+        n_passes into the parameters' grads, and accumulate the ROI; returns this pass's
+        diagnostics and adds its seconds to ``phases``."""
         clock, step = PhaseClock(phases), self.step_count
-        V = self.solver.solve(self.J)  # Poisson: the vertices of the current Jacobians
+        V = self.solver.solve(self.param.jacobians(w))  # Poisson: the vertices of the current Jacobians
         clock.lap("solve")
         cameras = self._sample_views(V)
         out = render(V, self.faces, cameras, self.config.render, cache=self._render_cache)  # resolved once, in __init__
@@ -216,7 +313,7 @@ class Deformer(DeformerIO):
         clock.lap("render")
         plan = self.localizer.before_guidance(V, cameras, out.fragments, out.images, draw, step)  # R'_m, pixels to capture
         clock.lap("roi")
-        g = self._distill(out.images, plan, draw)  # BSD (SDS: one target at w=1)
+        g = self._distill(out.images, plan, draw, self._step_weights(w, V, cameras, out.fragments))  # BSD at w
         clock.lap("unet")
         (g.loss / n_passes).backward()
         clock.lap("backward")
@@ -224,22 +321,31 @@ class Deformer(DeformerIO):
         clock.lap("roi")
         return dict(sds=g.loss.item(), t=g.t, grad_norm=g.grad_norm, masked=plan.masks is not None)
 
-    def _distill(self, images: torch.Tensor, plan: LocalizePlan, draw) -> GuidanceOutput:
-        """The step's guidance call at its (t, noise) ``draw``, with the localisation plan's masks
-        and capture pixels."""
+    def _step_weights(self, w: torch.Tensor, V: torch.Tensor, cameras, fragments) -> list:
+        """The guidance call's weights: the step's w, or with ``weight_maps`` (N, n) each concept's
+        column in these views (painted.view_weights, from the render's fragments), a per-pixel map
+        (B,res,res). ``weight_maps`` holds what a step blends with, the painted maps themselves."""
+        if self.weight_maps is None:
+            return w.tolist()
+        return view_weights(self.weight_maps, V, self.faces, cameras, self.denoiser.model_resolution, fragments)
+
+    def _distill(self, images: torch.Tensor, plan: LocalizePlan, draw, weights: list) -> GuidanceOutput:
+        """The step's guidance call at its (t, noise) ``draw`` and ``weights`` (numbers or per-pixel
+        maps, _step_weights), with the localisation plan's masks and capture pixels."""
         adapters = self._adapters
-        if len(self.concepts) == 1 and self.weights[0] == 1.0 and plan.capture is None:
+        if self.weight_maps is None and len(self.concepts) == 1 and weights[0] == 1.0 and plan.capture is None:
             # w = 1: the blending branch equals the target branch, so plain SDS gives the same
             # gradient with one UNet branch fewer
             return self.guidance.sds(images, self.concepts[0].prompt, adapter=adapters[0], draw=draw)
-        return self.guidance(images, [cn.prompt for cn in self.concepts], self.weights, masks=plan.masks,
+        return self.guidance(images, [cn.prompt for cn in self.concepts], weights, masks=plan.masks,
                              capture_pixels=plan.capture_pixels, adapters=adapters, binary_masks=plan.binary_masks,
                              draw=draw)
 
-    def regularizer(self) -> torch.Tensor:
-        """L_I / alpha of the current J: mean_i ||J_i - I||_F^2 ("squared_mean", official code) or
-        sum_i ||J_i - I||_F ("face_l2", paper); differentiable in J."""
-        diff = self.J - self._identity
+    def regularizer(self, w=None) -> torch.Tensor:
+        """L_I / alpha of J(w) (``jacobians``; default w: ``weights``): mean_i ||J_i - I||_F^2
+        ("squared_mean", official code) or sum_i ||J_i - I||_F ("face_l2", paper); differentiable
+        in the parameters."""
+        diff = self.jacobians(w) - self._identity
         if self.config.reg_norm == "squared_mean":
             return (diff**2).mean()
         return torch.linalg.matrix_norm(diff).sum()  # Frobenius per face; its gradient at J_i = I is 0

@@ -6,6 +6,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
+from meshup_nb.blendfield import FieldConfig
 from meshup_nb.config import ConfigError, apply_paths, check_fields, from_dict, get_path, ranged, replace_path, to_dict
 from meshup_nb.guidance import Denoiser, GuidanceConfig
 from meshup_nb.render import CameraConfig, RenderConfig
@@ -55,7 +56,8 @@ class DeformConfig:
     Sections: ``guidance`` (SDS/BSD: guidance scale, CFG mode, timesteps and annealing, weighting,
     layers, max_batch; guidance.bsd.GuidanceConfig), ``roi`` (localisation; roi.ROIConfig),
     ``render`` (the renderer: raster_res, out_res, shading, backend; render.RenderConfig), ``camera``
-    and ``late_camera`` (view distributions; render.CameraConfig).
+    and ``late_camera`` (view distributions; render.CameraConfig), ``field`` (one J at fixed weights,
+    or a blend field J(w) over the simplex; blendfield.FieldConfig).
 
     ``raster_res=`` (and ``raster_res`` to read) is the old name of ``render.raster_res``: given,
     it sets it."""
@@ -92,6 +94,8 @@ class DeformConfig:
     checkpoint_every: int = ranged(50, ge=1)  # steps between checkpoints (with a checkpoint path): here, a Ctrl-C loses <= 50
     # drives cameras, timesteps and noise: here, any fixed value in torch.Generator.manual_seed's range
     seed: int = ranged(0, ge=0, le=2**64 - 1)
+    # what the run optimises: one J at fixed weights (degree 0), or a blend field J(w); see FieldConfig
+    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
 
     def __post_init__(self) -> None:
         check_fields(self)  # types, finiteness and every field's ranged() bounds

@@ -287,6 +287,9 @@ def load_denoiser(
     attention_slicing : compute attention in slices of half the heads (less memory, slower).
     suffix, guidance_scale : override the model's defaults (", a 3d rendering" and 100 for
         hub models; the bundled model's own values for "tiny").
+    The Denoiser carries its ModelProfile (``Denoiser.profile``): the one ``register_loader`` gave,
+    else the loader's; a registered model with neither gets ``GENERIC_PROFILE`` and a
+    GenericProfileWarning.
     Raises :class:`WeightsNotFoundError` naming the model id when weights are missing, and
     :class:`DeviceError` for a device this machine does not have.
     """

@@ -44,10 +44,13 @@ class RunGenerators:
 
     def load_state_dict(self, state) -> None:
         """Put back ``state_dict()``'s result; streams it does not name had not drawn yet, so they
-        start afresh from their seeds."""
+        start afresh from their seeds. The generator objects stay the same, so whoever holds one
+        (a weight schedule) draws on from the state put back."""
         if isinstance(state, torch.Tensor):
             state = {"primary": state, "named": {}}
         self.primary.set_state(state["primary"])
-        self._named.clear()
+        for name, generator in self._named.items():
+            if name not in state["named"]:
+                generator.manual_seed(stream_seed(self.seed, name))
         for name, named in state["named"].items():
             self[name].set_state(named)

@@ -305,6 +305,13 @@ class Localizer:
         """The source LoRA the ROI's rows are captured from (paper: sharper maps), or None."""
         return None if self.passes is None else self.passes.source_lora
 
+    def set_weights(self, weights: Sequence[float]) -> None:
+        """The blend weights of the coming step (a blend field trains each step at its own w): the
+        inverse-mask condition, which targets get its term, and the passes' blending branch read them."""
+        self.weights = [float(w) for w in weights]
+        if self.passes is not None:
+            self.passes.weights = list(self.weights)
+
     # ---- one step ---------------------------------------------------------------------------------
     def before_guidance(self, V: torch.Tensor, cameras: Cameras, fragments: Fragments | None, images: torch.Tensor,
                         draw, step: int) -> LocalizePlan:

@@ -32,48 +32,52 @@ class PhaseClock:
 
 
 class StepSnapshot:
-    """Copies of everything a step of ``deformer`` changes: J, Adam's moments (clones: (F,3,3)
-    each), the run's generators and torch's global ones, V_R, the step count and the history's
-    length. ``restore`` puts them back into the same objects."""
+    """Copies of everything a step of ``deformer`` changes: the parameters (J, or a field's control
+    sets), Adam's moments (clones, one per parameter entry), the run's generators and torch's
+    global ones, the weight schedule, V_R, the step count and the history's length. ``restore``
+    puts them back into the same objects."""
 
     def __init__(self, deformer):
         d = deformer
-        self.J = d.J.detach().clone()
+        self.params = [p.detach().clone() for p in d.param.parameters()]
         self.adam = {p: {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in state.items()}
                      for p, state in d.optimizer.state.items()}
         self.rngs = d.rngs.state_dict()
         self.torch_rng = torch.get_rng_state()
         self.cuda_rng = torch.cuda.get_rng_state(d.device) if d.device.type == "cuda" else None
         self.roi = d.localizer.state_dict()
+        self.schedule = d.schedule.state_dict()
         self.step, self.history = d.step_count, len(d.history)
 
     def restore(self, deformer) -> None:
         d = deformer
         with torch.no_grad():
-            d.J.copy_(self.J)
-        d.J.grad = None
+            for p, saved in zip(d.param.parameters(), self.params):
+                p.copy_(saved)
+                p.grad = None
         d.optimizer.state.clear()
         d.optimizer.state.update(self.adam)
         d.rngs.load_state_dict(self.rngs)
         torch.set_rng_state(self.torch_rng)
         if self.cuda_rng is not None:
             torch.cuda.set_rng_state(self.cuda_rng, d.device)
+        d.schedule.load_state_dict(self.schedule)  # after the generators: its own is one of them
         d.localizer.load_state_dict(self.roi)
         d.step_count = self.step
         del d.history[self.history:]
 
 
 def step_record(step: int, passes: list[dict], reg: float, reg_weight: float, t0: float,
-                phases: dict[str, float]) -> dict:
-    """The history record of step ``step`` that began at ``t0`` (perf_counter), from its passes'
-    diagnostics; the seconds no phase claimed go to ``phases["other"]``."""
+                phases: dict[str, float], weights: list[float]) -> dict:
+    """The history record of step ``step`` that began at ``t0`` (perf_counter) at blend ``weights``,
+    from its passes' diagnostics; the seconds no phase claimed go to ``phases["other"]``."""
     sds = sum(p["sds"] for p in passes) / len(passes)
     ts = [p["t"] for p in passes]
     seconds = time.perf_counter() - t0
     phases["other"] = max(0.0, seconds - sum(phases.values()))
     return dict(step=step, loss=sds + reg_weight * reg, sds=sds, reg=reg, t=ts[0] if len(ts) == 1 else ts,
                 grad_norm=max(p["grad_norm"] for p in passes), masked=passes[0]["masked"], seconds=seconds,
-                phases=phases)
+                phases=phases, weights=list(weights))
 
 
 def run_steps(deformer, target: int, callbacks, progress: bool) -> None:

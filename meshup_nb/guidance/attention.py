@@ -136,6 +136,11 @@ class AttentionControl:
         floor below 1) and stay so at every coarser layer: a layer pixel is inside where at least
         half its area is, else the mean outside value under it (area averaging alone would give
         every coarser layer soft edges).
+    pixel_weights : {target index: (B,H,W) float in [0,1]} per-pixel blend weights w_j(p) at any
+        resolution, for targets of ``weights`` (their scalar there only says that they blend): each
+        attention layer gets them area-averaged to its grid (nearest up, as the masks) and blends
+        every pixel by the rule above with its own w_j(p) and 1 - sum_j w_j(p); a blend point, which
+        has no pixels (IF's pooled text embedding), uses each view's mean of the map.
     capture_pixels : (B,P) long flat indices into the UNet input grid (H,W); -1 gives a zero row.
     capture_branch : ("plain" | "blend" | "target", index) of the branch whose rows are captured.
     blend_layers, mask_layers, capture_layers : fnmatch patterns of layer names; None = all layers
@@ -155,6 +160,7 @@ class AttentionControl:
         n_images: int,
         weights: dict[int, float] | None = None,
         masks: dict[int, torch.Tensor] | None = None,
+        pixel_weights: dict[int, torch.Tensor] | None = None,
         capture_pixels: torch.Tensor | None = None,
         capture_branch: tuple[str, int] = ("plain", -1),
         blend_layers: Sequence[str] | None = None,
@@ -175,6 +181,12 @@ class AttentionControl:
         total = sum(self.weights.values())
         self._own_share = max(0.0, 1.0 - total)
         self.masks = dict(masks or {})
+        self.pixel_weights = {int(j): m for j, m in (pixel_weights or {}).items()}
+        unknown = sorted(set(self.pixel_weights) - set(self.weights))
+        if unknown:
+            raise ValueError(f"pixel_weights given for targets {unknown}, which are not blended (weights: "
+                             f"{sorted(self.weights)}); give each mapped target a weight above 0")
+        self._weight_cache: dict[tuple[int, ...], tuple[torch.Tensor, dict[int, torch.Tensor]]] = {}
         self.binary_masks = bool(binary_masks)
         self.capture_pixels = capture_pixels
         self.capture_branch = capture_branch
@@ -225,6 +237,7 @@ class AttentionControl:
         self._capture_flat.clear()
         self._store.clear()
         self._mask_cache.clear()
+        self._weight_cache.clear()
 
     @property
     def active(self) -> bool:
@@ -246,8 +259,10 @@ class AttentionControl:
         return self.layer_hw[name]
 
     # ---- blending -----------------------------------------------------------------------------
-    def blend(self, name: str, x: torch.Tensor) -> torch.Tensor:
-        """x (N,...) rows of this call -> rows with the blending branch's rows blended."""
+    def blend(self, name: str, x: torch.Tensor, spatial: bool = False) -> torch.Tensor:
+        """x (N,...) rows of this call -> rows with the blending branch's rows blended.
+        spatial : x is (N, h*w, C), the image tokens of an attention layer (per-pixel weights then
+        apply pixel by pixel); otherwise x has no pixels (a blend point)."""
         segments = self._segments
         if self._persist:
             for s in segments:
@@ -258,18 +273,40 @@ class AttentionControl:
                         self._store[(name, s.target)] = buf
                     buf[s.start : s.stop] = x[s.row : s.row + s.size]
         pieces, last = [], 0
+        own, weights = self._blend_weights(name, x, spatial)
         for s in segments:
             if s.role != "blend":
                 continue
-            acc = self._own_share * x[s.row : s.row + s.size]
-            for j, w in self.weights.items():
-                acc = acc + w * self._target_rows(name, x, j, s.start, s.stop)
+            acc = _rows(own, s) * x[s.row : s.row + s.size]
+            for j, w in weights.items():
+                acc = acc + _rows(w, s) * self._target_rows(name, x, j, s.start, s.stop)
             pieces += [x[last : s.row], acc]
             last = s.row + s.size
         if not pieces:
             return x
         pieces.append(x[last:])
         return torch.cat(pieces)
+
+    def _blend_weights(self, name: str, x: torch.Tensor, spatial: bool):
+        """(own share, {target: weight}) for blending x: floats without pixel_weights (the scalar
+        rule, bit for bit as before), else tensors (B,L,1) at a layer's grid, or (B,1,...) per-view
+        means for a blend point, in x's dtype."""
+        if not self.pixel_weights:
+            return self._own_share, self.weights
+        key = self.layer_grid(name, x.shape[1]) if spatial else (x.ndim,)
+        if key not in self._weight_cache:
+            shape = (self.n_images, -1, 1) if spatial else (self.n_images, *([1] * (x.ndim - 1)))
+            weights = {}
+            for j, w in self.weights.items():
+                m = self.pixel_weights.get(j)
+                if m is None:
+                    weights[j] = torch.full((self.n_images, 1, 1) if spatial else shape, w, device=x.device)
+                else:
+                    m = m.to(x.device).float()
+                    weights[j] = (_resize(m, key, binary=False) if spatial else m.mean((-2, -1))).reshape(shape)
+            own = (1.0 - sum(weights.values())).clamp(min=0.0)
+            self._weight_cache[key] = (own.to(x.dtype), {j: w.to(x.dtype) for j, w in weights.items()})
+        return self._weight_cache[key]
 
     def _target_rows(self, name: str, x: torch.Tensor, j: int, start: int, stop: int) -> torch.Tensor:
         if self._persist:
@@ -292,12 +329,7 @@ class AttentionControl:
     def _layer_mask(self, j: int, hw: tuple[int, int]) -> torch.Tensor:
         key = (j, *hw)
         if key not in self._mask_cache:
-            m = self.masks[j].float()[:, None]
-            if hw[0] <= m.shape[-2] and hw[1] <= m.shape[-1]:
-                m = _pool_binary(m, hw) if self.binary_masks else F.adaptive_avg_pool2d(m, hw)
-            else:
-                m = F.interpolate(m, size=hw, mode="nearest")
-            self._mask_cache[key] = m.reshape(m.shape[0], -1)
+            self._mask_cache[key] = _resize(self.masks[j].float(), hw, self.binary_masks)
         return self._mask_cache[key]
 
     # ---- capture ------------------------------------------------------------------------------
@@ -320,6 +352,22 @@ class AttentionControl:
     def add_capture(self, name: str, image: int, rows: torch.Tensor) -> None:
         """Accumulate rows (P, h*w) (already divided by the number of heads) for one image."""
         self._capture_flat[name][image] += rows.float().cpu()
+
+
+def _rows(w, s: Segment):
+    """A blend weight for the images of segment s: a float as it is, a tensor's rows s.start:s.stop."""
+    return w if isinstance(w, float) else w[s.start : s.stop]
+
+
+def _resize(m: torch.Tensor, hw: tuple[int, int], binary: bool) -> torch.Tensor:
+    """(B,H,W) per-pixel map -> (B, h*w) at a layer grid: area average down (binary regions kept
+    binary, _pool_binary), nearest up."""
+    m = m[:, None]
+    if hw[0] <= m.shape[-2] and hw[1] <= m.shape[-1]:
+        m = _pool_binary(m, hw) if binary else F.adaptive_avg_pool2d(m, hw)
+    else:
+        m = F.interpolate(m, size=hw, mode="nearest")
+    return m.reshape(m.shape[0], -1)
 
 
 def _pool_binary(m: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:

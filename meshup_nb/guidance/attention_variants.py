@@ -144,7 +144,7 @@ class ControlledAttnProcessor:
         module docstring says why after)."""
         out = attn.to_out[0](phi)
         if self.do_blend and self.control.active:
-            out = self.control.blend(self.name, out)
+            out = self.control.blend(self.name, out, spatial=True)
         return attn.to_out[1](out)
 
     def _attend(self, attn, query, key, value, bias, n_text: int) -> torch.Tensor:

@@ -154,6 +154,55 @@ def validate_weights(weights: Sequence[float] | torch.Tensor, n_targets: int) ->
     return weights
 
 
+def split_weights(weights, n_targets: int, n_images: int) -> tuple[list[float], dict[int, torch.Tensor]]:
+    """A guidance call's ``weights``, per target a number or a (B,H,W) / (B,1,H,W) per-pixel map
+    in [0,1], as (numbers, {target: (B,H,W) float32 map}). A map that is one value everywhere is
+    that number (the scalar rule, bit for bit); a mapped target's number is its map's largest value
+    (it runs where that is above 0). Numbers alone are checked by ``validate_weights``; with maps,
+    every pixel's total, maps and numbers together, must be at most 1 (+1e-6)."""
+    items = None if isinstance(weights, (str, bytes, torch.Tensor)) else weights
+    if items is None or not any(isinstance(w, torch.Tensor) and w.ndim >= 2 for w in items):
+        return validate_weights(weights, n_targets), {}
+    items = list(items)
+    if len(items) != n_targets:
+        raise ValueError(f"got {len(items)} weights for {n_targets} targets; give one weight or map per target")
+    numbers, maps, shape = [], {}, None
+    for j, w in enumerate(items):
+        if not (isinstance(w, torch.Tensor) and w.ndim >= 2):
+            numbers.append(w)
+            continue
+        m = w[:, 0] if w.ndim == 4 and w.shape[1] == 1 else w
+        if m.ndim != 3 or m.shape[0] != n_images or (shape is not None and m.shape != shape):
+            expected = f"(B={n_images}, H, W)" if shape is None else f"{tuple(shape)}, the other maps' shape"
+            raise ValueError(f"weight map of target {j} has shape {tuple(w.shape)}; expected {expected}")
+        shape, lo, hi = m.shape, float(m.min()), float(m.max())
+        if not 0.0 <= lo <= hi <= 1.0:  # NaN fails too
+            raise ValueError(f"weight map of target {j} has values in [{lo}, {hi}]; maps hold weights in [0, 1]")
+        numbers.append(0.0 if lo < hi else hi)
+        if lo < hi:
+            maps[j] = m.float()
+    numbers = validate_weights(numbers, n_targets)
+    if maps:
+        total = sum(maps.values()) + sum(numbers)
+        if float(total.max()) > 1.0 + WEIGHT_SUM_TOLERANCE:
+            raise ValueError(f"blend weights sum to {float(total.max()):.6g} > 1 at some pixel (maps of targets "
+                             f"{sorted(maps)}): the blending branch's own share would be negative there; keep "
+                             f"every pixel's total at most 1")
+        for j, m in maps.items():
+            numbers[j] = float(m.max())
+    return numbers, maps
+
+
+def cfg_weights(numbers: Sequence[float], maps: dict[int, torch.Tensor]) -> list[float]:
+    """What ``resolve_cfg`` reads for weights with maps (split_weights), one per target: with one
+    target its map's least value (one target below 1 anywhere self-blends, and the modified CFG
+    keeps the gradient of its zero-weight pixels at zero), with several their largest values (all
+    0 is the source corner). The formula stays one per call: CFG is not chosen per pixel."""
+    if len(numbers) == 1 and 0 in maps:
+        return [float(maps[0].min())]
+    return list(numbers)
+
+
 class BlendedScoreDistillation:
     """SDS and BSD guidance over a :class:`Denoiser`.
 
@@ -229,7 +278,9 @@ class BlendedScoreDistillation:
 
         images : (B,3,H,W) float in [0,1] (renders; gradients flow back into them).
         targets : per concept a prompt (str) or embeddings (L,D) / (1,L,D) / (B,L,D).
-        weights : one per target, >= 0, sum <= 1.
+        weights : one per target, >= 0, sum <= 1; or per target a number or a (B,H',W') per-pixel
+            map w_j(p) in [0,1] (any resolution; all maps the same), every pixel's total <= 1: each
+            pixel is then blended with its own weights (split_weights: what stays per call).
         masks : per target None or a (B,H',W') / (B,1,H',W') cross-attention mask in [0,1].
         capture_pixels : (B,P) long flat indices into the UNet input grid
             (``denoiser.model_resolution``^2), -1 for none; their self-attention rows are returned.
@@ -243,13 +294,14 @@ class BlendedScoreDistillation:
             the step (the source LoRA's) must share this call's timestep and noise.
         """
         embeddings = self._target_embeddings(targets, images.shape[0])
-        weights = validate_weights(weights, len(embeddings))
+        weights, maps = split_weights(weights, len(embeddings), images.shape[0])
         masks = self._validate_masks(masks, len(embeddings), images.shape[0])
 
         def predict(x_t, t):
-            return self._predict(x_t, t, embeddings, weights, masks, capture_pixels, adapters, binary_masks)
+            return self._predict(x_t, t, embeddings, weights, masks, capture_pixels, adapters, binary_masks, maps)
 
-        return self._distill(images, predict, generator, step, resolve_cfg(self.config.cfg, weights), draw)
+        return self._distill(images, predict, generator, step, resolve_cfg(self.config.cfg, cfg_weights(weights, maps)),
+                             draw)
 
     def sds(
         self,
@@ -345,15 +397,17 @@ class BlendedScoreDistillation:
         target_embeddings : per target (1,L,D) or (B,L,D).  Targets with weight 0 are not run
         (they contribute nothing) unless their self-attention is captured; with all weights 0
         the blending branch equals the plain branch and is not run either.
-        adapters : per target None or an attached LoRA adapter's name; binary_masks : see __call__.
+        adapters : per target None or an attached LoRA adapter's name; binary_masks : see __call__;
+        weights : numbers, or per-pixel maps as in __call__.
         """
-        weights = validate_weights(weights, len(target_embeddings))
+        weights, maps = split_weights(weights, len(target_embeddings), x_t.shape[0])
         masks = self._validate_masks(masks, len(target_embeddings), x_t.shape[0])
-        return self._predict(x_t, t, target_embeddings, weights, masks, capture_pixels, adapters, binary_masks)
+        return self._predict(x_t, t, target_embeddings, weights, masks, capture_pixels, adapters, binary_masks, maps)
 
     def _predict(self, x_t, t, target_embeddings, weights, masks, capture_pixels, adapters,
-                 binary_masks: bool = False) -> BranchPredictions:
-        """predict() on inputs already checked (weights, masks) at the public boundary."""
+                 binary_masks: bool = False, maps: dict[int, torch.Tensor] | None = None) -> BranchPredictions:
+        """predict() on inputs already checked (weights, masks) at the public boundary; maps :
+        {target: (B,H,W)} per-pixel weights (split_weights), weights then their largest values."""
         den, c = self.denoiser, self.config
         B = x_t.shape[0]
         adapters = list(adapters) if adapters is not None else [None] * len(target_embeddings)
@@ -373,6 +427,7 @@ class BlendedScoreDistillation:
             n_images=B,
             weights=blend_weights,
             masks={j: m.to(den.device) for j, m in enumerate(masks) if m is not None and j in run_targets},
+            pixel_weights={j: m.to(den.device) for j, m in (maps or {}).items() if j in blend_weights},
             capture_pixels=capture_pixels,
             capture_branch=capture,
             blend_layers=c.blend_layers,

@@ -133,16 +133,18 @@ def rasterize_vertex_field(field: torch.Tensor, V: torch.Tensor, F: torch.Tensor
                            fragments: Fragments | None = None) -> torch.Tensor:
     """Render a per-vertex scalar field into every view (barycentric interpolation, background 0).
 
-    field : (N,) float tensor;  resolution : int or (h, w);  supersample : rasterise at
+    field : (N,) float tensor, or (N,C) for C fields at once (one interpolation);
+    resolution : int or (h, w);  supersample : rasterise at
     ``supersample`` x the resolution and area-average down (default: enough for >= 64 samples
     across), so coarse masks weight each pixel by how much of it the surface covers.
     fragments : Fragments of these vertices and cameras at least as fine as that and an integer
     multiple of the resolution (a step's render): reused instead of rasterising, the supersample
-    factor being their ratio. Returns (B,h,w), differentiable w.r.t. ``field`` (and V).
+    factor being their ratio. Returns (B,h,w), or (B,C,h,w) for (N,C), differentiable w.r.t.
+    ``field`` (and V).
     """
     F, (h, w) = check_inputs(V, F, cameras, resolution)
-    if not torch.is_tensor(field) or field.shape != (V.shape[-2],):
-        raise ValueError(f"field must be a (N,) tensor with N={V.shape[-2]}, got "
+    if not torch.is_tensor(field) or field.ndim not in (1, 2) or field.shape[0] != V.shape[-2]:
+        raise ValueError(f"field must be a (N,) or (N,C) tensor with N={V.shape[-2]}, got "
                          f"{tuple(field.shape) if torch.is_tensor(field) else type(field).__name__}")
     ss = supersample if supersample is not None else max(1, math.ceil(64 / max(h, w)))
     if ss < 1:
@@ -151,12 +153,13 @@ def rasterize_vertex_field(field: torch.Tensor, V: torch.Tensor, F: torch.Tensor
         frags, ss = fragments, fragments.face_id.shape[1] // h
     else:
         frags = rasterize(V, F, cameras, (h * ss, w * ss))
-    B = len(cameras)
-    vals = frags.interpolate(field.to(V.dtype)[:, None])[:, 0]
-    img = vals.new_zeros(B * h * ss * w * ss).index_put((frags.pix,), vals).reshape(B, 1, h * ss, w * ss)
+    B, table = len(cameras), field.to(V.dtype).reshape(field.shape[0], -1)
+    vals = frags.interpolate(table)
+    img = vals.new_zeros(B * h * ss * w * ss, table.shape[1]).index_put((frags.pix,), vals)
+    img = img.reshape(B, h * ss, w * ss, -1).permute(0, 3, 1, 2).contiguous()  # the pooling kernel of (N,) fields
     if ss > 1:
         img = Fn.avg_pool2d(img, ss)
-    return img[:, 0]
+    return img[:, 0] if field.ndim == 1 else img
 
 
 def reusable_for(fragments: Fragments, resolution, min_supersample: int = 1) -> bool:
