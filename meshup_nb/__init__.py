@@ -41,6 +41,9 @@ _EXPORTS = {
     "ShapePath": "meshup_nb.blendfield",
     "save_field": "meshup_nb.blendfield",
     "load_field": "meshup_nb.blendfield",
+    "BlendField": "meshup_nb.blendfield",
+    "FieldConfig": "meshup_nb.blendfield",
+    "export_field_samples": "meshup_nb.field_export",
 }
 
 __all__ = sorted(_EXPORTS)

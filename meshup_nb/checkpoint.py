@@ -66,6 +66,8 @@ def state_dict(deformer, folder: str | os.PathLike | None = None) -> dict:
         config=deformer.config.to_dict(),
         concepts=concept_records(deformer.concepts, folder),
         weights=list(deformer.weights),
+        # painted runs: (N, n) float32 (weights then their means); absent from older checkpoints
+        weight_maps=None if deformer.weight_maps is None else deformer.weight_maps.cpu().numpy(),
         mesh=dict(vertices=deformer.source.vertices, faces=deformer.source.faces, path=deformer.source.source),
         **setup_record(deformer.denoiser, deformer.source_lora),
     )
@@ -290,10 +292,22 @@ def resume(
     device: str | torch.device = "cpu",
     source_lora=None,
     concepts: Sequence[Concept] | None = None,
+    weight_maps=None,
 ):
     """Rebuild a ``deformer_cls`` (Deformer) from a checkpoint; see ``Deformer.resume``."""
+    from meshup_nb.painted import maps_mismatch
+
     path = Path(path)
     state = read(path)
+    maps = state.get("weight_maps")
+    if weight_maps is not None:
+        try:
+            mismatch = maps_mismatch(weight_maps, maps, state["weights"], len(state["mesh"]["vertices"]))
+        except ValueError as exc:
+            raise CheckpointError(f"checkpoint {path}: {exc}") from exc
+        if mismatch:
+            raise CheckpointError(f"checkpoint {path} was run with other weight maps: {mismatch}; resume with the "
+                                  f"run's own maps, or start over")
     m = state["mesh"]
     if source is None:
         if m["path"] and Path(m["path"]).is_file():
@@ -340,8 +354,9 @@ def resume(
             f"run's own model, dtype and source LoRA (meshup-nb deform: the --model, --dtype and --source-lora it "
             f"started with), or start over")
     try:
-        deformer = deformer_cls(mesh, concepts, state["weights"], denoiser=denoiser,
-                                config=config, checkpoint=path, device=device, source_lora=source_lora)
+        deformer = deformer_cls(mesh, concepts, state["weights"] if maps is None else None, weight_maps=maps,
+                                denoiser=denoiser, config=config, checkpoint=path, device=device,
+                                source_lora=source_lora)
     except ValueError as exc:  # ModelMismatchError: learned concepts of another base model
         raise CheckpointError(f"checkpoint {path} cannot be resumed with this model: {exc}") from exc
     load_state(deformer, state)

@@ -86,6 +86,8 @@ class Deformer(DeformerIO):
         self.mesh, self.normalization = self.source.normalized()
         self.concepts = with_control(as_concepts(concepts), control, self.mesh.n_vertices)
         self.weights, self.weight_maps = run_weights(weights, weight_maps, self.mesh.n_vertices, len(self.concepts))
+        if self.weight_maps is not None and (config or DeformConfig()).field.is_field:
+            raise ValueError("weight_maps and a blend field (config field.degree >= 1) do not combine yet: paint a plain run")
         check_setup(config, denoiser, checkpoint)
         field = (config or DeformConfig()).field
         if field.is_field:  # a field's default w (field_mesh, the result, exports) lies on its simplex

@@ -2,7 +2,10 @@
 
 ``export(deformer, out)`` writes the deformed mesh in the source's units with its connectivity,
 UVs and texture, a correspondence-coloured PLY, before/after renders, ``metrics.json`` and
-``config.json`` (the config tree, ``DeformConfig.to_dict``). JSON files are written atomically.
+``config.json`` (the config tree, ``DeformConfig.to_dict``); a blend field run's mesh is the one
+at its default weights, and the field itself is written beside it (``Deformer.save_field``), as
+are a painted run's weight maps (``weight_maps.npy``, named with their sha256 in config.json).
+JSON files are written atomically.
 """
 from __future__ import annotations
 
@@ -17,6 +20,7 @@ from meshup_nb.concepts import concept_records
 from meshup_nb.fileio import OWNER_MARK, atomic_path, atomic_write_text, foreign_entries, mark_own
 from meshup_nb.mesh import Mesh
 from meshup_nb.names import check_name, inside
+from meshup_nb.painted import maps_record
 from meshup_nb.registry import dtype_name
 from meshup_nb.render import Cameras, RenderCache, RenderConfig, render, ring_cameras
 
@@ -60,6 +64,8 @@ def output_paths(deformer, out_dir: str | os.PathLike, *, name: str = "deformed"
     ext = ext if ext in MESH_SUFFIXES else ".obj"
     files = {"mesh": f"{name}{ext}", "correspondence": f"{name}_correspondence.ply",
              "preview": f"{name}_before_after.png", "metrics": "metrics.json", "config": "config.json"}
+    if deformer.is_field:
+        files["field"] = f"{name}_field.safetensors"
     return {what: inside(out, file) for what, file in files.items()}
 
 
@@ -123,6 +129,8 @@ def export(deformer, out_dir: str | os.PathLike, *, name: str = "deformed", over
     paths["preview"] = targets["preview"]
     paths["metrics"] = atomic_write_text(targets["metrics"], json.dumps(metrics(d), indent=2) + "\n")
     paths["config"] = atomic_write_text(targets["config"], json.dumps(describe(d, out), indent=2, default=str) + "\n")
+    if "field" in targets:
+        paths["field"] = d.save_field(targets["field"])
     return paths
 
 
@@ -158,6 +166,7 @@ def describe(deformer, folder: str | os.PathLike | None = None) -> dict:
         faces=d.mesh.n_faces,
         concepts=concept_records(d.concepts, folder),
         weights=d.weights,
+        weight_maps=maps_record(d.weight_maps, folder),  # painted weights: weight_maps.npy beside it
         denoiser=d.denoiser.name,
         dtype=dtype_name(d.denoiser.dtype),
         device=str(d.denoiser.device),

@@ -26,7 +26,7 @@ from meshup_nb.guidance.bsd import cfg_weights, resolve_cfg, validate_weights
 from meshup_nb.render import Cameras, Fragments, rasterize_vertex_field
 
 __all__ = ["WEIGHT_SUM_TOLERANCE", "vertex_weight_maps", "constant_columns", "view_weights", "run_weights", "run_cfg",
-           "maps_digest"]
+           "maps_digest", "maps_record", "maps_mismatch", "MAPS_FILE"]
 
 WEIGHT_SUM_TOLERANCE = 1e-6  # as guidance.bsd's for numbers
 
@@ -152,3 +152,37 @@ def maps_digest(maps: torch.Tensor | np.ndarray) -> str:
 
     array = maps.detach().cpu().numpy() if isinstance(maps, torch.Tensor) else np.asarray(maps)
     return hashlib.sha256(np.ascontiguousarray(array, dtype=np.float32).tobytes()).hexdigest()
+
+
+MAPS_FILE = "weight_maps.npy"
+
+
+def maps_record(maps: torch.Tensor | None, folder=None) -> dict | None:
+    """What config.json records of a run's maps: None without any, else their shape and sha256
+    (maps_digest), and with ``folder`` the file they are written to there (``weight_maps.npy``,
+    (N, n) float32, atomically)."""
+    if maps is None:
+        return None
+    record = {"shape": list(maps.shape), "sha256": maps_digest(maps)}
+    if folder is not None:
+        from pathlib import Path
+
+        from meshup_nb.fileio import atomic_path
+
+        with atomic_path(Path(folder) / MAPS_FILE) as tmp:
+            np.save(tmp, maps.detach().cpu().numpy().astype(np.float32))
+        record["file"] = MAPS_FILE
+    return record
+
+
+def maps_mismatch(asked, stored: np.ndarray | None, weights: Sequence[float], n_vertices: int) -> str | None:
+    """Why ``asked`` (weight_maps as the Deformer takes them; a dict's other concepts at
+    ``weights``) are not a checkpoint's ``stored`` maps (None: a scalar run), or None when they are."""
+    n = len(weights)
+    _, mine = run_weights(weights if isinstance(asked, Mapping) else None, asked, n_vertices, n)
+    if mine is None and stored is None:
+        return None
+    if mine is not None and stored is not None and maps_digest(mine) == maps_digest(stored):
+        return None
+    shown = [("none" if m is None else f"sha256 {maps_digest(m)[:12]}...") for m in (mine, stored)]
+    return f"weight maps: {shown[0]} (checkpoint: {shown[1]})"

@@ -16,7 +16,7 @@ TOOLING = ("meshup_nb.models.tiny.train", "meshup_nb.models.tiny.card", "meshup_
 LAYERS = [
     ("meshup_nb.config", "meshup_nb.fileio", "meshup_nb.prompts", "meshup_nb.names", "meshup_nb.rng"),
     ("meshup_nb.mesh",),
-    ("meshup_nb.geodesic",),
+    ("meshup_nb.geodesic", "meshup_nb.weightmaps"),  # painted weight maps and their brush: numpy/scipy only
     ("meshup_nb.solver",),
     ("meshup_nb.render",),
     ("meshup_nb.backend",),  # what a denoiser backend provides: loader options, model profiles, tokenizer adapters
@@ -31,7 +31,7 @@ LAYERS = [
     ("meshup_nb.checkpoint", "meshup_nb.export", "meshup_nb.step_state"),
     ("meshup_nb.deform_io",),
     ("meshup_nb.deform",),
-    ("meshup_nb.keyframes",),
+    ("meshup_nb.keyframes", "meshup_nb.field_export"),  # a field's samples through the keyframes' writers
     ("meshup_nb.widgets",),
     ("meshup_nb.cli", "meshup_nb.bench", *TOOLING),
 ]
