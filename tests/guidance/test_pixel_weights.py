@@ -93,8 +93,8 @@ def test_bad_maps_are_refused_in_one_line(maps, match):
 
 def test_maps_summing_to_one_within_the_tolerance_pass_and_keep_their_largest_value():
     ramp = torch.linspace(0, 1, 128).reshape(2, 8, 8)
-    numbers, maps = split_weights([ramp, 1.0 - ramp + 1e-7], 2, 2)
-    assert set(maps) == {0, 1} and numbers == [1.0, pytest.approx(1.0)]
+    numbers, maps = split_weights([0.5 * ramp + 5e-7, 1.0 - 0.5 * ramp], 2, 2)  # totals 1 + 5e-7
+    assert set(maps) == {0, 1} and numbers == [pytest.approx(0.5 + 5e-7), 1.0]
 
 
 def test_auto_cfg_with_maps_is_one_rule_per_call():
