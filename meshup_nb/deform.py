@@ -20,11 +20,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from meshup_nb.blendfield import (SIMPLEX_TOLERANCE, BernsteinField, BlendFieldError, ConstantJacobians, FieldConfig,
-                                  WeightSchedule, check_weights)
+from meshup_nb.blendfield import (
+    SIMPLEX_TOLERANCE,
+    BernsteinField,
+    BlendFieldError,
+    ConstantJacobians,
+    FieldConfig,
+    WeightSchedule,
+    check_weights,
+)
 from meshup_nb.checkpoint import CheckpointError
-from meshup_nb.config import replace_path
 from meshup_nb.concepts import Concept, as_concepts, prepare_concepts
+from meshup_nb.config import replace_path
 from meshup_nb.deform_checks import as_source, check_control, check_iterations, check_setup, with_control
 from meshup_nb.deform_config import DeformConfig, denoiser_defaults, resolve_config
 from meshup_nb.deform_io import DeformerIO
@@ -64,8 +71,16 @@ class Deformer(DeformerIO):
     source_lora : optional LoRAAdapter fitted to the source (meshup_nb.lora.fit_source_lora); the
         ROI's self-attention rows are then captured from it (paper: sharper maps).
 
-    State to inspect between calls: ``step_count``, ``history`` (list of per-step dicts),
-    ``vertices`` ((N,3) numpy, normalised space), ``roi_map(c)``.
+    What it optimises is ``param`` (blendfield's protocol), each step at the weights ``schedule``
+    gives: a plain run is one J at ``weights`` (``J``, ConstantJacobians); with
+    ``config.field.degree >= 1`` a blend field J(w) over the simplex (BernsteinField), each step at
+    a w its WeightSchedule draws (on the run's "weights" stream), with BSD, the localisation masks
+    and the regulariser at that w. ``weights`` is then the field's default w (``field_mesh()``, the
+    result, exports), on its simplex. After or between steps: ``field_mesh(w)``, ``bake(w, k)``,
+    ``blend_field()``, ``save_field(path)``.
+
+    State to inspect between calls: ``step_count``, ``history`` (list of per-step dicts, each with
+    the ``weights`` it used), ``vertices`` ((N,3) numpy, normalised space), ``roi_map(c)``.
     """
 
     def __init__(
@@ -394,4 +409,5 @@ class Deformer(DeformerIO):
 
     def __repr__(self) -> str:
         names = ", ".join(f"{c.name}:{w:.2f}" for c, w in zip(self.concepts, self.weights))
-        return f"Deformer({names}; step {self.step_count}/{self.config.iterations}; {self.mesh.n_faces} faces)"
+        kind = f"; blend field of degree {self.param.degree}" if self.is_field else ""
+        return f"Deformer({names}{kind}; step {self.step_count}/{self.config.iterations}; {self.mesh.n_faces} faces)"

@@ -83,7 +83,7 @@ def _column(values, what: str, n_vertices: int) -> np.ndarray:
     if nan.size:
         raise ValueError(f"{what} has NaN at {nan.size} vertices (first: {int(nan[0])}); give every vertex a weight")
     if column.min() < 0.0 or column.max() > 1.0:
-        raise ValueError(f"{what} has values in [{column.min():.6g}, {column.max():.6g}]; weights are in [0, 1]")
+        raise ValueError(f"{what} has values in [{column.min():.10g}, {column.max():.10g}]; weights are in [0, 1]")
     return column
 
 
@@ -136,8 +136,9 @@ def run_weights(weights, weight_maps, n_vertices: int, n_concepts: int, device=N
     constant = constant_columns(maps)
     if constant is not None:
         return validate_weights(constant, n_concepts), None
-    means = [min(1.0, float(m)) for m in maps.mean(axis=0)]
-    return means, torch.as_tensor(maps, dtype=torch.float32, device=device)
+    maps = maps.astype(np.float32)  # what steps blend with and checkpoints keep: a resume's means are these
+    means = [min(1.0, float(m)) for m in maps.astype(np.float64).mean(axis=0)]
+    return means, torch.as_tensor(maps, device=device)
 
 
 def run_cfg(cfg: str, numbers: Sequence[float], maps: torch.Tensor | None) -> str:

@@ -174,6 +174,8 @@ class WeightMaps:
         self._undo: list[_Edit] = []
         self._redo: list[_Edit] = []
         self._cache: dict = {}
+        # (concept, brush, last point, rows, footprint, whether it made an edit) of a stroke to extend
+        self._open: tuple | None = None
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -319,14 +321,28 @@ class WeightMaps:
         rows = np.arange(self.n_vertices)
         self._edit(rows, j, w, np.ones(len(rows), dtype=bool), force=normalize)
 
-    def stroke(self, concept, brush: Brush, points) -> int:
+    def stroke(self, concept, brush: Brush, points, *, extend: bool = False) -> int:
         """Apply one stroke: a click (one point) or a drag (a polyline through the points), one undoable
         edit. ``points``: surface points (3,) or (K,3) float, or vertex ids (integer). Each vertex moves
         once, by the strongest falloff the stroke gives it (Blender's weight paint without Accumulate),
-        so a drag's result does not depend on how densely the pointer was sampled. Returns how many
-        vertices the stroke touched."""
+        so a drag's result does not depend on how densely the pointer was sampled.
+
+        ``extend=True`` continues the last stroke from its last point (a drag painted live as the
+        pointer moves): the result equals one stroke through all the points, still one edit.
+        Returns how many vertices the stroke has touched."""
         j = self.index(concept)
-        rows, f = self._footprint_rows(brush, points)
+        P = self._positions(points)
+        if extend:
+            if self._open is None or self._open[0] != j or self._open[1] != brush:
+                raise WeightMapError("extend=True continues the last stroke, but the last edit was not a stroke of this "
+                                     "concept with this brush; start the drag with extend=False")
+            _, _, last, open_rows, open_f, recorded = self._open
+            rows, f = _max_union(open_rows, open_f, *self._footprint_rows(brush, np.vstack([last, P])))
+            if recorded:  # the stroke so far is reverted and reapplied below with the longer footprint
+                self.undo()
+                self._redo.pop()
+        else:
+            rows, f = self._footprint_rows(brush, P)
         old = self._values[rows, j]
         if brush.mode == "mix":
             new = old + f * (brush.value - old)
@@ -338,7 +354,8 @@ class WeightMaps:
             adjacency, degree = self._adjacency()
             mean = (adjacency[rows] @ self._values[:, j]) / np.maximum(degree[rows], 1)
             new = old + f * (mean - old)
-        self._edit(rows, j, np.clip(new, 0.0, 1.0), np.ones(len(rows), dtype=bool))
+        recorded = self._edit(rows, j, np.clip(new, 0.0, 1.0), np.ones(len(rows), dtype=bool))
+        self._open = (j, brush, P[-1], rows, f, recorded)
         return len(rows)
 
     def footprint(self, brush: Brush, point) -> np.ndarray:
@@ -434,7 +451,7 @@ class WeightMaps:
         return path
 
     # ------------------------------------------------------------------ internals
-    def _edit(self, rows, j, new, painted, *, force: bool = False) -> None:
+    def _edit(self, rows, j, new, painted, *, force: bool = False) -> bool:
         """Set column j at ``rows`` and record one edit; with auto_normalize (or ``force``) the other
         concepts are scaled down there so the sum stays <= 1 with j locked."""
         before = (self._values[rows].copy(), self._painted[rows].copy())
@@ -450,19 +467,23 @@ class WeightMaps:
             scaled = rest * scale[:, None]
             self._painted[np.ix_(rows, others)] |= scaled != rest
             self._values[np.ix_(rows, others)] = scaled
-        self._record(rows, before)
+        return self._record(rows, before)
 
-    def _record(self, rows, before) -> None:
+    def _record(self, rows, before) -> bool:
+        """Record one edit of ``rows``; False (nothing recorded) when nothing changed."""
+        self._open = None
         after = (self._values[rows].copy(), self._painted[rows].copy())
         if np.array_equal(before[0], after[0]) and np.array_equal(before[1], after[1]):
-            return  # nothing changed: no step to undo
+            return False
         self._undo.append(_Edit(rows, before, after))
         del self._undo[:-UNDO_STEPS]
         self._redo.clear()
+        return True
 
     def _step(self, source: list, target: list, side: str) -> bool:
         if not source:
             return False
+        self._open = None
         edit = source.pop()
         self._values[edit.rows], self._painted[edit.rows] = getattr(edit, side)
         target.append(edit)
@@ -497,8 +518,8 @@ class WeightMaps:
     def _with_mirror(self, ids: np.ndarray, mirror_x: bool) -> np.ndarray:
         return np.union1d(ids, self.mirror_map()[0][ids]) if mirror_x else ids
 
-    def _stroke_points(self, points, radius: float) -> tuple[np.ndarray, np.ndarray]:
-        """((K,3) dab centres along the stroke, (K,) their nearest vertices)."""
+    def _positions(self, points) -> np.ndarray:
+        """(K,3) float64 positions of stroke points given as points or vertex ids."""
         a = np.asarray(points)
         if np.issubdtype(a.dtype, np.integer):
             P = self.vertices[self._checked_vertices(a)]
@@ -507,6 +528,11 @@ class WeightMaps:
         else:
             raise WeightMapError(f"stroke points must be finite surface points (3,) or (K,3), or integer vertex ids; "
                                  f"got an array of shape {a.shape} and dtype {a.dtype}")
+        return P
+
+    def _stroke_points(self, P: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """((K,3) dab centres along the polyline P (K0,3), sampled every quarter radius, (K,) their
+        nearest vertices)."""
         if len(P) > 1:
             gaps = np.linalg.norm(np.diff(P, axis=0), axis=1)
             steps = np.maximum(np.ceil(gaps / (_STROKE_SPACING * radius)).astype(np.int64), 1)
@@ -525,8 +551,21 @@ class WeightMaps:
         return rows, np.maximum(straight, along[rows] / EDGE_PATH_EXCESS)
 
     def _footprint_rows(self, brush: Brush, points) -> tuple[np.ndarray, np.ndarray]:
-        """(vertex ids, strength x falloff > 0) of one stroke, mirror included."""
-        P, sources = self._stroke_points(points, brush.radius)
+        """(vertex ids, strength x falloff > 0) of one stroke, mirror included: the strongest any of
+        its segments gives, each measured on its own (the geodesic bound is tighter per segment, and
+        a drag extended segment by segment then equals the whole stroke)."""
+        P = self._positions(points)
+        rows, f = np.zeros(0, dtype=np.int64), np.zeros(0)
+        for i in range(max(len(P) - 1, 1)):
+            rows, f = _max_union(rows, f, *self._segment_rows(brush, P[i:i + 2]))
+        if brush.mirror_x:
+            rows, f = _max_union(rows, f, self.mirror_map()[0][rows], f)
+        keep = f > 0
+        return rows[keep], f[keep]
+
+    def _segment_rows(self, brush: Brush, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(vertex ids, strength x falloff) of the segment (or point) ``ends`` (1 or 2, 3)."""
+        P, sources = self._stroke_points(ends, brush.radius)
         if brush.distance == "geodesic":
             rows, d = self._surface_rows(P, sources, brush.radius)
         else:
@@ -534,15 +573,7 @@ class WeightMaps:
                                              self._tree().query_ball_point(P, brush.radius)]))
             d = cKDTree(P).query(self.vertices[rows])[0]
         inside = d <= brush.radius
-        rows, f = rows[inside], brush.strength * brush.curve(d[inside] / brush.radius)
-        if brush.mirror_x and len(rows):
-            both = np.concatenate([rows, self.mirror_map()[0][rows]])
-            order = np.argsort(both, kind="stable")
-            both, fs = both[order], np.concatenate([f, f])[order]
-            rows, first = np.unique(both, return_index=True)
-            f = np.maximum.reduceat(fs, first)
-        keep = f > 0
-        return rows[keep], f[keep]
+        return rows[inside], brush.strength * brush.curve(d[inside] / brush.radius)
 
     def _cached(self, key: str, build):
         if key not in self._cache:
@@ -607,6 +638,17 @@ def load_weight_map(path, attribute=None, mesh=None) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- helpers
+def _max_union(rows_a, f_a, rows_b, f_b) -> tuple[np.ndarray, np.ndarray]:
+    """(sorted unique rows of both, the larger footprint of the two at each)."""
+    rows = np.concatenate([rows_a, rows_b])
+    if not len(rows):
+        return rows.astype(np.int64), np.zeros(0)
+    order = np.argsort(rows, kind="stable")
+    rows, f = rows[order], np.concatenate([f_a, f_b])[order]
+    unique, first = np.unique(rows, return_index=True)
+    return unique, np.maximum.reduceat(f, first)
+
+
 def _geometry_of(mesh) -> tuple[np.ndarray, np.ndarray]:
     if isinstance(mesh, tuple) and len(mesh) == 2:
         V, F = mesh

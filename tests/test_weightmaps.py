@@ -156,6 +156,29 @@ def test_a_drag_paints_the_band_along_its_polyline_whatever_the_sampling():
     assert maps.can_undo and maps.undo() and not maps.can_undo  # the drag was one edit
 
 
+def test_a_drag_painted_live_equals_the_whole_stroke_and_stays_one_edit():
+    mesh = icosphere(3)
+    path = mesh.vertices[[0, 5, 17, 40, 41]]
+    for brush in (Brush(0.3, 0.6, 0.9, mirror_x=True), Brush(0.3, 0.8, mode="smooth", falloff="linear")):
+        whole, live = _two_maps(mesh), _two_maps(mesh)
+        start = live.values.copy()
+        live.stroke("cube", Brush(0.2, value=0.0), 100)  # an earlier, separate stroke
+        whole.stroke("cube", Brush(0.2, value=0.0), 100)
+        whole.stroke("cube", brush, path)
+        live.stroke("cube", brush, path[0])
+        for point in path[1:]:
+            live.stroke("cube", brush, point, extend=True)
+        assert np.array_equal(live.values, whole.values)  # the same operations on the same numbers
+        assert np.array_equal(live.painted, whole.painted)
+        assert live.undo() and live.undo() and not live.can_undo  # the drag, then the earlier stroke
+        assert np.array_equal(live.values, start)
+    with pytest.raises(WeightMapError, match="extend=True continues the last stroke"):
+        live.stroke("cube", brush, path[0], extend=True)  # an undo ended the drag
+    live.stroke("cube", brush, path[0])
+    with pytest.raises(WeightMapError, match="with this brush"):
+        live.stroke("cube", Brush(0.5), path[1], extend=True)
+
+
 # ---------------------------------------------------------------------- distance
 def test_a_geodesic_brush_stays_on_its_sheet_where_a_euclidean_one_leaks_across_the_gap():
     V, F = _folded_sheet()
