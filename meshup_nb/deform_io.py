@@ -74,7 +74,7 @@ class DeformerIO:
         return checkpoint_io.resume(cls, path, source=source, denoiser=denoiser, device=device,
                                  source_lora=source_lora, concepts=concepts, weight_maps=weight_maps)
 
-    # ------------------------------------------------------------------------- blend field (blendfield.py)
+    # ------------------------------------------------------------------------- blend field (meshup_nb.blendfield)
     def blend_field(self) -> BlendField:
         """The trained field and what evaluating it needs, without the model (the notebook's
         sliders): a copy of its control sets, the source, the solver, the default weights and the
