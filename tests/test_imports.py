@@ -27,7 +27,7 @@ LAYERS = [
     ("meshup_nb.blendfield",),  # J(w) over the blend simplex: Chamfer from metrics, used by deform
     ("meshup_nb.concepts", "meshup_nb.inversion", "meshup_nb.lora"),
     ("meshup_nb.localize_passes",),  # the source LoRA's passes use lora's adapters
-    ("meshup_nb.deform_config", "meshup_nb.deform_checks"),
+    ("meshup_nb.deform_config", "meshup_nb.deform_checks", "meshup_nb.painted"),  # painted: a run's maps into views
     ("meshup_nb.checkpoint", "meshup_nb.export", "meshup_nb.step_state"),
     ("meshup_nb.deform_io",),
     ("meshup_nb.deform",),

@@ -31,7 +31,10 @@ import numpy as np
 
 from meshup_nb.concepts import as_concepts
 from meshup_nb.mesh import Mesh
+from meshup_nb.names import is_plain
+from meshup_nb.weightmaps import WeightMaps
 from meshup_nb.widgets.overlay import ROIOverlay
+from meshup_nb.widgets.paint import ClickTools, WeightPainter
 from meshup_nb.widgets.picking import ControlPicker
 from meshup_nb.widgets.sliders import WeightSliders
 from meshup_nb.widgets.viewer import Viewer, png_bytes
@@ -42,7 +45,8 @@ STATES = ("idle", "running", "paused", "stopped", "finished", "error")
 
 
 class MeshUpApp:
-    """Viewer + control-vertex picking + ROI overlay + weight sliders + Run/Pause/Stop + loss plot.
+    """Viewer + control-vertex picking + weight painting + ROI overlay + weight sliders +
+    Run/Pause/Stop + loss plot.
 
     source : Mesh or mesh file; concepts : prompts or Concept objects (their ``control`` sets seed
     the picker, as does ``control={index: ids}``); weights : initial slider values.
@@ -53,6 +57,11 @@ class MeshUpApp:
 
     The viewer shows the Deformer's normalised space (unit box), so picked vertex ids and brush
     radii refer to it; ids are the source mesh's geometry vertex ids.
+
+    Clicks go to one tool at a time (``set_tool``): "pick" (control vertices, ``picker``) or
+    "paint" (``painter``, whose maps start at the sliders' weights and follow them until the first
+    stroke). Once a map is painted, Run passes the maps to the Deformer (``weight_maps``) instead
+    of the sliders' weights.
     """
 
     def __init__(self, source: Mesh | str, concepts, weights: Sequence[float] | None = None, *,
@@ -95,7 +104,8 @@ class MeshUpApp:
         viewer.set_mesh(self.mesh.vertices, self.mesh.faces, corner_uv=self.mesh.corner_uv() if textured else None,
                         texture=self.mesh.texture if textured else None)
         self.textured = textured
-        self.picker = ControlPicker(viewer, self.mesh.vertices, self.mesh.faces, self.concepts,
+        self.tools = ClickTools(viewer, "pick")
+        self.picker = ControlPicker(self.tools.view("pick"), self.mesh.vertices, self.mesh.faces, self.concepts,
                                     file_index_map=self.mesh.file_vertex_map)
         for i, c in enumerate(self.concepts):
             if c.control is not None:
@@ -103,6 +113,9 @@ class MeshUpApp:
         for i, ids in control.items():
             self.picker.set(i, ids)
         self.sliders = WeightSliders([c.name for c in self.concepts], weights)
+        self.painter = WeightPainter(self.tools.view("paint"), self._starting_maps())
+        self.painter.shown = False
+        self.sliders.observe(self._sliders_moved)
         self.overlay = ROIOverlay(viewer, threshold=self.config.roi.threshold, every=refresh_every)
         self.overlay_concept: int | None = None
 
@@ -127,7 +140,34 @@ class MeshUpApp:
         return self._thread is not None and self._thread.is_alive()
 
     def _settings(self) -> tuple:
-        return tuple(self.sliders.weights), tuple((c, tuple(ids.tolist())) for c, ids in self.picker.control().items())
+        maps = self.painted_maps()
+        return (tuple(self.sliders.weights), tuple((c, tuple(ids.tolist())) for c, ids in self.picker.control().items()),
+                None if maps is None else maps.tobytes())
+
+    def painted_maps(self) -> np.ndarray | None:
+        """(N, n) the painter's maps once any is painted (what Run passes as weight_maps), else None."""
+        maps = self.painter.maps
+        return maps.checked_values() if maps.painted.any() else None
+
+    def _starting_maps(self) -> WeightMaps:
+        names = [c.name for c in self.concepts]
+        if not all(is_plain(n) for n in names) or len(set(names)) < len(names):
+            names = [f"concept{j}" for j in range(len(names))]  # the maps' names become PLY attributes
+        return WeightMaps.constant(self.mesh, self.sliders.weights, names)
+
+    def _sliders_moved(self, _weights) -> None:
+        if not self.painter.maps.painted.any():  # unpainted maps are the sliders' weights
+            self.painter.set_maps(self._starting_maps())
+
+    def set_tool(self, tool: str) -> None:
+        """Where clicks go: "pick" (control vertices; the ROI map shows) or "paint" (the brush; the
+        active concept's map shows)."""
+        if tool not in ("pick", "paint"):
+            raise ValueError(f"tool must be 'pick' or 'paint', got {tool!r}")
+        self.tools.active = tool
+        self.painter.show(tool == "paint")
+        if tool == "pick" and self.overlay.values is not None:
+            self.overlay.update(self.overlay.values, force=True)
 
     def _denoiser_object(self):
         from meshup_nb.guidance import Denoiser
@@ -146,9 +186,10 @@ class MeshUpApp:
         concepts = [dataclasses.replace(c, control=None) for c in self.concepts]  # the picker is the source of truth
         # the source itself (not self.mesh): exports come out in its units; the Deformer normalises
         # it exactly as self.mesh was, so picked ids and viewer positions line up
-        self.deformer = Deformer(self.source, concepts, self.sliders.weights, control=self.picker.control(),
-                                 denoiser=self._denoiser_object(), config=self.config, checkpoint=self.checkpoint,
-                                 device=self.device)
+        maps = self.painted_maps()
+        self.deformer = Deformer(self.source, concepts, self.sliders.weights if maps is None else None,
+                                 control=self.picker.control(), weight_maps=maps, denoiser=self._denoiser_object(),
+                                 config=self.config, checkpoint=self.checkpoint, device=self.device)
         self._run_settings = self._settings()
         localized = self.deformer.localized
         if self.overlay_concept not in localized:
@@ -405,11 +446,15 @@ class MeshUpApp:
             self.viewer.refresh()
 
         texture.observe(on_texture, names="value")
+        tool = w.ToggleButtons(options=[("pick control vertices", "pick"), ("paint weights", "paint")],
+                               value=self.tools.active, description="click to")
+        tool.observe(lambda ch: self.set_tool(ch["new"]), names="value")
         self._ui = dict(run=run, pause=pause, stop=stop, progress=progress, status=status, plot=plot, concept=concept,
-                        texture=texture)
+                        texture=texture, tool=tool)
         side = w.VBox([
             w.HTML("<b>weights</b>"), self.sliders.widget,
-            w.HTML("<b>control vertices</b>"), self.picker.widget,
+            tool, w.HTML("<b>control vertices</b>"), self.picker.widget,
+            w.HTML("<b>painted weights</b>"), self.painter.widget,
             w.HTML("<b>ROI map</b>"), w.HBox([concept, self.overlay.widget]), texture,
             w.HBox([run, pause, stop]), progress, status, plot,
         ])
@@ -457,7 +502,7 @@ class MeshUpApp:
         if state in ("stopped", "finished") and d is not None:
             parts.append("showing the result" + (" (masked re-solve)" if d.uses_final_masked_solve else ""))
         if d is not None and state == "paused" and self._settings() != self._run_settings:
-            parts.append("weights or picks changed: Run starts a new run with them")
+            parts.append("weights, picks or painted maps changed: Run starts a new run with them")
         if self.error is not None:
             parts.append(f"<span style='color:#c00'>{type(self.error).__name__}: {self.error}</span>")
         ui["status"].value = " · ".join(parts)
