@@ -6,6 +6,10 @@ slider_to_viewer_s : a blend slider's value changes (the traitlet write a fronte
 pad_to_viewer_s : the same from the three-concept triangle pad.
 roi_refresh_s : ROIOverlay.update with a new ROI map -> overlay scalars written + the 0.8
     threshold contour recomputed. State update only.
+paint_stroke_s : one click of the weight brush on a 20k-vertex torus (WeightPainter.paint: the
+    stroke's edit of the maps, geodesic smooth falloff, radius 0.1 of the unit box) plus the overlay
+    redraw (the active map's scalars and the footprint ring's contour). State update only;
+    ``paint_stroke_render_s`` adds one render.
 *_render_s : the same plus one off-screen render (llvmpipe here, so CPU-bound), i.e. what
     an interactive (trame) view pays before it can push a frame. During a drag the viewer draws a
     vertex-clustered stand-in of the mesh (``PyVistaViewer.preview_faces``) and the full mesh once
@@ -35,7 +39,9 @@ import numpy as np
 
 from meshup_nb.keyframes import BlendSpace, simplex_grid
 from meshup_nb.mesh import Mesh
+from meshup_nb.weightmaps import Brush, WeightMaps
 from meshup_nb.widgets import BlendExplorer, PyVistaViewer, ROIOverlay
+from meshup_nb.widgets.paint import WeightPainter
 
 
 def _torus(major: int, minor: int):
@@ -66,6 +72,31 @@ def blend_scene() -> tuple[Mesh, BlendSpace]:
     rng = np.random.default_rng(0)
     Vk = np.stack([V0 * (1 + 0.3 * w @ rng.uniform(-1, 1, (3, 3))) for w in W]).astype(np.float32)
     return mesh, BlendSpace(W, Vk, source=V0)
+
+
+def paint_stroke(repeats: int) -> dict:
+    """paint_stroke_s and paint_stroke_render_s (see the module docstring)."""
+    mesh = _torus(160, 125).normalized()[0]
+    V = mesh.vertices
+    viewer = PyVistaViewer(backend="offscreen", window_size=(512, 512))
+    viewer.set_mesh(V, mesh.faces)
+    viewer.screenshot()
+    painter = WeightPainter(viewer, WeightMaps.constant(mesh, [0.5, 0.5], ["a", "b"]), brush=Brush(radius=0.1),
+                            interactive=False)
+    clicks = list(np.random.default_rng(2).choice(len(V), size=repeats + 3, replace=False))
+    stroke_s = _median_time(painter.paint, clicks)
+    last = int(clicks[-1])
+    if not (np.array_equal(viewer.scalars, painter.display_values()) and viewer.scalars[last] == 1.0
+            and viewer.contour_points > 0):
+        raise RuntimeError("paint bench: the overlay does not show the painted map with the brush's footprint")
+
+    def stroke_render(v):
+        painter.paint(v)
+        viewer.plotter.render()
+
+    render_s = _median_time(stroke_render, clicks[::-1])
+    viewer.close()
+    return dict(paint_stroke_s=round(stroke_s, 5), paint_stroke_render_s=round(render_s, 5), paint_vertices=len(V))
 
 
 def run(quick: bool = False, browser: bool | None = None) -> dict:
@@ -154,6 +185,7 @@ def run(quick: bool = False, browser: bool | None = None) -> dict:
     if not np.array_equal(viewer.scalars, (rois[-1] >= 0.8).astype(float)):
         raise RuntimeError("ROI bench: the mask overlay does not match the threshold")
     viewer.close()
+    paint = paint_stroke(repeats)
     browser = not quick if browser is None else browser
     frames = slider_to_frame(moves=9) if browser else dict(slider_to_frame_s=None, slider_to_frame_note="skipped in --quick")
     return dict(
@@ -167,6 +199,7 @@ def run(quick: bool = False, browser: bool | None = None) -> dict:
         preview_faces=viewer.preview_faces,
         **frames,
         roi_refresh_render_s=round(roi_render_s, 5),
+        **paint,
         vertices=n,
         faces=int(mesh.n_faces),
         keyframes=len(W),
