@@ -8,6 +8,7 @@ import math
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 
@@ -50,6 +51,22 @@ def test_deform_bench_keys():
     rows = r["scaling"]["rows"]
     assert [row["faces"] for row in rows] == sorted(row["faces"] for row in rows) and len(rows) == 2
     assert all(row["step_s"] > 0 and row["setup_s"] > 0 and row["peak_rss_mb"] > 0 for row in rows)
+    _check_painted(r["painted"])
+
+
+def _check_painted(p):
+    for name in ("ramp", "two_region"):
+        share = p["band_share"][name]
+        assert _finite_list(share["band_weight"], 5) and _finite_list(share["band_share"], 5)
+        assert all(0 <= s <= 1 for s in share["band_share"]) and share["band_weight"][0] < share["band_weight"][-1]
+        assert share["spearman"] is None or -1 <= share["spearman"] <= 1
+        assert share["top_minus_bottom"] == pytest.approx(share["band_share"][-1] - share["band_share"][0], abs=2e-4)
+        assert set(share["met"]) == {"spearman", "top_minus_bottom"} and all(isinstance(v, bool) for v in share["met"].values())
+    assert p["band_share"]["two_region"]["band_weight"][0] == 0 and p["band_share"]["two_region"]["band_weight"][-1] == 1
+    ratio = p["step_ratio"]
+    assert ratio["maps_step_s"] > 0 and ratio["scalar_step_s"] > 0 and isinstance(ratio["met"], bool)
+    assert ratio["ratio"] == pytest.approx(ratio["maps_step_s"] / ratio["scalar_step_s"], rel=1e-2)
+    assert p["words"] == ["cube", "cone"] and p["iterations"] == 2 and p["cached_runs"] == 0  # --quick: no cache
 
 
 def test_bench_sections_run_alone_and_unknown_ones_are_named():
@@ -59,6 +76,27 @@ def test_bench_sections_run_alone_and_unknown_ones_are_named():
     bad = subprocess.run([sys.executable, "-m", "meshup_nb.cli", "bench", "deform", "--only", "nope", "--quick"],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "no section nope" in bad.stderr
+
+
+def test_band_share_recovers_the_per_vertex_mix_of_the_two_single_word_runs():
+    from meshup_nb.bench.painted import band_share, height_bands, mixing_shares, ramp_map
+
+    rng = np.random.default_rng(0)
+    V = rng.normal(size=(400, 3))
+    d_a, d_b = rng.normal(size=(400, 3)), rng.normal(size=(400, 3))
+    w = ramp_map(V)[:, 0]
+    np.testing.assert_allclose(mixing_shares(w[:, None] * d_a + (1 - w[:, None]) * d_b, d_a, d_b), w, atol=1e-12)
+    beyond = mixing_shares(2.0 * d_a - d_b, d_a, d_b)  # alpha = 2 and alpha = -1 clip to [0, 1]
+    np.testing.assert_array_equal(beyond, 1.0)
+    np.testing.assert_array_equal(mixing_shares(-d_a + 2.0 * d_b, d_a, d_b), 0.0)
+    assert np.isnan(mixing_shares(d_a, d_a, d_a)).all()  # no difference to explain: undefined
+    r = band_share(w[:, None] * d_a + (1 - w[:, None]) * d_b, d_a, d_b, w, height_bands(V))
+    assert r["spearman"] == pytest.approx(1.0) and r["met"] == {"spearman": True, "top_minus_bottom": True}
+    np.testing.assert_allclose(r["band_share"], r["band_weight"], atol=1e-4)
+    zero = np.zeros_like(d_b)
+    flat = band_share(0.5 * d_a, d_a, zero, w, height_bands(V))  # every vertex exactly half and half
+    assert flat["spearman"] is None and flat["top_minus_bottom"] == pytest.approx(0.0, abs=1e-4)
+    assert flat["met"] == {"spearman": False, "top_minus_bottom": False}
 
 
 def test_blend_min_step_is_the_smallest_fall_over_the_whole_fall():

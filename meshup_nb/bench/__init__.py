@@ -21,9 +21,11 @@ BENCHMARKS = {
     "fullsize": "fullsize",
     "gpu": "gpu",
     "paper": "paper",
+    "blendfield": "blendfield",
 }
 # benchmarks that take more than --quick
-OPTIONS = {"paper": ("model", "report", "workers"), "deform": ("only", "model"), "tiny-model": ("model",)}
+OPTIONS = {"paper": ("model", "report", "workers"), "blendfield": ("model", "workers"), "deform": ("only", "model"),
+           "tiny-model": ("model",)}
 
 
 def run_benchmark(name: str, quick: bool = False, **options) -> dict:

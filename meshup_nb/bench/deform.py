@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from meshup_nb.bench.painted import painted
 from meshup_nb.bench.shapes import distances, surface_points, unit_box_distances, unit_box_references, word_references
 from meshup_nb.config import replace_path
 from meshup_nb.deform import DeformConfig, Deformer
@@ -69,7 +70,7 @@ def blend_ratios(den, source, pair, iterations: int | None, refs, box_refs) -> d
             "unit_box": {"ratios": [round(r, 4) for r in box_ratios], "monotone": _falling(box_ratios)}}
 
 
-SECTIONS = ("single", "blend", "local", "resume", "step_breakdown", "demo", "scaling")
+SECTIONS = ("single", "blend", "local", "resume", "step_breakdown", "demo", "scaling", "painted")
 BREAKDOWN_TARGETS = ("a cube", "a cone", "a capsule")
 # icosphere levels 3..7: 1280, 5120, 20480, 81920 and 327680 faces
 SCALING_LEVELS = (3, 4, 5, 6, 7)
@@ -257,4 +258,6 @@ def run(quick: bool = False, only: Sequence[str] | None = None, model: str | Non
         out["demo_s"] = demo_seconds(quick, model)
     if "scaling" in chosen:
         out["scaling"] = scaling(quick)
+    if "painted" in chosen:
+        out["painted"] = painted(den, quick)
     return out

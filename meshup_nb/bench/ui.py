@@ -10,6 +10,10 @@ paint_stroke_s : one click of the weight brush on a 20k-vertex torus (WeightPain
     stroke's edit of the maps, geodesic smooth falloff, radius 0.1 of the unit box) plus the overlay
     redraw (the active map's scalars and the footprint ring's contour). State update only;
     ``paint_stroke_render_s`` adds one render.
+slider_to_pixels_field_s : a concept slider of the blend field explorer changes -> the field's J(w)
+    (degree 3 over three concepts, 10 control sets) -> one Poisson solve -> positions in the viewer
+    -> one off-screen render, on a 20,000-face torus (``FieldExplorer``; no event loop, so every
+    move is the exact solve drawn in full). ``field_mesh_s`` is J(w) plus the solve alone.
 *_render_s : the same plus one off-screen render (llvmpipe here, so CPU-bound), i.e. what
     an interactive (trame) view pays before it can push a frame. During a drag the viewer draws a
     vertex-clustered stand-in of the mesh (``PyVistaViewer.preview_faces``) and the full mesh once
@@ -99,6 +103,37 @@ def paint_stroke(repeats: int) -> dict:
     return dict(paint_stroke_s=round(stroke_s, 5), paint_stroke_render_s=round(render_s, 5), paint_vertices=len(V))
 
 
+def field_slider(repeats: int) -> dict:
+    """slider_to_pixels_field_s and field_mesh_s (see the module docstring)."""
+    import torch
+
+    from meshup_nb.blendfield import BernsteinField, BlendField
+    from meshup_nb.widgets import FieldExplorer
+
+    mesh = _torus(100, 100)
+    field = BernsteinField(3, 3, mesh.n_faces)
+    with torch.no_grad():  # control sets near I, seeded: a field whose mesh moves with every weight
+        noise = torch.randn(field.control.shape, generator=torch.Generator().manual_seed(3))
+        field.control.add_(0.05 * noise)
+    blend = BlendField(field, mesh, names=["a", "b", "c"])
+    viewer = PyVistaViewer(backend="offscreen", window_size=(512, 512))
+    ex = FieldExplorer(viewer, blend, settle_after_s=None)
+    before = viewer.screenshot()
+    slider = ex.sliders.sliders[0]
+    values = list(np.round(np.linspace(0.05, 0.95, repeats + 3), 2))
+
+    def move_render(v):
+        slider.value = float(v)
+        viewer.plotter.render()
+
+    pixels_s = _median_time(move_render, values)
+    if not np.array_equal(viewer.positions, blend.vertices(ex.weights)) or np.array_equal(viewer.screenshot(), before):
+        raise RuntimeError("field slider bench: the viewer does not show the field's mesh at the sliders' weights")
+    mesh_s = _median_time(blend.vertices, [ex.sliders.weights] * (repeats + 3))
+    viewer.close()
+    return dict(slider_to_pixels_field_s=round(pixels_s, 5), field_mesh_s=round(mesh_s, 5), field_faces=mesh.n_faces)
+
+
 def run(quick: bool = False, browser: bool | None = None) -> dict:
     """browser : measure slider_to_frame_s in chromium (default: not in quick runs)."""
     os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
@@ -186,6 +221,7 @@ def run(quick: bool = False, browser: bool | None = None) -> dict:
         raise RuntimeError("ROI bench: the mask overlay does not match the threshold")
     viewer.close()
     paint = paint_stroke(repeats)
+    field = field_slider(repeats)
     browser = not quick if browser is None else browser
     frames = slider_to_frame(moves=9) if browser else dict(slider_to_frame_s=None, slider_to_frame_note="skipped in --quick")
     return dict(
@@ -200,6 +236,7 @@ def run(quick: bool = False, browser: bool | None = None) -> dict:
         **frames,
         roi_refresh_render_s=round(roi_render_s, 5),
         **paint,
+        **field,
         vertices=n,
         faces=int(mesh.n_faces),
         keyframes=len(W),

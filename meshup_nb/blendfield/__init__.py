@@ -30,7 +30,8 @@ metadata (concepts, degree, the mesh's face count and geometry hash, the model a
 fingerprint); a field from another mesh or model, or for another number of concepts, is refused.
 
 Even steps (:class:`ShapePath`): the shape's arc length along a path through the simplex, measured
-by Chamfer between neighbouring samples, and the raw weights that equal arc-length steps stand for.
+by Chamfer between neighbouring samples, and the raw weights that equal arc-length steps stand for;
+for a trained field, :func:`field_path` and :func:`even_grid` (keyframe weights evenly spaced in shape space).
 """
 from .field import (
     SIMPLEX_TOLERANCE,
@@ -42,11 +43,11 @@ from .field import (
     multi_indices,
 )
 from .files import FIELD_FORMAT, FIELD_VERSION, geometry_hash, load_field, save_field
-from .paths import ShapePath, path_weights, shape_steps, step_ratio
+from .paths import ShapePath, corner_path, even_grid, field_path, path_weights, shape_steps, step_ratio
 from .schedule import FieldConfig, FixedWeights, WeightSchedule
 from .trained import BlendField
 
 __all__ = ["BlendFieldError", "JacobianParameterisation", "ConstantJacobians", "BernsteinField", "multi_indices",
            "check_weights", "WeightSchedule", "FixedWeights", "geometry_hash", "save_field", "load_field",
-           "path_weights", "shape_steps", "step_ratio", "ShapePath", "FIELD_FORMAT", "FIELD_VERSION",
+           "path_weights", "shape_steps", "step_ratio", "ShapePath", "corner_path", "field_path", "even_grid", "FIELD_FORMAT", "FIELD_VERSION",
            "SIMPLEX_TOLERANCE", "FieldConfig", "BlendField"]

@@ -138,3 +138,30 @@ class ShapePath:
         slider steps, each measured by evaluating the shape at those weights."""
         return dict(raw=step_ratio(self.shape, self.raw_weights(steps)),
                     even=step_ratio(self.shape, self.even_weights(steps)))
+
+
+# ------------------------------------------------------------------ a trained field's paths
+def corner_path(n_concepts: int, *, full: bool = True, concepts=None) -> np.ndarray:
+    """(P,n) waypoints through the corners of ``concepts`` (default: all) in order, from the source
+    (all zeros) first where the domain has it (``full=False``)."""
+    chosen = list(range(n_concepts)) if concepts is None else [int(j) for j in concepts]
+    corners = np.eye(n_concepts)[chosen]
+    return corners if full else np.concatenate([np.zeros((1, n_concepts)), corners])
+
+
+def field_path(field, waypoints=None, *, samples: int = 17, max_samples: int = 129) -> ShapePath:
+    """The :class:`ShapePath` of a trained field's mesh (a BlendField: ``field.vertices(w)``, one
+    solve each) along ``waypoints`` (P,n) (default: :func:`corner_path` over all its concepts)."""
+    full = field.field.full
+    if waypoints is None:
+        waypoints = corner_path(field.n_concepts, full=full)
+    return ShapePath(lambda w: field.vertices(w.numpy()), waypoints, samples=samples, max_samples=max_samples,
+                     full=full)
+
+
+def even_grid(field, waypoints=None, k: int = 4, **path_options) -> np.ndarray:
+    """(k+1, n) weight vectors along ``waypoints`` that are ``k`` equal steps of the field's shape
+    change (:meth:`ShapePath.even_weights`): a keyframe grid laid out evenly in shape space, e.g.
+    ``KeyframeSet(source, concepts, even_grid(field, k=4), folder)``. ``path_options`` go to
+    :func:`field_path`."""
+    return field_path(field, waypoints, **path_options).even_weights(k)

@@ -37,6 +37,6 @@ def main(argv: list[str] | None = None) -> int:
               f"has space", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"meshup-nb {args.command}: interrupted; rerun the same command (with --resume for deform) to resume",
-              file=sys.stderr)
+        print(f"meshup-nb {args.command}: interrupted; rerun the same command (with --resume for deform and "
+              f"keyframes --field) to resume", file=sys.stderr)
         return 130

@@ -1,10 +1,12 @@
 """``meshup-nb keyframes``: a grid of keyframes over the blend simplex, run (on a Dask cluster or
-local workers), recorded in a manifest so a rerun resumes, and exported."""
+local workers), recorded in a manifest so a rerun resumes, and exported; with --field, one blend
+field run instead (cli.field)."""
 from __future__ import annotations
 
 import argparse
 
 from meshup_nb.cli.concept_inputs import check_concept_args, concepts_from_args
+from meshup_nb.cli.field import FIELD_GRID, cmd_field, refuse_grid_only
 from meshup_nb.cli.options import CLIError, config_from_args, load_model, model_name, precision
 from meshup_nb.cli.output import check_output, output_folder, prepare_output
 from meshup_nb.cli.sources import load_source
@@ -26,7 +28,8 @@ def _check_grid(args) -> None:
     count = simplex_grid_size(n, args.grid)
     if count > MAX_KEYFRAMES:
         largest = max((g for g in range(1, MAX_KEYFRAMES) if simplex_grid_size(n, g) <= MAX_KEYFRAMES), default=0)
-        raise CLIError(f"--grid {args.grid} means {count} keyframes for {n} concepts, each a full deformation run; "
+        what = "morph targets sampled from the field" if args.field else "keyframes, each a full deformation run"
+        raise CLIError(f"--grid {args.grid} means {count} {what} for {n} concepts; "
                        f"at most {MAX_KEYFRAMES} are allowed: "
                        + (f"use --grid {largest} or less" if largest else "use fewer concepts"))
 
@@ -38,7 +41,12 @@ def cmd_keyframes(args: argparse.Namespace) -> int:
     from meshup_nb.names import shorten
     from meshup_nb.registry import dtype_name
 
+    if args.grid is None:
+        args.grid = FIELD_GRID if args.field else 2
     _check_grid(args)
+    if args.field:
+        return cmd_field(args)
+    refuse_grid_only(args)
     out = output_folder(args.out)
     check_output(out, args.overwrite, resume=True)
     source = load_source(args.source)

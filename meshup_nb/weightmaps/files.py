@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from meshup_nb.weightmaps.checks import WeightMapError, checked_map, geometry_of
+from meshup_nb.weightmaps.checks import WeightMapError, checked_map, geometry_hash, geometry_of
 
 if TYPE_CHECKING:
     from meshup_nb.weightmaps.maps import WeightMaps
@@ -95,12 +95,14 @@ def load_weight_map(path, attribute=None, mesh=None) -> np.ndarray:
     attribute ``attribute`` (``weight_<name>``, ``<name>`` or ``quality``); with none named, the
     file's only weight_<name> attribute. With ``mesh``, a map in the mesh file's own vertex
     numbering (``mesh.file_vertex_map``: a PLY from Blender or MeshLab) is taken to the welded
-    vertices, and any other length is refused. Values are checked (finite, in [0, 1])."""
+    vertices, and any other length is refused, as is a .npz or .ply whose stored geometry hash is
+    another mesh's. Values are checked (finite, in [0, 1])."""
     path = Path(path)
     suffix = path.suffix.lower()
     if not path.is_file():
         raise WeightMapError(f"weight map file {path} does not exist")
     label = f"{path}" if attribute is None else f"{path}:{attribute}"
+    stored = None
     if suffix in (".npy", ".npz"):
         if suffix == ".npy":
             data = np.load(path, allow_pickle=False)
@@ -108,9 +110,10 @@ def load_weight_map(path, attribute=None, mesh=None) -> np.ndarray:
         else:
             with np.load(path, allow_pickle=False) as z:
                 columns = dict(zip((str(x) for x in z["names"]), z["values"].T))
+                stored = str(z["geometry"])
         values = _pick_column(columns, attribute, path, "column")
     elif suffix == ".ply":
-        columns, _ = _read_ply_vertices(path)
+        columns, stored = _read_ply_vertices(path)
         values = _pick_column(columns, attribute, path, "vertex attribute")
     else:
         raise WeightMapError(f"{path}: a weight map is read from .npy, .npz or .ply, not {suffix!r}")
@@ -127,6 +130,10 @@ def load_weight_map(path, attribute=None, mesh=None) -> np.ndarray:
             raise WeightMapError(f"{label} has {len(values)} values but the mesh has {n} vertices"
                                  + (f" ({len(file_map)} in its file)" if file_map is not None else "")
                                  + "; give one value per vertex of this mesh")
+        here = geometry_hash(*geometry_of(mesh))
+        if stored is not None and stored != here:
+            raise WeightMapError(f"{label} was painted on another mesh (geometry {stored}, this mesh {here}); give a "
+                                 "map painted on this mesh")
     return checked_map(values, len(values), label)
 
 

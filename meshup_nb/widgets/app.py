@@ -62,6 +62,10 @@ class MeshUpApp:
     "paint" (``painter``, whose maps start at the sliders' weights and follow them until the first
     stroke). Once a map is painted, Run passes the maps to the Deformer (``weight_maps``) instead
     of the sliders' weights.
+
+    With a blend field config (``config.field.degree >= 1``) the sliders hold weights on the
+    field's simplex; once the run is paused or done they show the field's mesh at their weights
+    (J(w), one solve), and moving them does not make Run start a new run: the field covers every w.
     """
 
     def __init__(self, source: Mesh | str, concepts, weights: Sequence[float] | None = None, *,
@@ -112,7 +116,9 @@ class MeshUpApp:
                 self.picker.set(i, c.control)
         for i, ids in control.items():
             self.picker.set(i, ids)
-        self.sliders = WeightSliders([c.name for c in self.concepts], weights)
+        field = self.config.field  # a field over the keyframes' simplex takes weights summing to 1
+        full_field = field.is_field and field.domain(len(self.concepts))
+        self.sliders = WeightSliders([c.name for c in self.concepts], weights, total="one" if full_field else "at_most_one")
         self.painter = WeightPainter(self.tools.view("paint"), self._starting_maps())
         self.painter.shown = False
         self.sliders.observe(self._sliders_moved)
@@ -141,7 +147,8 @@ class MeshUpApp:
 
     def _settings(self) -> tuple:
         maps = self.painted_maps()
-        return (tuple(self.sliders.weights), tuple((c, tuple(ids.tolist())) for c, ids in self.picker.control().items()),
+        weights = None if self.config.field.is_field else tuple(self.sliders.weights)  # a field covers them all
+        return (weights, tuple((c, tuple(ids.tolist())) for c, ids in self.picker.control().items()),
                 None if maps is None else maps.tobytes())
 
     def painted_maps(self) -> np.ndarray | None:
@@ -155,9 +162,13 @@ class MeshUpApp:
             names = [f"concept{j}" for j in range(len(names))]  # the maps' names become PLY attributes
         return WeightMaps.constant(self.mesh, self.sliders.weights, names)
 
-    def _sliders_moved(self, _weights) -> None:
+    def _sliders_moved(self, weights) -> None:
         if not self.painter.maps.painted.any():  # unpainted maps are the sliders' weights
             self.painter.set_maps(self._starting_maps())
+        d = self.deformer
+        if d is not None and d.is_field and not self.running:  # explore the trained field: its mesh at w
+            self.viewer.set_positions(d.field_mesh(weights, source_units=False))
+            self.viewer.refresh()
 
     def set_tool(self, tool: str) -> None:
         """Where clicks go: "pick" (control vertices; the ROI map shows) or "paint" (the brush; the

@@ -4,7 +4,9 @@ The gallery shows one thumbnail per keyframe, captioned with its weights; clicki
 keyframe in the viewer. The explorer moves through the continuous blend space: a slider per
 concept (or, for three concepts, a triangle pad whose corners are the concepts) drives
 ``BlendSpace.interpolate`` and the viewer follows live; Export writes the keyframes as GLB morph
-targets and/or a GIF of a path through them (``meshup_nb.keyframes``).
+targets and/or a GIF of a path through them (``meshup_nb.keyframes``). A blend field has its own
+explorer (``meshup_nb.widgets.field_explorer``): its mesh at the sliders' weights, not an
+interpolation, and Bake adds the current weights to a gallery here (``KeyframeGallery.add``).
 """
 from __future__ import annotations
 
@@ -29,6 +31,21 @@ def caption(names: Sequence[str], weights: Sequence[float]) -> str:
     return " · ".join(parts) if parts else "source"
 
 
+def restart_timer(handle, delay_s: float | None, callback):
+    """Call ``callback`` ``delay_s`` from now on the running event loop (the kernel's), cancelling
+    ``handle`` (an earlier timer); the new handle, or None where no loop runs here (scripts,
+    tests outside asyncio) or ``delay_s`` is None, and then nothing is cancelled or started."""
+    if delay_s is None:
+        return None
+    try:
+        loop = asyncio.get_running_loop()
+    except RuntimeError:
+        return None
+    if handle is not None:
+        handle.cancel()
+    return loop.call_later(delay_s, callback)
+
+
 def _thumbnails(vertices: np.ndarray, faces: np.ndarray, size: int) -> list[bytes]:
     """PNG thumbnails of (K,N,3) keyframes from one shared camera, so sizes compare."""
     import torch
@@ -46,6 +63,8 @@ class KeyframeGallery:
     """A grid of keyframe thumbnails; clicking one (or ``select(k)``) shows it in the viewer.
 
     vertices : (K,N,3) keyframe meshes (same connectivity); weights : (K,n); faces : (F,3).
+    K may be 0 (a gallery that :meth:`add` fills, e.g. by a field explorer's Bake); the viewer is
+    left alone until a keyframe is selected then.
     """
 
     def __init__(self, viewer: Viewer, vertices: np.ndarray, weights: np.ndarray, faces: np.ndarray,
@@ -66,7 +85,8 @@ class KeyframeGallery:
         self.captions = [caption(self.names, w) for w in self.weights]
         self._widget = None
         self._buttons = []
-        viewer.set_mesh(self.vertices[0], self.faces)
+        if len(self.vertices):
+            viewer.set_mesh(self.vertices[0], self.faces)
 
     @classmethod
     def from_keyframes(cls, keyframes, viewer: Viewer, **kwargs) -> KeyframeGallery:
@@ -87,20 +107,46 @@ class KeyframeGallery:
         for i, b in enumerate(self._buttons):
             b.button_style = "info" if i == k else ""
 
+    def add(self, vertices: np.ndarray, weights: Sequence[float], *, label: str | None = None) -> int:
+        """Append a keyframe: vertices (N,3) with the gallery's connectivity at ``weights`` (n,),
+        captioned by its weights and ``label``; returns its index. The thumbnails are drawn again
+        from one camera over all keyframes, so sizes still compare."""
+        V = np.asarray(vertices, dtype=np.float32)
+        w = np.asarray(weights, dtype=np.float64)
+        if V.ndim != 2 or V.shape[1] != 3 or (len(self.vertices) and V.shape != self.vertices.shape[1:]):
+            raise ValueError(f"a keyframe must be (N,3) like the gallery's {self.vertices.shape[1:]}, got {V.shape}")
+        if w.shape != (len(self.names),):
+            raise ValueError(f"a keyframe needs {len(self.names)} weights ({self.names}), got {w.tolist()}")
+        self.vertices = np.concatenate([self.vertices.reshape(-1, *V.shape), V[None]])
+        self.weights = np.concatenate([self.weights.reshape(-1, len(w)), w[None]])
+        self.captions.append(caption(self.names, w) + (f" {label}" if label else ""))
+        if self._widget is not None:
+            self._widget.children = self._cells()
+        return len(self) - 1
+
+    def _cells(self) -> list:
+        import ipywidgets as w
+
+        self._buttons = []
+        if not len(self):
+            return [w.HTML("<i>no keyframes yet</i>")]
+        cells = []
+        for k, png in enumerate(_thumbnails(self.vertices, self.faces, self.thumb_size)):
+            button = w.Button(description=self.captions[k], tooltip=f"show keyframe {k}",
+                              button_style="info" if k == self.selected else "",
+                              layout=w.Layout(width=f"{self.thumb_size + 8}px"))
+            button.on_click(lambda _, k=k: self.select(k))
+            self._buttons.append(button)
+            image = w.Image(value=png, format="png", width=self.thumb_size, height=self.thumb_size)
+            cells.append(w.VBox([image, button]))
+        return cells
+
     @property
     def widget(self):
         if self._widget is None:
             import ipywidgets as w
 
-            cells = []
-            for k, png in enumerate(_thumbnails(self.vertices, self.faces, self.thumb_size)):
-                button = w.Button(description=self.captions[k], tooltip=f"show keyframe {k}",
-                                  layout=w.Layout(width=f"{self.thumb_size + 8}px"))
-                button.on_click(lambda _, k=k: self.select(k))
-                self._buttons.append(button)
-                image = w.Image(value=png, format="png", width=self.thumb_size, height=self.thumb_size)
-                cells.append(w.VBox([image, button]))
-            self._widget = w.GridBox(cells, layout=w.Layout(
+            self._widget = w.GridBox(self._cells(), layout=w.Layout(
                 grid_template_columns=f"repeat({self.columns}, {self.thumb_size + 12}px)"))
         return self._widget
 
@@ -271,15 +317,10 @@ class BlendExplorer:
     def _schedule_settle(self) -> bool:
         """(Re)start the timer that draws the full mesh once the drag pauses; False when no event
         loop runs here to fire it (outside a kernel), so no preview is drawn."""
-        if self.settle_after_s is None:
+        handle = restart_timer(self._settle_handle, self.settle_after_s, self.settle)
+        if handle is None:
             return False
-        try:
-            loop = asyncio.get_running_loop()
-        except RuntimeError:
-            return False
-        if self._settle_handle is not None:
-            self._settle_handle.cancel()
-        self._settle_handle = loop.call_later(self.settle_after_s, self.settle)
+        self._settle_handle = handle
         return True
 
     def set(self, weights: Sequence[float]) -> np.ndarray:

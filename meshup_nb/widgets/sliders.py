@@ -4,6 +4,11 @@
 (null prompt, i.e. the source itself) keeps 1 - sum. A slider moved past the budget the others
 leave stops at the budget. "one" (a blend-space plane whose keyframes sum to 1): the other
 sliders give way in proportion so the sum stays exactly 1.
+
+Muting a concept disables its slider at weight 0 until it is unmuted. Where its weight goes is
+what the weights' set requires: with "one" the other unmuted sliders share it in proportion to
+what they hold (renormalised, as a blend field over the keyframes' simplex needs); with
+"at_most_one" the blending branch (the source) takes it and the others stay as they are.
 """
 from __future__ import annotations
 
@@ -23,10 +28,11 @@ class WeightSliders:
     total : "at_most_one" | "one" (see the module docstring).
     step : slider resolution; values are kept rounded to it so that sums like 0.7 + 0.3 stay 1.
     on_change : called with the new weight list after every accepted change.
+    mutable : a mute toggle beside each slider (``mute(i)`` works either way).
     """
 
     def __init__(self, names: Sequence[str], weights: Sequence[float] | None = None, *, total: str = "at_most_one",
-                 step: float = 0.01, on_change: Callable[[list[float]], None] | None = None):
+                 step: float = 0.01, on_change: Callable[[list[float]], None] | None = None, mutable: bool = False):
         import ipywidgets as w
 
         self.names = [str(n) for n in names]
@@ -46,6 +52,7 @@ class WeightSliders:
             raise ValueError(f"weights {weights} must sum to 1 for total='one' (they sum to {sum(weights):.6g})")
         self._callbacks: list[Callable[[list[float]], None]] = [on_change] if on_change else []
         self._busy = False
+        self.muted: set[int] = set()
         self.sliders = [
             w.FloatSlider(value=x, min=0.0, max=1.0, step=self.step, description=name,
                           continuous_update=True, readout_format=f".{self._decimals}f")
@@ -55,7 +62,15 @@ class WeightSliders:
             s.observe(lambda change, i=i: self._moved(i, change["new"]), names="value")
         self.remainder_label = w.HTML()
         self._update_label()
-        self.widget = w.VBox([*self.sliders, self.remainder_label])
+        self.mute_buttons = []
+        rows = self.sliders
+        if mutable:
+            self.mute_buttons = [w.ToggleButton(value=False, icon="volume-off", tooltip=f"mute {name}",
+                                                layout=w.Layout(width="36px")) for name in self.names]
+            for i, b in enumerate(self.mute_buttons):
+                b.observe(lambda change, i=i: self._toggled(i, change["new"]), names="value")
+            rows = [w.HBox([s, b]) for s, b in zip(self.sliders, self.mute_buttons)]
+        self.widget = w.VBox([*rows, self.remainder_label])
 
     # ------------------------------------------------------------------ values
     @property
@@ -73,24 +88,75 @@ class WeightSliders:
 
     def set(self, index: int, value: float) -> list[float]:
         """Move one slider as a user would (the constraint applies); returns the weights."""
-        if not 0 <= index < len(self.sliders):
-            raise IndexError(f"slider index {index} out of range for {len(self.sliders)} concepts {self.names}")
+        self._check_index(index)
+        if index in self.muted and value != 0:
+            raise ValueError(f"{self.names[index]} is muted (weight 0); unmute it first (mute({index}, False))")
         self.sliders[index].value = float(value)
         return self.weights
 
-    def set_weights(self, weights: Sequence[float]) -> list[float]:
-        """Set all weights at once (must already be valid)."""
+    def set_weights(self, weights: Sequence[float], *, notify: bool = True) -> list[float]:
+        """Set all weights at once (must already be valid; a muted concept's must be 0).
+        notify=False moves the sliders without calling the observers (a caller that shows these
+        weights itself, unrounded)."""
         weights = validate_weights([float(x) for x in weights], len(self.sliders))
         if self.total == "one" and abs(sum(weights) - 1.0) > 1e-6:
             raise ValueError(f"weights {weights} must sum to 1 for total='one'")
+        loud = [self.names[i] for i in sorted(self.muted) if weights[i] > 1e-9]
+        if loud:
+            raise ValueError(f"weights {weights} give muted concepts {loud} a weight; unmute them first or give them 0")
         self._busy = True
         try:
             for s, x in zip(self.sliders, self._fit(weights)):
                 s.value = x
         finally:
             self._busy = False
+        if notify:
+            self._changed()
+        else:
+            self._update_label()
+        return self.weights
+
+    def mute(self, index: int, muted: bool = True) -> list[float]:
+        """Mute (or unmute) concept ``index``: its slider is disabled at 0 and its weight goes
+        where the module docstring says; an unmuted slider comes back at 0. Returns the weights."""
+        self._check_index(index)
+        if bool(muted) == (index in self.muted):
+            return self.weights
+        if muted:
+            others = self._free([index])
+            if self.total == "one" and not others:
+                raise ValueError(f"cannot mute {self.names[index]}: the weights must sum to 1 and every other "
+                                 f"concept is muted; unmute another first")
+            self.muted.add(index)
+            self._busy = True
+            try:
+                self.sliders[index].value = 0.0
+                if self.total == "one":
+                    self._share_rest(others, 1.0)
+            finally:
+                self._busy = False
+        else:
+            self.muted.discard(index)
+        self.sliders[index].disabled = bool(muted)
+        if self.mute_buttons and self.mute_buttons[index].value != bool(muted):
+            self.mute_buttons[index].value = bool(muted)  # its observer finds nothing left to do
         self._changed()
         return self.weights
+
+    def _toggled(self, index: int, muted: bool) -> None:
+        try:
+            self.mute(index, muted)
+        except ValueError as exc:  # the toggle has nowhere to raise to: undo it and say why
+            self.mute_buttons[index].value = index in self.muted
+            self.remainder_label.value = f"<span style='color:#c00'>{exc}</span>"
+
+    def _check_index(self, index: int) -> None:
+        if not 0 <= index < len(self.sliders):
+            raise IndexError(f"slider index {index} out of range for {len(self.sliders)} concepts {self.names}")
+
+    def _free(self, besides: Sequence[int]) -> list[int]:
+        """The unmuted sliders other than ``besides``."""
+        return [i for i in range(len(self.sliders)) if i not in besides and i not in self.muted]
 
     # ------------------------------------------------------------------ constraint
     def _round(self, x: float) -> float:
@@ -112,8 +178,13 @@ class WeightSliders:
         self._busy = True
         try:
             value = min(max(self._round(value), 0.0), 1.0)
-            others = [i for i in range(len(self.sliders)) if i != index]
-            if self.total == "at_most_one":
+            others = self._free([index])
+            if index in self.muted:
+                self.sliders[index].value = 0.0
+                return
+            if self.total == "one" and not others:  # the only unmuted concept holds all the weight
+                self.sliders[index].value = 1.0
+            elif self.total == "at_most_one":
                 budget = self._round(1.0 - sum(self.sliders[i].value for i in others))
                 value = min(value, budget)
                 self.sliders[index].value = value

@@ -117,3 +117,22 @@ def test_without_an_event_loop_moves_draw_the_full_mesh(recorder, sphere, keyfra
     ex = BlendExplorer(recorder, space, ["cube", "cone", "star"], sphere.faces)
     ex.pad.weights = [0.6, 0.2, 0.2]
     assert not recorder.previewing
+
+
+def test_an_empty_gallery_fills_with_added_keyframes(recorder, sphere, keyframes3):
+    W, Vk, _ = keyframes3
+    recorder.set_mesh(sphere.vertices, sphere.faces)
+    gallery = KeyframeGallery(recorder, np.empty((0, len(Vk[0]), 3)), np.empty((0, 3)), sphere.faces, ["a", "b", "c"],
+                              thumb_size=32)
+    assert len(gallery) == 0 and "no keyframes" in gallery.widget.children[0].value
+    assert recorder.names() == ["set_mesh"]  # nothing to show yet: the viewer is left alone
+    assert gallery.add(Vk[1], W[1]) == 0
+    assert gallery.add(Vk[3], W[3], label="+5 steps") == 1
+    grid = gallery.widget
+    assert [cell.children[1].description for cell in grid.children] == ["b 1.00", "a 0.33 · b 0.33 · c 0.33 +5 steps"]
+    grid.children[1].children[1].click()
+    np.testing.assert_array_equal(recorder.vertices, Vk[3])
+    with pytest.raises(ValueError, match="3 weights"):
+        gallery.add(Vk[0], [1.0, 0.0])
+    with pytest.raises(ValueError, match="must be \\(N,3\\)"):
+        gallery.add(Vk[0][:5], W[0])

@@ -155,7 +155,7 @@ def test_clicks_go_to_the_chosen_tool(make_app, recorder):
     assert app.picker.ids(0).tolist() == [4] and not app.painter.maps.painted.any()
     app.sliders.set(0, 0.3)  # unpainted maps follow the sliders
     np.testing.assert_allclose(app.painter.maps.values[:, 0], 0.3)
-    app.widget
+    assert app.widget is not None  # builds the panel with its tool toggle
     app._ui["tool"].value = "paint"
     recorder.simulate_pick(9)
     assert app.picker.ids(0).tolist() == [4] and app.painter.maps.painted[9, 0]

@@ -64,3 +64,34 @@ def test_invalid_weights_are_refused():
         s.set_weights([0.9, 0.9])
     with pytest.raises(IndexError):
         s.set(2, 0.1)
+
+
+def test_muting_under_a_budget_gives_the_weight_to_the_source():
+    s = WeightSliders(["a", "b", "c"], [0.2, 0.3, 0.1], mutable=True)
+    assert s.mute(1) == [0.2, 0.0, 0.1] and s.remainder == 0.7
+    assert s.sliders[1].disabled and s.mute_buttons[1].value
+    s.sliders[1].value = 0.4  # a muted slider does not move
+    assert s.weights == [0.2, 0.0, 0.1]
+    assert s.set(0, 0.9) == [0.9, 0.0, 0.1]  # the budget: the muted one holds nothing
+    with pytest.raises(ValueError, match="muted concepts \\['b'\\]"):
+        s.set_weights([0.2, 0.2, 0.2])
+    s.mute_buttons[1].value = False  # the toggle unmutes
+    assert not s.sliders[1].disabled and s.set(0, 0.5) == [0.5, 0.0, 0.1] and s.set(1, 0.3) == [0.5, 0.3, 0.1]
+
+
+def test_muting_on_the_plane_renormalises_the_others_and_keeps_one_unmuted():
+    s = WeightSliders(["a", "b", "c"], [0.2, 0.5, 0.3], total="one")
+    assert s.mute(1) == [0.4, 0.0, 0.6]
+    assert s.mute(0) == [0.0, 0.0, 1.0]
+    with pytest.raises(ValueError, match="cannot mute c: the weights must sum to 1"):
+        s.mute(2)
+    assert s.set(2, 0.3) == [0.0, 0.0, 1.0]  # the only unmuted concept holds all the weight
+    assert s.mute(1, False) == [0.0, 0.0, 1.0] and s.set(1, 0.4) == [0.0, 0.4, 0.6]
+
+
+def test_set_weights_can_move_the_sliders_without_telling_the_observers():
+    seen = []
+    s = WeightSliders(["a", "b"], [0.5, 0.5], total="one", on_change=seen.append)
+    assert s.set_weights([0.123, 0.877], notify=False) == [0.12, 0.88] and seen == []
+    s.set_weights([0.3, 0.7])
+    assert seen == [[0.3, 0.7]]
