@@ -106,3 +106,25 @@ def test_blend_min_step_is_the_smallest_fall_over_the_whole_fall():
     assert _min_step([2.0, 1.9, 0.1, 0.05, 0.0]) == pytest.approx(0.025)
     assert _min_step([1.0, 1.2, 0.0]) == pytest.approx(-0.2)  # a rise shows as a negative step
     assert _min_step([1.0, 1.0]) == 0.0
+
+
+def test_blendfield_bench_keys():
+    r = _bench("blendfield")
+    for key in ("fidelity", "corners", "weight_guessing", "target_mass", "even_steps", "slider_to_mesh_s"):
+        assert isinstance(r[key]["met"], bool), key
+    assert r["fidelity"]["target"] == 1.5 and r["corners"]["target"] == 1.1 and r["slider_to_mesh_s"]["target"] == 0.01
+    assert set(r["sets"]) == {"cube/cone", "capsule/cone", "cube/cone/capsule"} == set(r["file_mb"])
+    for name, row in r["sets"].items():
+        n = len(row["held_out_w"])
+        assert _finite_list(row["noise_floor"]["rel_chamfer"], n) and _finite_list(row["fidelity"]["ratio_to_noise"], n)
+        cost = row["cost_ratio"]
+        assert cost["target"] == (3.0 if name.count("/") == 2 else 2.0) and cost["keyframe_runs"] in (5, 15)
+        assert cost["keyframes"] > cost["warm_keyframes"] > 0 and cost["single_run_unet_images"] > 0
+        images = [t["unet_images"] for t in row["fidelity"]["trace"]]
+        assert images == sorted(images) and images[0] > 0  # counted through the UNet, cumulative
+        assert set(row["corners"]["per_word"]) == set(row["words"]) and r["file_mb"][name] > 0
+    for pair in ("cube/cone", "capsule/cone"):
+        assert isinstance(r["monotone"][pair], bool) and math.isfinite(r["min_step"][pair])
+        assert math.isfinite(r["even_steps"][pair]["even"]) and r["even_steps"][pair]["raw"] > 0
+        assert r["target_mass"][pair]["field"] > 0 and r["target_mass"][pair]["interpolation"] > 0
+    assert 0 <= r["weight_guessing"]["value"] <= 1 and r["slider_to_mesh_s"]["seconds"] > 0

@@ -104,6 +104,7 @@ def _bad_inputs(tmp_path, sphere):
         (["--weight-map", f"0={tmp_path / 'full.npy'}"], "--normalize-maps"),
         (["--weight-map", ok, "--weight-map", f"1={tmp_path / 'ok.npy'}", "--weights", "0.5", "0.5"],
          "--weights [0.5, 0.5] has no effect"),
+        (["--normalize-maps"], "--normalize-maps scales --weight-map maps and there are none"),
     ]
 
 

@@ -76,14 +76,16 @@ from meshup_nb.bench.paper import (
     word_probabilities,
 )
 from meshup_nb.bench.paper import QUICK as PAPER_QUICK
-from meshup_nb.bench.shapes import TURNS, distances, surface_points, word_references
+from meshup_nb.bench.shapes import TURNS, surface_points
 from meshup_nb.blendfield import BernsteinField, BlendField, FieldConfig, ShapePath
+from meshup_nb.config import replace_path
 from meshup_nb.deform import DeformConfig, Deformer
 from meshup_nb.deform_config import resolve_config
 from meshup_nb.fileio import atomic_path
 from meshup_nb.keyframes import BlendSpace, simplex_grid
 from meshup_nb.mesh import icosphere
 from meshup_nb.metrics import yaw_aligned_chamfer, yaw_aligned_references
+from meshup_nb.models.tiny.shapes import OBJECT_WORDS, shape_mesh
 from meshup_nb.registry import dtype_name, load_denoiser, resolve_device, resolve_dtype
 
 # the issue's targets
@@ -117,12 +119,23 @@ class FieldBenchSettings:
     even_steps: int = 10  # issue
     slider_subdivisions: int = 5  # icosphere(5): 20480 faces (issue: 20k)
     slider_repeats: int = 50
+    turns: int = TURNS  # rel_chamfer's turns of a reference about the vertical axis (bench.shapes)
+    overrides: tuple = ()  # (dotted config path, value) of every run here: none, the model's defaults
     paper: PaperSettings = field(default_factory=PaperSettings)  # classifier and run-cache settings
 
 
 QUICK = FieldBenchSettings(iterations=2, subdivisions=1, held_out_a=(0.5,), triple_held_out=((1 / 3, 1 / 3, 1 / 3),),
                            budget=2.0, evaluations=2, keyframe_density=2, warm_fraction=0.5, slider_subdivisions=2,
-                           slider_repeats=3, paper=dataclasses.replace(PAPER_QUICK, subdivisions=1))
+                           slider_repeats=3, turns=4, overrides=(("views", 1), ("render.raster_res", 32)),
+                           paper=dataclasses.replace(PAPER_QUICK, subdivisions=1))
+
+
+def _config(s: FieldBenchSettings, **settings) -> DeformConfig:
+    """DeformConfig of ``settings`` with the settings' ``overrides``, as every run here uses."""
+    config = DeformConfig(**settings)
+    for path, value in s.overrides:
+        config = replace_path(config, path, value)
+    return config
 
 
 class UNetImages:
@@ -145,25 +158,28 @@ class UNetImages:
 
 # --------------------------------------------------------------------------------- distances
 class _Chamfer:
-    """rel_chamfer against references, each reference's turned samples built once."""
+    """rel_chamfer against references (a mesh of the run's faces, or a word's reference shape),
+    each reference's turned samples and the source's distance to it computed once."""
 
-    def __init__(self, V0: np.ndarray, faces: np.ndarray):
-        self.V0, self.faces, self._refs, self._start = V0, faces, {}, {}
+    def __init__(self, V0: np.ndarray, faces: np.ndarray, turns: int):
+        self.V0, self.faces, self.turns, self._refs, self._start = V0, faces, turns, {}, {}
 
-    def _references(self, key, R: np.ndarray):
+    def _references(self, key, R: np.ndarray | None):
         if key not in self._refs:
-            self._refs[key] = yaw_aligned_references(surface_points(R, self.faces, seed=1), angles=TURNS)
+            points = surface_points(*shape_mesh(key), seed=1) if R is None else surface_points(R, self.faces, seed=1)
+            self._refs[key] = yaw_aligned_references(points, angles=self.turns)
             self._start[key] = yaw_aligned_chamfer(surface_points(self.V0, self.faces), self._refs[key])
         return self._refs[key], self._start[key]
 
-    def rel(self, V: np.ndarray, key, R: np.ndarray) -> float:
-        refs, start = self._references(key, R)
-        return float(yaw_aligned_chamfer(surface_points(V, self.faces), refs) / max(start, 1e-12))
+    def distance(self, V: np.ndarray, key, R: np.ndarray | None = None) -> float:
+        """Turn-aligned Chamfer of V to reference ``key`` (the mesh R of the run's faces; None: the
+        word ``key``'s reference shape)."""
+        return float(yaw_aligned_chamfer(surface_points(V, self.faces), self._references(key, R)[0]))
 
-
-def _word_rel(V: np.ndarray, V0: np.ndarray, faces: np.ndarray, word: str, refs: dict) -> float:
-    """bench deform's single-word figure: distance to the word's reference over the source's."""
-    return float(distances(surface_points(V, faces), refs)[word] / distances(surface_points(V0, faces), refs)[word])
+    def rel(self, V: np.ndarray, key, R: np.ndarray | None = None) -> float:
+        """rel_chamfer of V to reference ``key``: ``distance`` over the source's (bench deform's
+        single-word figure for a word)."""
+        return self.distance(V, key, R) / max(self._references(key, R)[1], 1e-12)
 
 
 # ---------------------------------------------------------------------------------- the sets
@@ -191,11 +207,11 @@ def _independent(runs: _Runner, s: FieldBenchSettings) -> dict:
     for _, words, held in _sets(s):
         for w in held:
             for seed in s.seeds:
-                out[(words, w, seed)] = runs("icosphere", words, w, seed=seed)
+                out[(words, w, seed)] = runs("icosphere", words, w, seed=seed, overrides=s.overrides)
         for w in _corners(len(words)):
-            out[(words, w, 0)] = runs("icosphere", words, w)
+            out[(words, w, 0)] = runs("icosphere", words, w, overrides=s.overrides)
         for word in words:
-            out[((word,), (1.0,), 0)] = runs("icosphere", [word], [1.0])
+            out[((word,), (1.0,), 0)] = runs("icosphere", [word], [1.0], overrides=s.overrides)
     return out
 
 
@@ -204,14 +220,14 @@ class _StepImages:
     """UNet images of one step of a plain run, by (words, weights): every step of a run without
     localisation costs the same (views x branches x grad_accum), so one measured step gives them."""
 
-    def __init__(self, den, source, device):
-        self.den, self.source, self.device, self._cache = den, source, device, {}
+    def __init__(self, den, source, device, s: FieldBenchSettings):
+        self.den, self.source, self.device, self.settings, self._cache = den, source, device, s, {}
 
     def __call__(self, words, weights) -> int:
         key = (tuple(words), tuple(float(w) for w in weights))
         if key not in self._cache:
             d = Deformer(self.source, [f"a {w}" for w in words], list(weights), denoiser=self.den,
-                         config=DeformConfig(iterations=1), device=self.device)
+                         config=_config(self.settings, iterations=1), device=self.device)
             with UNetImages(self.den.unet) as counter:
                 d.step()
             self._cache[key] = counter.count
@@ -227,11 +243,12 @@ def _train_field(den, source, words, held, references, chamfer: _Chamfer, steps:
                  device, cache_dir: Path | None) -> BlendField:
     """The field over ``words`` after ``steps`` steps, its meta holding the trace of fidelity (to
     ``references``, seed-1 runs at ``held``) and UNet images at each of ``s.evaluations`` points."""
-    key = _cache_key(words, held, steps, s.degree, s.evaluations, s.subdivisions, s.iterations, s.seeds)
+    key = _cache_key(words, held, steps, s.degree, s.evaluations, s.subdivisions, s.iterations, s.seeds, s.overrides,
+                     s.turns)
     path = None if cache_dir is None else cache_dir / f"field_{key}.safetensors"
     if path is not None and path.is_file():
         return BlendField.load(path, source)
-    config = DeformConfig(iterations=steps, field=FieldConfig(degree=s.degree))
+    config = _config(s, iterations=steps, field=FieldConfig(degree=s.degree))
     d = Deformer(source, [f"a {w}" for w in words], denoiser=den, config=config, device=device)
     bounds = sorted({max(1, round(steps * (k + 1) / s.evaluations)) for k in range(s.evaluations)})
     trace = []
@@ -265,12 +282,12 @@ def _warm_keyframes(den, source, words, cold: dict, iterations: int, steps: int,
         w, near = min(((p, q) for p in pending for q in done),
                       key=lambda pq: (np.linalg.norm(np.subtract(pq[0], pq[1])), pq))
         pending.remove(w)
-        key = _cache_key(words, w, near, steps, s.subdivisions, s.iterations)
+        key = _cache_key(words, w, near, steps, s.subdivisions, s.iterations, s.overrides)
         path = None if cache_dir is None else cache_dir / f"warm_{key}.npy"
         if path is not None and path.is_file():
             done[w] = np.load(path)
         else:
-            d = Deformer(source, [f"a {x}" for x in words], list(w), denoiser=den, config=DeformConfig(iterations=steps),
+            d = Deformer(source, [f"a {x}" for x in words], list(w), denoiser=den, config=_config(s, iterations=steps),
                          device=device)
             with torch.no_grad():
                 d.J.copy_(d.solver.jacobians_from_vertices(torch.as_tensor(done[near], dtype=d.J.dtype)))
@@ -313,10 +330,10 @@ def _slider_seconds(s: FieldBenchSettings) -> dict:
             "met": bool(median <= SLIDER_TARGET_S), "file_mb_at_these_faces": round(size / 1e6, 3)}
 
 
-def _blend_quality(bf: BlendField, words, indep: dict, probs, word_refs, V0, faces, s: FieldBenchSettings) -> dict:
+def _blend_quality(bf: BlendField, words, indep: dict, probs, chamfer: _Chamfer, s: FieldBenchSettings) -> dict:
     """bench paper's classifier and bench deform's ratios on a pair's field (see the module docstring)."""
     a, b = words
-    ia, ib = _word_index(a), _word_index(b)
+    ia, ib = OBJECT_WORDS.index(a), OBJECT_WORDS.index(b)
 
     def at(wa):
         return bf.vertices([wa, 1.0 - wa], source_units=False)
@@ -326,7 +343,7 @@ def _blend_quality(bf: BlendField, words, indep: dict, probs, word_refs, V0, fac
         p = probs(at(wa))
         scores.append(p[ia] / max(p[ia] + p[ib], 1e-12))
     single_a, single_b = indep[((a,), (1.0,), 0)], indep[((b,), (1.0,), 0)]
-    space = BlendSpace(np.eye(2), np.stack([single_a.V, single_b.V]), source=V0)
+    space = BlendSpace(np.eye(2), np.stack([single_a.V, single_b.V]), source=chamfer.V0)
     mass = {}
     for name, mesh_at in (("field", at), ("interpolation", lambda wa: space.naive([wa, 1 - wa]).astype(np.float64)),
                           ("bsd", lambda wa: indep[(words, (round(wa, 6), round(1 - wa, 6)), 0)].V)):
@@ -334,8 +351,8 @@ def _blend_quality(bf: BlendField, words, indep: dict, probs, word_refs, V0, fac
         mass[name] = _r(target_mass([p[ia] for p in P], [p[ib] for p in P]))
     ratios = []
     for wa in BLEND_WEIGHTS:
-        dist = distances(surface_points(at(wa), faces), word_refs)
-        ratios.append(dist[a] / dist[b])
+        V = at(wa)
+        ratios.append(chamfer.distance(V, a) / chamfer.distance(V, b))
     return {"weight_guessing": {"value": _r(rank_match_fraction(scores, s.guess_weights)),
                                 "scores": [_r(x) for x in scores], "w_a": list(s.guess_weights),
                                 "target": WEIGHT_GUESSING_TARGET},
@@ -345,16 +362,9 @@ def _blend_quality(bf: BlendField, words, indep: dict, probs, word_refs, V0, fac
                        "min_step": _r(_min_step(ratios))}}
 
 
-def _word_index(word: str) -> int:
-    from meshup_nb.models.tiny.shapes import OBJECT_WORDS
-
-    return OBJECT_WORDS.index(word)
-
-
-def _set_figures(words, held, bf: BlendField, indep, chamfer: _Chamfer, word_refs, single_images: int,
+def _set_figures(words, held, bf: BlendField, indep, chamfer: _Chamfer, single_images: int,
                  keyframe_cost: float, warm, file_mb: float, s: FieldBenchSettings) -> dict:
     """Every per-set figure of a trained field (see the module docstring)."""
-    V0, faces = chamfer.V0, chamfer.faces
     refs = {w: indep[(words, w, s.seeds[1])].V for w in held}
     noise = [chamfer.rel(indep[(words, w, s.seeds[0])].V, (words, w), refs[w]) for w in held]
     fid = [chamfer.rel(bf.vertices(_exact(w), source_units=False), (words, w), refs[w]) for w in held]
@@ -367,12 +377,12 @@ def _set_figures(words, held, bf: BlendField, indep, chamfer: _Chamfer, word_ref
     for j, word in enumerate(words):
         e = [0.0] * len(words)
         e[j] = 1.0
-        field_rel = _word_rel(bf.vertices(e, source_units=False), V0, faces, word, word_refs)
-        single_rel = _word_rel(indep[((word,), (1.0,), 0)].V, V0, faces, word, word_refs)
+        field_rel = chamfer.rel(bf.vertices(e, source_units=False), word)
+        single_rel = chamfer.rel(indep[((word,), (1.0,), 0)].V, word)
         corners[word] = {"field": _r(field_rel), "single_run": _r(single_rel), "ratio": _r(field_rel / single_rel),
                          "met": bool(field_rel <= CORNER_TARGET * single_rel)}
     W, Vk, warm_images = warm
-    space = BlendSpace(W, Vk, source=V0)
+    space = BlendSpace(W, Vk, source=chamfer.V0)
     warm_fid = [chamfer.rel(space.interpolate(_exact(w)).astype(np.float64), (words, w), refs[w]) for w in held]
     out = {
         "words": list(words), "held_out_w": [list(w) for w in held],
@@ -421,18 +431,17 @@ def run(quick: bool = False, model: str | None = None, workers: int | None = Non
     runs = _Runner(den, paper, device, progress=not quick, cache_dir=runs_dir)
     indep = _independent(runs, s)
     source = runs.sources["icosphere"]
-    V0, faces = source.vertices.astype(np.float64), source.faces
-    iterations = resolve_config(DeformConfig(iterations=s.iterations), den).iterations
-    step_images = _StepImages(den, source, device)
+    first = next(iter(indep.values()))
+    V0, faces = first.V0.astype(np.float64), first.faces  # the runs' normalised source (what V is measured in)
+    iterations = resolve_config(_config(s, iterations=s.iterations), den).iterations
+    step_images = _StepImages(den, source, device, s)
     single_images = step_images([s.pairs[0][0]], [1.0]) * iterations
     clf, clf_accuracy = held_out_classifier(paper.classifier)
 
     def probs(V):
         return word_probabilities(clf, V, faces, paper.classifier_views)
 
-    chamfer = _Chamfer(V0, faces)
-    all_words = sorted({w for _, words, _ in _sets(s) for w in words})
-    word_refs = word_references(all_words)
+    chamfer = _Chamfer(V0, faces, s.turns)
     out: dict = {"sets": {}}
     for name, words, held in _sets(s):
         refs = {w: indep[(words, w, s.seeds[1])].V for w in held}
@@ -445,9 +454,9 @@ def run(quick: bool = False, model: str | None = None, workers: int | None = Non
         warm = _warm_keyframes(den, source, words, cold, iterations, warm_steps, s, device, own_dir, step_images)
         with tempfile.TemporaryDirectory() as tmp:
             file_mb = round(bf.save(Path(tmp) / "field.safetensors").stat().st_size / 1e6, 4)
-        row = _set_figures(words, held, bf, indep, chamfer, word_refs, single_images, keyframe_cost, warm, file_mb, s)
+        row = _set_figures(words, held, bf, indep, chamfer, single_images, keyframe_cost, warm, file_mb, s)
         if len(words) == 2:
-            quality = _blend_quality(bf, words, indep, probs, word_refs, V0, faces, s)
+            quality = _blend_quality(bf, words, indep, probs, chamfer, s)
             path = ShapePath(lambda w, bf=bf: bf.vertices(w, source_units=False), np.eye(2), full=True)
             even = path.step_ratios(s.even_steps)
             quality["even_steps"] = {"even": _r(even["even"]), "raw": _r(even["raw"]), "steps": s.even_steps,

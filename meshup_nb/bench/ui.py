@@ -10,10 +10,12 @@ paint_stroke_s : one click of the weight brush on a 20k-vertex torus (WeightPain
     stroke's edit of the maps, geodesic smooth falloff, radius 0.1 of the unit box) plus the overlay
     redraw (the active map's scalars and the footprint ring's contour). State update only;
     ``paint_stroke_render_s`` adds one render.
-slider_to_pixels_field_s : a concept slider of the blend field explorer changes -> the field's J(w)
-    (degree 3 over three concepts, 10 control sets) -> one Poisson solve -> positions in the viewer
-    -> one off-screen render, on a 20,000-face torus (``FieldExplorer``; no event loop, so every
-    move is the exact solve drawn in full). ``field_mesh_s`` is J(w) plus the solve alone.
+slider_to_pixels_field_s : a concept slider of the blend field explorer changes during a drag ->
+    the field's J(w) (degree 3 over three concepts, 10 control sets) -> one Poisson solve ->
+    positions in the viewer -> one off-screen render of the drag's stand-in, on a 20,000-face torus
+    (``FieldExplorer`` in a running event loop, its throttle off so every move is solved).
+    ``slider_to_full_pixels_field_s`` is the same move drawn with the full mesh (what the release
+    draws), ``field_mesh_s`` J(w) plus the solve alone.
 *_render_s : the same plus one off-screen render (llvmpipe here, so CPU-bound), i.e. what
     an interactive (trame) view pays before it can push a frame. During a drag the viewer draws a
     vertex-clustered stand-in of the mesh (``PyVistaViewer.preview_faces``) and the full mesh once
@@ -126,12 +128,27 @@ def field_slider(repeats: int) -> dict:
         slider.value = float(v)
         viewer.plotter.render()
 
-    pixels_s = _median_time(move_render, values)
-    if not np.array_equal(viewer.positions, blend.vertices(ex.weights)) or np.array_equal(viewer.screenshot(), before):
-        raise RuntimeError("field slider bench: the viewer does not show the field's mesh at the sliders' weights")
+    def shows_the_field(what: str) -> None:
+        if not np.array_equal(viewer.positions, blend.vertices(ex.weights)) or np.array_equal(viewer.screenshot(), before):
+            raise RuntimeError(f"field slider bench ({what}): the viewer does not show the field's mesh at the "
+                               f"sliders' weights")
+
+    full_s = _median_time(move_render, values)
+    shows_the_field("full")
+
+    async def drag():
+        ex.settle_after_s, ex.preview_every_s = 3600.0, 0.0
+        drag_s = _median_time(move_render, values[::-1])
+        if not viewer.previewing:
+            raise RuntimeError("field slider bench: a drag did not draw the preview")
+        return drag_s
+
+    drag_s = asyncio.run(drag())
+    shows_the_field("drag")
     mesh_s = _median_time(blend.vertices, [ex.sliders.weights] * (repeats + 3))
     viewer.close()
-    return dict(slider_to_pixels_field_s=round(pixels_s, 5), field_mesh_s=round(mesh_s, 5), field_faces=mesh.n_faces)
+    return dict(slider_to_pixels_field_s=round(drag_s, 5), slider_to_full_pixels_field_s=round(full_s, 5),
+                field_mesh_s=round(mesh_s, 5), field_faces=mesh.n_faces)
 
 
 def run(quick: bool = False, browser: bool | None = None) -> dict:

@@ -49,5 +49,6 @@ from .trained import BlendField
 
 __all__ = ["BlendFieldError", "JacobianParameterisation", "ConstantJacobians", "BernsteinField", "multi_indices",
            "check_weights", "WeightSchedule", "FixedWeights", "geometry_hash", "save_field", "load_field",
-           "path_weights", "shape_steps", "step_ratio", "ShapePath", "corner_path", "field_path", "even_grid", "FIELD_FORMAT", "FIELD_VERSION",
+           "path_weights", "shape_steps", "step_ratio", "ShapePath",
+           "corner_path", "field_path", "even_grid", "FIELD_FORMAT", "FIELD_VERSION",
            "SIMPLEX_TOLERANCE", "FieldConfig", "BlendField"]

@@ -98,6 +98,9 @@ def parse_weight_maps(items: list[str], n_concepts: int, source: Mesh, weights: 
     from meshup_nb.weightmaps import WeightMapError, load_weight_map
 
     if not items:
+        if normalize:
+            raise CLIError("--normalize-maps scales --weight-map maps and there are none: give --weight-map "
+                           "CONCEPT_INDEX=FILE, or drop --normalize-maps")
         return None
     given = {}
     for item in items:

@@ -96,9 +96,10 @@ class FieldExplorer:
         self.position = w.IntSlider(value=0, min=0, max=steps, description="along", continuous_update=True)
         self.play = w.Play(value=0, min=0, max=steps, interval=250, description="play the path")
         w.link((self.play, "value"), (self.position, "value"))  # in the kernel, so a script drives it too
-        self.stands_for = w.HTML()
-        self.position.observe(self._guarded(lambda ch: self.goto(ch["new"])), names="value")
-        self.mode.observe(self._guarded(lambda ch: self.goto(self.position.value)), names="value")
+        self.stands_for = w.HTML("<i>move along the path, or play it</i>")
+        self._moving_position = False
+        self.position.observe(self._guarded(self._position_moved), names="value")
+        self.mode.observe(self._guarded(lambda ch: self.goto(self.position.value, preview=True)), names="value")
         self.refine = w.BoundedIntText(value=0, min=0, max=100_000, description="+ BSD steps",
                                        disabled=self.deformer is None,
                                        tooltip="0: the field's mesh" if self.deformer else NO_REFINING)
@@ -121,6 +122,9 @@ class FieldExplorer:
             if not dragging or time.monotonic() - self._solved_at >= self.preview_every_s:
                 self._draw(w, preview=True)
         else:
+            if self._settle_handle is not None:  # this exact frame is the release
+                self._settle_handle.cancel()
+                self._settle_handle = None
             self._draw(w, preview=False)
         self._update_status()
         return self.positions
@@ -149,9 +153,10 @@ class FieldExplorer:
         return True
 
     def set(self, weights: Sequence[float]) -> np.ndarray:
-        """Move the concept sliders to ``weights``, as a user would."""
-        self.sliders.set_weights(weights)
-        return self.positions
+        """Move the concept sliders to ``weights`` and show the field's exact mesh there (a cell's
+        call; a drag of the sliders previews)."""
+        self.sliders.set_weights(weights, notify=False)
+        return self.show(self.sliders.weights)
 
     def mute(self, index: int, muted: bool = True) -> list[float]:
         """Mute (or unmute) a concept, as its toggle does (see the module docstring)."""
@@ -187,16 +192,27 @@ class FieldExplorer:
         stand for (``ShapePath.even_weights``)."""
         return self.path().even_weights(self.steps)
 
-    def goto(self, k: int) -> np.ndarray:
-        """Show path position k (0..steps) in the current mode; the concept sliders follow."""
+    def goto(self, k: int, *, preview: bool = False) -> np.ndarray:
+        """Show path position k (0..steps) in the current mode, exactly (preview=True: as a drag of
+        the path slider or a Play tick does); the path slider and the concept sliders follow."""
         if not 0 <= k <= self.steps:
             raise IndexError(f"path position {k} out of range 0..{self.steps}")
         w = self.path_weights()[k]
+        if self.position.value != k:
+            self._moving_position = True
+            try:
+                self.position.value = k
+            finally:
+                self._moving_position = False
         self.sliders.set_weights(w, notify=False)  # rounded on the sliders; the mesh is at w itself
-        V = self.show(w, preview=True)
+        V = self.show(w, preview=preview)
         parts = " · ".join(f"{n} {x:.3f}" for n, x in zip(self.names, w))
         self.stands_for.value = f"{self.mode.value} step {k}/{self.steps} stands for <b>{parts}</b>"
         return V
+
+    def _position_moved(self, change) -> None:
+        if not self._moving_position:
+            self.goto(change["new"], preview=True)
 
     # ------------------------------------------------------------------ bake
     def bake(self, steps: int = 0) -> int:

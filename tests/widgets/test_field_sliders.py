@@ -72,6 +72,22 @@ def test_a_drag_previews_and_the_release_solves_exactly(recorder, field2):
     assert "exact" in ex.status.value
 
 
+def test_calls_from_a_cell_show_the_exact_mesh_even_while_a_loop_runs(recorder, field2):
+    ex = FieldExplorer(recorder, field2, settle_after_s=3600.0, preview_every_s=3600.0)
+
+    async def cell():
+        ex.sliders.sliders[0].value = 0.4  # a drag's move...
+        assert recorder.previewing
+        ex.set([0.7, 0.3])  # ...and a cell's call, which is exact at once however soon it comes
+        assert not recorder.previewing and ex.shown_weights == [0.7, 0.3] and "exact" in ex.status.value
+        ex.mode.value = "even"  # the mode's toggle is a control like a drag
+        ex.goto(2)
+        assert ex.position.value == 2 and not recorder.previewing
+        np.testing.assert_array_equal(recorder.vertices, field2.vertices(ex.even_weights()[2]))
+
+    asyncio.run(cell())
+
+
 def test_weights_off_the_field_simplex_are_refused(recorder, field2):
     ex = FieldExplorer(recorder, field2)
     with pytest.raises(BlendFieldError, match="sum to 0.9"):
