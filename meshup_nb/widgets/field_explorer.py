@@ -83,7 +83,7 @@ class FieldExplorer:
         self.gallery = gallery if gallery is not None else KeyframeGallery(
             viewer, np.empty((0, N, 3)), np.empty((0, n)), faces, self.names)
         self.baked: dict[int, object] = {}
-        self.solves = self.updates = 0
+        self.solves = 0
         self._solved_at = -np.inf
         self._settle_handle = None
         self._paths: dict = {}
@@ -116,7 +116,6 @@ class FieldExplorer:
         (module docstring). Returns the (N,3) positions now in the viewer, in the source's units."""
         w = check_weights(weights, self.field.n_concepts, full=self.full).numpy()
         self.weights = w.tolist()
-        self.updates += 1
         dragging = self._settle_handle is not None  # a move before this one awaits its release
         if preview and self._schedule_settle():
             if not dragging or time.monotonic() - self._solved_at >= self.preview_every_s:
@@ -172,7 +171,7 @@ class FieldExplorer:
     def path(self):
         """The field's :class:`ShapePath` along this explorer's path (measured once per set of
         muted concepts)."""
-        key = ("shape", tuple(sorted(self.sliders.muted)))
+        key = tuple(sorted(self.sliders.muted))
         if key not in self._paths:
             self._paths[key] = field_path(self.field, self._route())
         return self._paths[key]
