@@ -100,12 +100,12 @@ def test_band_share_recovers_the_per_vertex_mix_of_the_two_single_word_runs():
 
 
 def test_blend_min_step_is_the_smallest_fall_over_the_whole_fall():
-    from meshup_nb.bench.deform import _min_step
+    from meshup_nb.bench.deform import min_step
 
-    assert _min_step([2.0, 1.5, 1.0, 0.5, 0.0]) == pytest.approx(0.25)
-    assert _min_step([2.0, 1.9, 0.1, 0.05, 0.0]) == pytest.approx(0.025)
-    assert _min_step([1.0, 1.2, 0.0]) == pytest.approx(-0.2)  # a rise shows as a negative step
-    assert _min_step([1.0, 1.0]) == 0.0
+    assert min_step([2.0, 1.5, 1.0, 0.5, 0.0]) == pytest.approx(0.25)
+    assert min_step([2.0, 1.9, 0.1, 0.05, 0.0]) == pytest.approx(0.025)
+    assert min_step([1.0, 1.2, 0.0]) == pytest.approx(-0.2)  # a rise shows as a negative step
+    assert min_step([1.0, 1.0]) == 0.0
 
 
 def test_blendfield_bench_keys():

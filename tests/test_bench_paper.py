@@ -16,8 +16,8 @@ from meshup_nb.bench import run_benchmark
 from meshup_nb.bench.paper import (
     QUICK,
     ClassifierSettings,
-    _Planner,
-    _Runner,
+    Planner,
+    Runner,
     held_out_classifier,
     leakage,
     mean_displacement,
@@ -103,13 +103,13 @@ def test_finished_runs_are_cached_by_their_inputs_and_the_model(tmp_path, monkey
     monkeypatch.chdir(tmp_path)  # nothing may be written beside the cache: the working folder stays empty
     den = random_tiny_denoiser(0)
     folder = tmp_path / "cache" / model_fingerprint(den)
-    first = _Runner(den, QUICK, "cpu", progress=False, cache_dir=folder)
+    first = Runner(den, QUICK, "cpu", progress=False, cache_dir=folder)
     top = np.flatnonzero(first.sources["icosphere"].vertices[:, 1] > 0.7)
     a = first("icosphere", ["cube"], [1.0])
     local = first("icosphere", ["cone", "cube"], [0.5, 0.5], control={0: top}, overrides=(("roi.proximity", 0.1),))
     assert first.cached_runs == 0 and len(list(folder.glob("run_*.npz"))) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cache"]
-    again = _Runner(den, QUICK, "cpu", progress=False, cache_dir=folder)
+    again = Runner(den, QUICK, "cpu", progress=False, cache_dir=folder)
     b = again("icosphere", ["cube"], [1.0])
     local_b = again("icosphere", ["cone", "cube"], [0.5, 0.5], control={0: top}, overrides=(("roi.proximity", 0.1),))
     assert again.cached_runs == 2 and b.seconds == a.seconds > 0
@@ -128,8 +128,8 @@ def test_the_pool_planner_reads_the_cache_but_never_writes_it(tmp_path):
     source itself) must not land in the cache, or the next run would read them back as results."""
     den = random_tiny_denoiser(0)
     folder = tmp_path / "cache"
-    _Runner(den, QUICK, "cpu", progress=False, cache_dir=folder)("icosphere", ["cube"], [1.0])
-    planner = _Planner(den, QUICK, "cpu", progress=False, cache_dir=folder)
+    Runner(den, QUICK, "cpu", progress=False, cache_dir=folder)("icosphere", ["cube"], [1.0])
+    planner = Planner(den, QUICK, "cpu", progress=False, cache_dir=folder)
     planner("icosphere", ["cube"], [1.0])
     placeholder = planner("icosphere", ["cone"], [1.0])
     assert planner.cached_runs == 1 and [p[1] for p in planner.planned] == [("cone",)]
@@ -249,9 +249,9 @@ def test_pool_workers_end_when_the_benchmark_is_killed(tmp_path):
 
     script = (
         "import dataclasses, torch\n"
-        "from meshup_nb.bench.paper import QUICK, _deform_in_pool\n"
+        "from meshup_nb.bench.paper import QUICK, deform_in_pool\n"
         "s = dataclasses.replace(QUICK, iterations=100000)\n"
-        "_deform_in_pool([('icosphere', ('cube',), (1.0,), 0, None, ())], 1, 'tiny', torch.device('cpu'),\n"
+        "deform_in_pool([('icosphere', ('cube',), (1.0,), 0, None, ())], 1, 'tiny', torch.device('cpu'),\n"
         f"                torch.float32, s, {str(tmp_path)!r}, progress=False)\n"
     )
     bench = subprocess.Popen([sys.executable, "-c", script], env={**os.environ, "OMP_NUM_THREADS": "1"})

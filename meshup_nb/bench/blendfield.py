@@ -60,15 +60,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from meshup_nb.bench.deform import BLEND_WEIGHTS, _falling, _min_step
+from meshup_nb.bench.deform import BLEND_WEIGHTS, falling, min_step
 from meshup_nb.bench.paper import (
     CACHE_DIR,
     PaperSettings,
-    _deform_in_pool,
-    _Planner,
-    _r,
-    _Runner,
+    Planner,
+    Runner,
     auto_workers,
+    deform_in_pool,
     held_out_classifier,
     model_fingerprint,
     rank_match_fraction,
@@ -138,6 +137,11 @@ def _config(s: FieldBenchSettings, **settings) -> DeformConfig:
     return config
 
 
+def _r(x, n: int = 4):
+    """x rounded for the JSON; None for a missing or non-finite figure (JSON has no NaN)."""
+    return None if x is None or not math.isfinite(x) else round(float(x), n)
+
+
 class UNetImages:
     """Rows through the UNet's forward while active (a forward pre-hook: every branch, view and
     guidance call counts, whatever batches the guidance forms)."""
@@ -200,7 +204,7 @@ def _corners(n: int) -> list[tuple[float, ...]]:
     return [tuple(float(x) for x in row) for row in np.eye(n)]
 
 
-def _independent(runs: _Runner, s: FieldBenchSettings) -> dict:
+def _independent(runs: Runner, s: FieldBenchSettings) -> dict:
     """Every independent BSD run the figures need, by (words, weights, seed): the noise pairs, the
     single-word runs and the keyframes' corners (all concepts, one weight 1, as a KeyframeSet runs them)."""
     out = {}
@@ -358,8 +362,8 @@ def _blend_quality(bf: BlendField, words, indep: dict, probs, chamfer: _Chamfer,
                                 "target": WEIGHT_GUESSING_TARGET},
             "target_mass": {**mass, "w_a": list(s.held_out_a), "target": "field >= interpolation",
                             "met": bool(mass["field"] >= mass["interpolation"])},
-            "ratios": {"values": [_r(x) for x in ratios], "w_a": list(BLEND_WEIGHTS), "monotone": _falling(ratios),
-                       "min_step": _r(_min_step(ratios))}}
+            "ratios": {"values": [_r(x) for x in ratios], "w_a": list(BLEND_WEIGHTS), "monotone": falling(ratios),
+                       "min_step": _r(min_step(ratios))}}
 
 
 def _set_figures(words, held, bf: BlendField, indep, chamfer: _Chamfer, single_images: int,
@@ -423,12 +427,12 @@ def run(quick: bool = False, model: str | None = None, workers: int | None = Non
     own_dir = CACHE_DIR.parent / "blendfield_runs" / fingerprint
     paper = dataclasses.replace(s.paper, iterations=s.iterations, subdivisions=s.subdivisions)
     if workers > 1:
-        planner = _Planner(den, paper, device, progress=False, cache_dir=runs_dir)
+        planner = Planner(den, paper, device, progress=False, cache_dir=runs_dir)
         _independent(planner, s)
         if planner.planned:
-            _deform_in_pool(planner.planned, min(workers, len(planner.planned)), model, device, dtype, paper, runs_dir,
+            deform_in_pool(planner.planned, min(workers, len(planner.planned)), model, device, dtype, paper, runs_dir,
                             progress=not quick)
-    runs = _Runner(den, paper, device, progress=not quick, cache_dir=runs_dir)
+    runs = Runner(den, paper, device, progress=not quick, cache_dir=runs_dir)
     indep = _independent(runs, s)
     source = runs.sources["icosphere"]
     first = next(iter(indep.values()))

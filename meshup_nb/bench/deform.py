@@ -36,11 +36,11 @@ def _outside_over_inside(d, inside: np.ndarray) -> float:
     return float(disp[~inside].mean() / max(disp[inside].mean(), 1e-12))
 
 
-def _falling(values) -> bool:
+def falling(values) -> bool:
     return bool(all(b < a for a, b in zip(values, values[1:])))
 
 
-def _min_step(values) -> float:
+def min_step(values) -> float:
     """The smallest fall between neighbouring values as a fraction of the whole fall (negative when
     some step rises; 0 when nothing falls)."""
     whole = values[0] - values[-1]
@@ -64,10 +64,10 @@ def blend_ratios(den, source, pair, iterations: int | None, refs, box_refs) -> d
         box = unit_box_distances(d.result_vertices(), source.faces, box_refs)
         ratios.append(dist[a] / dist[b])
         box_ratios.append(box[a] / box[b])
-    return {"ratios": [round(r, 4) for r in ratios], "monotone": _falling(ratios),
-            "min_step": round(_min_step(ratios), 4), "w_a": list(BLEND_WEIGHTS),
+    return {"ratios": [round(r, 4) for r in ratios], "monotone": falling(ratios),
+            "min_step": round(min_step(ratios), 4), "w_a": list(BLEND_WEIGHTS),
             "words": list(pair), "faces": source.n_faces, "iterations": d.config.iterations,
-            "unit_box": {"ratios": [round(r, 4) for r in box_ratios], "monotone": _falling(box_ratios)}}
+            "unit_box": {"ratios": [round(r, 4) for r in box_ratios], "monotone": falling(box_ratios)}}
 
 
 SECTIONS = ("single", "blend", "local", "resume", "step_breakdown", "demo", "scaling", "painted")

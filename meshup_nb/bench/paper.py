@@ -37,7 +37,7 @@ took 3672 s of deformation in one process of two threads (median step 0.22 s for
 one-thread processes (``workers``, the default here) ran four 100-step runs in 65-66 s against
 79-81 s for one two-thread process, side by side in one session: about 1.2x, which puts the full
 run at about 55 min (an estimate from these two measurements, not timed end to end). Every
-finished run is cached (``_Runner``): an interrupted run resumes, and rewriting the report
+finished run is cached (``Runner``): an interrupted run resumes, and rewriting the report
 (``--report``) re-scores the cached results in seconds.
 """
 from __future__ import annotations
@@ -77,9 +77,9 @@ from meshup_nb.registry import (
 
 __all__ = ["PaperSettings", "ClassifierSettings", "held_out_classifier", "model_fingerprint", "auto_workers",
            "word_probabilities", "r_at_1", "rank_match_fraction", "spearman", "target_mass", "leakage",
-           "mean_displacement", "run"]
+           "mean_displacement", "Runner", "Planner", "deform_in_pool", "run"]
 
-# the held-out classifier and every finished deformation (cached runs: _Runner)
+# the held-out classifier and every finished deformation (cached runs: Runner)
 CACHE_DIR = Path(os.environ.get("MESHUP_NB_CACHE", Path.home() / ".cache" / "meshup_nb")) / "paper_classifier"
 
 # The paper's numbers the report sets beside ours.
@@ -291,7 +291,7 @@ def model_fingerprint(denoiser) -> str:
     return h.hexdigest()[:16]
 
 
-class _Runner:
+class Runner:
     """Deformations by (source, prompts, weights, seed, control, config overrides), each run once.
 
     With ``cache_dir``, each result is also stored there as it finishes (one .npz per run, keyed by
@@ -366,9 +366,9 @@ class _Runner:
                        localised=bool(d.localized), masks=masks, V_unmasked=d.solve(final=False).double().cpu().numpy())
 
 
-class _Planner(_Runner):
+class Planner(Runner):
     """Runs the experiments' bookkeeping without deforming: records each run not yet in the cache
-    (``planned``: the arguments of ``_Runner.__call__``) and answers it with the source itself.
+    (``planned``: the arguments of ``Runner.__call__``) and answers it with the source itself.
     It reads the cache but never writes it: a placeholder is no result."""
 
     stores_results = False
@@ -385,7 +385,7 @@ class _Planner(_Runner):
                        V_unmasked=V0)
 
 
-_WORKER: dict = {}  # in each pool process: its _Runner
+_WORKER: dict = {}  # in each pool process: its Runner
 
 
 def _exit_with(parent: int, poll_s: float = 1.0) -> None:
@@ -401,7 +401,7 @@ def _worker_start(model: str, device, dtype, settings: PaperSettings, cache_dir:
     threading.Thread(target=_exit_with, args=(os.getppid(),), daemon=True).start()
     torch.set_num_threads(threads)
     restore_loaders(loaders or {})  # a spawned worker starts with the built-in model names only
-    _WORKER["runs"] = _Runner(load_denoiser(model, device=device, dtype=dtype), settings, device, progress=False,
+    _WORKER["runs"] = Runner(load_denoiser(model, device=device, dtype=dtype), settings, device, progress=False,
                               cache_dir=cache_dir)
 
 
@@ -410,7 +410,7 @@ def _worker_deform(args: tuple) -> float:
     return _WORKER["runs"](source, words, weights, seed=seed, control=ctrl, overrides=overrides).seconds
 
 
-def _deform_in_pool(planned: list[tuple], workers: int, model: str, device, dtype, settings: PaperSettings,
+def deform_in_pool(planned: list[tuple], workers: int, model: str, device, dtype, settings: PaperSettings,
                     cache_dir: Path, progress: bool) -> None:
     """Every planned run, ``workers`` processes of one torch thread each; each result lands in
     ``cache_dir`` as it finishes, so an interrupted pool loses only the runs in flight."""
@@ -453,7 +453,7 @@ def _caps(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ------------------------------------------------------------------------------ experiments
-def _r_precision(runs: _Runner, probs, s: PaperSettings, figures: dict) -> dict:
+def _r_precision(runs: Runner, probs, s: PaperSettings, figures: dict) -> dict:
     out, all_p, all_y = {}, [], []
     rows = []
     for source, words in (("icosphere", s.words), (s.second_source, s.second_words)):
@@ -478,7 +478,7 @@ def _r_precision(runs: _Runner, probs, s: PaperSettings, figures: dict) -> dict:
     return out
 
 
-def _weight_guessing(runs: _Runner, probs, s: PaperSettings, figures: dict) -> dict:
+def _weight_guessing(runs: Runner, probs, s: PaperSettings, figures: dict) -> dict:
     per_pair, per_weight, scores, rows = {}, {w: [] for w in s.guess_weights}, {}, []
     for a, b in s.pairs:
         name, fracs, pair_scores = f"{a}/{b}", [], []
@@ -507,7 +507,7 @@ def _weight_guessing(runs: _Runner, probs, s: PaperSettings, figures: dict) -> d
             "score": "p(A) / (p(A) + p(B)), classifier probabilities averaged over the renders"}
 
 
-def _interpolation(runs: _Runner, probs, s: PaperSettings, figures: dict) -> dict:
+def _interpolation(runs: Runner, probs, s: PaperSettings, figures: dict) -> dict:
     a, b = s.interp_pair
     ia, ib = OBJECT_WORDS.index(a), OBJECT_WORDS.index(b)
     ra, rb = runs("icosphere", [a], [1.0]), runs("icosphere", [b], [1.0])
@@ -535,7 +535,7 @@ def _interpolation(runs: _Runner, probs, s: PaperSettings, figures: dict) -> dic
             "bsd_beats_interpolation": bool(mass["bsd"] > mass["interpolation"])}
 
 
-def _modified_cfg(runs: _Runner, probs, s: PaperSettings, reg_weight, figures: dict) -> dict:
+def _modified_cfg(runs: Runner, probs, s: PaperSettings, reg_weight, figures: dict) -> dict:
     out = {"word": s.self_blend_word, "weights": list(s.self_blend_weights), "reg_weight": reg_weight}
     iw = OBJECT_WORDS.index(s.self_blend_word)
     rows = []
@@ -562,7 +562,7 @@ def _local_metrics(res: _Result) -> dict:
             "leakage_before_masked_solve": _r(leakage(res.V_unmasked, res.V0, inside))}
 
 
-def _localisation(runs: _Runner, s: PaperSettings, default_proximity: float, figures: dict) -> tuple[dict, dict]:
+def _localisation(runs: Runner, s: PaperSettings, default_proximity: float, figures: dict) -> tuple[dict, dict]:
     top, bottom = _caps(runs.sources["icosphere"].vertices)
     a, b = s.local_pair
     loc, rows = {"proximity": s.proximity_on, "single": {}, "two": {}, "prompts": [a, b],
@@ -596,7 +596,7 @@ def _localisation(runs: _Runner, s: PaperSettings, default_proximity: float, fig
 
 
 # -------------------------------------------------------------------------------------- run
-def _experiments(runs: _Runner, probs, s: PaperSettings, reg_weight, default_proximity: float) -> tuple[dict, dict]:
+def _experiments(runs: Runner, probs, s: PaperSettings, reg_weight, default_proximity: float) -> tuple[dict, dict]:
     """(results by experiment, picture rows by experiment)."""
     figures: dict = {}
     out = {"r_precision": _r_precision(runs, probs, s, figures),
@@ -630,13 +630,13 @@ def run(quick: bool = False, model: str | None = None, report: str | os.PathLike
     proximity = float(defaults.roi.proximity)
     pooled = 0
     if workers > 1:
-        planner = _Planner(den, s, device, progress=False, cache_dir=cache_dir)
+        planner = Planner(den, s, device, progress=False, cache_dir=cache_dir)
         _experiments(planner, lambda res: np.full(len(OBJECT_WORDS), 1.0 / len(OBJECT_WORDS)), s, reg_weight, proximity)
         pooled = len(planner.planned)
         if planner.planned:
-            _deform_in_pool(planner.planned, min(workers, pooled), model, device, dtype, s, cache_dir, progress=not quick)
+            deform_in_pool(planner.planned, min(workers, pooled), model, device, dtype, s, cache_dir, progress=not quick)
     clf, clf_accuracy = held_out_classifier(s.classifier, progress=not quick)
-    runs = _Runner(den, s, device, progress=not quick, cache_dir=cache_dir)
+    runs = Runner(den, s, device, progress=not quick, cache_dir=cache_dir)
 
     def probs(res: _Result) -> np.ndarray:
         return word_probabilities(clf, res.V, res.faces, s.classifier_views)

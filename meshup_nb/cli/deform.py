@@ -40,7 +40,7 @@ def _check_resumed(args, deformer, checkpoint: Path, config, weights, control, m
                        "(another --out, or --overwrite)")
 
 
-def _checked_inputs(args):
+def checked_inputs(args):
     """(source, weights, control, weight maps) of the command, each checked before the model loads."""
     source = load_source(args.source)
     config_from_args(args)  # a bad --set fails before the model loads
@@ -55,11 +55,11 @@ def _checked_inputs(args):
     return source, weights, control, maps
 
 
-def _build_deformer(args, out: Path):
+def build_deformer(args, out: Path):
     from meshup_nb.deform import CheckpointError, Deformer
 
     checkpoint = out / "checkpoint.pt"
-    source, weights, control, maps = _checked_inputs(args)
+    source, weights, control, maps = checked_inputs(args)
     denoiser, device, _ = load_model(args)
     config = config_from_args(args, denoiser)
     adapter = source_lora(args, denoiser, out, source)
@@ -87,13 +87,13 @@ def cmd_deform(args: argparse.Namespace) -> int:
     check_output(out, args.overwrite, resume=args.resume)
     learned = any(kind != "text" for kind, _ in args.concepts or []) or args.source_lora
     # text concepts: every input is checked before anything is written; learned ones are cached in --out
-    deformer = None if learned or args.resume else _build_deformer(args, out)
+    deformer = None if learned or args.resume else build_deformer(args, out)
     if deformer is None:
-        _checked_inputs(args)  # nothing is written for a bad input
+        checked_inputs(args)  # nothing is written for a bad input
     with locked_folder(out):
         prepare_output(out, args.overwrite, resume=args.resume)
         if deformer is None:
-            deformer = _build_deformer(args, out)
+            deformer = build_deformer(args, out)
         try:
             check_not_source(output_paths(deformer, out).values(), deformer.source.source)
         except ValueError as exc:

@@ -108,7 +108,7 @@ def _morph_count(field, grid: int) -> int:
 def cmd_field(args: argparse.Namespace) -> int:
     import torch
 
-    from meshup_nb.cli.deform import _build_deformer, _checked_inputs
+    from meshup_nb.cli.deform import build_deformer, checked_inputs
     from meshup_nb.export import check_not_source
     from meshup_nb.fileio import locked_folder
 
@@ -119,13 +119,13 @@ def cmd_field(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     learned = any(kind != "text" for kind, _ in args.concepts)
     # text concepts: every input is checked before anything is written; learned ones are cached in --out
-    deformer = None if learned or args.resume else _build_deformer(args, out)
+    deformer = None if learned or args.resume else build_deformer(args, out)
     if deformer is None:
-        _checked_inputs(args)  # nothing is written for a bad input
+        checked_inputs(args)  # nothing is written for a bad input
     with locked_folder(out):
         prepare_output(out, args.overwrite, resume=args.resume)
         if deformer is None:
-            deformer = _build_deformer(args, out)
+            deformer = build_deformer(args, out)
         try:
             check_not_source(_outputs(out, args.mp4).values(), deformer.source.source)
         except ValueError as exc:
