@@ -20,21 +20,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from meshup_nb.blendfield import (
-    SIMPLEX_TOLERANCE,
-    BernsteinField,
-    BlendFieldError,
-    ConstantJacobians,
-    FieldConfig,
-    WeightSchedule,
-    check_weights,
-)
+from meshup_nb.blendfield import check_weights
 from meshup_nb.checkpoint import CheckpointError
 from meshup_nb.concepts import Concept, as_concepts, prepare_concepts
-from meshup_nb.config import replace_path
 from meshup_nb.deform_checks import as_source, check_control, check_iterations, check_setup, with_control
 from meshup_nb.deform_config import DeformConfig, denoiser_defaults, resolve_config
+from meshup_nb.deform_field import FieldMethods
 from meshup_nb.deform_io import DeformerIO
+from meshup_nb.deform_localize import LocalizerViews
 from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceOutput
 from meshup_nb.localize_passes import LocalizePasses
 from meshup_nb.lora import attach_adapter
@@ -43,7 +36,7 @@ from meshup_nb.painted import run_cfg, run_weights, view_weights
 from meshup_nb.registry import load_denoiser, resolve_device
 from meshup_nb.render import RenderCache, render, sample_cameras
 from meshup_nb.rng import RunGenerators
-from meshup_nb.roi import LocalizePlan, Localizer, ROIAccumulator
+from meshup_nb.roi import LocalizePlan, Localizer
 from meshup_nb.solver import PoissonSolver
 from meshup_nb.step_state import PHASES, PhaseClock, StepSnapshot, run_steps, step_record
 
@@ -51,7 +44,7 @@ __all__ = ["DeformConfig", "Deformer", "CheckpointError", "denoiser_defaults", "
            "check_iterations"]
 
 
-class Deformer(DeformerIO):
+class Deformer(FieldMethods, LocalizerViews, DeformerIO):
     """Deform ``source`` towards weighted ``concepts`` (text prompts or :class:`Concept`).
 
     source : a Mesh, a mesh file, or a trimesh.Trimesh.
@@ -142,64 +135,10 @@ class Deformer(DeformerIO):
         self.stop_requested = False  # stop(): the running run() ends after its step
         self._vertices: np.ndarray | None = self.mesh.vertices.astype(np.float32)  # None: solve on demand
 
-    # ------------------------------------------------------------------------------- set-up
-    def _parameterisation(self, field: FieldConfig):
-        """(param, schedule): one J at the run's weights, drawn at every step, or a Bernstein field
-        from the identity with its schedule, on a stream of its own (the primary's draws, cameras,
-        timesteps and noise, stay those of a plain run)."""
-        if not field.is_field:
-            J = torch.nn.Parameter(self.solver.identity_jacobians(dtype=torch.float32, device=self.device))
-            return ConstantJacobians(J), WeightSchedule.fixed(self.weights)
-        n, full = len(self.concepts), field.domain(len(self.concepts))
-        param = BernsteinField(n, field.degree, self.mesh.n_faces, full=full, device=self.device)
-        schedule = WeightSchedule(n, corner_share=field.corner_share, strata=field.strata, full=full,
-                                  generator=self.rngs["weights"])
-        return param, schedule
-
-    @property
-    def is_field(self) -> bool:
-        """Whether this run trains a blend field J(w) (config.field.degree >= 1)."""
-        return isinstance(self.param, BernsteinField)
-
-    @property
-    def J(self) -> torch.nn.Parameter:
-        """J (F,3,3): the Jacobians a plain run optimises (``param.J``, the same tensor)."""
-        if self.is_field:
-            raise AttributeError("a blend field run has no single J: J(w) is jacobians(w), its parameters are "
-                                 "param.control")
-        return self.param.J
-
     @property
     def generator(self) -> torch.Generator:
         """The run's primary generator: each pass's cameras, then its timestep and noise."""
         return self.rngs.primary
-
-    @property
-    def source_lora(self):
-        """The attached source LoRA the ROI's rows are captured from, or None (the Localizer's)."""
-        return self.localizer.source_lora
-
-    @property
-    def localized(self) -> list[int]:
-        """Indices of the concepts with control vertices."""
-        return self.localizer.localized
-
-    @property
-    def roi(self) -> ROIAccumulator:
-        """V_R of every concept (the Localizer's accumulator)."""
-        return self.localizer.roi
-
-    @property
-    def uses_final_masked_solve(self) -> bool:
-        return self.localizer.uses_final_masked_solve
-
-    @property
-    def uses_attention_masks(self) -> bool:
-        return self.localizer.uses_attention_masks
-
-    @property
-    def uses_inverse_mask(self) -> bool:
-        return self.localizer.uses_inverse_mask
 
     # ------------------------------------------------------------------------------ queries
     @property
@@ -222,27 +161,6 @@ class Deformer(DeformerIO):
         everywhere, and asking for one is a ValueError, as is an index that names no concept."""
         return self.localizer.roi_map(concept, [cn.name for cn in self.concepts]).cpu().numpy()
 
-    def jacobians(self, w=None) -> torch.Tensor:
-        """J(w) (F,3,3), differentiable in ``param``'s parameters. w : (n,) weights on the run's
-        simplex (default: ``weights``); a plain run has one J, at its own weights, and refuses others
-        (BlendFieldError, as for weights off the simplex)."""
-        return self.param.jacobians(self._checked_weights(w))
-
-    def _checked_weights(self, w) -> torch.Tensor:
-        """w (n,) as checked float64 weights of this run (None: ``weights``)."""
-        n, mine = len(self.concepts), torch.tensor(self.weights, dtype=torch.float64)
-        if w is None:
-            return mine
-        rows = check_weights(w, n, full=self.param.full if self.is_field else False)
-        if rows.ndim != 1:
-            raise BlendFieldError(f"give one weight vector of {n} weights, got shape {tuple(rows.shape)}; for a "
-                                  f"batch use blend_field().vertices(W)")
-        if not self.is_field and (rows - mine).abs().max() > SIMPLEX_TOLERANCE:
-            raise BlendFieldError(f"this is a plain run at weights {self.weights}: its mesh at {rows.tolist()} needs a "
-                                  f"blend field run (config field.degree >= 1, e.g. --set field.degree=3), or bake a "
-                                  f"run at those weights")
-        return rows
-
     def solve(self, final: bool = False, w=None) -> torch.Tensor:
         """(N,3) vertices of J(w) (default w: ``weights``; a plain run: its J); with ``final`` the
         masked re-solve is applied when the run uses it (single localised target: J outside the 3D
@@ -252,48 +170,12 @@ class Deformer(DeformerIO):
             V = self.localizer.final_solve(self.solver, J) if final else None
             return self.solver.solve(J) if V is None else V
 
-    def field_mesh(self, w=None, *, source_units: bool = True) -> np.ndarray:
-        """(N,3) float64 mesh at weights w (n,) (default ``weights``): J(w), one Poisson solve, with
-        the final masked solve where localisation uses it. BlendFieldError for w off the field's
-        simplex (sum 1 for several concepts, <= 1 for one; see config.field.full)."""
-        V = self.solve(final=True, w=w).double().cpu().numpy()
-        return self.normalization.undo(V) if source_units else V
-
-    def result_vertices(self, source_units: bool = True) -> np.ndarray:
-        """(N,3) final positions (with the masked re-solve where it applies; a field: at ``weights``)."""
-        return self.field_mesh(source_units=source_units)
-
-    def bake(self, w=None, steps: int = 0, *, progress: bool = False) -> Deformer:
-        """A plain run at weights w (default ``weights``) that starts from J(w): a gallery keyframe
-        of a field, refined by ``steps`` more BSD steps at w (0: its mesh is ``field_mesh(w)``).
-
-        It shares this run's denoiser, concepts, control vertices and config (``field`` a plain
-        run's) and starts from this run's ROI map V_R, with the masks' warm-up over if it is over
-        here; Adam starts afresh."""
-        rows = self._checked_weights(w)
-        check_iterations(steps)
-        config = dataclasses.replace(self.config, field=FieldConfig())
-        if self.localizer.masks_active(self.step_count, self.config.iterations):
-            config = replace_path(config, "roi.warmup", 0.0)  # V_R is as warm as here: mask from the first step
-        baked = type(self)(self.source, self.concepts, rows.tolist(), denoiser=self.denoiser, config=config,
-                           device=self.device, source_lora=self.source_lora)
-        with torch.no_grad():
-            baked.J.copy_(self.jacobians(rows))
-        baked.localizer.load_state_dict(self.localizer.state_dict())
-        baked.invalidate_vertices()
-        if steps:
-            baked.run(int(steps), progress=progress)
-        return baked
-
     # ---------------------------------------------------------------------------- optimise
     def step(self) -> dict:
-        """One optimisation step (paper, section 3): ``grad_accum`` passes of ``views`` renders, their
-        gradients summed (averaged) into one Adam step; returns its losses and diagnostics.
-
-        Any exception inside the step (a KeyboardInterrupt, running out of memory, an error in a
-        renderer or model) undoes it before it propagates: J, Adam's state, the random generators,
-        the ROI accumulators, the history and the step count are put back as they were, so the
-        Deformer stays resumable and ``run()`` again continues exactly as an uninterrupted run."""
+        """One optimisation step: ``grad_accum`` passes of ``views`` renders averaged into one Adam
+        step; returns its record (losses, diagnostics). Any exception inside it (Ctrl-C, out of memory,
+        a model error) first puts J, Adam, the generators, V_R, the history and the step count back,
+        so ``run()`` again continues exactly as an uninterrupted run."""
         snapshot, cached = StepSnapshot(self), self._vertices
         try:
             return self._step()
@@ -340,8 +222,7 @@ class Deformer(DeformerIO):
 
     def _step_weights(self, w: torch.Tensor, V: torch.Tensor, cameras, fragments) -> list:
         """The guidance call's weights: the step's w, or with ``weight_maps`` (N, n) each concept's
-        column in these views (painted.view_weights, from the render's fragments), a per-pixel map
-        (B,res,res). ``weight_maps`` holds what a step blends with, the painted maps themselves."""
+        column in these views (painted.view_weights, from the render's fragments), a map (B,res,res)."""
         if self.weight_maps is None:
             return w.tolist()
         return view_weights(self.weight_maps, V, self.faces, cameras, self.denoiser.model_resolution, fragments)

@@ -44,6 +44,7 @@ from meshup_nb.tokens import (
 __all__ = [
     "InversionConfig",
     "LearnedEmbedding",
+    "LearnedToken",
     "ModelMismatchError",
     "TextualInversion",
     "claim_token",
@@ -243,8 +244,21 @@ def prepare_images(images, resolution: int, background: float = 1.0) -> torch.Te
 
 
 # ---- the learned embedding ---------------------------------------------------------------------
+class LearnedToken:
+    """What a learned concept (an embedding, a LoRA adapter) prompts with: its ``token`` in its
+    ``template``."""
+
+    token: str
+    template: str
+
+    @property
+    def prompt(self) -> str:
+        """The prompt the concept is used with, e.g. "a <concept0>"."""
+        return self.template.format(self.token)
+
+
 @dataclass
-class LearnedEmbedding:
+class LearnedEmbedding(LearnedToken):
     """A textual-inversion result.
 
     token : the token it is installed as ("<concept0>"); prompt : e.g. "a <concept0>".
@@ -259,10 +273,6 @@ class LearnedEmbedding:
     name: str = ""
     template: str = "a {}"
     losses: list[float] = field(default_factory=list, repr=False)
-
-    @property
-    def prompt(self) -> str:
-        return self.template.format(self.token)
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write a small safetensors file in diffusers' textual-inversion format - one tensor, named

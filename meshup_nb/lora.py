@@ -33,7 +33,7 @@ import torch.nn.functional as F
 
 from meshup_nb.fileio import atomic_path, read_safetensors
 from meshup_nb.guidance import Denoiser
-from meshup_nb.inversion import LearnedEmbedding, install_embedding, prepare_images
+from meshup_nb.inversion import LearnedEmbedding, LearnedToken, install_embedding, prepare_images
 from meshup_nb.mesh import Mesh
 from meshup_nb.render import CameraConfig, RenderCache, RenderConfig, render, sample_cameras
 from meshup_nb.tokens import check_identity, claim_token, model_fingerprint, release_token, token_id
@@ -108,7 +108,7 @@ class LoRAConfig:
 
 # ---- the adapter -------------------------------------------------------------------------------
 @dataclass
-class LoRAAdapter:
+class LoRAAdapter(LearnedToken):
     """A fitted LoRA adapter and the rare token it was trained with.
 
     name : adapter name on the UNet; token / prompt : "<concept0>" / "a <concept0>".
@@ -129,10 +129,6 @@ class LoRAAdapter:
     template: str = "a {}"
     kind: str = "mesh"
     losses: list[float] = field(default_factory=list, repr=False)
-
-    @property
-    def prompt(self) -> str:
-        return self.template.format(self.token)
 
     def peft_config(self):
         from peft import LoraConfig

@@ -29,7 +29,7 @@ LAYERS = [
     ("meshup_nb.localize_passes",),  # the source LoRA's passes use lora's adapters
     ("meshup_nb.deform_config", "meshup_nb.deform_checks", "meshup_nb.painted"),  # painted: a run's maps into views
     ("meshup_nb.checkpoint", "meshup_nb.export", "meshup_nb.step_state"),
-    ("meshup_nb.deform_io",),
+    ("meshup_nb.deform_io", "meshup_nb.deform_field", "meshup_nb.deform_localize"),  # methods the Deformer inherits
     ("meshup_nb.deform",),
     ("meshup_nb.keyframes", "meshup_nb.field_export"),  # a field's samples through the keyframes' writers
     ("meshup_nb.widgets",),

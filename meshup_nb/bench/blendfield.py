@@ -42,7 +42,7 @@ slider_to_mesh_s
 file_mb
     the size of each trained field's file (BlendField.save).
 
-Independent runs go through bench paper's run cache (``paper._Runner``, shared with bench paper:
+Independent runs go through bench paper's run cache (``paper.Runner``, shared with bench paper:
 its single-word and cube/cone runs are reused) and, with ``workers`` > 1, its process pool of one
 thread per process; fields and warm-started keyframes run in this process and are cached beside
 them, keyed by the same model-and-code fingerprint, so a rerun re-scores in seconds.

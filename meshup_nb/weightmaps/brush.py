@@ -175,16 +175,18 @@ class BrushEdits:
         """Undo the last edit; False when there is none."""
         return self._step(self._undo, self._redo, "before")
 
+    @property
+    def can_undo(self) -> bool:
+        """Whether ``undo`` has an edit to take back."""
+        return bool(self._undo)
+
     def redo(self) -> bool:
         """Redo the last undone edit; False when there is none (a new edit clears what could be redone)."""
         return self._step(self._redo, self._undo, "after")
 
     @property
-    def can_undo(self) -> bool:
-        return bool(self._undo)
-
-    @property
     def can_redo(self) -> bool:
+        """Whether ``redo`` has an undone edit to apply again."""
         return bool(self._redo)
 
     def _step(self, source: list, target: list, side: str) -> bool:

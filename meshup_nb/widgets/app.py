@@ -33,6 +33,7 @@ from meshup_nb.concepts import as_concepts
 from meshup_nb.mesh import Mesh
 from meshup_nb.names import is_plain
 from meshup_nb.weightmaps import WeightMaps
+from meshup_nb.widgets.display import LazyWidget
 from meshup_nb.widgets.overlay import ROIOverlay
 from meshup_nb.widgets.paint import ClickTools, WeightPainter
 from meshup_nb.widgets.picking import ControlPicker
@@ -44,7 +45,7 @@ __all__ = ["MeshUpApp", "STATES"]
 STATES = ("idle", "running", "paused", "stopped", "finished", "error")
 
 
-class MeshUpApp:
+class MeshUpApp(LazyWidget):
     """Viewer + control-vertex picking + weight painting + ROI overlay + weight sliders +
     Run/Pause/Stop + loss plot.
 
@@ -138,7 +139,6 @@ class MeshUpApp:
         self._latest: dict = {}
         self._shown = dict(step=-1, roi_step=None, final=False, drawn_at=0.0, plotted_at=0.0, plotted_step=-1)
         self._ui: dict = {}
-        self._widget = None
 
     # ------------------------------------------------------------------ runs
     @property
@@ -420,13 +420,8 @@ class MeshUpApp:
         return str(path)
 
     # ------------------------------------------------------------------ widget
-    @property
-    def widget(self):
-        if self._widget is None:
-            self._widget = self._build_widget()
-        return self._widget
-
     def _build_widget(self):
+        """The viewer beside picking, painting and the sliders; Run/Pause/Stop, status and the loss plot."""
         import ipywidgets as w
 
         run = w.Button(description="Run", icon="play", button_style="success")

@@ -1,5 +1,6 @@
 """Where a view is shown: the viewer backends and which of them can pick, the check for a notebook
-frontend, and PNG frames for still images.
+frontend, PNG frames for still images, and what the panels share (controls built on first use,
+clicks attached where the backend can pick).
 
 Backends (``PyVistaViewer(backend=...)``, default :func:`default_backend`):
   "server" / "trame"  interactive in Jupyter, rendered by VTK in the kernel: clicks reach VTK, so
@@ -18,8 +19,8 @@ import os
 
 import numpy as np
 
-__all__ = ["BACKENDS", "ENV_BACKEND", "NOTEBOOK_BACKENDS", "PICKING_BACKENDS", "PickingUnavailableError",
-           "default_backend", "frontend_present", "png_bytes"]
+__all__ = ["BACKENDS", "ENV_BACKEND", "NOTEBOOK_BACKENDS", "PICKING_BACKENDS", "LazyWidget", "PickingUnavailableError",
+           "attach_picking", "default_backend", "frontend_present", "png_bytes"]
 
 BACKENDS = ("trame", "server", "client", "static", "offscreen")
 PICKING_BACKENDS = ("trame", "server", "offscreen")  # VTK renders and receives the mouse events
@@ -92,3 +93,34 @@ def png_bytes(image: np.ndarray) -> bytes:
     buf = io.BytesIO()
     Image.fromarray(np.asarray(image, dtype=np.uint8)).save(buf, format="PNG")
     return buf.getvalue()
+
+
+class LazyWidget:
+    """A panel whose ipywidgets controls are built on first use (its ``_build_widget``), so making
+    one, in a script or a test, needs no ipywidgets."""
+
+    _widget = None
+
+    @property
+    def widget(self):
+        """The panel's controls as one ipywidgets box (``_build_widget`` lists them), built once."""
+        if self._widget is None:
+            self._widget = self._build_widget()
+        return self._widget
+
+
+def attach_picking(panel, interactive, *, off: str, on: str) -> tuple[bool, str]:
+    """Send the clicks on ``panel.viewer`` to its ``handle_pick`` / ``handle_miss`` as ``interactive``
+    asks: False never, True always (PickingUnavailableError where the backend cannot pick), "auto"
+    where it can. Returns (whether clicks arrive, the status line: ``off``, ``on`` or why not)."""
+    if interactive not in ("auto", True, False):
+        raise ValueError(f"interactive must be 'auto', True or False, got {interactive!r}")
+    if interactive is False:
+        return False, off
+    try:
+        panel.viewer.on_pick(panel.handle_pick, on_miss=panel.handle_miss)
+    except PickingUnavailableError as exc:
+        if interactive is True:
+            raise
+        return False, str(exc)
+    return True, on

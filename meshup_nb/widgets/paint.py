@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from meshup_nb.weightmaps import BRUSH_MODES, DISTANCES, FALLOFFS, Brush, WeightMapError, WeightMaps
-from meshup_nb.widgets.viewer import PickingUnavailableError, Viewer
+from meshup_nb.widgets.display import LazyWidget, attach_picking
+from meshup_nb.widgets.viewer import Viewer
 
 __all__ = ["ClickTools", "NEVER_PAINTED_COLOR", "WeightPainter"]
 
@@ -75,7 +76,7 @@ class _ToolView:
         return getattr(self._tools.viewer, name)
 
 
-class WeightPainter:
+class WeightPainter(LazyWidget):
     """Paint ``maps`` (a :class:`~meshup_nb.weightmaps.WeightMaps` over the mesh ``viewer`` shows,
     in the same vertex order) with ``brush`` for the ``active`` concept.
 
@@ -89,8 +90,6 @@ class WeightPainter:
         if not isinstance(maps, WeightMaps):
             raise TypeError(f"WeightPainter paints a WeightMaps (WeightMaps.constant(mesh, weights)), got "
                             f"{type(maps).__name__}")
-        if interactive not in ("auto", True, False):
-            raise ValueError(f"interactive must be 'auto', True or False, got {interactive!r}")
         self.viewer = viewer
         self.maps = maps
         self.active = maps.index(active)
@@ -98,21 +97,10 @@ class WeightPainter:
         self.colors = _scale_colors(cmap)
         self.shown = True  # whether the overlay and footprint are drawn (off while the ROI map owns the view)
         self.last_vertex: int | None = None
-        self.status = ""
         self._ui: dict = {}
-        self._widget = None
-        self.interactive = False
-        if interactive is False:
-            self.status = "painting by click is off (interactive=False); paint with painter.paint(vertex)"
-        else:
-            try:
-                viewer.on_pick(self.handle_pick, on_miss=self.handle_miss)
-                self.interactive = True
-                self.status = f"click the mesh to paint {self.maps.names[self.active]!r}"
-            except PickingUnavailableError as exc:
-                if interactive is True:
-                    raise
-                self.status = str(exc)
+        self.interactive, self.status = attach_picking(
+            self, interactive, off="painting by click is off (interactive=False); paint with painter.paint(vertex)",
+            on=f"click the mesh to paint {self.maps.names[self.active]!r}")
 
     # ------------------------------------------------------------------ settings
     def set_active(self, concept) -> None:
@@ -239,15 +227,9 @@ class WeightPainter:
         return int(np.argmin(((self.maps.vertices - p) ** 2).sum(1)))
 
     # ------------------------------------------------------------------ widget
-    @property
-    def widget(self):
+    def _build_widget(self):
         """Concept, mode, brush sliders, falloff, distance, X-mirror, fill/grow, normalise (with
         lock), undo/redo and save/load."""
-        if self._widget is None:
-            self._widget = self._build_widget()
-        return self._widget
-
-    def _build_widget(self):
         import ipywidgets as w
 
         b = self.brush

@@ -16,7 +16,8 @@ import numpy as np
 
 from meshup_nb.concepts import read_control_file, read_vertex_ids, write_vertex_ids  # the files the CLI reads
 from meshup_nb.geodesic import SurfaceDistance
-from meshup_nb.widgets.viewer import PickingUnavailableError, Viewer
+from meshup_nb.widgets.display import LazyWidget, attach_picking
+from meshup_nb.widgets.viewer import Viewer
 
 __all__ = ["CONCEPT_COLORS", "ControlPicker", "read_vertex_ids", "write_vertex_ids"]
 
@@ -25,7 +26,7 @@ CONCEPT_COLORS = ("#d62728", "#1f77b4", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564
 METRICS = ("geodesic", "euclidean")
 
 
-class ControlPicker:
+class ControlPicker(LazyWidget):
     """Per-concept control-vertex sets over one mesh, drawn as coloured markers on a viewer.
 
     vertices : (N,3) float  positions picks and brush radii refer to (the Deformer's normalised
@@ -64,23 +65,10 @@ class ControlPicker:
         self.metric = self._check_metric(metric)
         self._distance: SurfaceDistance | None = None
         self._last_pick: int | None = None
-        self._widget = None
         self._ui: dict = {}
-        self.status = ""
-        if interactive not in ("auto", True, False):
-            raise ValueError(f"interactive must be 'auto', True or False, got {interactive!r}")
-        self.interactive = False
-        if interactive is False:
-            self.status = "picking by click is off (interactive=False); select vertices in code"
-        else:
-            try:
-                viewer.on_pick(self.handle_pick, on_miss=self.handle_miss)
-                self.interactive = True
-                self.status = f"click the mesh to pick (backend {viewer.backend!r})"
-            except PickingUnavailableError as exc:
-                if interactive is True:
-                    raise
-                self.status = str(exc)
+        self.interactive, self.status = attach_picking(
+            self, interactive, off="picking by click is off (interactive=False); select vertices in code",
+            on=f"click the mesh to pick (backend {viewer.backend!r})")
         for c in range(len(self.names)):
             self._draw(c)
 
@@ -248,14 +236,8 @@ class ControlPicker:
         self._update_ui()
 
     # ------------------------------------------------------------------ widget
-    @property
-    def widget(self):
-        """Concept / add-remove / radius / metric controls, Clear, and Save/Load of id files."""
-        if self._widget is None:
-            self._widget = self._build_widget()
-        return self._widget
-
     def _build_widget(self):
+        """Concept / add-remove / radius / metric controls, Clear, and Save/Load of id files."""
         import ipywidgets as w
 
         concept = w.ToggleButtons(options=[(n, i) for i, n in enumerate(self.names)], value=self.active,
