@@ -240,5 +240,7 @@ def test_ifs_text_embedding_is_a_blend_point_selected_by_blend_layers(blend_laye
         torch.testing.assert_close(blend, 0.6 * target + 0.4 * plain, rtol=1e-4, atol=2e-6)
         assert (blend - plain).abs().max() > 1e-4
     else:
-        torch.testing.assert_close(blend, plain, rtol=0, atol=0)
+        # the same inputs in other rows of one batch: a multi-threaded GEMM may round them apart by
+        # a float32 ulp (4.8e-7 seen at 2 threads), while a blended embedding differs by > 1e-4 above
+        torch.testing.assert_close(blend, plain, rtol=1e-5, atol=2e-6)
     assert record["processors"] == {attention}  # attention layers with nothing to do keep their own

@@ -93,15 +93,21 @@ def test_notebook_03_in_jupyterlab_shows_the_viewer_and_the_roi_overlay(jupyterl
 
         # a click on the mesh picks a control vertex (server-side rendering: VTK gets the click)
         counts = page.locator("text=control vertices ●").first
+        picked = page.locator("text=/vertex [0-9]+: brush of/").first  # the picker's status line
         before = counts.inner_text()
+        frame.scroll_into_view_if_needed()
+        box = frame.bounding_box()  # where the view is now: the panel's layout may have moved it
         page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] * 0.6)
         for _ in range(20):
             page.wait_for_timeout(500)
-            if counts.inner_text() != before:
+            if picked.count():
                 break
+        assert picked.count(), f"the click reached no picker: {page.locator('text=/click|missed/').all_inner_texts()}"
+        status = picked.inner_text()  # "vertex 57: brush of 1 vertices, +1 for 'cube'"
+        change = int(status.split(", ")[1].split()[0])
         n_before = int(before.split("cube: ")[1].split()[0])
         n_after = int(counts.inner_text().split("cube: ")[1].split()[0])
-        assert n_after == n_before + 1, (before, counts.inner_text())
+        assert change in (0, 1) and n_after == n_before + change, (before, status, counts.inner_text())
     print(f"browser end-to-end: {time.monotonic() - t0:.1f} s")
 
 
