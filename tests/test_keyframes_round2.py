@@ -113,7 +113,8 @@ def test_a_huge_grid_is_refused_at_once_naming_the_count(tmp_path, capsys):
     assert not (tmp_path / "kf").exists()
     assert main(["keyframes", "icosphere:1", *CLI, "--concept", "a ball", "--grid", "100", "--out",
                  str(tmp_path / "kf")]) == 2
-    assert "--grid 100 means 5151 keyframes for 3 concepts" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--grid 100 means 5151 keyframes" in err and "for 3 concepts" in err and "--grid 43 or less" in err
 
 
 def test_simplex_grid_enumerates_compositions_directly():

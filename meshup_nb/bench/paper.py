@@ -397,8 +397,10 @@ def _exit_with(parent: int, poll_s: float = 1.0) -> None:
 
 
 def _worker_start(model: str, device, dtype, settings: PaperSettings, cache_dir: Path, threads: int,
-                  loaders: dict | None = None) -> None:
-    threading.Thread(target=_exit_with, args=(os.getppid(),), daemon=True).start()
+                  loaders: dict | None = None, parent: int | None = None) -> None:
+    # the parent's pid comes from the parent itself: one killed while this worker was still importing
+    # would otherwise leave os.getppid() == 1 here, and the watch would wait for init to end
+    threading.Thread(target=_exit_with, args=(os.getppid() if parent is None else parent,), daemon=True).start()
     torch.set_num_threads(threads)
     restore_loaders(loaders or {})  # a spawned worker starts with the built-in model names only
     _WORKER["runs"] = Runner(load_denoiser(model, device=device, dtype=dtype), settings, device, progress=False,
@@ -422,7 +424,7 @@ def deform_in_pool(planned: list[tuple], workers: int, model: str, device, dtype
     # the costliest first (localised, then by the number of targets), so no worker is left alone at the end
     order = sorted(planned, key=lambda a: (a[4] is not None, len(a[1])), reverse=True)
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_start,
-                             initargs=(model, device, dtype, settings, cache_dir, 1, registered_loaders())) as pool:
+                             initargs=(model, device, dtype, settings, cache_dir, 1, registered_loaders(), os.getpid())) as pool:
         futures = [pool.submit(_worker_deform, args) for args in order]
         try:
             for future in tqdm(as_completed(futures), total=len(futures), desc="bench paper runs", disable=not progress):
