@@ -66,7 +66,7 @@ from meshup_nb.bench.paper import (
     PaperSettings,
     Planner,
     Runner,
-    auto_workers,
+    bench_model,
     deform_in_pool,
     held_out_classifier,
     model_fingerprint,
@@ -85,7 +85,7 @@ from meshup_nb.keyframes import BlendSpace, simplex_grid
 from meshup_nb.mesh import icosphere
 from meshup_nb.metrics import yaw_aligned_chamfer, yaw_aligned_references
 from meshup_nb.models.tiny.shapes import OBJECT_WORDS, shape_mesh
-from meshup_nb.registry import dtype_name, load_denoiser, resolve_device, resolve_dtype
+from meshup_nb.registry import dtype_name
 
 # the issue's targets
 FIDELITY_TARGET = 1.5  # x noise_floor, at every held-out w
@@ -415,13 +415,8 @@ def run(quick: bool = False, model: str | None = None, workers: int | None = Non
     for the independent runs (None: one for --quick, else bench paper's ``auto_workers``)."""
     t0 = time.perf_counter()
     s = QUICK if quick else FieldBenchSettings()
-    device = resolve_device("auto")
-    dtype = resolve_dtype("auto", device)
     model = model or "tiny"
-    den = load_denoiser(model, device=device, dtype=dtype)
-    workers = (1 if quick else auto_workers(den, device)) if workers is None else int(workers)
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+    den, device, dtype, workers = bench_model(model, workers, 1 if quick else None)
     fingerprint = model_fingerprint(den)
     runs_dir = CACHE_DIR.parent / "paper_runs" / fingerprint  # bench paper's: its runs are shared
     own_dir = CACHE_DIR.parent / "blendfield_runs" / fingerprint

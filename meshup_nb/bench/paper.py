@@ -77,7 +77,7 @@ from meshup_nb.registry import (
 
 __all__ = ["PaperSettings", "ClassifierSettings", "held_out_classifier", "model_fingerprint", "auto_workers",
            "word_probabilities", "r_at_1", "rank_match_fraction", "spearman", "target_mass", "leakage",
-           "mean_displacement", "Runner", "Planner", "deform_in_pool", "run"]
+           "mean_displacement", "Runner", "Planner", "deform_in_pool", "bench_model", "run"]
 
 # the held-out classifier and every finished deformation (cached runs: Runner)
 CACHE_DIR = Path(os.environ.get("MESHUP_NB_CACHE", Path.home() / ".cache" / "meshup_nb")) / "paper_classifier"
@@ -609,6 +609,20 @@ def _experiments(runs: Runner, probs, s: PaperSettings, reg_weight, default_prox
     return out, figures
 
 
+def bench_model(model: str, workers: int | None, default_workers: int | None = None):
+    """(denoiser, device, dtype, workers) for a benchmark: the model loaded as the command line
+    loads it (float16 on a GPU, bfloat16 on CPUs that compute it natively), and the pool size
+    (None: ``default_workers``, else ``auto_workers``)."""
+    device = resolve_device("auto")
+    dtype = resolve_dtype("auto", device)
+    den = load_denoiser(model, device=device, dtype=dtype)
+    if workers is None:
+        workers = auto_workers(den, device) if default_workers is None else default_workers
+    if int(workers) < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    return den, device, dtype, int(workers)
+
+
 def run(quick: bool = False, model: str | None = None, report: str | os.PathLike | None = None,
         workers: int | None = None) -> dict:
     """All experiments on ``model`` (None: the bundled model, "tiny"); ``report``: write
@@ -616,14 +630,8 @@ def run(quick: bool = False, model: str | None = None, report: str | os.PathLike
     deformations (None: ``auto_workers``)."""
     t0 = time.perf_counter()
     s = QUICK if quick else PaperSettings()
-    device = resolve_device("auto")
-    # as the command line runs a model: float16 on a GPU, bfloat16 on CPUs that compute it natively
-    dtype = resolve_dtype("auto", device)
     model = model or "tiny"
-    den = load_denoiser(model, device=device, dtype=dtype)
-    workers = auto_workers(den, device) if workers is None else int(workers)
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+    den, device, dtype, workers = bench_model(model, workers)
     cache_dir = CACHE_DIR.parent / "paper_runs" / model_fingerprint(den)
     defaults = resolve_config(DeformConfig(iterations=s.iterations), den)
     # self-blending moves the mesh by weight only where the regulariser binds (bench concepts):

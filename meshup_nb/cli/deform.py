@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from meshup_nb.cli.concept_inputs import check_concept_args, concepts_from_args, named, source_lora
@@ -78,15 +80,16 @@ def build_deformer(args, out: Path):
         raise CLIError(str(exc)) from exc
 
 
-def cmd_deform(args: argparse.Namespace) -> int:
-    from meshup_nb.export import check_not_source, output_paths
+@contextlib.contextmanager
+def locked_run(args: argparse.Namespace, out: Path, outputs: Callable) -> Iterator:
+    """The run's Deformer, with ``out`` locked and prepared: for text concepts every input is checked
+    (by building the Deformer) before anything is written; learned ones are cached in ``out``, so
+    their inputs are checked first and the Deformer is built inside. ``outputs(deformer)`` are the
+    paths the command will write, refused where one is the source file."""
+    from meshup_nb.export import check_not_source
     from meshup_nb.fileio import locked_folder
 
-    out = output_folder(args.out)
-    check_concept_args(args)
-    check_output(out, args.overwrite, resume=args.resume)
-    learned = any(kind != "text" for kind, _ in args.concepts or []) or args.source_lora
-    # text concepts: every input is checked before anything is written; learned ones are cached in --out
+    learned = any(kind != "text" for kind, _ in args.concepts or []) or getattr(args, "source_lora", None)
     deformer = None if learned or args.resume else build_deformer(args, out)
     if deformer is None:
         checked_inputs(args)  # nothing is written for a bad input
@@ -95,18 +98,35 @@ def cmd_deform(args: argparse.Namespace) -> int:
         if deformer is None:
             deformer = build_deformer(args, out)
         try:
-            check_not_source(output_paths(deformer, out).values(), deformer.source.source)
+            check_not_source(outputs(deformer), deformer.source.source)
         except ValueError as exc:
             raise CLIError(str(exc)) from exc
+        yield deformer
+
+
+def run_until_done(args: argparse.Namespace, deformer, out: Path) -> bool:
+    """Print the dtype line and run to the end; False (with the resume hint printed) on Ctrl-C."""
+    print(precision(deformer.denoiser, args.dtype))
+    deformer.run(progress=not args.no_progress)
+    if deformer.interrupted:
+        print(f"interrupted at step {deformer.step_count}; rerun the same command with --resume to continue "
+              f"(checkpoint in {out})")
+        return False
+    return True
+
+
+def cmd_deform(args: argparse.Namespace) -> int:
+    from meshup_nb.export import output_paths
+
+    out = output_folder(args.out)
+    check_concept_args(args)
+    check_output(out, args.overwrite, resume=args.resume)
+    with locked_run(args, out, lambda d: output_paths(d, out).values()) as deformer:
         print(f"{deformer} on model {deformer.denoiser.name}")
         if args.weight_map:
             print(f"weight maps: {', '.join(args.weight_map)}"
                   + ("" if deformer.weight_maps is not None else " (one value each throughout: the scalar-weight run)"))
-        print(precision(deformer.denoiser, args.dtype))
-        deformer.run(progress=not args.no_progress)
-        if deformer.interrupted:
-            print(f"interrupted at step {deformer.step_count}; rerun the same command with --resume to continue "
-                  f"(checkpoint in {out})")
+        if not run_until_done(args, deformer, out):
             return 130
         paths = deformer.export(out)
     for what, path in paths.items():

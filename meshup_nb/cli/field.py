@@ -8,8 +8,8 @@ import json
 from pathlib import Path
 
 from meshup_nb.cli.concept_inputs import check_concept_args
-from meshup_nb.cli.options import CLIError, config_from_args, precision
-from meshup_nb.cli.output import check_output, output_folder, prepare_output
+from meshup_nb.cli.options import CLIError, config_from_args
+from meshup_nb.cli.output import check_output, output_folder
 
 # the --field default for --grid: samples of a field cost one solve each, so the morph targets can
 # be denser than a keyframe grid (density 4: the keyframe comparison)
@@ -108,35 +108,17 @@ def _morph_count(field, grid: int) -> int:
 def cmd_field(args: argparse.Namespace) -> int:
     import torch
 
-    from meshup_nb.cli.deform import build_deformer, checked_inputs
-    from meshup_nb.export import check_not_source
-    from meshup_nb.fileio import locked_folder
+    from meshup_nb.cli.deform import locked_run, run_until_done
 
     out = output_folder(args.out)
     check_field_args(args)
     check_output(out, args.overwrite, resume=args.resume)
     if args.threads:
         torch.set_num_threads(args.threads)
-    learned = any(kind != "text" for kind, _ in args.concepts)
-    # text concepts: every input is checked before anything is written; learned ones are cached in --out
-    deformer = None if learned or args.resume else build_deformer(args, out)
-    if deformer is None:
-        checked_inputs(args)  # nothing is written for a bad input
-    with locked_folder(out):
-        prepare_output(out, args.overwrite, resume=args.resume)
-        if deformer is None:
-            deformer = build_deformer(args, out)
-        try:
-            check_not_source(_outputs(out, args.mp4).values(), deformer.source.source)
-        except ValueError as exc:
-            raise CLIError(str(exc)) from exc
+    with locked_run(args, out, lambda d: _outputs(out, args.mp4).values()) as deformer:
         print(f"{deformer} on model {deformer.denoiser.name}: one blend field over {len(deformer.concepts)} concepts "
               f"instead of a run per keyframe")
-        print(precision(deformer.denoiser, args.dtype))
-        deformer.run(progress=not args.no_progress)
-        if deformer.interrupted:
-            print(f"interrupted at step {deformer.step_count}; rerun the same command with --resume to continue "
-                  f"(checkpoint in {out})")
+        if not run_until_done(args, deformer, out):
             return 130
         paths = _export(args, deformer, out)
     for what, path in paths.items():

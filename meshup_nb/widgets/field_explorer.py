@@ -34,7 +34,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from meshup_nb.blendfield import BlendField, BlendFieldError, check_weights, corner_path, field_path, path_weights
-from meshup_nb.widgets.gallery import KeyframeGallery, restart_timer
+from meshup_nb.widgets.gallery import KeyframeGallery, SettlesAfterDrags
 from meshup_nb.widgets.sliders import WeightSliders
 from meshup_nb.widgets.viewer import Viewer
 
@@ -45,7 +45,7 @@ NO_REFINING = ("a loaded field bakes its own mesh only (0 BSD steps): refining n
                "trained it, FieldExplorer(viewer, deformer)")
 
 
-class FieldExplorer:
+class FieldExplorer(SettlesAfterDrags):
     """Concept sliders, an even/raw path slider with a scrub bar, Bake and Mute over a blend field.
 
     field : a BlendField (``Deformer.blend_field()``, ``Deformer.load_field``) or a Deformer that
@@ -143,13 +143,6 @@ class FieldExplorer:
         self.viewer.set_positions(self.positions, preview=preview)
         self.shown_weights, self.solves, self._solved_at = w.tolist(), self.solves + 1, time.monotonic()
         self.viewer.refresh()
-
-    def _schedule_settle(self) -> bool:
-        handle = restart_timer(self._settle_handle, self.settle_after_s, self.settle)
-        if handle is None:
-            return False
-        self._settle_handle = handle
-        return True
 
     def set(self, weights: Sequence[float]) -> np.ndarray:
         """Move the concept sliders to ``weights`` and show the field's exact mesh there (a cell's

@@ -59,6 +59,23 @@ def _thumbnails(vertices: np.ndarray, faces: np.ndarray, size: int) -> list[byte
     return [png_bytes(render_preview(V, faces, camera, size, cache=cache)[0]) for V in vertices]
 
 
+class SettlesAfterDrags:
+    """A view that previews while a control is dragged and draws in full once the drag pauses for
+    ``settle_after_s``; the class supplies ``settle()`` and keeps ``_settle_handle``."""
+
+    _settle_handle = None
+    settle_after_s: float | None = None
+
+    def _schedule_settle(self) -> bool:
+        """(Re)start the timer that draws the full mesh once the drag pauses; False when no event
+        loop runs here to fire it (outside a kernel), so no preview is drawn."""
+        handle = restart_timer(self._settle_handle, self.settle_after_s, self.settle)
+        if handle is None:
+            return False
+        self._settle_handle = handle
+        return True
+
+
 class KeyframeGallery:
     """A grid of keyframe thumbnails; clicking one (or ``select(k)``) shows it in the viewer.
 
@@ -232,7 +249,7 @@ class TrianglePad(anywidget.AnyWidget):
 
 
 # ------------------------------------------------------------------------------------ explorer
-class BlendExplorer:
+class BlendExplorer(SettlesAfterDrags):
     """Explore a :class:`meshup_nb.keyframes.BlendSpace` live in a viewer.
 
     names : concept labels; faces : (F,3); source : the source Mesh (needed for Export).
@@ -313,15 +330,6 @@ class BlendExplorer:
         self._settle_handle = None
         if self.viewer.settle():
             self.viewer.refresh()
-
-    def _schedule_settle(self) -> bool:
-        """(Re)start the timer that draws the full mesh once the drag pauses; False when no event
-        loop runs here to fire it (outside a kernel), so no preview is drawn."""
-        handle = restart_timer(self._settle_handle, self.settle_after_s, self.settle)
-        if handle is None:
-            return False
-        self._settle_handle = handle
-        return True
 
     def set(self, weights: Sequence[float]) -> np.ndarray:
         """Move the control (pad or sliders) to ``weights``, as a user would."""
