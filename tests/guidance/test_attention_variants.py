@@ -159,6 +159,7 @@ def test_a_variant_defined_here_is_installed_blended_masked_and_captured_like_th
         assert set(fed) == {"transformer_blocks.0.attn", "transformer_blocks.1.attn"}
         for name in fed:
             own, got = projected[name], fed[name]
+            # rows the blend leaves alone are passed on as computed, with no arithmetic: bit for bit
             torch.testing.assert_close(got[[0, 2]], own[[0, 2]], rtol=0, atol=0)  # target and plain untouched
             torch.testing.assert_close(got[1], 0.6 * own[0] + 0.4 * own[1], rtol=1e-5, atol=1e-6)
 

@@ -20,6 +20,7 @@ def test_token_maps_leave_the_unet_unchanged_and_follow_the_token(make):
     assert maps.shape == (2, den.model_resolution, den.model_resolution)
     assert torch.allclose(maps.flatten(1).max(1).values, torch.ones(2)) and float(maps.min()) >= 0
     assert den.unet.attn_processors == processors  # the recorders are gone
+    # the same module, inputs and batch in one process: the recorders must leave it bit for bit as it was
     torch.testing.assert_close(den.predict_noise(x_t, 500, emb), before, rtol=0, atol=0)
     assert not torch.allclose(maps, token_attention_maps(den, x_t, 500, "a dog", "a"))  # another token, another map
     first = 1 if make is sd_denoiser else 0  # CLIP's encoding starts with <s>, T5's does not
