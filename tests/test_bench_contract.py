@@ -29,8 +29,10 @@ def test_concepts_bench_keys():
     assert r["mesh.lora_s"] > 0 and len(r["mesh.rel_chamfer_per_seed"]) == 3
 
 
-def test_deform_bench_keys():
-    r = _bench("deform")
+def test_deform_bench_keys(tmp_path):
+    r = _bench("deform", "--report", str(tmp_path))
+    page = (tmp_path / "PAINTED.md").read_text()  # the painted section's page and its picture
+    assert "Smoke settings" in page and "(painted_weights.png)" in page and (tmp_path / "painted_weights.png").is_file()
     single, blend = r["single"], r["blend"]
     assert _finite_list(single["rel_chamfer"], 3) and 0 <= single["own_closest"] <= single["n"] == 3
     assert single["step_s"] > 0 and _finite_list(single["unit_box"]["rel_chamfer"], 3)
@@ -76,6 +78,9 @@ def test_bench_sections_run_alone_and_unknown_ones_are_named():
     bad = subprocess.run([sys.executable, "-m", "meshup_nb.cli", "bench", "deform", "--only", "nope", "--quick"],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "no section nope" in bad.stderr
+    bad = subprocess.run([sys.executable, "-m", "meshup_nb.cli", "bench", "deform", "--only", "resume", "--quick",
+                          "--report", "x"], capture_output=True, text=True)
+    assert bad.returncode != 0 and "add painted to --only" in bad.stderr
 
 
 def test_band_share_recovers_the_per_vertex_mix_of_the_two_single_word_runs():
@@ -108,8 +113,12 @@ def test_blend_min_step_is_the_smallest_fall_over_the_whole_fall():
     assert min_step([1.0, 1.0]) == 0.0
 
 
-def test_blendfield_bench_keys():
-    r = _bench("blendfield")
+def test_blendfield_bench_keys(tmp_path):
+    r = _bench("blendfield", "--report", str(tmp_path))
+    page = (tmp_path / "BLENDFIELD.md").read_text()
+    assert "Smoke settings" in page and "## Which to use" in page
+    for name in ("cube_cone", "capsule_cone", "cube_cone_capsule"):  # one picture grid per set, linked
+        assert (tmp_path / f"blendfield_{name}.png").stat().st_size > 0 and f"(blendfield_{name}.png)" in page
     for key in ("fidelity", "corners", "weight_guessing", "target_mass", "even_steps", "slider_to_mesh_s"):
         assert isinstance(r[key]["met"], bool), key
     assert r["fidelity"]["target"] == 1.5 and r["corners"]["target"] == 1.1 and r["slider_to_mesh_s"]["target"] == 0.01

@@ -1,7 +1,8 @@
 """Benchmarks behind `meshup-nb bench NAME --json`.
 
 Each benchmark module defines ``run(quick: bool) -> dict``; the dict is printed as one JSON line.
-``paper`` also takes ``model``, ``report`` and ``workers`` (`--model`, `--report DIR`, `--workers N`).
+``paper`` and ``blendfield`` also take ``model``, ``report`` and ``workers`` (`--model`, `--report DIR`,
+`--workers N`); ``deform`` takes ``only``, ``model`` and ``report`` (the painted section's page).
 Benchmarks measure; tests assert behaviour (no timing thresholds in tests).
 """
 from __future__ import annotations
@@ -24,7 +25,8 @@ BENCHMARKS = {
     "blendfield": "blendfield",
 }
 # benchmarks that take more than --quick
-OPTIONS = {"paper": ("model", "report", "workers"), "blendfield": ("model", "workers"), "deform": ("only", "model"),
+OPTIONS = {"paper": ("model", "report", "workers"), "blendfield": ("model", "report", "workers"),
+           "deform": ("only", "model", "report"),
            "tiny-model": ("model",)}
 
 

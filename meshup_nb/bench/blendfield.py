@@ -27,6 +27,9 @@ cost_ratio
     (corners cold), with the fidelity of their interpolation at the held-out w. The field's run is
     planned for ``budget`` single-run units and evaluated ``evaluations`` times along it; its view
     curriculum (late_camera_from, a fraction of the iterations) follows the planned length.
+    A keyframe at a corner e_j is word j's single-word run, in both keyframe baselines: BSD at
+    e_j is word j's SDS, and the single-word run costs 2 branches where a run of every concept
+    at e_j costs n + 2, so the baselines are charged their cheapest corners.
 weight_guessing, target_mass, monotone, min_step
     bench paper's held-out classifier on the field's samples: the rank match of p(A)/(p(A)+p(B))
     at the paper's weights 0.2...0.8 (target 0.9); target_mass of the in-betweens at 0.3/0.5/0.7
@@ -105,9 +108,9 @@ class FieldBenchSettings:
     pairs: tuple[tuple[str, str], ...] = (("cube", "cone"), ("capsule", "cone"))  # issue: bench deform's pairs
     triple: tuple[str, ...] = ("cube", "cone", "capsule")  # one three-word set: bench deform's words
     held_out_a: tuple[float, ...] = (0.3, 0.5, 0.7)  # w_A (issue)
-    # the centroid and a point nearer each corner: four BSD run pairs
-    triple_held_out: tuple[tuple[float, ...], ...] = ((1 / 3, 1 / 3, 1 / 3), (0.5, 0.25, 0.25), (0.25, 0.5, 0.25),
-                                                      (0.25, 0.25, 0.5))
+    # the centroid and a point nearer the first corner: two BSD run pairs (each three-word run
+    # costs 5 branches, a single word's 2.5 times)
+    triple_held_out: tuple[tuple[float, ...], ...] = ((1 / 3, 1 / 3, 1 / 3), (0.5, 0.25, 0.25))
     seeds: tuple[int, int] = (0, 1)  # noise floor: two independent runs; the second is the reference
     degree: int = 3  # FieldConfig's starting value for a field
     budget: float = 4.0  # single-word runs' UNet images the field trains for: twice the two-concept target
@@ -205,15 +208,13 @@ def _corners(n: int) -> list[tuple[float, ...]]:
 
 
 def _independent(runs: Runner, s: FieldBenchSettings) -> dict:
-    """Every independent BSD run the figures need, by (words, weights, seed): the noise pairs, the
-    single-word runs and the keyframes' corners (all concepts, one weight 1, as a KeyframeSet runs them)."""
+    """Every independent BSD run the figures need, by (words, weights, seed): the noise pairs and
+    the single-word runs (also the keyframes' corners, module docstring)."""
     out = {}
     for _, words, held in _sets(s):
         for w in held:
             for seed in s.seeds:
                 out[(words, w, seed)] = runs("icosphere", words, w, seed=seed, overrides=s.overrides)
-        for w in _corners(len(words)):
-            out[(words, w, 0)] = runs("icosphere", words, w, overrides=s.overrides)
         for word in words:
             out[((word,), (1.0,), 0)] = runs("icosphere", [word], [1.0], overrides=s.overrides)
     return out
@@ -279,7 +280,7 @@ def _warm_keyframes(den, source, words, cold: dict, iterations: int, steps: int,
     from the nearest finished one (its vertices' Jacobians) for ``steps`` steps, nearest-first."""
     grid = simplex_grid(len(words), s.keyframe_density)
     done = dict(cold)
-    images = sum(step_images(words, w) * iterations for w in _corners(len(words)))
+    images = sum(step_images([word], [1.0]) * iterations for word in words)
     pending = [tuple(float(x) for x in w) for w in grid if tuple(float(x) for x in w) not in done]
     while pending:
         # the pending keyframe nearest to a finished one, and that neighbour
@@ -410,9 +411,45 @@ def _set_figures(words, held, bf: BlendField, indep, chamfer: _Chamfer, single_i
     return out
 
 
-def run(quick: bool = False, model: str | None = None, workers: int | None = None) -> dict:
+@dataclass(frozen=True)
+class _Picture:
+    """One cell of a picture grid (paper_report.picture_grid): vertices (N,3), faces (F,3), no masks."""
+
+    V: np.ndarray
+    faces: np.ndarray
+    masks: dict = field(default_factory=dict)
+
+
+def _picture_rows(words, held, bf: BlendField, indep, warm, chamfer: _Chamfer, faces) -> list:
+    """Rows of a set's picture grid at the corners and the held-out w: the field, independent runs
+    (the corners' are the single-word runs), the warm keyframes interpolated and, for a pair, vertex
+    interpolation of the single-word runs."""
+    corners = _corners(len(words))
+    points = ([corners[0], *sorted(held, reverse=True), corners[1]] if len(words) == 2 else [*corners, *held])
+    singles = [indep[((word,), (1.0,), 0)].V for word in words]
+    W, Vk, _ = warm
+    keyframes = BlendSpace(W, Vk, source=chamfer.V0)
+    naive = BlendSpace(np.eye(len(words)), np.stack(singles), source=chamfer.V0)
+
+    def independent(w):
+        return singles[corners.index(w)] if w in corners else indep[(words, w, 0)].V
+
+    def caption(w):
+        return "w=" + "/".join(f"{x:g}" for x in np.round(w, 2))
+
+    rows = [("blend field", [(caption(w), _Picture(bf.vertices(_exact(w), source_units=False), faces)) for w in points]),
+            ("independent BSD", [(caption(w), _Picture(independent(w), faces)) for w in points]),
+            ("warm keyframes", [(caption(w), _Picture(keyframes.interpolate(_exact(w)), faces)) for w in points])]
+    if len(words) == 2:
+        rows.append(("vertex interpolation", [(caption(w), _Picture(naive.naive(_exact(w)), faces)) for w in points]))
+    return rows
+
+
+def run(quick: bool = False, model: str | None = None, workers: int | None = None,
+        report: str | Path | None = None) -> dict:
     """Every figure (module docstring) on ``model`` (None: the bundled model); ``workers``: processes
-    for the independent runs (None: one for --quick, else bench paper's ``auto_workers``)."""
+    for the independent runs (None: one for --quick, else bench paper's ``auto_workers``); ``report``:
+    write DIR/BLENDFIELD.md and its picture grids (``blendfield_report``)."""
     t0 = time.perf_counter()
     s = QUICK if quick else FieldBenchSettings()
     model = model or "tiny"
@@ -442,13 +479,17 @@ def run(quick: bool = False, model: str | None = None, workers: int | None = Non
 
     chamfer = _Chamfer(V0, faces, s.turns)
     out: dict = {"sets": {}}
+    figures = {}
     for name, words, held in _sets(s):
         refs = {w: indep[(words, w, s.seeds[1])].V for w in held}
         field_step = step_images(words, [1.0 / len(words)] * len(words))
         steps = max(1, math.ceil(s.budget * single_images / field_step))
         bf = _train_field(den, source, words, held, refs, chamfer, steps, s, device, own_dir)
-        keyframe_cost = sum(step_images(words, w) * iterations for w in simplex_grid(len(words), 4)) / single_images
-        cold = {w: indep[(words, w, 0)].V for w in _corners(len(words))}
+        grid = [tuple(float(x) for x in w) for w in simplex_grid(len(words), 4)]
+        corners = _corners(len(words))
+        keyframe_cost = (sum(step_images(words, w) * iterations for w in grid if w not in corners)
+                         + len(words) * single_images) / single_images
+        cold = {w: indep[((word,), (1.0,), 0)].V for w, word in zip(corners, words)}
         warm_steps = max(1, round(s.warm_fraction * iterations))
         warm = _warm_keyframes(den, source, words, cold, iterations, warm_steps, s, device, own_dir, step_images)
         with tempfile.TemporaryDirectory() as tmp:
@@ -462,6 +503,8 @@ def run(quick: bool = False, model: str | None = None, workers: int | None = Non
                                      "target": EVEN_TARGET, "met": bool(even["even"] <= EVEN_TARGET)}
             row.update(quality)
         out["sets"][name] = row
+        if report is not None:
+            figures[name] = _picture_rows(words, held, bf, indep, warm, chamfer, faces)
     pairs = [out["sets"][f"{a}/{b}"] for a, b in s.pairs]
     rows = list(out["sets"].values())
     noise_all = [x for r in rows for x in r["noise_floor"]["rel_chamfer"]]
@@ -491,4 +534,8 @@ def run(quick: bool = False, model: str | None = None, workers: int | None = Non
                        "warm_fraction": s.warm_fraction, "workers": workers,
                        "classifier_accuracy": _r(clf_accuracy), "cached_runs": runs.cached_runs}
     out["seconds"] = round(time.perf_counter() - t0, 1)
+    if report is not None:
+        from meshup_nb.bench.blendfield_report import write_report
+
+        write_report(out, figures, Path(report))
     return out

@@ -228,10 +228,11 @@ def scaling(quick: bool) -> dict:
     return {"rows": rows, "steps": steps}
 
 
-def run(quick: bool = False, only: Sequence[str] | None = None, model: str | None = None) -> dict:
+def run(quick: bool = False, only: Sequence[str] | None = None, model: str | None = None, report=None) -> dict:
     """Every section, or those named in ``only`` (see SECTIONS), on ``model`` (None: the default
     bundled model "tiny"; "tiny-v1", or a folder of exported second-generation weights). ``demo_s``
-    times the command as a user runs it (``meshup-nb demo --model``)."""
+    times the command as a user runs it (``meshup-nb demo --model``). ``report``: a folder for the
+    painted section's page (bench.painted)."""
     chosen = list(SECTIONS) if not only else list(only)
     unknown = sorted(set(chosen) - set(SECTIONS))
     if unknown:
@@ -259,5 +260,7 @@ def run(quick: bool = False, only: Sequence[str] | None = None, model: str | Non
     if "scaling" in chosen:
         out["scaling"] = scaling(quick)
     if "painted" in chosen:
-        out["painted"] = painted(den, quick)
+        out["painted"] = painted(den, quick, report=report)
+    elif report is not None:
+        raise ValueError("bench deform --report writes the painted section's page: add painted to --only")
     return out

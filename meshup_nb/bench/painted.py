@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import hashlib
 import time
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -28,7 +30,7 @@ from meshup_nb.fileio import atomic_path
 from meshup_nb.mesh import icosphere
 
 __all__ = ["PAIR", "BANDS", "TARGETS", "ramp_map", "two_region_map", "height_bands", "mixing_shares", "band_share",
-           "painted"]
+           "painted", "map_colours", "write_report"]
 
 PAIR = ("cube", "cone")
 BANDS = 5
@@ -134,9 +136,10 @@ def _step_ratio(den, source, maps: np.ndarray, config: DeformConfig, warm: int, 
             "met": bool(ratio <= TARGETS["step_ratio"])}
 
 
-def painted(den, quick: bool) -> dict:
+def painted(den, quick: bool, report=None) -> dict:
     """The painted-weights figures (module docstring) on ``den``; ``quick``: icosphere(1), 2 views,
-    2 iterations and no cache, a smoke run of every part."""
+    2 iterations and no cache, a smoke run of every part; ``report``: a folder for PAINTED.md and
+    its picture (``write_report``)."""
     source = icosphere(1 if quick else 3)
     config = DeformConfig(iterations=2, views=2) if quick else DeformConfig()
     cache_dir = None
@@ -150,14 +153,87 @@ def painted(den, quick: bool) -> dict:
     V_cone, _ = runs(PAIR[1:], [1.0])
     d_cube, d_cone = V_cube - V0, V_cone - V0
     bands = height_bands(V0)
-    shares = {}
+    shares, results = {}, {}
     for name, maps in (("ramp", ramp_map(V0)), ("two_region", two_region_map(V0))):
         V, _ = runs(PAIR, maps=maps)
         shares[name] = band_share(V - V0, d_cube, d_cone, maps[:, 0], bands)
+        results[name] = (V, maps)
     runs_s = time.perf_counter() - t0
     ratio = _step_ratio(den, source, ramp_map(V0), DeformConfig(iterations=100, views=2) if quick
                         else DeformConfig(iterations=100), *((1, 2) if quick else (2, 10)))
     iterations = resolve_config(config, den).iterations
-    return {"band_share": shares, "step_ratio": ratio, "words": list(PAIR), "bands": BANDS,
-            "vertices": source.n_vertices, "faces": source.n_faces, "iterations": iterations, "seed": config.seed,
-            "targets": dict(TARGETS), "cached_runs": runs.cached, "runs_s": round(runs_s, 1)}
+    out = {"band_share": shares, "step_ratio": ratio, "words": list(PAIR), "bands": BANDS,
+           "vertices": source.n_vertices, "faces": source.n_faces, "iterations": iterations, "seed": config.seed,
+           "targets": dict(TARGETS), "cached_runs": runs.cached, "runs_s": round(runs_s, 1), "quick": quick}
+    if report is not None:
+        write_report(out, {"cube": V_cube, "cone": V_cone}, results, V0, source.faces, Path(report))
+    return out
+
+
+PAGE, PICTURE = "PAINTED.md", "painted_weights.png"
+
+
+@dataclass(frozen=True)
+class _Picture:
+    """A cell of paper_report.picture_grid: vertices (N,3), faces (F,3) and albedo (N,3)."""
+
+    V: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray | None = None
+    masks: dict = field(default_factory=dict)
+
+
+def map_colours(w_cube: np.ndarray) -> np.ndarray:
+    """(N,3) albedo of a map: the cube's weight from blue (0, all cone) to orange (1, all cube)."""
+    from meshup_nb.bench.paper_report import MASK_COLOURS
+
+    t = np.asarray(w_cube, dtype=np.float64)[:, None]
+    return t * np.asarray(MASK_COLOURS[0]) + (1.0 - t) * np.asarray(MASK_COLOURS[1])
+
+
+def write_report(result: dict, singles: dict, painted_runs: dict, V0: np.ndarray, faces: np.ndarray,
+                 folder: Path) -> Path:
+    """folder/PAINTED.md and its picture: per map its colours on the source, the painted result in
+    the map's colours and plain, beside the single-word runs; the band shares from ``result``."""
+    from meshup_nb.bench.paper_report import picture_grid
+    from meshup_nb.fileio import atomic_path, atomic_write_text
+
+    folder.mkdir(parents=True, exist_ok=True)
+    rows = [("single words", [("a cube", _Picture(singles["cube"], faces)), ("a cone", _Picture(singles["cone"], faces))])]
+    for name, (V, maps) in painted_runs.items():
+        colours = map_colours(maps[:, 0])
+        rows.append((name.replace("_", " "), [("map on the source", _Picture(V0, faces, colours)),
+                                              ("result, map colours", _Picture(V, faces, colours)),
+                                              ("result", _Picture(V, faces))]))
+    with atomic_path(folder / PICTURE) as tmp:
+        picture_grid(rows).save(tmp, format="PNG")
+    table = ["| map | band weight (bottom to top) | band share of the cube | Spearman | top - bottom |",
+             "|---|---|---|---|---|"]
+    for name, b in result["band_share"].items():
+        table.append(f"| {name.replace('_', ' ')} | {', '.join(f'{x:g}' for x in b['band_weight'])} | "
+                     f"{', '.join(f'{x:g}' for x in b['band_share'])} | {b['spearman']} | {b['top_minus_bottom']} |")
+    r = result["step_ratio"]
+    lines = ["# Painted blend weights", "",
+             "Beyond the paper. MeshUp weighs each concept with one number for the whole mesh and localises with "
+             "binary regions grown from control vertices. Here each concept has a weight map on the surface, "
+             "rasterised into every view and pooled to each attention layer's grid, and BSD's rule applies pixel "
+             "by pixel: phi_blend[p] <- sum_j w_j(p) phi_j[p] + (1 - sum_j w_j(p)) phi_blend[p].", "",
+             f"Generated by `meshup-nb bench deform --only painted --json --report {folder}` "
+             f"({result['cached_runs']} of the four runs read back from the cache). An icosphere of "
+             f"{result['faces']} faces, (a cube, a cone), {result['iterations']} iterations, seed {result['seed']}. "
+             "The ramp map gives the cube weight 1 at the top falling to 0 at the bottom, the cone the rest; the "
+             "two-region map gives the top half to the cube and the bottom half to the cone. Band share: in each "
+             f"of {result['bands']} height bands, the mean per-vertex least-squares share of the painted run's "
+             "displacement that the cube run's explains against the cone run's (clipped to [0, 1]).", ""]
+    if result["quick"]:
+        lines += ["**Smoke settings (`--quick`): a few steps a run. These numbers say nothing about the method.**", ""]
+    lines += table + ["",
+                      f"Targets: Spearman >= {TARGETS['spearman']}, top - bottom >= {TARGETS['top_minus_bottom']}. "
+                      f"Per-step time with maps over scalar weights (0.5, 0.5), stepped in turn in one process: "
+                      f"{r['ratio']} ({r['maps_step_s']} s against {r['scalar_step_s']} s; target <= "
+                      f"{TARGETS['step_ratio']}).", "",
+                      "Rows: the single-word runs; then per map the map on the source (orange: cube, blue: cone), the "
+                      "painted result in the map's colours, and plain. Two views a mesh, front and back.", "",
+                      f"![painted weights]({PICTURE})", ""]
+    atomic_write_text(folder / PAGE, "\n".join(lines))
+    return folder / PAGE

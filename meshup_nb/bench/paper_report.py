@@ -41,7 +41,8 @@ def mask_colours(masks: dict, n: int) -> np.ndarray | None:
 
 def picture_grid(rows) -> Image.Image:
     """rows : [(row label, [(cell caption, result with .V (N,3) and .faces (F,3)), ...]), ...] ->
-    one image, a row of ring renders per result row, captions above the cells."""
+    one image, a row of ring renders per result row, captions above the cells. A result's albedo:
+    its .colors (N,3) where it has them, else its .masks (mask_colours)."""
     cols = max(len(cells) for _, cells in rows)
     w = ROW_LABEL_W + cols * VIEWS * CELL
     h = len(rows) * (CELL + LABEL_H)
@@ -53,7 +54,8 @@ def picture_grid(rows) -> Image.Image:
         for c, (caption, res) in enumerate(cells):
             x = ROW_LABEL_W + c * VIEWS * CELL
             strip = preview_strip(np.asarray(res.V, dtype=np.float32), res.faces, n_views=VIEWS, resolution=CELL,
-                                  colors=mask_colours(res.masks, len(res.V)))
+                                  colors=(res.colors if getattr(res, "colors", None) is not None
+                                          else mask_colours(res.masks, len(res.V))))
             img.paste(Image.fromarray(strip), (x, y + LABEL_H))
             draw.text((x + 3, y + 1), caption, fill="black")
     return img
