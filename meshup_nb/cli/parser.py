@@ -165,8 +165,9 @@ def _add_bench(sub) -> None:
     p.add_argument("--model", default=None,
                    help="paper, blendfield, deform, tiny-model: tiny | tiny-v1 | if | sd | a model id, diffusers folder or "
                         "folder of exported bundled weights (default: tiny)")
-    p.add_argument("--report", default=None, metavar="DIR", help="paper: write DIR/EVALUATION.md and its pictures; blendfield: DIR/BLENDFIELD.md; "
-                                                          "deform --only painted: DIR/PAINTED.md")
+    p.add_argument("--report", default=None, metavar="DIR",
+                   help="paper: write DIR/EVALUATION.md and its pictures; blendfield: DIR/BLENDFIELD.md; "
+                        "deform --only painted: DIR/PAINTED.md")
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="paper, blendfield: processes running the independent deformations, one thread each "
                         "(default: one per CPU core, up to 8, for a bundled model on the CPU; 1 otherwise)")
