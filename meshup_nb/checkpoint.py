@@ -300,9 +300,12 @@ def resume(
     path = Path(path)
     state = read(path)
     maps = state.get("weight_maps")
+    config = _config(state, path)
+    is_field = config.field.is_field
     if weight_maps is not None:
         try:
-            mismatch = maps_mismatch(weight_maps, maps, state["weights"], len(state["mesh"]["vertices"]))
+            mismatch = maps_mismatch(weight_maps, maps, state["weights"], len(state["mesh"]["vertices"]),
+                                     field=is_field)
         except ValueError as exc:
             raise CheckpointError(f"checkpoint {path}: {exc}") from exc
         if mismatch:
@@ -338,7 +341,6 @@ def resume(
             f"concepts {[c.prompt for c in concepts]} differ from the checkpoint's "
             f"{[c['prompt'] for c in state['concepts']]}"
         )
-    config = _config(state, path)
     if denoiser is None or isinstance(denoiser, (str, os.PathLike)):
         # a model given by name loads in the dtype the run used
         from meshup_nb.registry import DTYPES, load_denoiser, resolve_device
@@ -354,7 +356,9 @@ def resume(
             f"run's own model, dtype and source LoRA (meshup-nb deform: the --model, --dtype and --source-lora it "
             f"started with), or start over")
     try:
-        deformer = deformer_cls(mesh, concepts, state["weights"] if maps is None else None, weight_maps=maps,
+        # a painted plain run's weights are its maps' means; a painted field keeps its own default w
+        weights = state["weights"] if maps is None or is_field else None
+        deformer = deformer_cls(mesh, concepts, weights, weight_maps=maps,
                                 denoiser=denoiser, config=config, checkpoint=path, device=device,
                                 source_lora=source_lora)
     except ValueError as exc:  # ModelMismatchError: learned concepts of another base model

@@ -32,7 +32,7 @@ from meshup_nb.guidance import BlendedScoreDistillation, Denoiser, GuidanceOutpu
 from meshup_nb.localize_passes import LocalizePasses
 from meshup_nb.lora import attach_adapter
 from meshup_nb.mesh import Mesh
-from meshup_nb.painted import run_cfg, run_weights, view_weights
+from meshup_nb.painted import constant_columns, run_cfg, run_weights, view_weights
 from meshup_nb.registry import load_denoiser, resolve_device
 from meshup_nb.render import RenderCache, render, sample_cameras
 from meshup_nb.rng import RunGenerators
@@ -57,7 +57,12 @@ class Deformer(FieldMethods, LocalizerViews, DeformerIO):
         vertex, in [0, 1], every vertex's total <= 1 (meshup_nb.painted). Each step rasterises
         them into its views and BSD blends pixel by pixel; maps that are one value each are that
         scalar run exactly. Localisation acts as for a number: a localised concept's cross-attention
-        is masked by its R'_m, so the 3D ROI mask multiplies what its map lets through.
+        is masked by its R'_m, so the 3D ROI mask multiplies what its map lets through; once the
+        concept has a 3D mask (past the warm-up) its map is also multiplied by it per vertex, so
+        outside its ROI its weight is 0. With a blend field a map says where its concept acts and
+        the step's w how much: weight w_j m_j(p) (each map in [0, 1], rows may sum above 1, a
+        concept a dict leaves out has the map 1, ``weights`` stays the field's default w); maps 1
+        everywhere are the plain field, other constant maps c the field at the numbers w_j c_j.
     denoiser : a :class:`Denoiser` or a name for ``load_denoiser`` ("tiny", "if-xl", ...).
     device : "cpu", "cuda", "cuda:N" or "auto" (DeviceError when this machine has no such device).
     checkpoint : path written every ``config.checkpoint_every`` steps (atomically) and on Ctrl-C.
@@ -93,11 +98,10 @@ class Deformer(FieldMethods, LocalizerViews, DeformerIO):
         self.source = as_source(source)
         self.mesh, self.normalization = self.source.normalized()
         self.concepts = with_control(as_concepts(concepts), control, self.mesh.n_vertices)
-        self.weights, self.weight_maps = run_weights(weights, weight_maps, self.mesh.n_vertices, len(self.concepts))
-        if self.weight_maps is not None and (config or DeformConfig()).field.is_field:
-            raise ValueError("weight_maps and a blend field (config field.degree >= 1) do not combine yet: paint a plain run")
-        check_setup(config, denoiser, checkpoint)
         field = (config or DeformConfig()).field
+        self.weights, self.weight_maps = run_weights(weights, weight_maps, self.mesh.n_vertices, len(self.concepts),
+                                                     field=field.is_field)
+        check_setup(config, denoiser, checkpoint)
         if field.is_field:  # a field's default w (field_mesh, the result, exports) lies on its simplex
             check_weights(self.weights, len(self.concepts), full=field.domain(len(self.concepts)))
         self.device = resolve_device(device)
@@ -113,7 +117,8 @@ class Deformer(FieldMethods, LocalizerViews, DeformerIO):
         # "auto" to each step's guidance call, at its w; over one, its whole sweep w in [0, 1]
         # self-blends and keeps one CFG, as a self-blending sweep does
         cfg_at = self.weights if not c.field.is_field else [0.0] if len(self.concepts) == 1 else None
-        cfg = c.guidance.cfg if cfg_at is None else run_cfg(c.guidance.cfg, cfg_at, self.weight_maps)
+        cfg = c.guidance.cfg if cfg_at is None else run_cfg(c.guidance.cfg, cfg_at,
+                                                            None if c.field.is_field else self.weight_maps)
         guidance = dataclasses.replace(c.guidance, cfg=cfg)
         self.guidance = BlendedScoreDistillation(self.denoiser, guidance)
         self.solver = PoissonSolver(self.mesh.vertices, self.mesh.faces)
@@ -122,6 +127,11 @@ class Deformer(FieldMethods, LocalizerViews, DeformerIO):
         self._identity = self.solver.identity_jacobians(dtype=torch.float32, device=self.device)
         self.rngs = RunGenerators(c.seed)
         self.param, self.schedule = self._parameterisation(c.field)
+        # a painted field's step at w: w_j times map j, whose mean (a constant map's value) scales
+        # the numbers the localisation reads; constant maps skip the rasterising
+        maps = None if self.weight_maps is None or not c.field.is_field else self.weight_maps.cpu()
+        self._map_means = None if maps is None else maps.double().mean(0)
+        self._constant_maps = maps is not None and constant_columns(maps.numpy()) is not None
         self.optimizer = torch.optim.Adam(self.param.parameters(), lr=c.lr)
         passes = LocalizePasses(self.guidance, [cn.prompt for cn in self.concepts], self.weights, self._adapters,
                                 source_lora)
@@ -189,7 +199,7 @@ class Deformer(FieldMethods, LocalizerViews, DeformerIO):
         self.optimizer.zero_grad(set_to_none=True)
         phases = dict.fromkeys(PHASES, 0.0)
         w = self.schedule.next()  # this step's weights: a plain run's own, a field's drawn over its simplex
-        self.localizer.set_weights(w.tolist())
+        self.localizer.set_weights(self._effective_weights(w).tolist())
         passes = [self._accumulate_pass(c.grad_accum, phases, w) for _ in range(c.grad_accum)]
         reg = self.regularizer(w)
         (c.reg_weight * reg).backward()  # alpha L_I (reg_norm)
@@ -220,18 +230,33 @@ class Deformer(FieldMethods, LocalizerViews, DeformerIO):
         clock.lap("roi")
         return dict(sds=g.loss.item(), t=g.t, grad_norm=g.grad_norm, masked=plan.masks is not None)
 
+    def _effective_weights(self, w: torch.Tensor) -> torch.Tensor:
+        """(n,) the step's weights as numbers: w, or in a painted field w_j times map j's mean."""
+        return w if self._map_means is None else w * self._map_means
+
     def _step_weights(self, w: torch.Tensor, V: torch.Tensor, cameras, fragments) -> list:
         """The guidance call's weights: the step's w, or with ``weight_maps`` (N, n) each concept's
-        column in these views (painted.view_weights, from the render's fragments), a map (B,res,res)."""
+        column in these views (painted.view_weights, from the render's fragments), a map (B,res,res),
+        times its 3D ROI mask per vertex once it has one (Localizer.map_masks); a field's are
+        w_j times those (constant maps: the numbers w_j c_j)."""
         if self.weight_maps is None:
             return w.tolist()
-        return view_weights(self.weight_maps, V, self.faces, cameras, self.denoiser.model_resolution, fragments)
+        if self._constant_maps:
+            return self._effective_weights(w).tolist()
+        maps = self.weight_maps
+        masks = self.localizer.map_masks(self.step_count)
+        if masks:
+            maps = maps.clone()
+            for ci, mask in masks.items():
+                maps[:, ci] *= mask.to(maps)
+        views = view_weights(maps, V, self.faces, cameras, self.denoiser.model_resolution, fragments)
+        return [wj * m for wj, m in zip(w.tolist(), views)] if self.is_field else views
 
     def _distill(self, images: torch.Tensor, plan: LocalizePlan, draw, weights: list) -> GuidanceOutput:
         """The step's guidance call at its (t, noise) ``draw`` and ``weights`` (numbers or per-pixel
         maps, _step_weights), with the localisation plan's masks and capture pixels."""
         adapters = self._adapters
-        if self.weight_maps is None and len(self.concepts) == 1 and weights[0] == 1.0 and plan.capture is None:
+        if len(self.concepts) == 1 and isinstance(weights[0], float) and weights[0] == 1.0 and plan.capture is None:
             # w = 1: the blending branch equals the target branch, so plain SDS gives the same
             # gradient with one UNet branch fewer
             return self.guidance.sds(images, self.concepts[0].prompt, adapter=adapters[0], draw=draw)

@@ -91,14 +91,19 @@ class FieldMethods:
 
         It shares this run's denoiser, concepts, control vertices and config (``field`` a plain
         run's) and starts from this run's ROI map V_R, with the masks' warm-up over if it is over
-        here; Adam starts afresh."""
+        here; Adam starts afresh. A painted run's keyframe keeps its maps, a painted field's is
+        painted with w_j m_j, the weights the field's steps at w blend with (meshup_nb.painted; its
+        ``weights`` are then their means, as a painted run's)."""
         rows = self._checked_weights(w)
         check_iterations(steps)
         config = dataclasses.replace(self.config, field=FieldConfig())
         if self.localizer.masks_active(self.step_count, self.config.iterations):
             config = replace_path(config, "roi.warmup", 0.0)  # V_R is as warm as here: mask from the first step
-        baked = type(self)(self.source, self.concepts, rows.tolist(), denoiser=self.denoiser, config=config,
-                           device=self.device, source_lora=self.source_lora)
+        maps = None if self.weight_maps is None else self.weight_maps.cpu().double()
+        if maps is not None:
+            maps = (maps * rows if self.is_field else maps).numpy()  # a plain painted run's own maps
+        baked = type(self)(self.source, self.concepts, rows.tolist() if maps is None else None, weight_maps=maps,
+                           denoiser=self.denoiser, config=config, device=self.device, source_lora=self.source_lora)
         with torch.no_grad():
             baked.J.copy_(self.jacobians(rows))
         baked.localizer.load_state_dict(self.localizer.state_dict())

@@ -12,6 +12,18 @@ covers in part take the rest of their weight, and background pixels all of it, f
 around them (push-pull: the coverage-weighted mean of the map over the finest coarser cell that
 holds any surface), so the silhouette's outside reads the weight of the surface next to it and a
 constant map gives its value at every pixel; a view with no surface at all takes each map's mean.
+
+With a blend field (config field.degree >= 1) a map says where its concept may act and the step's
+drawn w says how much: concept j's weight at pixel p of a step at w is w_j m_j(p) (m_j from
+``view_weights``). Maps are then each in [0, 1] with no bound on a row's sum (sum_j w_j m_j <=
+sum_j w_j <= 1), a concept a dict leaves out has the map 1, and ``weights`` is the field's default
+w as without maps. Maps that are 1 everywhere are the plain field; other constant maps c are the
+field with the numbers w_j c_j at every step (c as the float32 maps hold it), bit for bit. What
+reads numbers, not maps (the localisation's inverse-mask term and its passes), reads w_j mean(m_j).
+
+In a localised run, once a localised concept has a 3D ROI mask (past the warm-up, a V_R with an
+update: roi.Localizer.map_masks), its per-vertex map is multiplied by that 0/1 mask before it is
+rasterised: outside its ROI it has weight 0. Before that its map alone applies.
 """
 from __future__ import annotations
 
@@ -31,11 +43,16 @@ __all__ = ["WEIGHT_SUM_TOLERANCE", "vertex_weight_maps", "constant_columns", "vi
 WEIGHT_SUM_TOLERANCE = 1e-6  # as guidance.bsd's for numbers
 
 
-def vertex_weight_maps(weight_maps, weights: Sequence[float] | None, n_vertices: int, n_concepts: int) -> np.ndarray:
+def vertex_weight_maps(weight_maps, weights: Sequence[float] | None, n_vertices: int, n_concepts: int, *,
+                       field: bool = False) -> np.ndarray:
     """``weight_maps`` — an (N, n_concepts) array, or {concept index: (N,) array} with the other
     concepts at their number in ``weights`` — as one checked (N, n_concepts) float64 array.
     ValueError, one line naming the concept, for a wrong length, NaN, a value outside [0, 1] or a
-    row summing above 1; a full array with ``weights`` too is ambiguous and refused."""
+    row summing above 1; a full array with ``weights`` too is ambiguous and refused. With
+    ``field`` (module docstring) ``weights`` is not read: a dict's other concepts get the map 1,
+    and rows may sum above 1."""
+    if field:
+        weights = [1.0] * n_concepts
     if isinstance(weight_maps, Mapping):
         if weights is None:
             raise ValueError(f"weight_maps gives maps for concepts {sorted(weight_maps)} only: give weights= for "
@@ -47,7 +64,7 @@ def vertex_weight_maps(weight_maps, weights: Sequence[float] | None, n_vertices:
                 raise ValueError(f"weight_maps key {j!r} is not a concept index 0..{n_concepts - 1}")
             out[:, int(j)] = _column(column, f"the weight map of concept {j}", n_vertices)
     else:
-        if weights is not None:
+        if weights is not None and not field:
             raise ValueError("give weights= or a full weight_maps array, not both (with maps for some concepts "
                              "only, pass {concept index: map} and weights= for the rest)")
         out = _float_array(weight_maps, "weight_maps")
@@ -57,6 +74,8 @@ def vertex_weight_maps(weight_maps, weights: Sequence[float] | None, n_vertices:
                              f"{n_concepts} concepts){hint}")
         for j in range(n_concepts):
             _column(out[:, j], f"the weight map of concept {j}", n_vertices)
+    if field:
+        return out  # each map scales its concept's drawn w_j, whose sum is already at most 1
     total = out.sum(axis=1)
     worst = int(np.argmax(total))
     if total[worst] > 1.0 + WEIGHT_SUM_TOLERANCE:
@@ -124,13 +143,20 @@ def _pulled(values: torch.Tensor, cover: torch.Tensor, fallback: torch.Tensor) -
     return estimate
 
 
-def run_weights(weights, weight_maps, n_vertices: int, n_concepts: int, device=None):
+def run_weights(weights, weight_maps, n_vertices: int, n_concepts: int, device=None, *, field: bool = False):
     """A run's (numbers, maps): without maps, or with maps that are each one value throughout, the
     checked numbers and None (the scalar run, bit for bit); else each concept's mean weight over
     the vertices (a point of the blend simplex, what config.json and the checkpoint's ``weights``
-    name) and the (N, n) float32 maps on ``device``."""
-    if weight_maps is None:
-        return validate_weights(default_weights(weights, n_concepts), n_concepts), None
+    name) and the (N, n) float32 maps on ``device``. With ``field`` (module docstring) the numbers
+    are ``weights`` (default: equal shares), the field's default w, and the maps are None only
+    when they are 1 everywhere (the plain field); other constant maps are kept, as the scale of
+    each step's w and what a checkpoint records."""
+    if weight_maps is None or field:
+        numbers = validate_weights(default_weights(weights, n_concepts), n_concepts)
+        if weight_maps is None:
+            return numbers, None
+        maps = vertex_weight_maps(weight_maps, None, n_vertices, n_concepts, field=True)
+        return numbers, None if np.all(maps == 1.0) else torch.as_tensor(maps.astype(np.float32), device=device)
     given = None if weights is None else validate_weights(weights, n_concepts)
     maps = vertex_weight_maps(weight_maps, given, n_vertices, n_concepts)
     constant = constant_columns(maps)
@@ -176,11 +202,13 @@ def maps_record(maps: torch.Tensor | None, folder=None) -> dict | None:
     return record
 
 
-def maps_mismatch(asked, stored: np.ndarray | None, weights: Sequence[float], n_vertices: int) -> str | None:
+def maps_mismatch(asked, stored: np.ndarray | None, weights: Sequence[float], n_vertices: int, *,
+                  field: bool = False) -> str | None:
     """Why ``asked`` (weight_maps as the Deformer takes them; a dict's other concepts at
-    ``weights``) are not a checkpoint's ``stored`` maps (None: a scalar run), or None when they are."""
+    ``weights``, or with ``field`` at 1) are not a checkpoint's ``stored`` maps (None: a scalar
+    run, or a plain field), or None when they are."""
     n = len(weights)
-    _, mine = run_weights(weights if isinstance(asked, Mapping) else None, asked, n_vertices, n)
+    _, mine = run_weights(weights if isinstance(asked, Mapping) or field else None, asked, n_vertices, n, field=field)
     if mine is None and stored is None:
         return None
     if mine is not None and stored is not None and maps_digest(mine) == maps_digest(stored):

@@ -300,6 +300,14 @@ class Localizer:
         """The localised concepts whose V_R has had an update (they have a 3D mask)."""
         return [ci for ci in self.localized if self.roi.has_updates(ci)]
 
+    def map_masks(self, step: int) -> dict[int, torch.Tensor]:
+        """{concept: (N,) float 0/1 its thresholded 3D mask (ROIAccumulator.vertex_mask)} for the
+        localised concepts that have one at ``step``: past the warm-up, with a V_R update. A painted
+        map is multiplied by it (meshup_nb.painted); empty during the warm-up."""
+        if self.iterations is None or step < int(self.config.warmup * self.iterations):
+            return {}
+        return {ci: self.roi.vertex_mask(ci).float() for ci in self.mapped}
+
     @property
     def source_lora(self):
         """The source LoRA the ROI's rows are captured from (paper: sharper maps), or None."""
