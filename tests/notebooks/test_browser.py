@@ -7,7 +7,10 @@ with the ROI overlay; that the overlay toggle, clicked in the page, takes the co
 that a click on the mesh picks a control vertex. Screenshots go to $MESHUP_NB_DOC_SCREENSHOTS when set.
 And on `bench ui`'s page (blend sliders beside the trame view of a 30k-vertex mesh): a slider moved
 with the keyboard shows a lower-resolution preview frame first, then the full-size frame, and that
-frame is the one the non-drag path draws for the same positions.
+frame is the one the non-drag path draws for the same positions. And notebooks/06_painted_weights.ipynb:
+the "click to" toggle switches the painted-map overlay off and on, a click on the mesh paints where
+the pointer is (and nowhere far from it), and the page's Run button runs with those maps (the run's
+config.json records them).
 
 Needs /usr/bin/chromium (`apt-get install -y chromium`) and the playwright Python package; no
 browser download (`playwright install` is never run).
@@ -15,6 +18,7 @@ browser download (`playwright install` is never run).
 from __future__ import annotations
 
 import os
+import re
 import time
 from pathlib import Path
 
@@ -25,6 +29,7 @@ from meshup_nb.bench import jupyterlab as lab
 
 ROOT = Path(__file__).resolve().parents[2]
 NOTEBOOK = ROOT / "notebooks" / "03_local_control.ipynb"
+PAINT_NOTEBOOK = ROOT / "notebooks" / "06_painted_weights.ipynb"
 # screenshots are written only where asked, so a test run never changes tracked files; refresh
 # the ones in the repository with MESHUP_NB_DOC_SCREENSHOTS=docs/screenshots python -m pytest tests/notebooks
 SCREENSHOTS = Path(os.environ["MESHUP_NB_DOC_SCREENSHOTS"]) if os.environ.get("MESHUP_NB_DOC_SCREENSHOTS") else None
@@ -139,3 +144,93 @@ def test_a_blend_slider_move_previews_at_low_resolution_then_settles_to_the_full
         page.wait_for_timeout(1000)  # a frame still being encoded follows the first push
         last = view.evaluate("window.__frames[window.__frames.length - 1]")
         assert last["w"] == settled["settled_width"] and last["h"] == settled["settled_hash"]
+
+
+def _crop_change(before: bytes, after: bytes, centre: tuple[float, float], half: int = 18) -> tuple[float, float]:
+    """(mean absolute RGB change (0..255) of the square crop around ``centre`` (fractions of the
+    width and height) between two screenshots of the same view, fraction of it that was not the
+    white background before)."""
+    import io
+
+    from PIL import Image
+
+    a, b = (np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int) for png in (before, after))
+    x, y = int(centre[0] * a.shape[1]), int(centre[1] * a.shape[0])
+    window = (slice(y - half, y + half), slice(x - half, x + half))
+    return float(np.abs(a[window] - b[window]).mean()), float((np.abs(a[window] - 255).sum(axis=2) > 30).mean())
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_notebook_06_paints_by_clicking_the_mesh_and_runs_with_the_painted_maps(tmp_path):
+    assert lab.browser_missing() is None, lab.browser_missing()
+    import hashlib
+    import json
+
+    env = dict(MESHUP_NB_SMALL="1") if SCREENSHOTS is None else {}
+    with lab.jupyterlab([PAINT_NOTEBOOK], tmp_path, env=env) as url, \
+            lab.chromium_page(tmp_path / "chromium-profile") as page:
+        errors = lab.run_all_cells(page, url, PAINT_NOTEBOOK.name, timeout_s=400 if SCREENSHOTS is None else 1800)
+        assert errors == []
+        frame = page.locator("iframe").first  # the trame view inside the app panel
+        frame.scroll_into_view_if_needed()
+        page.wait_for_timeout(2000)
+
+        def overlay_after(click_label: str, wanted) -> tuple[float, float]:
+            page.get_by_role("button", name=click_label, exact=True).click()
+            for _ in range(20):
+                page.wait_for_timeout(500)
+                drawn, overlay = _overlay_fraction(frame.screenshot())
+                if wanted(overlay):
+                    break
+            return drawn, overlay
+
+        # the "click to" toggle, clicked in the page: picking shows no painted map, painting shows it
+        off = overlay_after("pick control vertices", lambda overlay: overlay < 0.01)
+        assert off[0] > 0.1 and off[1] < 0.01, f"the pick tool still shows the painted map: {off}"
+        on = overlay_after("paint weights", lambda overlay: overlay > 0.05)
+        assert on[0] > 0.1 and on[1] > 0.05, f"the paint tool shows no painted map: {on}"
+
+        # a click paints where the pointer is: the notebook's brush (value 1, radius 0.2) on "cube";
+        # its last stroke was at the lower left, so the far crop (low in the middle) keeps its colours
+        click, far = (0.62, 0.40), (0.55, 0.66)
+        frame.scroll_into_view_if_needed()
+        box = frame.bounding_box()  # where the view is now: the panel's layout may have moved it
+        before = frame.screenshot()
+        page.mouse.click(box["x"] + box["width"] * click[0], box["y"] + box["height"] * click[1])
+        near_change = 0.0
+        for _ in range(20):
+            page.wait_for_timeout(500)
+            after = frame.screenshot()
+            near_change = _crop_change(before, after, click)[0]
+            if near_change > 20:
+                break
+        far_change, far_on_mesh = _crop_change(before, after, far)
+        if SCREENSHOTS is not None:
+            SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+            (SCREENSHOTS / "06_painted_weights_viewer.png").write_bytes(after)
+        print(f"paint click: change {near_change:.1f} at the pointer, {far_change:.1f} far away")
+        assert far_on_mesh > 0.9, f"the far crop misses the mesh ({far_on_mesh:.2f} of it drawn): move it"
+        assert near_change > 20 and far_change < 5, \
+            f"the click did not paint where the pointer was: change {near_change:.1f} there, {far_change:.1f} far away"
+
+        # the page's Run button runs with the painted maps, click included
+        # the button's accessible name carries its icon's glyph: match the text it shows
+        run = page.locator("button.widget-button", has_text=re.compile(r"^\s*Run\s*$"))
+        run.click()
+        for _ in range(60):  # the run has started in the kernel (the button greys out) before code is sent there
+            if run.is_disabled():
+                break
+            page.wait_for_timeout(250)
+        page.evaluate(KERNEL_RUN, "assert app.deformer is not d, 'the Run click started no new run'\n"
+                                  "app.wait()\n"
+                                  "app.deformer.export('outputs/browser_run')")
+    outputs = tmp_path / "lab" / "outputs"
+    record = json.loads((outputs / "browser_run" / "config.json").read_text())["weight_maps"]
+    assert record is not None and record["file"] == "weight_maps.npy", record
+    clicked = np.load(outputs / "browser_run" / record["file"])
+    assert record["sha256"] == hashlib.sha256(np.ascontiguousarray(clicked, dtype=np.float32).tobytes()).hexdigest()
+    notebook_maps = np.load(outputs / "painted" / "weight_maps.npy")  # the notebook's own run, before the click
+    assert clicked.shape == notebook_maps.shape == tuple(record["shape"])
+    raised = clicked[:, 0] - notebook_maps[:, 0]
+    assert raised.max() > 0.05 and raised.min() >= -1e-6, "the run's cube map is not the notebook's plus the click"
