@@ -130,7 +130,7 @@ class Deformer(FieldMethods, LocalizerViews, DeformerIO):
         # a painted field's step at w: w_j times map j, whose mean (a constant map's value) scales
         # the numbers the localisation reads; constant maps skip the rasterising
         maps = None if self.weight_maps is None or not c.field.is_field else self.weight_maps.cpu()
-        self._map_means = None if maps is None else maps.double().mean(0)
+        self._map_means = None if maps is None else maps.cpu().double().mean(0)
         self._constant_maps = maps is not None and constant_columns(maps.numpy()) is not None
         self.optimizer = torch.optim.Adam(self.param.parameters(), lr=c.lr)
         passes = LocalizePasses(self.guidance, [cn.prompt for cn in self.concepts], self.weights, self._adapters,
@@ -220,9 +220,12 @@ class Deformer(FieldMethods, LocalizerViews, DeformerIO):
         out = render(V, self.faces, cameras, self.config.render, cache=self._render_cache)  # resolved once, in __init__
         draw = self.guidance.draw(len(out.images), self.generator, step)  # t, noise: all UNet passes here share them
         clock.lap("render")
-        plan = self.localizer.before_guidance(V, cameras, out.fragments, out.images, draw, step)  # R'_m, pixels to capture
+        weights = self._step_weights(w, V, cameras, out.fragments)  # numbers, or per-pixel maps
+        pixel_weights = None if isinstance(weights[0], float) else weights
+        plan = self.localizer.before_guidance(V, cameras, out.fragments, out.images, draw, step,
+                                              pixel_weights=pixel_weights)  # R'_m, pixels to capture
         clock.lap("roi")
-        g = self._distill(out.images, plan, draw, self._step_weights(w, V, cameras, out.fragments))  # BSD at w
+        g = self._distill(out.images, plan, draw, weights)  # BSD at w
         clock.lap("unet")
         (g.loss / n_passes).backward()
         clock.lap("backward")

@@ -78,7 +78,7 @@ class FieldMethods:
         """(N,3) float64 mesh at weights w (n,) (default ``weights``): J(w), one Poisson solve, with
         the final masked solve where localisation uses it. BlendFieldError for w off the field's
         simplex (sum 1 for several concepts, <= 1 for one; see config.field.full)."""
-        V = self.solve(final=True, w=w).double().cpu().numpy()
+        V = self.solve(final=True, w=w).cpu().double().numpy()
         return self.normalization.undo(V) if source_units else V
 
     def result_vertices(self, source_units: bool = True) -> np.ndarray:

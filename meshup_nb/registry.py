@@ -182,14 +182,17 @@ class DeviceError(ValueError):
 
 
 def resolve_device(spec: str | torch.device = "auto", *, label: str | None = None) -> torch.device:
-    """``spec`` as a device that exists here; "auto": CUDA when torch sees a GPU, else the CPU.
+    """``spec`` as a device that exists here; "auto": CUDA when torch sees a GPU, else Apple's MPS
+    where torch reports it (Apple Silicon), else the CPU.
 
     The one check behind the CLI's --device, ``Deformer(device=)`` and ``MeshUpApp(device=)``:
     DeviceError names what is missing (a CPU build of torch, no visible GPU, an index past the GPU
     count) and what works. label : how the message names the value (default "device 'cuda:7'")."""
     label = label or f"device {str(spec)!r}"
     if isinstance(spec, str) and spec.strip() == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        if torch.cuda.is_available():
+            return torch.device("cuda")
+        return torch.device("mps" if torch.backends.mps.is_available() else "cpu")
     try:
         device = torch.device(spec.strip() if isinstance(spec, str) else spec)
     except (RuntimeError, TypeError) as exc:
@@ -222,16 +225,21 @@ def native_bfloat16() -> bool:
 def resolve_dtype(spec: str | torch.dtype, device: str | torch.device = "cpu") -> torch.dtype:
     """The weights' dtype for ``spec`` ("float32" | "bfloat16" | "float16" | "auto", or a dtype).
 
-    "auto": float16 on a GPU (IF and Stable Diffusion's usual precision); on the CPU bfloat16 where
+    "auto": float16 on a CUDA GPU (IF and Stable Diffusion's usual precision); on the CPU bfloat16 where
     it is native, which runs the bundled model's UNet 1.7x faster here with the same results
     (1280-face icosphere, 200 steps, seed 0, rel. Chamfer to the cube: single 0.9317 in float32 and
     0.9188 in bfloat16; the (cube, cone) blend 0.6445 / 1.1443 and 0.6504 / 1.1373), else float32.
+    On MPS float32: no run here measured float16 or bfloat16 on Apple GPUs (no such machine), and
+    older macOS versions lack MPS bfloat16 altogether, so the precision measured on the CPU is kept.
     """
     if isinstance(spec, torch.dtype):
         return spec
     if spec == "auto":
-        if torch.device(device).type == "cuda":
+        kind = torch.device(device).type
+        if kind == "cuda":
             return torch.float16
+        if kind == "mps":
+            return torch.float32
         return torch.bfloat16 if native_bfloat16() else torch.float32
     if spec not in DTYPES:
         raise ValueError(f"dtype {spec!r} is not one of auto, {', '.join(DTYPES)}")
@@ -240,10 +248,13 @@ def resolve_dtype(spec: str | torch.dtype, device: str | torch.device = "cpu") -
 
 def dtype_reason(spec: str | torch.dtype, device: str | torch.device = "cpu") -> str:
     """Why ``resolve_dtype(spec, device)`` gives its dtype, in words (the CLI prints it)."""
-    gpu = torch.device(device).type == "cuda"
+    kind = torch.device(device).type
+    gpu = kind in ("cuda", "mps")
     if isinstance(spec, str) and spec == "auto":
-        if gpu:
+        if kind == "cuda":
             return "auto: half precision, a GPU's usual one"
+        if kind == "mps":
+            return "auto: float32 on MPS, the precision measured on the CPU (half precision is unmeasured on Apple GPUs)"
         if native_bfloat16():
             return "auto: this CPU computes bfloat16 natively (AVX512-BF16/AMX)"
         return "auto: this CPU has no native bfloat16 (AVX512-BF16/AMX); bfloat16 would be emulated and slower"

@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from meshup_nb.config import check_fields
+from meshup_nb.extreme_weights import any_partial_low_pixels, is_extreme, low_extreme_pixels
 from meshup_nb.geodesic import GeodesicMethod, SurfaceDistance
 from meshup_nb.render import (
     Cameras,
@@ -33,11 +34,6 @@ from meshup_nb.render import (
     splat_to_vertices,
     vertex_pixel_map,
 )
-
-# paper supplement: the inverse-mask term applies when 1 - max(w) < 0.2 (one weight is extreme);
-# weights given in decimal (0.8) are a few ulps off, so the comparison allows for that
-INVERSE_MASK_GAP = 0.2
-GAP_TOLERANCE = 1e-9
 
 __all__ = ["ROIConfig", "ROIAccumulator", "CaptureTargets", "LocalizePlan", "Localizer", "roi_from_attention_rows",
            "proximity_prior"]
@@ -281,6 +277,7 @@ class Localizer:
         self.faces = faces
         self.weights = [float(w) for w in weights]
         self.resolution = int(resolution)
+        self.pixel_weights: list[torch.Tensor] | None = None  # this step's, set by before_guidance
         self.controls = [None if c is None else torch.as_tensor(np.asarray(c), dtype=torch.long, device=device)
                          for c in controls]
         self.localized = [i for i, c in enumerate(self.controls) if c is not None]
@@ -322,10 +319,12 @@ class Localizer:
 
     # ---- one step ---------------------------------------------------------------------------------
     def before_guidance(self, V: torch.Tensor, cameras: Cameras, fragments: Fragments | None, images: torch.Tensor,
-                        draw, step: int) -> LocalizePlan:
+                        draw, step: int, pixel_weights: Sequence[torch.Tensor] | None = None) -> LocalizePlan:
         """What step ``step``'s guidance call needs: V (N,3) its vertices, cameras and fragments
         its render, images (B,3,H,W) the renders, draw its (t, noise) (BlendedScoreDistillation.draw),
-        which every pass here shares."""
+        which every pass here shares. pixel_weights : a painted step's per-concept (B,res,res)
+        weights (None: the numbers ``weights``); the inverse-mask rule then holds per pixel."""
+        self.pixel_weights = None if pixel_weights is None else list(pixel_weights)
         V = V.detach()
         capture = self.capture_targets(V, cameras, fragments)  # control vertices -> pixels (P)
         if capture is None:
@@ -370,12 +369,13 @@ class Localizer:
 
     @property
     def uses_inverse_mask(self) -> bool:
-        """Paper supplement: when one weight is extreme, 1 - max(w) < 0.2, the low-weight targets'
-        localised cross-attention would get almost no signal and the blend turns unstable.
-
-        The inequality is strict, as the paper's: (0.8, 0.2) is not extreme, although in floats
-        1 - 0.8 = 0.19999999999999996, hence the tolerance."""
-        return self.config.inverse_mask_weight > 0 and 1.0 - max(self.weights) < INVERSE_MASK_GAP - GAP_TOLERANCE
+        """Whether this step's weights are extreme, 1 - max(w) < 0.2, so the low-weight targets get
+        the inverse-mask term (paper supplement; strict, meshup_nb.extreme_weights); painted: at a pixel."""
+        if self.config.inverse_mask_weight <= 0:
+            return False
+        if self.pixel_weights is not None:  # painted: the rule per pixel (meshup_nb.extreme_weights)
+            return any(low_extreme_pixels(self.pixel_weights, ci).any() for ci in range(self.n_concepts))
+        return is_extreme(self.weights)
 
     def masks_active(self, step: int, iterations: int) -> bool:
         """Whether ``step`` is past the warm-up in which V_R accumulates without masking."""
@@ -414,11 +414,13 @@ class Localizer:
         """needs_source_maps past the warm-up."""
         if not self.uses_inverse_mask:
             return False
-        top = max(self.weights)
         if self.config.mask_source == "2d":
             masked = set() if capture is None else set(capture.slices)
         else:
             masked = set(self.mapped)
+        if self.pixel_weights is not None:
+            return any_partial_low_pixels(self.pixel_weights, sorted(masked))
+        top = max(self.weights)
         return any(0.0 < self.weights[ci] < top for ci in masked)
 
     def attention_masks(self, step: int, iterations: int, V: torch.Tensor, cameras: Cameras,
@@ -479,12 +481,15 @@ class Localizer:
             mask = self.view_roi_masks(concept, rows, capture).to(V.device)
         else:
             mask = self.roi.view_masks(concept, V, self.faces, cameras, self.resolution, fragments)
-        if self.uses_inverse_mask and self.weights[concept] < max(self.weights):
-            w_inv = self.config.inverse_mask_weight
+        if self.pixel_weights is not None:  # painted: where this concept is low at an extreme pixel
+            where = low_extreme_pixels(self.pixel_weights, concept, tuple(mask.shape[-2:])).to(mask)
+        else:
+            where = float(self.uses_inverse_mask and self.weights[concept] < max(self.weights))
+        if self.config.inverse_mask_weight > 0 and (where if isinstance(where, float) else where.any()):
             outside = 1.0 - mask
             if source_maps is not None:
                 outside = outside * source_maps.to(mask)
-            mask = mask + w_inv * outside
+            mask = mask + self.config.inverse_mask_weight * where * outside
         return mask
 
     @staticmethod

@@ -51,6 +51,11 @@ class PoissonSolver:
               optional install) or "auto" (CHOLMOD when importable, else splu).
     """
 
+    # the factor (scipy / CHOLMOD) lives on the CPU whatever device the run is on: torch has no
+    # sparse Cholesky on MPS. Only the dense J and V cross to it and back, cast in numpy (MPS has
+    # no float64), and every solve returns on J's device
+    device = torch.device("cpu")
+
     def __init__(self, vertices, faces, *, backend: str = "auto"):
         V = _to_numpy(vertices, np.float64)
         F = _to_numpy(faces, np.int64)
@@ -175,14 +180,14 @@ class PoissonSolver:
         A component with no vertex outside the mask has no boundary and is solved as in ``solve``.
         Returns (N,3) with J's dtype and device.
         """
-        keep = torch.as_tensor(keep).cpu().numpy()
+        keep = torch.as_tensor(keep).to(self.device).numpy()
         if keep.dtype != bool or keep.shape != (self.n_faces,) or tuple(J.shape) != (self.n_faces, 3, 3):
             raise ValueError(
                 f"PoissonSolver.solve_fixed_outside: J must be ({self.n_faces},3,3) and keep a ({self.n_faces},) "
                 f"bool mask, got J {tuple(J.shape)}, keep {keep.dtype} {keep.shape}"
             )
         with torch.no_grad():
-            V = self.solve(J, keep=torch.as_tensor(keep, device=J.device)).double().cpu().numpy()
+            V = _to_numpy(self.solve(J, keep=torch.as_tensor(keep, device=J.device)), np.float64)
         inside = np.zeros(self.n_vertices, dtype=bool)
         inside[self.faces[keep].reshape(-1)] = True
         fixed = ~inside & self._in_component
@@ -190,7 +195,7 @@ class PoissonSolver:
         bounded[self.vertex_components[fixed]] = True
         free = inside & bounded[np.maximum(self.vertex_components, 0)]
         if free.any():
-            Jn = np.where(keep[:, None, None], J.detach().double().cpu().numpy(), np.eye(3))
+            Jn = np.where(keep[:, None, None], _to_numpy(J, np.float64), np.eye(3))
             b = self._GtM @ Jn.transpose(0, 2, 1).reshape(3 * self.n_faces, 3)  # (N,3)
             L_free_rows = self._L[free]
             rhs = b[free] - L_free_rows[:, fixed] @ self.vertices[fixed]
@@ -199,7 +204,7 @@ class PoissonSolver:
         V[fixed] = self.vertices[fixed]
         if not np.isfinite(V).all():
             _raise_non_finite("forward", "J", "faces", J)
-        return torch.as_tensor(V, dtype=J.dtype, device=J.device)
+        return _to_torch(V, J)
 
     def identity_jacobians(self, dtype=torch.float32, device=None) -> torch.Tensor:
         """(F,3,3) identities: ``solve`` maps them to the source mesh exactly."""
@@ -284,7 +289,7 @@ class _PoissonSolve(torch.autograd.Function):
     @staticmethod
     def forward(ctx, J: torch.Tensor, solver: PoissonSolver) -> torch.Tensor:
         B = J.shape[0]
-        Jn = np.ascontiguousarray(J.detach().cpu().numpy(), dtype=np.float64).reshape(B, 9 * solver.n_faces)
+        Jn = np.ascontiguousarray(J.detach().to(solver.device).numpy(), dtype=np.float64).reshape(B, 9 * solver.n_faces)
         V = solver._forward(Jn)
         if not np.isfinite(V.sum()):  # NaN/inf anywhere in J reaches V through the solve (and the sum)
             _raise_non_finite("forward", "J", "faces", J)
@@ -296,7 +301,7 @@ class _PoissonSolve(torch.autograd.Function):
     def backward(ctx, grad_V: torch.Tensor):
         solver = ctx.solver
         B = grad_V.shape[0]
-        g = grad_V.detach().cpu().numpy().transpose(1, 0, 2).reshape(solver.n_vertices, 3 * B)
+        g = grad_V.detach().to(solver.device).numpy().transpose(1, 0, 2).reshape(solver.n_vertices, 3 * B)
         g = np.asarray(g, dtype=np.float64)  # read only below: a view of grad_V is fine
         if not np.isfinite(g.sum()):  # one reduction, no (N,3) mask; the sum of finite g stays finite
             _raise_non_finite("backward", "the incoming gradient dL/dV", "vertices", grad_V)
@@ -331,7 +336,8 @@ def _raise_non_finite(step: str, what: str, unit: str, t: torch.Tensor):
 # ---------------------------------------------------------------------- helpers
 def _to_numpy(a, dtype) -> np.ndarray:
     if isinstance(a, torch.Tensor):
-        a = a.detach().cpu().numpy()
+        a = a.detach().to(PoissonSolver.device)  # cast after the move: MPS has no float64
+        a = (a if a.dtype in _NUMPY_DTYPES or not a.is_floating_point() else a.double()).numpy()
     return np.ascontiguousarray(np.asarray(a, dtype=dtype))
 
 

@@ -137,3 +137,30 @@ def test_blendfield_bench_keys(tmp_path):
         assert math.isfinite(r["even_steps"][pair]["even"]) and r["even_steps"][pair]["raw"] > 0
         assert r["target_mass"][pair]["field"] > 0 and r["target_mass"][pair]["interpolation"] > 0
     assert 0 <= r["weight_guessing"]["value"] <= 1 and r["slider_to_mesh_s"]["seconds"] > 0
+
+
+def test_sds_bench_keys():
+    r = _bench("sds")
+    roof = r["roofline"]
+
+    def positive(x):
+        return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+    low = {"ratio_bf16": "bfloat16", "ratio_fp16": "float16"}
+    measured = ["float32"] + [low[k] for k in low if k in roof]
+    assert len(measured) <= 2 and roof["threads"] >= 1 and "bfloat16" in roof["cpu"]
+    assert roof["unet"]["images"] == 16 and roof["gemm"]["n"] == 512 and roof["encoder"]["views"] == 8
+    for dtype in measured:
+        unet = roof["unet"][dtype]
+        assert positive(unet["gflop"]) and positive(unet["s"]) and positive(unet["gflops"]) and positive(roof["gemm"][dtype])
+        assert unet["gflops"] == pytest.approx(unet["gflop"] / unet["s"], rel=2e-3)
+    assert roof["unet"]["float32"]["gflop"] == pytest.approx(roof["unet"][measured[-1]]["gflop"])  # same call
+    enc, step = roof["encoder"], roof["step"]
+    assert positive(enc["gflop"]) and positive(enc["s"]) and enc["gflops"] == pytest.approx(enc["gflop"] / enc["s"], rel=2e-3)
+    # the step runs (at least) the counted UNet call and the encoder's forward and backward
+    assert step["gflop"] >= 0.99 * (roof["unet"]["float32"]["gflop"] + enc["gflop"]) and positive(step["s"])
+    assert roof["ratio"] == pytest.approx(roof["unet"]["float32"]["gflops"] / roof["gemm"]["float32"], rel=1e-3)
+    for key, dtype in low.items():
+        if key in roof:
+            assert roof[key] == pytest.approx(roof["unet"][dtype]["gflops"] / roof["gemm"][dtype], rel=1e-3)
+    assert roof["step_ratio"] == pytest.approx(step["gflop"] / roof["gemm"]["float32"] / step["s"], rel=2e-3)

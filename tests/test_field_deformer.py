@@ -18,11 +18,12 @@ from meshup_nb.concepts import Concept
 from meshup_nb.config import replace_path
 from meshup_nb.deform import CheckpointError, DeformConfig, Deformer
 from meshup_nb.deform_config import apply_settings
+from meshup_nb.extreme_weights import GAP_TOLERANCE, INVERSE_MASK_GAP
 from meshup_nb.field_export import export_field_samples
 from meshup_nb.inversion import LearnedEmbedding
 from meshup_nb.keyframes import simplex_grid
 from meshup_nb.mesh import Mesh, icosphere
-from meshup_nb.roi import GAP_TOLERANCE, INVERSE_MASK_GAP, Localizer
+from meshup_nb.roi import Localizer
 from meshup_nb.tokens import model_fingerprint
 
 
@@ -125,9 +126,10 @@ def test_localisation_masks_each_step_at_its_own_weights(sphere, den, monkeypatc
     seen = []
     plan = Localizer.before_guidance
 
-    def record(self, *args):
+    def record(self, *args, **kwargs):
+        out = plan(self, *args, **kwargs)
         seen.append((list(self.weights), self.uses_inverse_mask, list(self.passes.weights)))
-        return plan(self, *args)
+        return out
 
     monkeypatch.setattr(Localizer, "before_guidance", record)
     d = Deformer(sphere, ["a cube", "a cone"], control={0: _top(sphere)}, denoiser=den,

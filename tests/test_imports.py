@@ -18,7 +18,7 @@ LAYERS = [
     ("meshup_nb.mesh",),
     ("meshup_nb.geodesic", "meshup_nb.weightmaps"),  # painted weight maps and their brush: numpy/scipy only
     ("meshup_nb.solver",),
-    ("meshup_nb.render",),
+    ("meshup_nb.render", "meshup_nb.extreme_weights"),  # extreme_weights: the paper's 1 - max(w) < 0.2, per pixel too
     ("meshup_nb.backend",),  # what a denoiser backend provides: loader options, model profiles, tokenizer adapters
     ("meshup_nb.models.tiny",),
     ("meshup_nb.guidance",),

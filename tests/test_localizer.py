@@ -84,7 +84,7 @@ def test_a_step_plans_localisation_in_one_call_that_asks_the_warm_up_once(sphere
     asked, plans = [], []
     masks_active, before = Localizer.masks_active, Localizer.before_guidance
     monkeypatch.setattr(Localizer, "masks_active", lambda self, *a: asked.append(a) or masks_active(self, *a))
-    monkeypatch.setattr(Localizer, "before_guidance", lambda self, *a: plans.append(before(self, *a)) or plans[-1])
+    monkeypatch.setattr(Localizer, "before_guidance", lambda self, *a, **k: plans.append(before(self, *a, **k)) or plans[-1])
     d = Deformer(sphere, ["a cube", "a cone"], [0.5, 0.5], control={0: top}, denoiser=random_denoiser,
                  config=DeformConfig(iterations=2, views=2, raster_res=64, roi=ROIConfig(warmup=0.5)))
     d.run(progress=False)
@@ -327,3 +327,29 @@ def test_inverse_mask_term_with_a_source_lora_adds_its_cross_attention_outside_t
     outside = R1 == 0
     # the low-weight target (0.1) stays inside its mask: outside it, far less than the fallback's 0.8
     assert float(masks[1][outside].mean()) < 0.8 * float(A[outside].mean()) + 1e-6 < 0.8
+
+
+def test_painted_weights_get_the_inverse_mask_term_at_their_extreme_pixels_only():
+    from meshup_nb.extreme_weights import any_partial_low_pixels, low_extreme_pixels
+
+    # the left half of every view is extreme (0.9 / 0.1), the right half even (0.5 / 0.5)
+    cube = torch.full((2, 16, 16), 0.5)
+    cube[..., :8] = 0.9
+    pixel_weights = [cube, 1.0 - cube]
+    low = low_extreme_pixels(pixel_weights, 1)
+    assert low[..., :8].all() and not low[..., 8:].any() and not low_extreme_pixels(pixel_weights, 0).any()
+    assert torch.equal(low_extreme_pixels(pixel_weights, 1, (8, 8)), low[:, ::2, ::2])  # to a mask's grid
+    assert any_partial_low_pixels(pixel_weights, [1]) and not any_partial_low_pixels(pixel_weights, [0])
+    assert not any_partial_low_pixels([cube.clamp(max=0.5), 1.0 - cube.clamp(max=0.5)], [0, 1])  # nowhere extreme
+
+    mesh, faces, loc = _localizer([np.array([0, 1]), np.array([40, 41])], [0.7, 0.3])  # the means: not extreme
+    V = torch.as_tensor(mesh.vertices, dtype=torch.float32)
+    cams = ring_cameras(2, V)
+    loc.roi.add(1, torch.rand(2, 8, 8, generator=torch.Generator().manual_seed(2)), V, faces, cams)
+    plain = loc.roi.view_masks(1, V, faces, cams, 16)
+    assert not loc.uses_inverse_mask and torch.equal(loc.attention_masks(5, 10, V, cams)[1], plain)
+    loc.pixel_weights = pixel_weights  # as before_guidance sets them for a painted step
+    assert loc.uses_inverse_mask
+    mask = loc.attention_masks(5, 10, V, cams)[1]
+    assert torch.allclose(mask[..., :8], (plain + 0.8 * (1 - plain))[..., :8])  # the term where extreme
+    assert torch.equal(mask[..., 8:], plain[..., 8:])  # the even half keeps its plain mask

@@ -199,3 +199,24 @@ def test_a_painted_fields_keyframe_is_painted_with_w_times_its_maps(sphere, den)
                         denoiser=den, config=_config())
     scalar = constant.bake(w)
     assert scalar.weight_maps is None and scalar.weights == [0.125, 0.1875]  # the numbers w_j c_j
+
+
+def test_a_painted_step_hands_its_per_pixel_weights_to_the_localiser(sphere, den, monkeypatch):
+    from meshup_nb.roi import Localizer
+
+    seen = []
+    plan = Localizer.before_guidance
+
+    def record(self, *args, pixel_weights=None):
+        seen.append(pixel_weights)
+        return plan(self, *args, pixel_weights=pixel_weights)
+
+    monkeypatch.setattr(Localizer, "before_guidance", record)
+    r = _ramp(sphere)
+    top = np.flatnonzero(sphere.normalized()[0].vertices[:, 1] > 0.3)
+    Deformer(sphere, ["a cube", "a cone"], weight_maps=np.stack([r, 1.0 - r], axis=1), control={0: top},
+             denoiser=den, config=_config(degree=0, iterations=2)).run(progress=False)
+    Deformer(sphere, ["a cube", "a cone"], [0.5, 0.5], control={0: top}, denoiser=den,
+             config=_config(degree=0, iterations=2)).run(progress=False)
+    assert [p is None for p in seen] == [False, False, True, True]  # maps: the inverse-mask rule per pixel
+    assert all(len(p) == 2 and p[0].shape[1:] == (den.model_resolution,) * 2 for p in seen[:2])

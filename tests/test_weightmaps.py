@@ -386,6 +386,20 @@ def test_ply_carries_one_attribute_per_concept_and_quality(tmp_path):
     back = WeightMaps.load(path, mesh)
     assert back.names == ["cube", "cone"] and np.allclose(back.values, maps.values, atol=1e-7)
     assert Mesh.load(path).n_vertices == 162  # still an ordinary mesh file
+    # maps summing to exactly 1 come back from float32 a few ulps over it: read back, not refused
+    h = np.linspace(0.0, 1.0, 162) ** 0.37
+    full = WeightMaps.from_arrays(mesh, np.stack([h, 1.0 - h], axis=1), ["cube", "cone"])
+    assert (np.stack([h, 1 - h], 1).astype(np.float32).astype(np.float64).sum(1) > 1).any()  # the case is real
+    for suffix in (".ply", ".npy"):
+        saved = full.save(tmp_path / f"full{suffix}") if suffix == ".ply" else tmp_path / "full.npy"
+        if suffix == ".npy":
+            np.save(saved, full.values.astype(np.float32))
+        again = WeightMaps.load(saved, mesh, names=["cube", "cone"])
+        assert np.allclose(again.values, full.values, atol=1e-7) and again.values.sum(1).max() <= 1 + 1e-9
+    over = np.stack([0.5 * h, 1.0 - 0.5 * h + 1e-3], axis=1).clip(0, 1).astype(np.float32)  # a real excess: refused
+    np.save(tmp_path / "over.npy", over)
+    with pytest.raises(WeightMapError, match="sum"):
+        WeightMaps.load(tmp_path / "over.npy", mesh, names=["cube", "cone"])
 
 
 def test_a_map_in_the_mesh_files_own_numbering_is_taken_to_the_welded_vertices(tmp_path):

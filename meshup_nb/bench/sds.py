@@ -15,6 +15,16 @@ machine): per row, the element-wise ops run 2-3.7x slower in the big call (gelu 
 group_norm 2.39x, silu 2.07x, copies 1.61x) and the convolutions 1.22x; the activations of 8 rows
 stay in cache, those of 40 do not.  ``torch.inference_mode`` instead of ``no_grad`` changed a call
 by 1.005x (40 rows) / 0.998x (8 rows); ``channels_last`` by 0.930x / 1.069x.  Neither is kept.
+
+``roofline``: the bundled model ("tiny") against this process's dense GEMM speed, on
+``resolve_device("auto")``. ``unet``: one single-word UNet call (8 views x 2 branches, target and
+null prompt), its FLOPs as ``FlopCounterMode`` counts them (forward, no_grad), median seconds and
+GFLOP/s, in float32 and in the low precision the device has natively (bfloat16 on a CPU with
+AVX512-BF16/AMX, float16 on CUDA); ``encoder``: the VAE encoder's forward + backward for 8 64 px
+views; ``gemm``: a square float32 (and low-precision) matmul's GFLOP/s; ``ratio``: UNet GFLOP/s
+over GEMM GFLOP/s; ``step_ratio``: a whole single-word Deformer step's counted FLOPs at GEMM speed
+over its measured seconds (1.0: the step runs at GEMM speed, every FLOP in a matmul and nothing
+else costs time).
 """
 from __future__ import annotations
 
@@ -23,7 +33,9 @@ import time
 
 import torch
 from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
 
+from meshup_nb.deform import Deformer
 from meshup_nb.guidance import (
     AttentionControl,
     BlendedScoreDistillation,
@@ -34,6 +46,8 @@ from meshup_nb.guidance import (
     controlled_attention,
 )
 from meshup_nb.guidance.attention import Segment
+from meshup_nb.mesh import icosphere
+from meshup_nb.registry import dtype_name, dtype_reason, load_denoiser, native_bfloat16, resolve_device
 
 BATCH = 8
 RESOLUTION = 32
@@ -160,6 +174,110 @@ def _processor_overhead(den: Denoiser, repeats: int, n_targets: int = 3) -> dict
     }
 
 
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    elif device.type == "mps":
+        torch.mps.synchronize()
+
+
+def _median_s(fn, repeats: int, device: torch.device) -> float:
+    """Median seconds of ``repeats`` calls of fn after one warm-up call."""
+    fn()
+    _sync(device)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def _counted_flops(fn) -> int:
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def _gflops(flops: int, seconds: float) -> float:
+    return float(f"{flops / seconds / 1e9:.4g}")
+
+
+def _low_precision(device: torch.device) -> torch.dtype | None:
+    """The half-width dtype this device computes natively, else None (an emulated one says nothing
+    about the hardware)."""
+    if device.type == "cuda":
+        return torch.float16
+    return torch.bfloat16 if device.type == "cpu" and native_bfloat16() else None
+
+
+def _gemm(n: int, dtype: torch.dtype, repeats: int, device: torch.device) -> float:
+    """GFLOP/s of an (n,n) @ (n,n) matmul in ``dtype``."""
+    g = torch.Generator().manual_seed(3)
+    a, b = (torch.randn(n, n, generator=g).to(device, dtype) for _ in range(2))
+    return _gflops(2 * n**3, _median_s(lambda: a @ b, repeats, device))
+
+
+def _unet_call(den: Denoiser, prompt: str):
+    """The UNet call of one single-word guidance step: BATCH views x (target, null prompt), at the
+    model's latent size, the embeddings as BSD builds them (``Denoiser.encode``, expanded)."""
+    side = den.model_resolution
+    x = torch.randn(2 * BATCH, den.unet.config.in_channels, side, side, generator=torch.Generator().manual_seed(4))
+    emb = torch.cat([den.encode([prompt]).expand(BATCH, -1, -1), den.encode([""]).expand(BATCH, -1, -1)])
+
+    def call():
+        with torch.no_grad():
+            den.predict_noise(x, 500, emb)
+
+    return call
+
+
+def _roofline(quick: bool, repeats: int) -> dict:
+    device = resolve_device("auto")
+    low = _low_precision(device)
+    dtypes = [torch.float32] + ([low] if low is not None else [])
+    n = 512 if quick else 2048
+    gemm = {dtype_name(d): _gemm(n, d, 3 * repeats, device) for d in dtypes}
+    unet, dens = {}, {}
+    for d in dtypes:
+        dens[d] = load_denoiser("tiny", device=device, dtype=d)
+        call = _unet_call(dens[d], "a cube")
+        flops = _counted_flops(call)
+        seconds = _median_s(call, repeats, device)
+        unet[dtype_name(d)] = {"gflop": float(f"{flops / 1e9:.4g}"), "s": float(f"{seconds:.4g}"),
+                               "gflops": _gflops(flops, seconds)}
+    den = dens[torch.float32]
+    images = torch.rand(BATCH, 3, den.resolution, den.resolution, generator=torch.Generator().manual_seed(5))
+
+    def encode_fwd_bwd():
+        x = images.to(device).requires_grad_(True)
+        den.prepare(x).sum().backward()
+
+    enc_flops = _counted_flops(encode_fwd_bwd)
+    enc_s = _median_s(encode_fwd_bwd, repeats, device)
+    deformer = Deformer(icosphere(3), ["a cube"], denoiser=den, device=device)
+    step_flops = _counted_flops(deformer.step)
+    step_s = _median_s(deformer.step, max(2, repeats // 2), device)
+    f32 = dtype_name(torch.float32)
+    result = {
+        "device": str(device),
+        "threads": torch.get_num_threads(),
+        "cpu": dtype_reason("auto", "cpu"),
+        "unet": {"images": 2 * BATCH, "latent_side": den.model_resolution, **unet},
+        "encoder": {"views": BATCH, "resolution": den.resolution, "gflop": float(f"{enc_flops / 1e9:.4g}"),
+                    "s": float(f"{enc_s:.4g}"), "gflops": _gflops(enc_flops, enc_s)},
+        "gemm": {"n": n, **gemm},
+        "ratio": float(f"{unet[f32]['gflops'] / gemm[f32]:.4g}"),
+        "step": {"gflop": float(f"{step_flops / 1e9:.4g}"), "s": float(f"{step_s:.4g}")},
+        "step_ratio": float(f"{step_flops / (gemm[f32] * 1e9) / step_s:.4g}"),
+    }
+    if low is not None:
+        key = {torch.bfloat16: "ratio_bf16", torch.float16: "ratio_fp16"}[low]
+        result[key] = float(f"{unet[dtype_name(low)]['gflops'] / gemm[dtype_name(low)]:.4g}")
+    return result
+
+
 def run(quick: bool = False) -> dict:
     repeats = 3 if quick else 7
     den = _denoiser()
@@ -189,4 +307,5 @@ def run(quick: bool = False) -> dict:
         "threads": torch.get_num_threads(),
         "max_rel_grad_diff_batched_vs_split": float(f"{worst:.3g}"),
         "processor_overhead": _processor_overhead(den, repeats),
+        "roofline": _roofline(quick, repeats),
     }

@@ -72,7 +72,7 @@ class BlendField:
                 V = self.solver.solve_fixed_outside(J, self.keep)
             else:
                 V = self.solver.solve(J, keep=self.keep)
-        return V.double().cpu().numpy()
+        return V.cpu().double().numpy()
 
     def save(self, path: str | os.PathLike) -> Path:
         """:func:`save_field` with this field's names, default weights and final-solve mask."""

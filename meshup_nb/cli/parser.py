@@ -53,7 +53,7 @@ def _add_model(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--model", default="tiny",
                    help="tiny | tiny-v1 | if | sd | a model id or diffusers folder (default: tiny)")
-    p.add_argument("--device", default="auto", help="auto (CUDA when available) | cpu | cuda | cuda:N")
+    p.add_argument("--device", default="auto", help="auto (CUDA, else Apple MPS, else the CPU) | cpu | cuda | cuda:N | mps")
     p.add_argument("--dtype", default="auto", choices=("auto", *DTYPES),
                    help="the model's weights: auto = float16 on a GPU, bfloat16 on CPUs that compute it natively "
                         "(AVX512-BF16/AMX), else float32")

@@ -58,6 +58,8 @@ class MapFiles:
         else:
             raise WeightMapError(f"{path}: weight maps are read from .npz, .npy or .ply, not {suffix!r}")
         values = np.asarray(values)
+        if (values.dtype == np.float32 or suffix == ".ply") and values.ndim == 2:  # PLY attributes: float32
+            values = _float32_rounding_undone(values)
         if values.ndim != 2 or len(values) != n:
             raise WeightMapError(f"{path}: holds maps of shape {values.shape} but the mesh has {n} vertices; load maps "
                                  "saved for this mesh")
@@ -85,6 +87,21 @@ class MapFiles:
         else:
             raise WeightMapError(f"{path}: weight maps are saved as .npy, .npz or .ply, not {suffix!r}")
         return path
+
+
+# float32 rounds each concept's value on its own, so maps summing to 1 come back up to a few ulps
+# over it per concept (PLY attributes are float32, and so may an .npy be)
+FLOAT32_SUM_SLACK = 1e-6
+
+
+def _float32_rounding_undone(values: np.ndarray) -> np.ndarray:
+    """(N, n) float64 ``values`` with the rows that sum above 1 by float32 rounding only scaled
+    back to 1; larger excesses are left for the sum check to refuse."""
+    out = values.astype(np.float64)
+    total = out.sum(axis=1)
+    rounded = (total > 1.0) & (total <= 1.0 + FLOAT32_SUM_SLACK)
+    out[rounded] /= total[rounded, None]
+    return out
 
 
 def load_weight_map(path, attribute=None, mesh=None) -> np.ndarray:

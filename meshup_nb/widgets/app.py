@@ -176,6 +176,7 @@ class MeshUpApp(LazyWidget):
         if tool not in ("pick", "paint"):
             raise ValueError(f"tool must be 'pick' or 'paint', got {tool!r}")
         self.tools.active = tool
+        self.overlay.hidden = tool == "paint"  # the ROI map keeps updating, unseen, under the painted map
         self.painter.show(tool == "paint")
         if tool == "pick" and self.overlay.values is not None:
             self.overlay.update(self.overlay.values, force=True)

@@ -39,6 +39,8 @@ class ROIOverlay:
         self.contour_color = contour_color
         self.values: np.ndarray | None = None
         self.last_step: int | None = None
+        # another overlay has the viewer (the paint tool's map): values are kept, nothing is drawn
+        self.hidden = False
         self.refreshes = 0
         self._widget = None
 
@@ -87,6 +89,8 @@ class ROIOverlay:
         self._apply(True)
 
     def _apply(self, refresh: bool) -> None:
+        if self.hidden:
+            return
         v = self.viewer
         if self.values is None or self.mode == "off":
             v.set_scalars(None)

@@ -180,3 +180,9 @@ def test_run_uses_the_painted_maps_and_config_json_records_them(make_app, record
     config = json.loads(export(app.deformer, tmp_path / "out")["config"].read_text())
     assert config["weight_maps"]["sha256"] == maps_digest(painted)
     np.testing.assert_allclose(np.load(tmp_path / "out" / config["weight_maps"]["file"]), painted, atol=1e-7)
+    # the run's ROI overlay stays under the painted map while the paint tool is on, and returns with pick
+    np.testing.assert_array_equal(recorder.scalars, app.painter.display_values())
+    app.overlay.update(np.linspace(0, 1, app.mesh.n_vertices), force=True)
+    np.testing.assert_array_equal(recorder.scalars, app.painter.display_values())
+    app.set_tool("pick")
+    assert recorder.scalars is not None and not np.array_equal(recorder.scalars, app.painter.display_values())
