@@ -23,10 +23,10 @@ NOTEBOOKS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
 SCREENSHOTS = Path(os.environ["MESHUP_NB_DOC_SCREENSHOTS"]) if os.environ.get("MESHUP_NB_DOC_SCREENSHOTS") else None
 
 
-def test_the_six_notebooks_are_there():
+def test_the_seven_notebooks_are_there():
     assert [p.stem for p in NOTEBOOKS] == [
         "01_quickstart", "02_blending", "03_local_control", "04_image_and_mesh_concepts", "05_blend_space",
-        "06_painted_weights"]
+        "06_painted_weights", "07_blend_field"]
 
 
 @pytest.mark.slow
