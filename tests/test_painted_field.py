@@ -220,3 +220,40 @@ def test_a_painted_step_hands_its_per_pixel_weights_to_the_localiser(sphere, den
              config=_config(degree=0, iterations=2)).run(progress=False)
     assert [p is None for p in seen] == [False, False, True, True]  # maps: the inverse-mask rule per pixel
     assert all(len(p) == 2 and p[0].shape[1:] == (den.model_resolution,) * 2 for p in seen[:2])
+
+
+@pytest.mark.parametrize("degree", [0, 2])
+def test_image_and_mesh_concepts_take_painted_maps(degree):
+    from meshup_nb.concepts import Concept, mesh_concept
+    from meshup_nb.inversion import LearnedEmbedding
+    from meshup_nb.lora import LoRAConfig
+    from meshup_nb.mesh import Mesh
+    from meshup_nb.tokens import model_fingerprint
+
+    den = random_tiny_denoiser(0)  # its own: the learned token and the adapter go into this model
+    vector = torch.randn(den.text_encoder.embedding.embedding_dim, generator=torch.Generator().manual_seed(0))
+    emb = LearnedEmbedding(token="<concept0>", vector=vector, model=den.name, fingerprint=model_fingerprint(den),
+                           name="mug")
+    mug = Concept(emb.prompt, kind="image", name="mug", extras={"embedding": emb})
+    sphere = icosphere(1)
+    tall = Mesh.from_arrays(sphere.vertices * np.array([0.6, 1.6, 0.6]), sphere.faces)
+    chair = mesh_concept(den, tall, name="chair", config=LoRAConfig(iterations=1, views=2, raster_res=32),
+                         token="<concept1>", progress=False)
+    r = _ramp(sphere)
+    seen = []
+    blend = BlendedScoreDistillation.__call__
+
+    def spy(self, images, prompts, weights, **kw):
+        seen.append((list(prompts), weights))
+        return blend(self, images, prompts, weights, **kw)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(BlendedScoreDistillation, "__call__", spy)
+        d = Deformer(sphere, [mug, chair], weight_maps=np.stack([r, 1.0 - r], axis=1), denoiser=den,
+                     config=_config(degree=degree, iterations=2))
+        d.run(progress=False)
+    assert d.step_count == 2 and [p for p, _ in seen] == [[mug.prompt, chair.prompt]] * 2
+    for (_, weights), h in zip(seen, d.history):  # per-pixel maps reached the guidance for both learned concepts
+        assert len(weights) == 2 and all(isinstance(m, torch.Tensor) and m.ndim == 3 for m in weights)
+        w = h["weights"] if degree else [1.0, 1.0]  # a field's draw scales each map (a corner zeroes one)
+        assert [float(m.std()) > 0 for m in weights] == [wj > 0 for wj in w]
