@@ -1,4 +1,5 @@
-"""Shared mesh fixtures (small, built in the test; the real ones ship inside the pyvista package)."""
+"""Shared fixtures: small meshes (built in the test; the real ones ship inside the pyvista package) and
+a random tiny denoiser."""
 from __future__ import annotations
 
 import importlib.util
@@ -75,3 +76,20 @@ _FUZZ = dict(deadline=None, derandomize=True, database=None, print_blob=True,
 settings.register_profile("ci", max_examples=100, **_FUZZ)
 settings.register_profile("long", max_examples=600, **_FUZZ)
 settings.load_profile("ci")
+
+
+@pytest.fixture(scope="module")
+def den():
+    """A randomly initialised tiny denoiser, one per test module (modules that attach learned
+    tokens or adapters build their own)."""
+    from tiny_random import random_tiny_denoiser
+
+    return random_tiny_denoiser(0)
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    """icosphere(1): 42 vertices, 80 faces."""
+    from meshup_nb.mesh import icosphere
+
+    return icosphere(1)

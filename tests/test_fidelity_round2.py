@@ -6,7 +6,6 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from tiny_random import random_tiny_denoiser
 
 from meshup_nb.deform import DeformConfig, Deformer
 from meshup_nb.guidance import AttentionControl, BlendedScoreDistillation, GuidanceConfig
@@ -16,11 +15,6 @@ from meshup_nb.lora import LoRAConfig, fit_source_lora, remove_adapters
 from meshup_nb.mesh import icosphere
 from meshup_nb.render import ring_cameras
 from meshup_nb.roi import CaptureTargets, Localizer, ROIConfig
-
-
-@pytest.fixture(scope="module")
-def den():
-    return random_tiny_denoiser(0)
 
 
 @pytest.fixture(scope="module")

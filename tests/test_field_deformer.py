@@ -27,16 +27,6 @@ from meshup_nb.roi import Localizer
 from meshup_nb.tokens import model_fingerprint
 
 
-@pytest.fixture(scope="module")
-def den():
-    return random_tiny_denoiser(0)
-
-
-@pytest.fixture(scope="module")
-def sphere():
-    return icosphere(1)
-
-
 def _config(degree=2, **kw):
     """A small run; keyword names may be dotted paths given with "__" (field__corner_share=1.0)."""
     config = DeformConfig(iterations=4, views=2, raster_res=64, checkpoint_every=2, field=FieldConfig(degree=degree))

@@ -6,22 +6,10 @@ import json
 import numpy as np
 import pytest
 import torch
-from tiny_random import random_tiny_denoiser
 
 from meshup_nb.deform import CheckpointError, DeformConfig, Deformer
-from meshup_nb.mesh import icosphere
 from meshup_nb.painted import view_weights
 from meshup_nb.render import rasterize, ring_cameras
-
-
-@pytest.fixture(scope="module")
-def den():
-    return random_tiny_denoiser(0)
-
-
-@pytest.fixture(scope="module")
-def sphere():
-    return icosphere(1)
 
 
 def _config():

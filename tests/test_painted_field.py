@@ -17,16 +17,6 @@ from meshup_nb.painted import view_weights
 from meshup_nb.render import rasterize_vertex_field
 
 
-@pytest.fixture(scope="module")
-def den():
-    return random_tiny_denoiser(0)
-
-
-@pytest.fixture(scope="module")
-def sphere():
-    return icosphere(1)
-
-
 def _config(degree=2, **kw):
     """A small run; keyword names may be dotted paths given with "__" (roi__warmup=0.5)."""
     config = DeformConfig(iterations=4, views=2, raster_res=64, checkpoint_every=2, field=FieldConfig(degree=degree))
