@@ -113,9 +113,9 @@ class FieldBenchSettings:
     triple_held_out: tuple[tuple[float, ...], ...] = ((1 / 3, 1 / 3, 1 / 3), (0.5, 0.25, 0.25))
     seeds: tuple[int, int] = (0, 1)  # noise floor: two independent runs; the second is the reference
     degree: int = 3  # FieldConfig's starting value for a field
-    # single-word runs' UNet images the field trains for: the three-concept cost target, 1.5x the
-    # two-concept one (cost_ratio reads the first evaluation along the run that meets fidelity)
-    budget: float = 3.0
+    # single-word runs' UNet images the field trains for: twice the two-concept cost target (cost_ratio
+    # reads the first of the ``evaluations`` along the run that meets fidelity)
+    budget: float = 4.0
     evaluations: int = 8  # fidelity checks along the field's run (the cost_ratio's resolution: budget / 8)
     keyframe_density: int = 4  # issue: density-4 keyframes (5 and 15 runs)
     warm_fraction: float = 0.25  # warm-started keyframes: this share of the iterations
