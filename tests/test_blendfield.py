@@ -420,3 +420,27 @@ def test_bad_paths_are_refused_in_one_line():
         ShapePath(lambda w: np.zeros(5), [[1.0, 0.0], [0.0, 1.0]])
     with pytest.raises(BlendFieldError, match="need a positive number of steps, got 0"):
         ShapePath(lambda w: SPHERE, [[1.0, 0.0], [0.0, 1.0]], samples=3).even_t(0)
+
+
+@pytest.mark.parametrize("keep", [None, "identity", "fixed"])
+def test_the_mesh_at_w_is_the_basis_sum_of_the_control_sets_meshes_which_equals_the_solve_of_J_w(keep):
+    from meshup_nb.blendfield import BlendField
+    from meshup_nb.mesh import icosphere
+
+    mesh = icosphere(2)
+    field = BernsteinField(3, 3, mesh.n_faces)
+    with torch.no_grad():
+        field.control.add_(0.1 * torch.randn(field.control.shape, generator=torch.Generator().manual_seed(5)))
+    mask = None if keep is None else torch.arange(mesh.n_faces) % 3 != 0
+    bf = BlendField(field, mesh, names=["a", "b", "c"], keep=mask, outside=keep or "identity")
+    rng = np.random.default_rng(0)
+    W = np.vstack([np.eye(3), rng.dirichlet(np.ones(3), size=5)])
+    scale = np.abs(bf.control_meshes()).max()
+    for w in W:  # the solve is affine in J and the basis sums to 1: the two agree to float32 rounding
+        np.testing.assert_allclose(bf.vertices(w, source_units=False), bf.solved_vertices(w), rtol=0, atol=2e-6 * scale)
+    np.testing.assert_allclose(bf.vertices(W), np.stack([bf.vertices(w) for w in W]), rtol=1e-12, atol=1e-12)
+    before = bf.vertices(W[3])
+    with torch.no_grad():
+        field.control.mul_(1.1)  # the control sets changed in place: their meshes are solved again
+    assert not np.allclose(bf.vertices(W[3]), before)
+    np.testing.assert_allclose(bf.vertices(W[3], source_units=False), bf.solved_vertices(W[3]), atol=2e-6 * scale * 1.1)

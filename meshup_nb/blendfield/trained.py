@@ -45,6 +45,8 @@ class BlendField:
         if self.keep is not None and self.keep.shape != (field.n_faces,):
             raise BlendFieldError(f"BlendField: keep must be ({field.n_faces},) bool, got {tuple(self.keep.shape)}")
         self.outside, self.meta = outside, dict(meta or {})
+        self._control_meshes: np.ndarray | None = None
+        self._control_version = -1
 
     @property
     def n_concepts(self) -> int:
@@ -56,13 +58,33 @@ class BlendField:
             return self.field.jacobians(self.weights if w is None else w)
 
     def vertices(self, w=None, *, source_units: bool = True) -> np.ndarray:
-        """(N,3) float64 mesh at w (n,) (default ``weights``), or (B,N,3) for a batch (B,n): J(w),
-        one Poisson solve each, with the final masked solve where the run used it."""
+        """(N,3) float64 mesh at w (n,) (default ``weights``), or (B,N,3) for a batch (B,n): the
+        solve of J(w), with the final masked solve where the run used it.
+
+        Evaluated as sum_alpha B_alpha(w) V_alpha over ``control_meshes`` (V_alpha the solve of
+        control set alpha): every solve here is affine in J (the masked ones too) and the Bernstein
+        basis sums to 1, so that is the solve of J(w) itself, to float rounding, at the cost of K
+        multiply-adds per vertex instead of a solve."""
         rows = check_weights(self.weights if w is None else w, self.n_concepts, full=self.field.full)
         batched = rows.ndim == 2
-        out = [self._solve(self.jacobians(row)) for row in (rows if batched else rows[None])]
+        basis = self.field.basis(rows if batched else rows[None]).double().cpu().numpy()  # (B,K)
+        out = np.einsum("bk,knd->bnd", basis, self.control_meshes())
         V = np.stack([self.normalization.undo(v) if source_units else v for v in out])
         return V if batched else V[0]
+
+    def control_meshes(self) -> np.ndarray:
+        """(K,N,3) float64 the solve of each control set (unit-box units), computed on first use
+        (K solves) and kept until the control sets change in place (their tensor version)."""
+        version = self.field.control._version
+        if self._control_meshes is None or self._control_version != version:
+            with torch.no_grad():
+                self._control_meshes = np.stack([self._solve(C) for C in self.field.control])
+            self._control_version = version
+        return self._control_meshes
+
+    def solved_vertices(self, w=None) -> np.ndarray:
+        """(N,3) the direct solve of J(w) in unit-box units (what ``vertices`` equals to rounding)."""
+        return self._solve(self.jacobians(w))
 
     def _solve(self, J: torch.Tensor) -> np.ndarray:
         with torch.no_grad():
