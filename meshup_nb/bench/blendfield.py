@@ -40,7 +40,8 @@ even_steps
     ShapePath along each pair's edge: largest over smallest root-Chamfer shape change of 10 equal
     slider steps in even mode (target 2) and with the raw weights (reported).
 slider_to_mesh_s
-    J(w) and one Poisson solve (BlendField.vertices) at 20480 faces (icosphere 5), median of
+    BlendField.vertices (the basis sum of the control sets' solved meshes, which is the solve of
+    J(w)) at 20480 faces (icosphere 5), median of
     ``slider_repeats`` weights; target 0.01 s.
 file_mb
     the size of each trained field's file (BlendField.save).
@@ -313,7 +314,7 @@ def _warm_keyframes(den, source, words, cold: dict, iterations: int, steps: int,
 
 # ------------------------------------------------------------------------------------- figures
 def _slider_seconds(s: FieldBenchSettings) -> dict:
-    """Median seconds of J(w) + one solve on a degree-``s.degree`` two-concept field at
+    """Median seconds of BlendField.vertices on a degree-``s.degree`` two-concept field at
     ``s.slider_subdivisions`` (control sets perturbed, so the solve has work to do)."""
     mesh = icosphere(s.slider_subdivisions)
     f = BernsteinField(2, s.degree, mesh.n_faces)

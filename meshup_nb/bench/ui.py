@@ -11,7 +11,8 @@ paint_stroke_s : one click of the weight brush on a 20k-vertex torus (WeightPain
     redraw (the active map's scalars and the footprint ring's contour). State update only;
     ``paint_stroke_render_s`` adds one render.
 slider_to_pixels_field_s : a concept slider of the blend field explorer changes during a drag ->
-    the field's J(w) (degree 3 over three concepts, 10 control sets) -> one Poisson solve ->
+    the field's mesh at w (degree 3 over three concepts: the basis sum of its 10 control sets'
+    solved meshes, BlendField.vertices) ->
     positions in the viewer -> one off-screen render of the drag's stand-in, on a 20,000-face torus
     (``FieldExplorer`` in a running event loop, its throttle off so every move is solved).
     ``slider_to_full_pixels_field_s`` is the same move drawn with the full mesh (what the release
