@@ -98,10 +98,10 @@ class Deformer(FieldMethods, LocalizerViews, DeformerIO):
         self.source = as_source(source)
         self.mesh, self.normalization = self.source.normalized()
         self.concepts = with_control(as_concepts(concepts), control, self.mesh.n_vertices)
+        check_setup(config, denoiser, checkpoint)
         field = (config or DeformConfig()).field
         self.weights, self.weight_maps = run_weights(weights, weight_maps, self.mesh.n_vertices, len(self.concepts),
                                                      field=field.is_field)
-        check_setup(config, denoiser, checkpoint)
         if field.is_field:  # a field's default w (field_mesh, the result, exports) lies on its simplex
             check_weights(self.weights, len(self.concepts), full=field.domain(len(self.concepts)))
         self.device = resolve_device(device)
