@@ -53,7 +53,12 @@ def _recommendation(result: dict) -> list[str]:
                        + (f", less than the field's {_fmt(field_cost)}" if field_ok else
                           ", and the field misses it"))
         else:
-            verdict = "neither meets the fidelity target at every held-out weight here; see the table"
+            field_worst = max(fid["ratio_to_noise"])
+            warm_worst = max(x for x in cost["warm_keyframes_ratio_to_noise"] if x is not None)
+            closer = "the field" if field_worst <= warm_worst else "warm-started keyframes"
+            verdict = (f"neither meets the fidelity target at every held-out weight here; {closer} comes closer "
+                       f"(worst ratio to the noise floor: field {_fmt(field_worst)} for {_fmt(field_cost)} single-word "
+                       f"runs, warm keyframes {_fmt(warm_worst)} for {_fmt(cost['warm_keyframes'])})")
         lines.append(f"- **{name}**: {verdict}.")
     lines += ["", "Beyond the numbers, only the field gives a mesh at every weight from its own optimisation "
               "(keyframes interpolate vertices between their grid points) and evaluates in milliseconds, "
@@ -98,8 +103,10 @@ def write_report(result: dict, figures: dict, folder: Path) -> dict:
                      row["fidelity"]["ratio_to_noise"], row["corners"]["met"], cost["field"], cost["field_budget"],
                      cost["keyframes"], cost["warm_keyframes"], cost["warm_keyframes_ratio_to_noise"], row["file_mb"]])
     lines += ["## Fidelity and cost", "",
-              f"Held-out weights: w_A in {_fmt(result['sets'][next(iter(result['sets']))]['held_out_w'])} and the "
-              "three-word set's points. Cost in single-word runs' UNet images (rows through the UNet, counted): the "
+              f"Held-out weights: w_A in {_fmt([w[0] for w in result['sets'][next(iter(result['sets']))]['held_out_w']])} "
+              "for the pairs and "
+              "the three-word set's points in its table row. Cost in single-word runs' UNet images (rows through the "
+              "UNet, counted): the "
               "field's to reach the fidelity target (1.5 x noise floor at every held-out w) and its whole budget; "
               "density-4 keyframes run cold, and warm-started from their nearest finished neighbour with a quarter "
               "of the iterations (the corners are single-word runs in both).", ""]
