@@ -101,10 +101,14 @@ def test_notebook_03_in_jupyterlab_shows_the_viewer_and_the_roi_overlay(jupyterl
         picked = page.locator("text=/vertex [0-9]+: brush of/").first  # the picker's status line
         before = counts.inner_text()
         frame.scroll_into_view_if_needed()
+        page.wait_for_timeout(1500)  # the contour's frame is still streaming in: a click during it can be dropped
         box = frame.bounding_box()  # where the view is now: the panel's layout may have moved it
-        page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] * 0.6)
-        for _ in range(20):
-            page.wait_for_timeout(500)
+        for _attempt in range(2):  # one more click if the server dropped the first one mid-frame
+            page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] * 0.6)
+            for _ in range(20):
+                page.wait_for_timeout(500)
+                if picked.count():
+                    break
             if picked.count():
                 break
         assert picked.count(), f"the click reached no picker: {page.locator('text=/click|missed/').all_inner_texts()}"
