@@ -130,7 +130,7 @@ class Deformer(FieldMethods, LocalizerViews, DeformerIO):
         # a painted field's step at w: w_j times map j, whose mean (a constant map's value) scales
         # the numbers the localisation reads; constant maps skip the rasterising
         maps = None if self.weight_maps is None or not c.field.is_field else self.weight_maps.cpu()
-        self._map_means = None if maps is None else maps.cpu().double().mean(0)
+        self._map_means = None if maps is None else maps.double().mean(0)
         self._constant_maps = maps is not None and constant_columns(maps.numpy()) is not None
         self.optimizer = torch.optim.Adam(self.param.parameters(), lr=c.lr)
         passes = LocalizePasses(self.guidance, [cn.prompt for cn in self.concepts], self.weights, self._adapters,

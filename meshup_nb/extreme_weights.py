@@ -26,27 +26,27 @@ def is_extreme(weights: Sequence[float]) -> bool:
     return 1.0 - max(weights) < INVERSE_MASK_GAP - GAP_TOLERANCE
 
 
-def _stack(pixel_weights: Sequence[torch.Tensor], size: tuple[int, int] | None) -> torch.Tensor:
-    """(n,B,h,w) float of per-concept (B,H,W) weights, resized to ``size`` (nearest) if given."""
+def _stacked(pixel_weights: Sequence[torch.Tensor],
+             size: tuple[int, int] | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(w (n,B,h,w) float of per-concept (B,H,W) weights resized to ``size`` (nearest) if given,
+    top (B,h,w) the largest weight at each pixel, extreme (B,h,w) bool: 1 - top < 0.2 there)."""
     w = torch.stack([p.float() for p in pixel_weights])
     if size is not None and tuple(w.shape[-2:]) != tuple(size):
         w = F.interpolate(w, size=size, mode="nearest")
-    return w
+    top = w.max(dim=0).values
+    return w, top, 1.0 - top < INVERSE_MASK_GAP - GAP_TOLERANCE
 
 
 def low_extreme_pixels(pixel_weights: Sequence[torch.Tensor], concept: int,
                        size: tuple[int, int] | None = None) -> torch.Tensor:
     """(B,h,w) bool: the pixels where the weights are extreme and ``concept`` is below the largest
     weight there, i.e. where it gets the inverse-mask term. pixel_weights : per concept (B,H,W)."""
-    w = _stack(pixel_weights, size)
-    top = w.max(dim=0).values
-    return (1.0 - top < INVERSE_MASK_GAP - GAP_TOLERANCE) & (w[concept] < top)
+    w, top, extreme = _stacked(pixel_weights, size)
+    return extreme & (w[concept] < top)
 
 
 def any_partial_low_pixels(pixel_weights: Sequence[torch.Tensor], concepts) -> bool:
     """Whether some pixel is extreme with one of ``concepts`` weighted above 0 but below the largest
     weight there: the only pixels where the inverse-mask term's source-LoRA map changes a mask."""
-    w = _stack(pixel_weights, None)
-    top = w.max(dim=0).values
-    extreme = 1.0 - top < INVERSE_MASK_GAP - GAP_TOLERANCE
+    w, top, extreme = _stacked(pixel_weights, None)
     return any(bool((extreme & (w[ci] > 0) & (w[ci] < top)).any()) for ci in concepts)

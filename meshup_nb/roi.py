@@ -483,9 +483,10 @@ class Localizer:
             mask = self.roi.view_masks(concept, V, self.faces, cameras, self.resolution, fragments)
         if self.pixel_weights is not None:  # painted: where this concept is low at an extreme pixel
             where = low_extreme_pixels(self.pixel_weights, concept, tuple(mask.shape[-2:])).to(mask)
+            applies = bool(where.any())
         else:
-            where = float(self.uses_inverse_mask and self.weights[concept] < max(self.weights))
-        if self.config.inverse_mask_weight > 0 and (where if isinstance(where, float) else where.any()):
+            where, applies = 1.0, self.uses_inverse_mask and self.weights[concept] < max(self.weights)
+        if self.config.inverse_mask_weight > 0 and applies:
             outside = 1.0 - mask
             if source_maps is not None:
                 outside = outside * source_maps.to(mask)
