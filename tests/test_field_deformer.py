@@ -11,11 +11,11 @@ drawn has non-zero Adam moments and moves on a zero gradient, as Adam does."""
 import numpy as np
 import pytest
 import torch
+from small_runs import small_config as _config
 from tiny_random import random_tiny_denoiser
 
 from meshup_nb.blendfield import BernsteinField, BlendFieldError, ConstantJacobians, FieldConfig, FixedWeights
 from meshup_nb.concepts import Concept
-from meshup_nb.config import replace_path
 from meshup_nb.deform import CheckpointError, DeformConfig, Deformer
 from meshup_nb.deform_config import apply_settings
 from meshup_nb.extreme_weights import GAP_TOLERANCE, INVERSE_MASK_GAP
@@ -25,14 +25,6 @@ from meshup_nb.keyframes import simplex_grid
 from meshup_nb.mesh import Mesh, icosphere
 from meshup_nb.roi import Localizer
 from meshup_nb.tokens import model_fingerprint
-
-
-def _config(degree=2, **kw):
-    """A small run; keyword names may be dotted paths given with "__" (field__corner_share=1.0)."""
-    config = DeformConfig(iterations=4, views=2, raster_res=64, checkpoint_every=2, field=FieldConfig(degree=degree))
-    for key, value in kw.items():
-        config = replace_path(config, key.replace("__", "."), value)
-    return config
 
 
 def _top(sphere):

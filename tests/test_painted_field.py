@@ -5,24 +5,15 @@ bit for bit; past the warm-up a localised concept's map is 0 outside its 3D ROI.
 import numpy as np
 import pytest
 import torch
+from small_runs import small_config as _config
 from tiny_random import random_tiny_denoiser
 
-from meshup_nb.blendfield import FieldConfig
 from meshup_nb.checkpoint import CheckpointError
-from meshup_nb.config import replace_path
-from meshup_nb.deform import DeformConfig, Deformer
+from meshup_nb.deform import Deformer
 from meshup_nb.guidance import BlendedScoreDistillation
 from meshup_nb.mesh import icosphere
 from meshup_nb.painted import view_weights
 from meshup_nb.render import rasterize_vertex_field
-
-
-def _config(degree=2, **kw):
-    """A small run; keyword names may be dotted paths given with "__" (roi__warmup=0.5)."""
-    config = DeformConfig(iterations=4, views=2, raster_res=64, checkpoint_every=2, field=FieldConfig(degree=degree))
-    for key, value in kw.items():
-        config = replace_path(config, key.replace("__", "."), value)
-    return config
 
 
 def _ramp(sphere):
